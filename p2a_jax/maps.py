@@ -1,0 +1,117 @@
+"""Map generators and planning problems (`problems.txt`).
+
+problems.txt holds one problem a line: `name map_file sx sy sz gx gy gz`, with `#` comments;
+map_file is relative to the problems file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from p2a_jax.errors import InputError
+from p2a_jax.world import World, make_world
+
+#: The project's own maps folder (in a source checkout).
+PROJECT_MAPS = Path(__file__).resolve().parent.parent / "maps"
+#: The map `p2a fly` flies with no arguments, and its problem's name in problems.txt.
+DEFAULT_MAP = PROJECT_MAPS / "forest.txt"
+DEFAULT_PROBLEM = "forest"
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A start and goal on a map. start, goal: (3,) m, world frame."""
+
+    name: str
+    map_path: Path
+    start: tuple[float, float, float]
+    goal: tuple[float, float, float]
+
+
+def read_problems(path: str | Path) -> list[Problem]:
+    """Parse a problems.txt file. Raises InputError naming `file:line` on a malformed line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    problems = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].split()
+        if not line:
+            continue
+        if len(line) != 8:
+            raise InputError(
+                f"{path}:{lineno}: expected 'name map_file sx sy sz gx gy gz', got {len(line)} fields"
+            )
+        try:
+            numbers = [float(v) for v in line[2:]]
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: start and goal must be numbers") from None
+        problems.append(
+            Problem(line[0], path.parent / line[1], tuple(numbers[:3]), tuple(numbers[3:]))
+        )
+    return problems
+
+
+def find_problem(path: str | Path, name: str) -> Problem:
+    for problem in read_problems(path):
+        if problem.name == name:
+            return problem
+    raise InputError(f"{path}: no problem named '{name}'")
+
+
+def make_forest(
+    seed: int = 0,
+    size: tuple[float, float, float] = (30.0, 20.0, 8.0),
+    num_trees: int = 36,
+    trunk_width: tuple[float, float] = (0.3, 0.8),
+    canopy_fraction: float = 0.4,
+    clear_x: float = 2.5,
+) -> World:
+    """A deterministic forest: square trunks from the ground to the top, some with a canopy block.
+
+    Trees are placed on a jittered grid so that every gap between trunks stays passable for the
+    0.3 x 0.3 x 0.5 m robot; the strips x < clear_x and x > size_x - clear_x are kept clear for
+    the start and the goal. Canopies are wide, thin boxes high up that force the path below them.
+
+    Args:
+      seed: generator seed; the same seed gives the same forest.
+      size: (3,) m, the boundary box from the origin.
+      num_trees: number of trunks (rounded to fill a grid).
+      trunk_width: m, range of trunk widths.
+      canopy_fraction: share of trees with a canopy.
+      clear_x: m, width of the tree-free strips at both x ends.
+    """
+    rng = np.random.default_rng(seed)
+    sx, sy, sz = size
+    cols = max(1, round(np.sqrt(num_trees * (sx - 2 * clear_x) / sy)))
+    rows = max(1, -(-num_trees // cols))
+    cell_x = (sx - 2 * clear_x) / cols
+    cell_y = sy / rows
+    blocks, colors = [], []
+    for i in range(cols):
+        for j in range(rows):
+            w = rng.uniform(*trunk_width)
+            # Keep the trunk inside its cell with at least 0.6 m to the cell edge on each side.
+            slack_x = max(0.0, cell_x - w - 1.2)
+            slack_y = max(0.0, cell_y - w - 1.2)
+            x0 = clear_x + i * cell_x + 0.6 + rng.uniform(0, slack_x)
+            y0 = j * cell_y + 0.6 + rng.uniform(0, slack_y)
+            blocks.append([x0, y0, 0.0, x0 + w, y0 + w, sz])
+            colors.append([110 + rng.integers(0, 40), 70 + rng.integers(0, 30), 30])
+            if rng.uniform() < canopy_fraction:
+                cw = rng.uniform(1.2, 2.2)
+                cx, cy = x0 + w / 2, y0 + w / 2
+                z0 = rng.uniform(0.55, 0.7) * sz
+                blocks.append(
+                    [cx - cw / 2, cy - cw / 2, z0, cx + cw / 2, cy + cw / 2, z0 + rng.uniform(0.6, 1.2)]
+                )
+                colors.append([30, 120 + rng.integers(0, 80), 40])
+    blocks = np.round(np.asarray(blocks), 2)
+    lo = np.maximum(blocks[:, :3], 0.0)
+    hi = np.minimum(blocks[:, 3:], size)
+    return make_world([0.0, 0.0, 0.0, sx, sy, sz], np.concatenate([lo, hi], 1), colors)

@@ -1,0 +1,26 @@
+"""Compile time apart from run time: the numbers every CLI command and benchmark reports."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+
+
+def compile_timed(fn, *args, **kwargs):
+    """Lower and compile `jax.jit(fn)` for these arguments.
+
+    Returns:
+      (compiled, seconds): the compiled executable (call it with the same args) and the compile time
+      (near zero when the persistent compilation cache already holds it).
+    """
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args, **kwargs).compile()
+    return compiled, time.perf_counter() - start
+
+
+def run_timed(compiled, *args, **kwargs):
+    """Call `compiled` and wait for its result. Returns (result, seconds)."""
+    start = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args, **kwargs))
+    return out, time.perf_counter() - start
