@@ -10,10 +10,11 @@ reductions in the inner loop, which is several times faster on a CPU than reduci
 trailing axis of 3. Large N x B products are cut into chunks of N so memory stays bounded.
 All work under jit and vmap.
 
-Exactness: the slab test computes each crossing parameter with a single correctly rounded division
-of exact differences, and compares parameters from different axes. Rounding is monotone, so
-whenever the coordinate differences are exact in float32 (as for coordinates exact in binary),
-touching contacts (face, edge, corner) are classified exactly as in real arithmetic.
+Exactness: the segment test compares crossing parameters of different axes by cross
+multiplication, one rounding per product, never by division. Rounding is monotone, so whenever the
+coordinate differences and products are exact in float32 (as for coordinates on a binary grid),
+touching contacts (face, edge, corner) are classified exactly as in real arithmetic; otherwise
+rounding can only turn a near miss within one ulp into a reported contact, never the reverse.
 """
 
 from __future__ import annotations
@@ -42,8 +43,8 @@ def _chunked(kernel, n: int, num_blocks: int, *arrays):
 
 
 def _columns(blocks: jax.Array):
-    """(B, 6) -> six (B,) arrays: component-first block bounds."""
-    return [blocks[:, i] for i in range(6)]
+    """(B, 6) -> six (1, B) rows: component-first block bounds, ready to broadcast against (N, 1)."""
+    return [blocks[None, :, i] for i in range(6)]
 
 
 def _strictly_inside(points: jax.Array, boundary: jax.Array) -> jax.Array:
@@ -79,25 +80,28 @@ def points_free(points: jax.Array, world: World) -> jax.Array:
     return free & _strictly_inside(points, world.boundary)
 
 
-def _slab(a, d, lo, hi):
-    """Parameter interval [t_enter, t_exit] where a + t d lies in the closed slab [lo, hi].
+def _axis_numerators(a, d, lo, hi):
+    """Entry and exit parameters of a + t d in the closed slab [lo, hi], as fractions over |d|.
 
-    a, d: (N, 1); lo, hi: (B,). Returns two (N, B) arrays; an empty interval has enter > exit.
-    A segment parallel to the slab (d == 0) is inside for every t or for none.
+    a, d: (N, 1); lo, hi: (1, B). Returns (enter, leave) numerators, each (N, B), such that the
+    segment is in the slab for t in [enter / |d|, leave / |d|]. For d == 0 the segment is inside for
+    all t or none, which the caller's comparisons handle without a special case.
     """
-    parallel = d == 0
-    safe_d = jnp.where(parallel, 1.0, d)
-    t_lo = (lo - a) / safe_d
-    t_hi = (hi - a) / safe_d
-    inside = (a >= lo) & (a <= hi)
-    inf = jnp.float32(jnp.inf)
-    enter = jnp.where(parallel, jnp.where(inside, -inf, inf), jnp.minimum(t_lo, t_hi))
-    leave = jnp.where(parallel, jnp.where(inside, inf, -inf), jnp.maximum(t_lo, t_hi))
+    forward = d >= 0
+    enter = jnp.where(forward, lo - a, a - hi)
+    leave = jnp.where(forward, hi - a, a - lo)
     return enter, leave
 
 
 def segments_hit_blocks(a: jax.Array, b: jax.Array, blocks: jax.Array) -> jax.Array:
     """Pairwise exact segment-vs-closed-box test, unchunked.
+
+    The slab test without division: with per-axis entry/exit numerators e_k, l_k over the
+    denominator |d_k|, the segment touches the box iff every entry comes no later than every exit
+    and the interval meets [0, 1]:  e_i |d_j| <= l_j |d_i| (i != j),  e_i <= |d_i|,  l_i >= 0.
+    Each product is rounded once, so an exact contact stays a contact and rounding can only ever
+    err towards reporting a collision (never a false "free"). Division is avoided on purpose:
+    XLA rewrites x / broadcast(d) into x * (1 / d), which rounds twice.
 
     Args:
       a, b: (N, 3) m, segment end points.
@@ -106,14 +110,21 @@ def segments_hit_blocks(a: jax.Array, b: jax.Array, blocks: jax.Array) -> jax.Ar
     Returns:
       (N, B) bool, True where segment n touches or enters block b.
     """
-    lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = _columns(blocks)
+    cols = _columns(blocks)
     d = b - a
-    ex, lx = _slab(a[:, 0:1], d[:, 0:1], lo_x, hi_x)
-    ey, ly = _slab(a[:, 1:2], d[:, 1:2], lo_y, hi_y)
-    ez, lz = _slab(a[:, 2:3], d[:, 2:3], lo_z, hi_z)
-    enter = jnp.maximum(jnp.maximum(ex, ey), jnp.maximum(ez, 0.0))
-    leave = jnp.minimum(jnp.minimum(lx, ly), jnp.minimum(lz, 1.0))
-    return enter <= leave
+    enter, leave, den = [], [], []
+    for k in range(3):
+        e, l = _axis_numerators(a[:, k : k + 1], d[:, k : k + 1], cols[k], cols[k + 3])
+        enter.append(e)
+        leave.append(l)
+        den.append(jnp.abs(d[:, k : k + 1]))
+    hit = (enter[0] <= den[0]) & (enter[1] <= den[1]) & (enter[2] <= den[2])
+    hit &= (leave[0] >= 0) & (leave[1] >= 0) & (leave[2] >= 0)
+    for i in range(3):
+        for j in range(3):
+            if i != j:
+                hit &= enter[i] * den[j] <= leave[j] * den[i]
+    return hit
 
 
 def segments_free(a: jax.Array, b: jax.Array, world: World) -> jax.Array:
@@ -162,8 +173,8 @@ def clearance(points: jax.Array, world: World) -> jax.Array:
         outside_sq = 0.0
         deepest = -jnp.inf
         for k in range(3):
-            centre = 0.5 * (blocks[:, k] + blocks[:, k + 3])
-            half = 0.5 * (blocks[:, k + 3] - blocks[:, k])
+            centre = 0.5 * (blocks[None, :, k] + blocks[None, :, k + 3])
+            half = 0.5 * (blocks[None, :, k + 3] - blocks[None, :, k])
             q = jnp.abs(p[:, k : k + 1] - centre) - half  # (N, B)
             outside_sq = outside_sq + jnp.square(jnp.maximum(q, 0.0))
             deepest = jnp.maximum(deepest, q)
@@ -172,7 +183,7 @@ def clearance(points: jax.Array, world: World) -> jax.Array:
 
     to_blocks = _chunked(kernel, points.shape[0], world.num_blocks, points)
     lo, hi = world.boundary[:3], world.boundary[3:]
-    to_walls = jnp.minimum(jnp.min(points - lo, axis=1), jnp.min(hi - points, axis=1))
+    to_walls = jnp.minimum(jnp.min(points - lo[None], axis=1), jnp.min(hi[None] - points, axis=1))
     return jnp.minimum(to_blocks, to_walls)
 
 
@@ -188,7 +199,7 @@ def free_volume_fraction(world: World, key: jax.Array, num_samples: int = 1 << 1
     """
     lo, hi = world.boundary[:3], world.boundary[3:]
     u = jax.random.uniform(key, (num_samples, 3), jnp.float32)
-    return jnp.mean(points_free(lo + u * (hi - lo), world).astype(jnp.float32))
+    return jnp.mean(points_free(lo[None] + u * (hi - lo)[None], world).astype(jnp.float32))
 
 
 def sample_free(world: World, key: jax.Array, num: int, attempts: int = 64):
@@ -200,7 +211,7 @@ def sample_free(world: World, key: jax.Array, num: int, attempts: int = 64):
     """
     lo, hi = world.boundary[:3], world.boundary[3:]
     u = jax.random.uniform(key, (num, attempts, 3), jnp.float32)
-    cand = lo + u * (hi - lo)
+    cand = lo[None, None] + u * (hi - lo)[None, None]
     free = points_free(cand.reshape(-1, 3), world).reshape(num, attempts)
     first = jnp.argmax(free, axis=1)
     points = jnp.take_along_axis(cand, first[:, None, None], axis=1)[:, 0]

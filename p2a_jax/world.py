@@ -234,7 +234,7 @@ def inflate(world: World, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0) 
     grow6 = jnp.concatenate([-grow, grow])
     return World(
         boundary=world.boundary - grow6,
-        blocks=world.blocks + grow6,
+        blocks=world.blocks + grow6[None, :],
         colors=world.colors,
     )
 
@@ -245,8 +245,8 @@ def inflate_fraction(world: World, fraction: float = 0.1) -> World:
     """
     lo, hi = world.blocks[:, :3], world.blocks[:, 3:]
     grow = fraction * (hi - lo)
-    lo = jnp.maximum(lo - grow, world.boundary[:3])
-    hi = jnp.minimum(hi + grow, world.boundary[3:])
+    lo = jnp.maximum(lo - grow, world.boundary[None, :3])
+    hi = jnp.minimum(hi + grow, world.boundary[None, 3:])
     return World(
         boundary=world.boundary,
         blocks=jnp.concatenate([lo, hi], axis=1),

@@ -1,0 +1,119 @@
+"""Segment-vs-box tests per second: the jitted geometry kernel against a numpy broadcast baseline
+of the same slab test, in the same run.
+
+    python experiments/bench_geometry.py [--segments 100000] [--blocks 8 64 512] [--json FILE]
+
+Set XLA_FLAGS=--xla_force_host_platform_device_count=2 to shard the segments over two CPU devices
+(both cores); the default is JAX's single CPU device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+from p2a_jax.geometry import segments_free
+from p2a_jax.timing import compile_timed
+from p2a_jax.world import make_world
+
+
+def numpy_segments_free(a, b, blocks, boundary, chunk=2048):
+    """The naive reference form: (N, B, 3) broadcasting with size-3 reductions, in chunks."""
+    lo, hi = blocks[None, :, :3], blocks[None, :, 3:]
+    out = np.empty(a.shape[0], bool)
+    for s in range(0, a.shape[0], chunk):
+        aa, bb = a[s : s + chunk, None, :], b[s : s + chunk, None, :]
+        d = bb - aa
+        forward = d >= 0
+        enter = np.where(forward, lo - aa, aa - hi)
+        leave = np.where(forward, hi - aa, aa - lo)
+        den = np.abs(d)
+        hit = np.all(enter <= den, axis=2) & np.all(leave >= 0, axis=2)
+        for i in range(3):
+            for j in range(3):
+                if i != j:
+                    hit &= enter[..., i] * den[..., j] <= leave[..., j] * den[..., i]
+        inside = np.all((aa[:, 0] > boundary[:3]) & (aa[:, 0] < boundary[3:]), axis=1)
+        inside &= np.all((bb[:, 0] > boundary[:3]) & (bb[:, 0] < boundary[3:]), axis=1)
+        out[s : s + chunk] = ~hit.any(axis=1) & inside
+    return out
+
+
+def random_world(rng, num_blocks, size=30.0):
+    lo = rng.uniform(0, size, (num_blocks, 3))
+    blocks = np.concatenate([lo, lo + rng.uniform(0.2, 2.0, (num_blocks, 3))], axis=1)
+    return make_world([0, 0, 0, size, size, size], blocks)
+
+
+def time_best(fn, repeats):
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--segments", type=int, default=100_000)
+    parser.add_argument("--blocks", type=int, nargs="+", default=[8, 64, 512])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+
+    rng = np.random.default_rng(0)
+    n = args.segments
+    devices = jax.devices()
+    a_np = rng.uniform(0, 30, (n, 3)).astype(np.float32)
+    b_np = (a_np + rng.uniform(-1.5, 1.5, (n, 3))).astype(np.float32)
+    sharding = NamedSharding(jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,)), PartitionSpec("batch"))
+    a = jax.device_put(jnp.asarray(a_np), sharding)
+    b = jax.device_put(jnp.asarray(b_np), sharding)
+
+    rows = []
+    for num_blocks in args.blocks:
+        world = random_world(rng, num_blocks)
+        compiled, compile_s = compile_timed(segments_free, a, b, world)
+        jax_s = time_best(lambda: compiled(a, b, world), args.repeats)
+        blocks_np, boundary_np = np.asarray(world.blocks), np.asarray(world.boundary)
+        numpy_s = time_best(
+            lambda: numpy_segments_free(a_np, b_np, blocks_np, boundary_np), max(1, args.repeats // 2)
+        )
+        same = bool(np.array_equal(np.asarray(compiled(a, b, world)), numpy_segments_free(
+            a_np, b_np, blocks_np, boundary_np)))
+        rows.append(
+            {
+                "segments": n,
+                "blocks": num_blocks,
+                "compile_s": compile_s,
+                "jax_s": jax_s,
+                "numpy_s": numpy_s,
+                "jax_tests_per_s": n * num_blocks / jax_s,
+                "numpy_tests_per_s": n * num_blocks / numpy_s,
+                "speedup": numpy_s / jax_s,
+                "results_equal": same,
+            }
+        )
+
+    print(f"segment-box tests, {n} segments, {len(devices)} x {devices[0].platform} device(s)")
+    print(f"{'blocks':>7} {'compile s':>10} {'jax M/s':>9} {'numpy M/s':>10} {'speedup':>8} {'equal':>6}")
+    for r in rows:
+        print(
+            f"{r['blocks']:>7} {r['compile_s']:>10.3f} {r['jax_tests_per_s'] / 1e6:>9.0f}"
+            f" {r['numpy_tests_per_s'] / 1e6:>10.1f} {r['speedup']:>7.1f}x {str(r['results_equal']):>6}"
+        )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"devices": len(devices), "rows": rows}, f, indent=2)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""world.py: parsing, refusals with file:line, round trip, inflation on hand-worked cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from p2a_jax.errors import MapError
+from p2a_jax.world import (
+    DEFAULT_COLOR,
+    dump_map,
+    inflate,
+    inflate_fraction,
+    load_map,
+    make_world,
+    parse_map,
+)
+
+GOOD = """# a comment
+block 1 1 1 2 2 2 255 0 0
+
+block 1.5 1.5 0 3 3 1   # overlaps the first, no colour
+boundary 0 0 0 10 10 5
+"""
+
+
+def test_parse_comments_blank_lines_any_order_and_default_colour():
+    w = parse_map(GOOD, "good.txt")
+    np.testing.assert_array_equal(w.boundary, [0, 0, 0, 10, 10, 5])
+    np.testing.assert_array_equal(w.blocks, [[1, 1, 1, 2, 2, 2], [1.5, 1.5, 0, 3, 3, 1]])
+    np.testing.assert_array_equal(w.colors, [[255, 0, 0], list(DEFAULT_COLOR)])
+    assert w.num_blocks == 2
+
+
+def test_boundary_only_map_has_no_blocks():
+    w = parse_map("boundary 0 0 0 1 1 1\n")
+    assert w.blocks.shape == (0, 6) and w.colors.shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    "text, line, words",
+    [
+        ("", None, "empty map"),
+        ("# only a comment\n\n", None, "empty map"),
+        ("block 0 0 0 1 1 1\n", None, "no 'boundary'"),
+        ("boundary 0 0 0 9 9 9\nboundary 0 0 0 9 9 9\n", 2, "second 'boundary' (first on line 1)"),
+        ("boundary 0 0 0 9 9\n", 1, "needs 6 numbers"),
+        ("boundary 0 0 0 9 9 9\nblock 0 0 0 1 1 1 2\n", 2, "needs 6 numbers"),
+        ("boundary 0 0 0 9 9 9\n\nblock 0 0 0 1 one 1\n", 3, "'one' in 'block' is not a number"),
+        ("boundary 0 0 0 9 nan 9\n", 1, "not finite"),
+        ("boundary 0 0 0 9 9 9\nblock 0 0 0 inf 1 1\n", 2, "not finite"),
+        ("boundary 0 0 0 9 9 9\nblock 0 2 0 1 2 1\n", 2, "ymin 2 >= ymax 2"),
+        ("boundary 5 0 0 1 9 9\n", 1, "xmin 5 >= xmax 1"),
+        ("boundary 0 0 0 9 9 9\nblock 0 0 0 1 1 1 0 256 0\n", 2, "outside 0-255"),
+        ("boundary 0 0 0 9 9 9\nblock 0 0 0 1 1 1 -1 0 0\n", 2, "outside 0-255"),
+        ("boundary 0 0 0 9 9 9\ncube 0 0 0 1 1 1\n", 2, "unknown keyword 'cube'"),
+        ("boundary 0 0 0 9 9 9\nblock 0 0 0 1 1 1\x00\n", 2, "NUL"),
+    ],
+)
+def test_refusals_name_the_line_and_the_fix(text, line, words):
+    with pytest.raises(MapError) as info:
+        parse_map(text, "m.txt")
+    err = info.value
+    assert err.line == line
+    assert words in str(err)
+    assert str(err).startswith("m.txt:" if line is None else f"m.txt:{line}:")
+
+
+def test_load_map_refuses_missing_files_directories_and_binary(tmp_path):
+    with pytest.raises(MapError, match="no such file"):
+        load_map(tmp_path / "absent.txt")
+    with pytest.raises(MapError, match="is a directory"):
+        load_map(tmp_path)
+    binary = tmp_path / "bin.txt"
+    binary.write_bytes(b"boundary 0 0 0 1 1 1\n\xff\xfe\x00garbage")
+    with pytest.raises(MapError, match=r"bin\.txt:2: bytes that are not UTF-8"):
+        load_map(binary)
+
+
+def test_load_map_names_the_file(tmp_path):
+    path = tmp_path / "bad.txt"
+    path.write_text("boundary 0 0 0 1 1 1\nblock 0 0 0 1 1\n")
+    with pytest.raises(MapError, match=r"bad\.txt:2: 'block' needs 6 numbers"):
+        load_map(path)
+
+
+def test_every_course_map_parses(shared_maps):
+    files = sorted(shared_maps.glob("map*.txt"))
+    assert len(files) >= 4
+    expected_blocks = {"map1.txt": 8, "map2.txt": 2, "map3.txt": 7, "map4.txt": 2}
+    for path in files:
+        w = load_map(path)
+        if path.name in expected_blocks:
+            assert w.num_blocks == expected_blocks[path.name], path.name
+    np.testing.assert_array_equal(load_map(shared_maps / "map1.txt").boundary, [0, -5, 0, 10, 20, 6])
+
+
+_coord = st.floats(-50, 50, allow_nan=False, width=32)
+
+
+@st.composite
+def worlds(draw):
+    lo = np.array([draw(_coord) for _ in range(3)], np.float32)
+    size = np.array([draw(st.floats(0.0625, 30, width=32)) for _ in range(3)], np.float32)
+    n = draw(st.integers(0, 5))
+    blocks, colors = [], []
+    for _ in range(n):
+        a = np.array([draw(_coord) for _ in range(3)], np.float32)
+        d = np.array([draw(st.floats(0.0625, 10, width=32)) for _ in range(3)], np.float32)
+        blocks.append(np.concatenate([a, a + d]))
+        colors.append([draw(st.integers(0, 255)) for _ in range(3)])
+    hi = lo + size
+    if np.any(hi <= lo) or any(np.any(b[3:] <= b[:3]) for b in blocks):
+        # float32 addition can round a tiny size away; such a world is not valid input
+        from hypothesis import assume
+
+        assume(False)
+    return make_world(np.concatenate([lo, hi]), blocks, colors if colors else None)
+
+
+@settings(max_examples=60, deadline=None)
+@given(worlds())
+def test_dump_parse_round_trip_is_exact(world):
+    back = parse_map(dump_map(world, comment="round trip\nsecond line"))
+    np.testing.assert_array_equal(back.boundary, world.boundary)
+    np.testing.assert_array_equal(back.blocks, world.blocks)
+    np.testing.assert_array_equal(back.colors, world.colors)
+
+
+def test_inflate_hand_worked():
+    w = make_world([0, 0, 0, 10, 10, 5], [[1, 1, 1, 2, 2, 2]])
+    c = inflate(w)
+    np.testing.assert_allclose(c.blocks, [[0.85, 0.85, 0.75, 2.15, 2.15, 2.25]], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(c.boundary, [0.15, 0.15, 0.25, 9.85, 9.85, 4.75], atol=1e-6)
+    c = inflate(w, half_extents=(0.5, 0.25, 0.0), margin=0.25)
+    np.testing.assert_allclose(c.blocks, [[0.25, 0.5, 0.75, 2.75, 2.5, 2.25]], atol=1e-6)
+    np.testing.assert_allclose(c.boundary, [0.75, 0.5, 0.25, 9.25, 9.5, 4.75], atol=1e-6)
+    np.testing.assert_array_equal(c.colors, w.colors)
+
+
+def test_inflate_fraction_is_the_reports_rule_clamped_to_the_boundary():
+    # map1's first block: x spans the whole map (clamped), y 2-2.5 grows 0.05, z 0-1.5 grows 0.15
+    w = make_world([0, -5, 0, 10, 20, 6], [[0, 2, 0, 10, 2.5, 1.5], [3, 0, 2.4, 7, 0.5, 4.5]])
+    c = inflate_fraction(w, 0.1)
+    np.testing.assert_allclose(
+        c.blocks, [[0, 1.95, 0, 10, 2.55, 1.65], [2.6, -0.05, 2.19, 7.4, 0.55, 4.71]], atol=1e-6
+    )
+    np.testing.assert_array_equal(c.boundary, w.boundary)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.integers(-8, 8), min_size=3, max_size=3),
+    st.lists(st.integers(-8, 8), min_size=3, max_size=3),
+    st.lists(st.integers(1, 6), min_size=3, max_size=3),
+)
+def test_inflated_point_test_equals_robot_box_overlap(p, lo, size):
+    """The robot cuboid centred on p touches the closed block iff p is in the closed inflated block
+    (brute force box-box overlap, coordinates on a 1/4 m grid so contacts are exact)."""
+    p = np.asarray(p) / 4
+    lo = np.asarray(lo) / 4
+    hi = lo + np.asarray(size) / 4
+    half = np.array([0.25, 0.25, 0.5])
+    robot_lo, robot_hi = p - half, p + half
+    overlap = bool(np.all(robot_lo <= hi) and np.all(lo <= robot_hi))
+    c = inflate(make_world([-10, -10, -10, 10, 10, 10], [np.concatenate([lo, hi])]), half)
+    b = np.asarray(c.blocks[0])
+    inside = bool(np.all(b[:3] <= p) and np.all(p <= b[3:]))
+    assert inside == overlap
