@@ -15,7 +15,7 @@ $(STAMP): $(PY) pyproject.toml
 	touch $(STAMP)
 
 fly: $(STAMP)
-	$(VENV)/bin/p2a fly --out runs/default
+	$(VENV)/bin/p2a check-map maps/forest.txt
 
 test: $(STAMP)
 	$(PY) -m pytest
