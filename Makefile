@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: fly test bench lint clean
+.PHONY: fly test lint clean bpy-env
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -25,3 +25,9 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs results .pytest_cache
+
+# Blender's bpy pins numpy < 2, so it gets an environment of its own; tests use it when present.
+bpy-env: .venv-bpy/bin/python
+.venv-bpy/bin/python:
+	$(PYTHON) -m venv .venv-bpy
+	.venv-bpy/bin/python -m pip install --quiet bpy

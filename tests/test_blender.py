@@ -1,0 +1,69 @@
+"""blender.py: the scene script compiles, carries the data, and (where bpy is available) builds and
+saves the scene headless. bpy lives in its own environment: `make bpy-env` makes .venv-bpy, or point
+P2A_BPY_PYTHON at any Python that imports bpy."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from p2a_jax.blender import scene_script
+from p2a_jax.world import inflate, load_map
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _bpy_python() -> str | None:
+    if os.environ.get("P2A_BPY_PYTHON"):
+        return os.environ["P2A_BPY_PYTHON"]
+    if (REPO / ".venv-bpy" / "bin" / "python").exists():
+        return str(REPO / ".venv-bpy" / "bin" / "python")
+    if importlib.util.find_spec("bpy") is not None:
+        return sys.executable
+    return None
+
+
+@pytest.fixture(scope="module")
+def script(project_maps):
+    world = load_map(project_maps / "window.txt")
+    path = np.array([[1.5, 2, 1], [3, 2, 2.4], [6, 4, 2.45], [10.5, 6, 4]])
+    flown = np.linspace(path[0], path[-1], 40)
+    quat = np.tile([1.0, 0, 0, 0], (40, 1))
+    edges = np.stack([path[:-1], path[1:]], axis=1)
+    return world, scene_script(world, inflate(world), path, edges, flown, quat, fps=20)
+
+
+def test_script_compiles_and_embeds_the_scene(script):
+    world, source = script
+    compile(source, "scene_blender.py", "exec")
+    data = json.loads(re.search(r'json.loads\(r"""(.*)"""\)', source, re.S).group(1))
+    np.testing.assert_allclose(data["blocks"], np.asarray(world.blocks), atol=1e-6)
+    assert len(data["inflated"]) == world.num_blocks
+    assert len(data["flown"]) == len(data["quat_wxyz"]) == 40
+    assert data["path"][0] == [1.5, 2, 1] and data["fps"] == 20
+    assert "primitive_cube_add" in source and "camera_top" in source and "camera_oblique" in source
+
+
+def test_script_builds_the_scene_in_blender(script, tmp_path):
+    python = _bpy_python()
+    if python is None:
+        pytest.skip("no Python with bpy (make bpy-env, or set P2A_BPY_PYTHON)")
+    _, source = script
+    path = tmp_path / "scene_blender.py"
+    path.write_text(source)
+    blend = tmp_path / "scene.blend"
+    done = subprocess.run(
+        [python, str(path), "--save", str(blend)], capture_output=True, text=True, timeout=300,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "p2a scene: 5 blocks, 40 keyframes" in done.stdout
+    assert blend.stat().st_size > 10_000
