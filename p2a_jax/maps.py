@@ -67,7 +67,7 @@ def find_problem(path: str | Path, name: str) -> Problem:
 def make_forest(
     seed: int = 0,
     size: tuple[float, float, float] = (30.0, 20.0, 8.0),
-    num_trees: int = 36,
+    num_trees: int = 60,
     trunk_width: tuple[float, float] = (0.3, 0.8),
     canopy_fraction: float = 0.4,
     clear_x: float = 2.5,
