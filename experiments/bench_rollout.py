@@ -1,0 +1,261 @@
+"""Closed-loop flights per second: the jit-compiled, vmapped lax.scan rollout (cascaded PID + RK4 +
+per-step collision checks + online metrics) against a plain per-step numpy loop of the same model,
+in the same run.
+
+    python experiments/bench_rollout.py [--batches 1 256 4096 16384] [--steps 2000] [--json FILE]
+
+Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
+sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
+is imported), one 20 s flight (2000 steps) of `make_rollout` with its full log, and the cost of
+jax.grad of the tracking RMSE with respect to the 18 gains relative to the forward pass. JAX
+times are the best of --repeats steady-state calls, reported apart from compile time; the numpy
+loop is timed the same way and checked against the JAX flight.
+"""
+
+from __future__ import annotations
+
+import os
+
+if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # Must precede the JAX import: one XLA CPU device per core, so a sharded batch uses both.
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+from p2a_jax import control, io  # noqa: E402
+from p2a_jax import quadrotor as quad  # noqa: E402
+from p2a_jax import rollout as ro  # noqa: E402
+from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
+
+MP_CSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "MP.csv"
+
+
+# ----------------------------------------------------------------------------- numpy baseline
+
+
+class NumpyQuad:
+    """The same vehicle and cascade as quadrotor.py / control.py, written as a plain numpy
+    per-step loop (the way the course starter runs): the baseline."""
+
+    def __init__(self, gains: control.Gains, dt: float = 0.01):
+        g = {k: np.asarray(v, np.float64) for k, v in gains.to_dict().items()}
+        self.g, self.dt = g, dt
+        self.m, self.grav = quad.TELLO_MASS, quad.GRAVITY
+        self.inertia = np.asarray(quad.TELLO_INERTIA)
+        d = quad.ARM_HALF_DIAGONAL / math.sqrt(2.0)
+        self.ax, self.ay = np.asarray(quad.ROTOR_X_SIGNS) * d, np.asarray(quad.ROTOR_Y_SIGNS) * d
+        self.yaw_signs = np.asarray(quad.ROTOR_YAW_SIGNS)
+        self.kmax = quad.MAX_ROTOR_THRUST
+        self.mem = {loop: [np.zeros(3), np.zeros(3), np.zeros(3)] for loop in ("p", "v", "r")}
+
+    @staticmethod
+    def qmul(p, q):
+        pw, px, py, pz = p
+        qw, qx, qy, qz = q
+        return np.array(
+            [
+                pw * qw - px * qx - py * qy - pz * qz,
+                pw * qx + px * qw + py * qz - pz * qy,
+                pw * qy - px * qz + py * qw + pz * qx,
+                pw * qz + px * qy - py * qx + pz * qw,
+            ]
+        )
+
+    def pid(self, loop, err, kp, ki, kd, limit):
+        prev, deriv, integ = self.mem[loop]
+        alpha = self.dt / 0.04
+        deriv = alpha * (err - prev) / self.dt + (1 - alpha) * deriv
+        integ = integ + err * self.dt
+        out = kp * err + kd * deriv + ki * integ
+        self.mem[loop] = [err, deriv, np.clip(integ, -limit, limit)]
+        return np.clip(out, -limit, limit)
+
+    def control(self, x, rp, rv, ra):
+        g = self.g
+        vel_sp = rv + self.pid("p", rp - x[0:3], g["pos_kp"], g["pos_ki"], g["pos_kd"], 10.0)
+        acc_sp = ra + self.pid("v", vel_sp - x[3:6], g["vel_kp"], g["vel_ki"], g["vel_kd"], 5.0)
+        f = acc_sp + np.array([0.0, 0.0, self.grav])
+        n = f / np.linalg.norm(f)
+        q_sp = np.array([1 + n[2], -n[1], n[0], 0.0]) / math.sqrt(2 + 2 * n[2])
+        q = x[6:10]
+        q_err = self.qmul(q * np.array([1, -1, -1, -1]), q_sp)
+        sign = 1.0 if q_err[0] >= 0 else -1.0
+        rate_sp = np.clip(2 / 0.3 * sign * q_err[1:] * [1, 1, 0.4], -1.5, 1.5)
+        tx, ty, tz = self.pid("r", rate_sp - x[10:13], 6.0, 0.0, 0.4, 0.3)
+        thr = 0.5 * np.linalg.norm(f) / self.grav
+        u = np.array(
+            [thr - tx - ty + tz, thr + tx + ty + tz, thr + tx - ty - tz, thr - tx + ty - tz]
+        )
+        return np.clip(u, 0.0, 1.0)
+
+    def deriv(self, x, u):
+        f = self.kmax * np.clip(u, 0.0, 1.0)
+        q, w = x[6:10], x[10:13]
+        qw, qx, qy, qz = q
+        zb = np.array(
+            [2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)]
+        )
+        acc = f.sum() * zb / self.m - np.array([0.0, 0.0, self.grav])
+        tau = np.array([self.ay @ f, -(self.ax @ f), 0.08 * (self.yaw_signs @ f)])
+        dw = (tau - np.cross(w, self.inertia * w)) / self.inertia
+        dq = 0.5 * self.qmul(q, np.concatenate([[0.0], w]))
+        return np.concatenate([x[3:6], acc, dq, dw])
+
+    def step(self, x, u):
+        dt = self.dt
+        k1 = self.deriv(x, u)
+        k2 = self.deriv(x + 0.5 * dt * k1, u)
+        k3 = self.deriv(x + 0.5 * dt * k2, u)
+        k4 = self.deriv(x + dt * k3, u)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x[6:10] /= np.linalg.norm(x[6:10])
+        return x
+
+    def fly(self, ref: ro.Reference, steps: int) -> np.ndarray:
+        pos, vel, acc = (np.asarray(a, np.float64) for a in (ref.pos, ref.vel, ref.acc))
+        x = np.concatenate([pos[0], np.zeros(3), [1.0, 0, 0, 0], np.zeros(3)])
+        out = np.empty((steps, 3))
+        for k in range(steps):
+            out[k] = x[:3]
+            x = self.step(x, self.control(x, pos[k], vel[k], acc[k]))
+        return out
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def helix_reference(steps: int, dt: float) -> ro.Reference:
+    """MP.csv resampled when the course data is beside the checkout, else a similar helix."""
+    if MP_CSV.is_file():
+        ref = ro.reference_from_course(io.read_course_csv(MP_CSV), dt)
+        if ref.num_samples >= steps:
+            return ref
+    t = dt * np.arange(steps)
+    w = 2 * np.pi / 10.0
+    pos = np.stack([2 * np.cos(w * t) - 2, 2 * np.sin(w * t), 0.1 * t], axis=1)
+    vel = np.stack([-2 * w * np.sin(w * t), 2 * w * np.cos(w * t), 0.1 + 0 * t], axis=1)
+    acc = np.stack([-2 * w * w * np.cos(w * t), -2 * w * w * np.sin(w * t), 0 * t], axis=1)
+    return ro.make_reference(pos, vel, acc)
+
+
+def best_of(compiled, args, repeats: int) -> float:
+    return min(run_timed(compiled, *args)[1] for _ in range(repeats))
+
+
+def batched_gains(batch: int, seed: int = 0) -> control.Gains:
+    """The report's gains times a per-drone factor in [0.9, 1.1]."""
+    scale = 0.9 + 0.2 * jax.random.uniform(jax.random.key(seed), (batch, 1))
+    return jax.tree_util.tree_map(lambda g: g[None] * scale, control.Gains.report())
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 256, 4096, 16384])
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--numpy-steps", type=int, default=400, help="steps of the numpy loop")
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+
+    devices = jax.devices()
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    dt = 0.01
+    ref = helix_reference(args.steps, dt)
+    config = ro.RolloutConfig(steps=args.steps, dt=dt)
+    params = quad.QuadParams.tello()
+    start = quad.rest_state(ref.pos[0])
+    world = ro.open_world(ref.pos)
+    wind = jnp.zeros(3)
+    print(f"device: {len(devices)} x {devices[0].device_kind} ({devices[0].platform}), "
+          f"{args.steps} steps at {dt} s")  # fmt: skip
+
+    # Batched flights with online metrics (the sweep / tuning workload).
+    evaluate = ro.make_evaluate(config)
+    batched = jax.vmap(evaluate, in_axes=(0, None, None, None, None, None))
+    rates, compile_s = {}, {}
+    for batch in args.batches:
+        gains = batched_gains(batch)
+        if batch % len(devices) == 0 and batch > 1:
+            gains = jax.device_put(gains, NamedSharding(mesh, PartitionSpec("batch")))
+        fargs = (gains, ref, start, params, world, wind)
+        compiled, c = compile_timed(batched, *fargs)
+        seconds = best_of(compiled, fargs, args.repeats)
+        rates[str(batch)] = batch * args.steps / seconds
+        compile_s[f"evaluate_{batch}"] = c
+        print(f"  batch {batch:6d}: {seconds * 1e3:9.1f} ms  {rates[str(batch)] / 1e6:7.3f} M "
+              f"drone-steps/s  (compile {c:.2f} s)")  # fmt: skip
+
+    # One 20 s flight with the full log (what `p2a track` / `p2a fly` run).
+    one = (control.Gains.report(), ref, start, params, world, wind)
+    compiled, c = compile_timed(ro.make_rollout(config), *one)
+    compile_s["simulate_1"] = c
+    single_s = best_of(compiled, one, max(args.repeats, 5))
+    log = run_timed(compiled, *one)[0]
+
+    # Gradient of the tracking RMSE with respect to the 18 gains, against its forward pass.
+    def loss(g):
+        return evaluate(g, ref, start, params, world, wind).pos_rmse
+
+    fwd, c_fwd = compile_timed(loss, control.Gains.report())
+    grad, c_grad = compile_timed(jax.grad(loss), control.Gains.report())
+    compile_s.update(loss_forward=c_fwd, loss_grad=c_grad)
+    t_fwd = best_of(fwd, (control.Gains.report(),), max(args.repeats, 5))
+    t_grad = best_of(grad, (control.Gains.report(),), max(args.repeats, 5))
+    grad_ok = all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(grad(one[0])))
+
+    # The numpy loop of the same model (a short flight; the rate is per step).
+    n_np = min(args.numpy_steps, args.steps)
+    base = NumpyQuad(control.Gains.report(), dt)
+    times = []
+    for _ in range(args.repeats):
+        base = NumpyQuad(control.Gains.report(), dt)
+        t0 = time.perf_counter()
+        np_pos = base.fly(ref, n_np)
+        times.append(time.perf_counter() - t0)
+    numpy_rate = n_np / min(times)
+    deviation = float(np.max(np.abs(np_pos - np.asarray(log.pos[:n_np]))))
+
+    results = {
+        "drone_steps_per_s": rates,
+        "numpy_loop_steps_per_s": numpy_rate,
+        "single_flight_20s_ms": single_s * 1e3 * 2000 / args.steps,
+        "grad_over_forward": t_grad / t_fwd,
+        "devices": len(devices),
+        "device_kind": devices[0].device_kind,
+        "steps": args.steps,
+        "forward_loss_ms": t_fwd * 1e3,
+        "grad_loss_ms": t_grad * 1e3,
+        "grad_finite": bool(grad_ok),
+        "numpy_vs_jax_max_position_deviation_m": deviation,
+        "compile_s": compile_s,
+    }
+    if "4096" in rates:
+        results["speedup_4096_vs_numpy"] = rates["4096"] / numpy_rate
+    print(f"  single flight (full log): {results['single_flight_20s_ms']:.1f} ms per 2000 steps")
+    print(f"  grad / forward: {t_grad * 1e3:.1f} / {t_fwd * 1e3:.1f} ms = "
+          f"{results['grad_over_forward']:.1f}x (finite: {grad_ok})")  # fmt: skip
+    print(f"  numpy loop: {numpy_rate:,.0f} steps/s (max |x_numpy - x_jax| over {n_np} steps "
+          f"{deviation:.1e} m)")  # fmt: skip
+    if "speedup_4096_vs_numpy" in results:
+        print(f"  batch 4096 vs numpy loop: {results['speedup_4096_vs_numpy']:,.0f}x")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,379 @@
+"""The course's cascaded PID (PX4 style), one pure step at the control rate.
+
+    position PID (per axis)  -> velocity set-point + reference velocity,      clamp +-10 m/s
+    velocity PID (per axis)  -> acceleration set-point + reference acceleration, clamp +-5 m/s^2
+    specific thrust f = a_sp + g e_z -> tilt quaternion taking body z onto f/|f|, then yaw
+    quaternion attitude P    -> body-rate set-point 2/tau sign(q_err.w) q_err.xyz,
+                                scaled (1, 1, 0.4), clamp +-1.5 rad/s
+    body-rate PID (per axis) -> normalised torque commands, clamp +-0.3
+    mixer                    -> u_i = throttle +- tau_x +- tau_y +- tau_z, clipped to [0, 1]
+
+Every PID is the course's: error derivative (e - e_prev) / dt through a first-order low-pass
+(forward Euler, alpha = dt / 0.04 s), integral of the error clamped to the output limits
+(anti-windup; the output of the step itself uses the unclamped integral, as in the course),
+output clamped. As in the course, the derivative memory starts at zero (so a non-zero first error
+gives a derivative kick) and the throttle uses the controller's nominal model: half command is
+hover (throttle = 0.5 |f| / g), whatever the true mass.
+
+Quaternion convention and rotor order: see quadrotor.py. The 18 tunable gains (position and
+velocity loop, kp/ki/kd per axis) are `Gains`; everything else is `InnerLoopParams`. `step` is a
+pure function of one vehicle; it works under jit, vmap and grad (norms are safe at zero; the
+clamps give zero gradient while saturated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from p2a_jax import quadrotor as quad
+from p2a_jax.errors import InputError
+
+#: Names of the tunable gains, in their (6, 3) stacking order.
+GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
+
+
+def _vec3(x) -> jax.Array:
+    return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """The 18 tunable gains. Each field is (3,) for the world x, y, z axes.
+
+    Attributes:
+      pos_kp: (3,) 1/s, position error (m) -> velocity set-point (m/s).
+      pos_ki: (3,) 1/s^2.
+      pos_kd: (3,) dimensionless.
+      vel_kp: (3,) 1/s, velocity error (m/s) -> acceleration set-point (m/s^2).
+      vel_ki: (3,) 1/s^2.
+      vel_kd: (3,) dimensionless.
+    """
+
+    pos_kp: jax.Array
+    pos_ki: jax.Array
+    pos_kd: jax.Array
+    vel_kp: jax.Array
+    vel_ki: jax.Array
+    vel_kd: jax.Array
+
+    @classmethod
+    def report(cls) -> Gains:
+        """The seed report's hand-tuned (kp, ki, kd): x, y (1, 0, 0.1), z (1.5, 0, 0);
+        vx, vy, vz (2, 0, 0)."""
+        return cls(
+            pos_kp=_vec3([1.0, 1.0, 1.5]),
+            pos_ki=_vec3(0.0),
+            pos_kd=_vec3([0.1, 0.1, 0.0]),
+            vel_kp=_vec3(2.0),
+            vel_ki=_vec3(0.0),
+            vel_kd=_vec3(0.0),
+        )
+
+    def stack(self) -> jax.Array:
+        """(6, 3) rows in GAIN_NAMES order (for optimisers and tables)."""
+        return jnp.stack([getattr(self, n) for n in GAIN_NAMES])
+
+    @classmethod
+    def unstack(cls, array) -> Gains:
+        """Inverse of `stack`: (6, 3) -> Gains (works under jit, vmap and grad)."""
+        array = jnp.asarray(array)
+        return cls(*(array[i] for i in range(len(GAIN_NAMES))))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """{name: [x, y, z]} of plain floats (host side; not under jit)."""
+        return {n: [float(v) for v in jnp.asarray(getattr(self, n))] for n in GAIN_NAMES}
+
+    @classmethod
+    def from_dict(cls, data, source: str = "gains") -> Gains:
+        """Validate and build Gains from {name: [x, y, z]} (host side).
+
+        Raises:
+          InputError: naming `source` and the key, for a non-dict, a missing or unknown key, a
+            value that is not a list of 3 numbers, or a negative or non-finite gain.
+        """
+        if not isinstance(data, dict):
+            raise InputError(
+                f"{source}: expected an object with keys {', '.join(GAIN_NAMES)}, got "
+                f"{type(data).__name__}"
+            )
+        missing = [n for n in GAIN_NAMES if n not in data]
+        if missing:
+            raise InputError(
+                f"{source}: missing gain(s) {', '.join(missing)}; give each as [x, y, z]"
+            )
+        unknown = sorted(set(data) - set(GAIN_NAMES))
+        if unknown:
+            raise InputError(
+                f"{source}: unknown key(s) {', '.join(map(str, unknown))}; "
+                f"the gains are {', '.join(GAIN_NAMES)}"
+            )
+        values = {}
+        for n in GAIN_NAMES:
+            v = data[n]
+            if not isinstance(v, list) or len(v) != 3:
+                raise InputError(
+                    f"{source}: '{n}' must be a list of 3 numbers [x, y, z], got {v!r}"
+                )
+            for axis, item in zip("xyz", v, strict=True):
+                if isinstance(item, bool) or not isinstance(item, (int, float)):
+                    raise InputError(f"{source}: '{n}' {axis} is {item!r}, not a number")
+                if not math.isfinite(item):
+                    raise InputError(f"{source}: '{n}' {axis} is {item}; gains must be finite")
+                if item < 0:
+                    raise InputError(
+                        f"{source}: '{n}' {axis} is {item:g}; gains must be >= 0 (the loops' signs "
+                        "are built in)"
+                    )
+            values[n] = _vec3([float(x) for x in v])
+        return cls(**values)
+
+
+def save_gains(path: str | Path, gains: Gains) -> None:
+    """Write `gains` as JSON {name: [x, y, z]} (via io.write_json)."""
+    from p2a_jax.io import write_json
+
+    write_json(path, gains.to_dict())
+
+
+def load_gains(path: str | Path) -> Gains:
+    """Read gains written by `save_gains`; also accepts a run summary with a "gains" entry
+    (e.g. `p2a fly`'s summary.json).
+
+    Raises:
+      InputError: for an unreadable file, bad JSON or invalid gains (see Gains.from_dict).
+    """
+    from p2a_jax.io import read_json
+
+    data = read_json(path)
+    if isinstance(data, dict) and isinstance(data.get("gains"), dict):
+        data = data["gains"]
+    return Gains.from_dict(data, source=str(path))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class InnerLoopParams:
+    """The fixed part of the cascade (the course's values by default). Arrays, so they can be
+    differentiated or swept too.
+
+    Attributes:
+      vel_limit: () m/s, clamp of the position PID output (velocity correction).
+      acc_limit: () m/s^2, clamp of the velocity PID output (acceleration correction).
+      att_tau: () s, closed-loop time constant of the attitude P loop.
+      att_scale: (3,) scale of the rate set-point per body axis (yaw de-prioritised).
+      rate_limit: () rad/s, clamp of the body-rate set-point.
+      rate_kp, rate_ki, rate_kd: (3,) body-rate PID gains (rad/s -> normalised torque).
+      torque_limit: () clamp of the rate PID output (normalised torque command).
+      filter_tau: () s, time constant of every PID's derivative low-pass.
+      gravity: () m/s^2, the controller's model of g.
+      hover_throttle: () the command the controller assumes hovers (0.5).
+    """
+
+    vel_limit: jax.Array
+    acc_limit: jax.Array
+    att_tau: jax.Array
+    att_scale: jax.Array
+    rate_limit: jax.Array
+    rate_kp: jax.Array
+    rate_ki: jax.Array
+    rate_kd: jax.Array
+    torque_limit: jax.Array
+    filter_tau: jax.Array
+    gravity: jax.Array
+    hover_throttle: jax.Array
+
+    @classmethod
+    def course(cls) -> InnerLoopParams:
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(
+            vel_limit=f(10.0),
+            acc_limit=f(5.0),
+            att_tau=f(0.3),
+            att_scale=_vec3([1.0, 1.0, 0.4]),
+            rate_limit=f(1.5),
+            rate_kp=_vec3(6.0),
+            rate_ki=_vec3(0.0),
+            rate_kd=_vec3(6.0 / 15.0),
+            torque_limit=f(0.3),
+            filter_tau=f(0.04),
+            gravity=f(quad.GRAVITY),
+            hover_throttle=f(0.5),
+        )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PIDState:
+    """Memory of a 3-axis PID.
+
+    Attributes:
+      prev_err: (3,) the previous error (loop units).
+      deriv: (3,) the low-pass filtered error derivative (loop units / s).
+      integral: (3,) the clamped error integral (loop units s).
+    """
+
+    prev_err: jax.Array
+    deriv: jax.Array
+    integral: jax.Array
+
+    @classmethod
+    def zeros(cls) -> PIDState:
+        z = jnp.zeros(3, jnp.float32)
+        return cls(prev_err=z, deriv=z, integral=z)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ControllerState:
+    """Memory of the cascade: position and velocity PIDs (world axes), body-rate PID (body axes)."""
+
+    pos: PIDState
+    vel: PIDState
+    rate: PIDState
+
+    @classmethod
+    def zeros(cls) -> ControllerState:
+        """The course's start: every error, derivative and integral zero."""
+        return cls(pos=PIDState.zeros(), vel=PIDState.zeros(), rate=PIDState.zeros())
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepInfo:
+    """What one step clamped (each a () bool: any axis / any rotor), and the pre-mixer commands.
+
+    Attributes:
+      vel_clamped: the position PID hit +-vel_limit.
+      acc_clamped: the velocity PID hit +-acc_limit.
+      rate_clamped: the attitude loop's rate set-point hit +-rate_limit.
+      torque_clamped: the rate PID hit +-torque_limit.
+      motor_clipped: a mixer output fell outside [0, 1] (the command actually saturated).
+      throttle: () collective command before mixing.
+      torque: (3,) normalised torque commands (tau_x, tau_y, tau_z).
+    """
+
+    vel_clamped: jax.Array
+    acc_clamped: jax.Array
+    rate_clamped: jax.Array
+    torque_clamped: jax.Array
+    motor_clipped: jax.Array
+    throttle: jax.Array
+    torque: jax.Array
+
+
+def _pid(err, mem: PIDState, kp, ki, kd, limit, alpha, dt):
+    """One course PID step per axis: returns (clamped output, new memory, any-axis saturated)."""
+    raw_deriv = (err - mem.prev_err) / dt
+    deriv = alpha * raw_deriv + (1.0 - alpha) * mem.deriv
+    integral = mem.integral + err * dt
+    out = kp * err + kd * deriv + ki * integral
+    saturated = jnp.any(jnp.abs(out) > limit)
+    new = PIDState(prev_err=err, deriv=deriv, integral=jnp.clip(integral, -limit, limit))
+    return jnp.clip(out, -limit, limit), new, saturated
+
+
+def _safe_norm(v: jax.Array) -> jax.Array:
+    """|v| for (3,) v, with a finite gradient at v = 0."""
+    return jnp.sqrt(jnp.maximum(v[0] * v[0] + v[1] * v[1] + v[2] * v[2], 1e-12))
+
+
+def tilt_quaternion(n: jax.Array) -> jax.Array:
+    """(4,) the shortest rotation taking world +z onto the unit vector `n` (3,):
+    normalise(1 + n_z, -n_y, n_x, 0). Finite (and with finite gradients) unless n = -e_z exactly."""
+    one = 1.0 + n[2]
+    q = jnp.stack([one, -n[1], n[0], jnp.zeros_like(one)])
+    return q * jax.lax.rsqrt(jnp.maximum(2.0 * one, 1e-12))
+
+
+def mix(throttle: jax.Array, torque: jax.Array) -> jax.Array:
+    """The mixer, in the rotor order of quadrotor.py: (4,) unclipped commands from the throttle ()
+    and normalised torques (3,) (tau_x, tau_y, tau_z)."""
+    tx, ty, tz = torque[0], torque[1], torque[2]
+    return jnp.stack(
+        [
+            throttle - tx - ty + tz,  # front-right
+            throttle + tx + ty + tz,  # back-left
+            throttle + tx - ty - tz,  # front-left
+            throttle - tx + ty - tz,  # back-right
+        ]
+    )
+
+
+def step(
+    gains: Gains,
+    inner: InnerLoopParams,
+    ctrl: ControllerState,
+    state: quad.QuadState,
+    ref_pos: jax.Array,
+    ref_vel: jax.Array,
+    ref_acc: jax.Array,
+    ref_yaw: jax.Array,
+    dt=0.01,
+):
+    """One control step of the cascade for one vehicle.
+
+    Args:
+      gains: the 18 tunable gains.
+      inner: the fixed inner-loop parameters.
+      ctrl: the controller's memory.
+      state: the measured vehicle state (full state feedback).
+      ref_pos: (3,) m, world frame, position set-point.
+      ref_vel: (3,) m/s, velocity feed-forward.
+      ref_acc: (3,) m/s^2, acceleration feed-forward.
+      ref_yaw: () rad, yaw set-point.
+      dt: s, the control period (the PIDs' derivative and integral use it).
+
+    Returns:
+      u: (4,) normalised motor commands in [0, 1] (rotor order of quadrotor.py).
+      ctrl: the new controller memory.
+      info: StepInfo with the saturation flags.
+    """
+    alpha = dt / inner.filter_tau
+    # Position loop -> velocity set-point.
+    dv, pos_mem, vel_clamped = _pid(
+        ref_pos - state.pos, ctrl.pos, gains.pos_kp, gains.pos_ki, gains.pos_kd,
+        inner.vel_limit, alpha, dt,
+    )
+    vel_sp = ref_vel + dv
+    # Velocity loop -> acceleration set-point.
+    da, vel_mem, acc_clamped = _pid(
+        vel_sp - state.vel, ctrl.vel, gains.vel_kp, gains.vel_ki, gains.vel_kd,
+        inner.acc_limit, alpha, dt,
+    )
+    acc_sp = ref_acc + da
+    # Specific thrust -> attitude set-point (tilt, then yaw) and collective throttle.
+    g = inner.gravity
+    f = jnp.stack([acc_sp[0], acc_sp[1], acc_sp[2] + g])
+    f_norm = _safe_norm(f)
+    q_sp = quad.quat_mul(tilt_quaternion(f / f_norm), quad.quat_from_yaw(ref_yaw))
+    throttle = inner.hover_throttle * f_norm / g
+    # Quaternion attitude P -> body-rate set-point.
+    q_err = quad.quat_mul(quad.quat_conj(state.quat), q_sp)
+    sign = jnp.where(q_err[0] >= 0.0, 1.0, -1.0)
+    rate_raw = (2.0 / inner.att_tau) * sign * q_err[1:] * inner.att_scale
+    rate_clamped = jnp.any(jnp.abs(rate_raw) > inner.rate_limit)
+    rate_sp = jnp.clip(rate_raw, -inner.rate_limit, inner.rate_limit)
+    # Body-rate PID -> normalised torques -> mixer.
+    torque, rate_mem, torque_clamped = _pid(
+        rate_sp - state.omega, ctrl.rate, inner.rate_kp, inner.rate_ki, inner.rate_kd,
+        inner.torque_limit, alpha, dt,
+    )
+    raw_u = mix(throttle, torque)
+    motor_clipped = jnp.any((raw_u < 0.0) | (raw_u > 1.0))
+    u = jnp.clip(raw_u, 0.0, 1.0)
+    info = StepInfo(
+        vel_clamped=vel_clamped,
+        acc_clamped=acc_clamped,
+        rate_clamped=rate_clamped,
+        torque_clamped=torque_clamped,
+        motor_clipped=motor_clipped,
+        throttle=throttle,
+        torque=torque,
+    )
+    return u, ControllerState(pos=pos_mem, vel=vel_mem, rate=rate_mem), info

@@ -1,0 +1,209 @@
+"""The cascade: hand-worked PID steps, every loop's sign, mixer/dynamics agreement, gains files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import control
+from p2a_jax import quadrotor as quad
+from p2a_jax.errors import InputError
+
+INNER = control.InnerLoopParams.course()
+PARAMS = quad.QuadParams.tello()
+ZERO3 = jnp.zeros(3)
+
+
+_rk4 = jax.jit(quad.rk4_step)
+
+
+@jax.jit
+def _step(gains, ctrl, state, ref_pos, ref_vel, ref_acc, ref_yaw):
+    return control.step(gains, INNER, ctrl, state, ref_pos, ref_vel, ref_acc, ref_yaw)
+
+
+def _level(pos=(0.0, 0.0, 1.0), vel=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0), omega=(0, 0, 0)):
+    return quad.QuadState(
+        pos=jnp.asarray(pos, jnp.float32), vel=jnp.asarray(vel, jnp.float32),
+        quat=jnp.asarray(quat, jnp.float32), omega=jnp.asarray(omega, jnp.float32),
+        motor=jnp.full(4, 0.5),
+    )  # fmt: skip
+
+
+def _body_accel(u, state):
+    """(linear acc (3,) world, angular acc (3,) body) the commands produce."""
+    d = quad.derivative(state, u, PARAMS, ZERO3)
+    return np.asarray(d.vel), np.asarray(d.omega)
+
+
+def test_report_gains_are_the_seed_reports():
+    g = control.Gains.report()
+    np.testing.assert_array_equal(g.pos_kp, [1.0, 1.0, 1.5])
+    np.testing.assert_array_equal(g.pos_kd, np.float32([0.1, 0.1, 0.0]))
+    np.testing.assert_array_equal(g.vel_kp, [2.0, 2.0, 2.0])
+    for name in ("pos_ki", "vel_ki", "vel_kd"):
+        np.testing.assert_array_equal(getattr(g, name), 0.0)
+    np.testing.assert_array_equal(control.Gains.unstack(g.stack()).pos_kd, g.pos_kd)
+
+
+def test_pid_matches_a_hand_worked_sequence():
+    """kp 2, ki 1, kd 0.5, limit 1, dt 0.1, alpha 0.25, errors 0.2, 0.4, 0.8."""
+    mem = control.PIDState.zeros()
+    outs = []
+    for e in (0.2, 0.4, 0.8):
+        out, mem, sat = control._pid(jnp.full(3, e), mem, 2.0, 1.0, 0.5, 1.0, 0.25, 0.1)
+        outs.append((float(out[0]), bool(sat), float(mem.integral[0])))
+    # step 1: d = 0.25 * 2 = 0.5; I = 0.02; out = 0.4 + 0.25 + 0.02 = 0.67
+    # step 2: d = 0.25 * 2 + 0.75 * 0.5 = 0.875; I = 0.06; out = 0.8 + 0.4375 + 0.06 = 1.2975 -> 1
+    # step 3: d = 0.25 * 4 + 0.75 * 0.875 = 1.65625; I = 0.14; out = 1.6 + 0.828 + 0.14 -> 1
+    np.testing.assert_allclose([o[0] for o in outs], [0.67, 1.0, 1.0], rtol=1e-6)
+    assert [o[1] for o in outs] == [False, True, True]
+    np.testing.assert_allclose([o[2] for o in outs], [0.02, 0.06, 0.14], rtol=1e-6)
+    # Anti-windup: the stored integral never leaves the output limits.
+    mem = control.PIDState.zeros()
+    for _ in range(40):
+        _, mem, _ = control._pid(jnp.full(3, 1.0), mem, 0.0, 1.0, 0.0, 1.0, 0.25, 0.1)
+    np.testing.assert_allclose(mem.integral, 1.0)
+
+
+def test_hover_at_the_reference_commands_half_throttle():
+    state = _level()
+    u, ctrl, info = _step(control.Gains.report(), control.ControllerState.zeros(), state,
+                          state.pos, ZERO3, ZERO3, 0.0)  # fmt: skip
+    np.testing.assert_allclose(u, 0.5, atol=1e-7)
+    flags = ("vel_clamped", "acc_clamped", "rate_clamped", "torque_clamped", "motor_clipped")
+    assert not any(bool(getattr(info, f)) for f in flags)
+
+
+def test_tilt_quaternion_closed_form():
+    theta = 0.4
+    n = jnp.asarray([math.sin(theta), 0.0, math.cos(theta)])
+    np.testing.assert_allclose(control.tilt_quaternion(n),
+                               [math.cos(theta / 2), 0.0, math.sin(theta / 2), 0.0], atol=1e-6)
+    q = control.tilt_quaternion(jnp.asarray([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81]))
+    np.testing.assert_allclose(quad.quat_body_z(q),
+                               np.asarray([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81]),
+                               atol=1e-6)  # fmt: skip
+
+
+def test_mixer_torques_produce_matching_angular_accelerations():
+    for axis in range(3):
+        torque = jnp.zeros(3).at[axis].set(0.1)
+        u = control.mix(jnp.asarray(0.5), torque)
+        thrust, tau = quad.rotor_wrench(u, PARAMS)
+        np.testing.assert_allclose(thrust, 4 * 0.5 * 0.08 * 9.81 / 2, rtol=1e-6)
+        assert tau[axis] > 0
+        np.testing.assert_allclose(np.delete(np.asarray(tau), axis), 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_position_error_accelerates_towards_the_reference(axis):
+    """A +axis position error ends in +axis acceleration, through every loop of the cascade."""
+    gains = control.Gains.report()
+    state = _level()
+    ref = state.pos.at[axis].add(0.3)
+    ctrl = control.ControllerState.zeros()
+    for _ in range(40):  # 0.4 s closed loop: tilt (or thrust) builds up
+        u, ctrl, _ = _step(gains, ctrl, state, ref, ZERO3, ZERO3, 0.0)
+        state = _rk4(state, u, PARAMS, ZERO3, 0.01)
+    vel = np.asarray(state.vel)
+    assert vel[axis] > 0.05
+    # No cross-coupling between the horizontal axes; a tilt costs a little height transiently.
+    assert abs(vel[1 - axis if axis < 2 else 0]) < 1e-3 * vel[axis] + 1e-6
+    assert abs(vel[2 if axis < 2 else 1]) < 0.2 * vel[axis]
+
+
+def test_velocity_loop_sign():
+    gains = control.Gains.report()
+    state = _level()
+    u, _, info = _step(gains, control.ControllerState.zeros(), state, state.pos,
+                       jnp.asarray([0.0, 0.0, 0.5]), ZERO3, 0.0)  # fmt: skip
+    assert float(info.throttle) > 0.5
+    acc, _ = _body_accel(u, state)
+    assert acc[2] > 0
+    # Forward (+x) velocity wanted: the nose pitches down (+pitch rate about body y).
+    u, _, info = _step(gains, control.ControllerState.zeros(), state, state.pos,
+                       jnp.asarray([0.5, 0.0, 0.0]), ZERO3, 0.0)  # fmt: skip
+    assert float(info.torque[1]) > 0
+    _, alpha = _body_accel(u, state)
+    assert alpha[1] > 0 and abs(alpha[0]) < 1e-4
+
+
+def test_attitude_and_rate_loops_oppose_errors():
+    gains = control.Gains.report()
+    theta = 0.2  # rolled about +x, at rest at the reference: roll back (negative torque)
+    rolled = _level(quat=(math.cos(theta / 2), math.sin(theta / 2), 0.0, 0.0))
+    u, _, info = _step(gains, control.ControllerState.zeros(), rolled, rolled.pos, ZERO3, ZERO3,
+                       0.0)  # fmt: skip
+    assert float(info.torque[0]) < 0 and _body_accel(u, rolled)[1][0] < 0
+    spinning = _level(omega=(0.0, 0.0, 1.0))  # yaw rate, no yaw error: damped
+    u, _, info = _step(gains, control.ControllerState.zeros(), spinning, spinning.pos, ZERO3,
+                       ZERO3, 0.0)  # fmt: skip
+    assert float(info.torque[2]) < 0 and _body_accel(u, spinning)[1][2] < 0
+    level = _level()  # a +yaw set-point: +yaw torque
+    u, _, info = _step(gains, control.ControllerState.zeros(), level, level.pos, ZERO3, ZERO3,
+                       0.3)  # fmt: skip
+    assert float(info.torque[2]) > 0 and _body_accel(u, level)[1][2] > 0
+
+
+def test_gradient_is_finite_at_zero_error():
+    state = _level()
+
+    def f(gains):
+        u, _, _ = control.step(gains, INNER, control.ControllerState.zeros(), state, state.pos,
+                               ZERO3, ZERO3, 0.0)  # fmt: skip
+        return jnp.sum(u)
+
+    grads = jax.jit(jax.grad(f))(control.Gains.report())
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))
+
+
+# ----------------------------------------------------------------------------- gains files
+
+
+def test_gains_round_trip_through_json(tmp_path):
+    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
+    path = tmp_path / "gains.json"
+    control.save_gains(path, g)
+    back = control.load_gains(path)
+    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(back), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-7)
+    # A run summary with a "gains" entry loads too.
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"tracking_rmse_m": 0.1, "gains": g.to_dict()}))
+    np.testing.assert_allclose(control.load_gains(summary).vel_kd, g.vel_kd, rtol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.pop("vel_kp"), "missing gain"),
+        (lambda d: d.__setitem__("pos_kp", [1.0, 1.0]), "list of 3"),
+        (lambda d: d.__setitem__("pos_ki", [0.0, -0.1, 0.0]), ">= 0"),
+        (lambda d: d.__setitem__("vel_kd", [0.0, float("nan"), 0.0]), "finite"),
+        (lambda d: d.__setitem__("vel_kd", [0.0, "a", 0.0]), "not a number"),
+        (lambda d: d.__setitem__("pos_kq", [0.0, 0.0, 0.0]), "unknown key"),
+    ],
+)
+def test_bad_gains_files_are_refused_with_a_clear_message(tmp_path, edit, message):
+    data = control.Gains.report().to_dict()
+    edit(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=message) as err:
+        control.load_gains(path)
+    assert str(path) in str(err.value)
+
+
+def test_non_object_gains_file_is_refused(tmp_path):
+    path = tmp_path / "list.json"
+    path.write_text("[1, 2, 3]")
+    with pytest.raises(InputError, match="expected an object"):
+        control.load_gains(path)
+    with pytest.raises(InputError, match="no such file"):
+        control.load_gains(tmp_path / "missing.json")

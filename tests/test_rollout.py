@@ -1,0 +1,270 @@
+"""Closed-loop flights: resampling, batching, gradients, collisions, divergence, wind, MP.csv."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from p2a_jax import control, io
+from p2a_jax import quadrotor as quad
+from p2a_jax import rollout as ro
+from p2a_jax.world import make_world
+
+DT = 0.01
+STEPS = 120
+CONFIG = ro.RolloutConfig(steps=STEPS)
+PARAMS = quad.QuadParams.tello()
+NO_WIND = jnp.zeros(3)
+BIG = make_world([-100.0, -100.0, -100.0, 100.0, 100.0, 100.0])
+
+
+def _line_reference(steps=STEPS, length=0.5, start=(0.0, 0.0, 1.0)):
+    """A smooth rest-to-rest move of `length` m along +x (cosine profile) at the control rate."""
+    t = DT * np.arange(steps)
+    T = DT * (steps - 1)
+    s = 0.5 * (1 - np.cos(np.pi * t / T))
+    ds = 0.5 * np.pi / T * np.sin(np.pi * t / T)
+    dds = 0.5 * (np.pi / T) ** 2 * np.cos(np.pi * t / T)
+    zero = np.zeros_like(t)
+    pos = np.stack([start[0] + length * s, start[1] + zero, start[2] + zero], axis=1)
+    vel = np.stack([length * ds, zero, zero], axis=1)
+    acc = np.stack([length * dds, zero, zero], axis=1)
+    return ro.make_reference(pos, vel, acc)
+
+
+def _hover_reference(point, steps=STEPS):
+    return ro.make_reference(np.tile(np.asarray(point, np.float32), (steps, 1)))
+
+
+@pytest.fixture(scope="module")
+def simulate():
+    return jax.jit(ro.make_rollout(CONFIG))
+
+
+@pytest.fixture(scope="module")
+def evaluate():
+    return jax.jit(ro.make_evaluate(CONFIG))
+
+
+def _gains(**overrides):
+    g = control.Gains.report()
+    return control.Gains(**{**g.__dict__, **{k: jnp.asarray(v, jnp.float32) for k, v in
+                                             overrides.items()}})  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- reference
+
+
+def test_reference_from_course_is_exact_for_cubics():
+    h = 0.05
+    t = h * np.arange(21)
+    c = np.asarray([[0.3, -1.0, 0.2, 1.0], [-0.1, 0.4, 0.0, -2.0], [0.05, 0.0, 1.0, 0.5]])
+    pos = np.stack([np.polyval(ci, t) for ci in c], axis=1)
+    vel = np.stack([np.polyval(np.polyder(ci), t) for ci in c], axis=1)
+    acc = np.stack([np.polyval(np.polyder(ci, 2), t) for ci in c], axis=1)
+    ref = ro.reference_from_course(io.CourseReference(dt=h, pos=pos, vel=vel, acc=acc), dt=0.01)
+    fine = 0.01 * np.arange(101)
+    assert ref.num_samples == 101
+    for k in range(3):
+        np.testing.assert_allclose(ref.pos[:, k], np.polyval(c[k], fine), atol=1e-5)
+        np.testing.assert_allclose(ref.acc[:, k], np.polyval(np.polyder(c[k], 2), fine), atol=1e-5)
+    np.testing.assert_array_equal(ref.yaw, 0.0)
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def test_vmapped_rollout_equals_a_loop_of_single_rollouts(simulate):
+    ref = _line_reference()
+    scales = jnp.asarray([0.8, 1.0, 1.3])
+    gains = jax.vmap(lambda s: jax.tree_util.tree_map(lambda g: g * s, control.Gains.report()))(
+        scales
+    )
+    offsets = jnp.asarray([[0.0, 0.0, 0.0], [0.05, -0.02, 0.0], [-0.03, 0.04, 0.02]])
+    starts = jax.vmap(lambda o: quad.rest_state(ref.pos[0] + o))(offsets)
+    batched = jax.jit(jax.vmap(ro.make_rollout(CONFIG), in_axes=(0, None, 0, None, None, None)))(
+        gains, ref, starts, PARAMS, BIG, NO_WIND
+    )
+    for i in range(3):
+        pick = lambda x, i=i: x[i]  # noqa: E731
+        one = simulate(jax.tree_util.tree_map(pick, gains), ref,
+                       jax.tree_util.tree_map(pick, starts), PARAMS, BIG, NO_WIND)  # fmt: skip
+        np.testing.assert_allclose(batched.pos[i], one.pos, atol=1e-5)
+        np.testing.assert_allclose(batched.u[i], one.u, atol=1e-5)
+    # Different gains really give different flights.
+    assert float(jnp.max(jnp.abs(batched.pos[0] - batched.pos[2]))) > 1e-3
+
+
+def test_evaluate_equals_metrics_of_the_log(simulate, evaluate):
+    ref = _line_reference()
+    start = quad.rest_state(ref.pos[0] + jnp.asarray([0.05, 0.0, -0.03]))
+    m_log = ro.metrics(simulate(_gains(), ref, start, PARAMS, BIG, NO_WIND), ref, CONFIG)
+    m_online = evaluate(_gains(), ref, start, PARAMS, BIG, NO_WIND)
+    for name in ("pos_rmse", "vel_rmse", "max_pos_error", "final_pos_error", "min_clearance",
+                 "goal_time", "saturated_fraction"):  # fmt: skip
+        np.testing.assert_allclose(getattr(m_online, name), getattr(m_log, name), rtol=1e-5)
+    assert bool(m_online.reached_goal) == bool(m_log.reached_goal)
+    # Hand check of the RMSE definition from the log.
+    log = simulate(_gains(), ref, start, PARAMS, BIG, NO_WIND)
+    err = np.linalg.norm(np.asarray(log.pos) - np.asarray(ref.pos), axis=1)
+    np.testing.assert_allclose(m_log.pos_rmse, np.sqrt(np.mean(err**2)), rtol=1e-5)
+    np.testing.assert_allclose(m_log.max_pos_error, err.max(), rtol=1e-5)
+    np.testing.assert_allclose(err[0], 0.0583095, rtol=1e-5)  # the start offset
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def test_gradient_matches_central_differences_in_float64():
+    steps = 60
+    with jax.enable_x64(True):
+        f64 = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)  # noqa: E731
+        ref = f64(_line_reference(steps=steps, length=0.3))
+        start = f64(quad.rest_state(np.asarray(ref.pos[0]) + [0.04, -0.03, 0.02]))
+        params = f64(PARAMS)
+        config = ro.RolloutConfig(steps=steps, check_collisions=False)  # not in this loss
+        evaluate = ro.make_evaluate(config)
+
+        def loss(gains):
+            m = evaluate(gains, ref, start, params, BIG, jnp.zeros(3))
+            return m.pos_rmse + 0.5 * m.vel_rmse
+
+        gains = f64(_gains(pos_ki=[0.1, 0.2, 0.1], pos_kd=[0.1, 0.1, 0.05], vel_ki=[0.1] * 3,
+                           vel_kd=[0.05] * 3))  # fmt: skip
+        grad = jax.jit(jax.grad(loss))(gains)
+        flat, unravel = ravel_pytree(gains)
+        h = 1e-6
+        basis = jnp.eye(flat.size)
+        fd = jax.jit(jax.vmap(lambda e: (loss(unravel(flat + h * e)) - loss(unravel(flat - h * e)))
+                              / (2 * h)))(basis)  # fmt: skip
+        g_flat = ravel_pytree(grad)[0]
+        assert g_flat.dtype == jnp.float64
+        assert np.all(np.isfinite(g_flat))
+        np.testing.assert_allclose(g_flat, fd, rtol=1e-5, atol=1e-8)
+        assert float(jnp.max(jnp.abs(g_flat))) > 1e-3  # the loss does depend on the gains
+
+
+# ----------------------------------------------------------------------------- collisions
+
+
+def test_robot_cuboid_collision_and_clearance_against_blocks(evaluate):
+    point = np.asarray([0.0, 0.0, 1.0], np.float32)
+    ref = _hover_reference(point)
+    start = quad.rest_state(point)
+    # A block whose -x face is 1 cm inside the robot's +x face (0.15 m), or 1 cm beyond it.
+    overlap = make_world(BIG.boundary, [[0.14, -1.0, 0.0, 1.0, 1.0, 2.0]])
+    apart = make_world(BIG.boundary, [[0.16, -1.0, 0.0, 1.0, 1.0, 2.0]])
+    # The boundary counts: the robot's top (z + 0.25) exactly on the ceiling touches it.
+    ceiling = make_world([-10.0, -10.0, 0.0, 10.0, 10.0, 1.25], [[5.0, 5.0, 0.0, 6.0, 6.0, 1.0]])
+    # Maps with the same block count vmap like any other argument.
+    worlds = jax.tree_util.tree_map(lambda *w: jnp.stack(w), overlap, apart, ceiling)
+    m = jax.jit(jax.vmap(ro.make_evaluate(CONFIG), in_axes=(None, None, None, None, 0, None)))(
+        _gains(), ref, start, PARAMS, worlds, NO_WIND
+    )
+    np.testing.assert_array_equal(m.collided, [True, False, True])
+    np.testing.assert_allclose(m.collision_time[0], 0.0)
+    np.testing.assert_allclose(m.min_clearance[:2], [-0.01, 0.01], atol=1e-4)
+    assert float(m.min_clearance[2]) <= 1e-6
+
+
+def test_segment_check_catches_a_wall_between_samples(simulate):
+    """At 40 m/s the robot moves 0.4 m per step, more than the inflated thickness of a 1 mm wall
+    (0.301 m): every sampled position is free, yet the flight passes through the wall."""
+    t = DT * np.arange(STEPS)
+    pos = np.stack([-10.0 + 40.0 * t, 0 * t, 0 * t + 1.0], axis=1)
+    vel = np.tile([40.0, 0.0, 0.0], (STEPS, 1))
+    ref = ro.make_reference(pos, vel)
+    start = quad.QuadState(**{**quad.rest_state(pos[0]).__dict__,
+                              "vel": jnp.asarray([40.0, 0.0, 0.0])})  # fmt: skip
+    wall_x = -10.0 + 0.4 * 5 + 0.2  # midway between samples 5 and 6
+    wall = make_world(BIG.boundary, [[wall_x - 0.0005, -5.0, -5.0, wall_x + 0.0005, 5.0, 5.0]])
+    log = simulate(_gains(), ref, start, PARAMS, wall, NO_WIND)
+    np.testing.assert_allclose(np.diff(np.asarray(log.pos[:8, 0])), 0.4, atol=1e-3)
+    assert float(jnp.min(log.clearance)) > 0.04  # no sample is in collision
+    assert np.flatnonzero(np.asarray(log.collided)).tolist() == [5]
+    m = ro.metrics(log, ref, CONFIG)
+    assert bool(m.collided)
+    np.testing.assert_allclose(m.collision_time, 0.05, atol=1e-6)
+
+
+def test_collision_checking_starts_once_the_start_is_reached(simulate):
+    point = np.asarray([0.0, 0.0, 1.0], np.float32)
+    ref = _hover_reference(point)
+    # The robot starts 0.3 m from the start point, overlapping a block; it only counts once it
+    # has come within 0.1 m of the start, by which time it has left the block.
+    start = quad.rest_state(point + np.asarray([0.3, 0.0, 0.0], np.float32))
+    block = make_world(BIG.boundary, [[0.35, -0.1, 0.9, 0.6, 0.1, 1.1]])
+    log = simulate(_gains(pos_kp=[3.0, 3.0, 3.0]), ref, start, PARAMS, block, NO_WIND)
+    checking = np.asarray(log.checking)
+    assert not checking[0] and checking[-1]
+    first = int(np.argmax(checking))
+    assert abs(float(log.pos[first, 0])) <= 0.1 + 1e-6 < float(log.pos[first - 1, 0])
+    assert not bool(jnp.any(log.collided))
+    assert np.all(np.isinf(np.asarray(log.clearance)[:first]))
+
+
+# ----------------------------------------------------------------------------- divergence, wind
+
+
+def test_divergence_is_flagged_and_nothing_becomes_nan(simulate):
+    ref = _hover_reference([0.0, 0.0, 1.0])
+    start = quad.rest_state(ref.pos[0])
+    for bad in (1e3, np.nan):  # a runaway kick at step 50, then a non-finite force
+        wind = np.zeros((STEPS, 3), np.float32)
+        wind[50, 0] = bad
+        log = simulate(_gains(), ref, start, PARAMS, BIG, jnp.asarray(wind))
+        diverged = np.asarray(log.diverged)
+        assert not diverged[:50].any() and diverged[50:].all()
+        assert np.all(np.isfinite(np.asarray(log.pos))) and np.all(np.isfinite(np.asarray(log.u)))
+        frozen = np.broadcast_to(log.pos[50], log.pos[51:].shape)
+        np.testing.assert_array_equal(log.pos[51:], frozen)
+        m = ro.metrics(log, ref, CONFIG)
+        assert bool(m.diverged)
+        assert all(np.isfinite(float(getattr(m, f))) for f in ("pos_rmse", "vel_rmse"))
+
+
+def test_constant_wind_gives_the_closed_form_steady_offset():
+    """With P-only position and velocity loops, a steady force F along x is balanced at
+    x - x_ref = F / (m kp kv) = 0.02 / (0.08 * 1 * 2) = 0.125 m."""
+    steps = 800
+    config = ro.RolloutConfig(steps=steps)
+    ref = _hover_reference([0.0, 0.0, 1.0], steps)
+    m = jax.jit(ro.make_evaluate(config))(
+        _gains(), ref, quad.rest_state(ref.pos[0]), PARAMS, BIG, jnp.asarray([0.02, 0.0, 0.0])
+    )
+    np.testing.assert_allclose(m.final_pos_error, 0.125, atol=1e-3)
+
+
+def test_gust_wind_has_the_requested_statistics():
+    mean, sigma, tau = np.asarray([0.01, -0.02, 0.0]), np.asarray([0.005, 0.01, 0.002]), 0.2
+    keys = jax.random.split(jax.random.key(0), 4000)
+    w = np.asarray(jax.jit(jax.vmap(lambda k: ro.gust_wind(k, 30, DT, mean, sigma, tau)))(keys))
+    last = w[:, -1]
+    n = len(keys)
+    assert np.all(np.abs(last.mean(axis=0) - mean) < 4 * sigma / math.sqrt(n))
+    np.testing.assert_allclose(last.std(axis=0), sigma, rtol=0.06)
+    corr = [np.corrcoef(w[:, -2, k], w[:, -1, k])[0, 1] for k in range(3)]
+    np.testing.assert_allclose(corr, math.exp(-DT / tau), atol=0.01)
+
+
+# ----------------------------------------------------------------------------- the course helix
+
+
+def test_report_gains_track_the_course_helix(shared_reference):
+    course = io.read_course_csv(shared_reference / "MP.csv")
+    ref = ro.reference_from_course(course)
+    config = ro.RolloutConfig(steps=ref.num_samples)
+    m = jax.jit(ro.make_evaluate(config))(
+        control.Gains.report(), ref, quad.rest_state(ref.pos[0]), PARAMS, ro.open_world(ref.pos),
+        NO_WIND,
+    )  # fmt: skip
+    # A helix 4 m across at up to ~2 m/s: the report's P-only gains lag by decimetres, not metres.
+    assert not bool(m.diverged) and not bool(m.collided)
+    assert 0.02 < float(m.pos_rmse) < 0.3
+    assert float(m.max_pos_error) < 0.5
+    assert bool(m.reached_goal) and float(m.goal_time) <= course.duration
