@@ -1,0 +1,348 @@
+"""RRT* and path shortening against independent references: a float64 Liang-Barsky segment test,
+Python walks of the parent chain, closed-form taut paths, and the course problems."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import rrt_star as R
+from p2a_jax.errors import InfeasibleProblem, PlanningFailed
+from p2a_jax.maps import read_problems
+from p2a_jax.world import inflate, load_map, make_world
+
+# Taut optima of the course problems (robot cuboid inflation, margin 0), from the issue.
+TAUT = {"map1": 21.73, "map2": 36.05, "map3": 25.42, "map4": 21.75}
+
+CONFIG = R.RRTStarConfig(iterations=400, checkpoints=(100, 200, 400))
+K = 6
+
+
+# ----------------------------------------------------------------------------- references
+
+
+def ref_segment_free(a, b, cspace) -> bool:
+    """Float64 Liang-Barsky: the segment a-b misses every closed block and both ends are strictly
+    inside the boundary (free space is open)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    lo = np.asarray(cspace.boundary[:3], np.float64)
+    hi = np.asarray(cspace.boundary[3:], np.float64)
+    for p in (a, b):
+        if not (np.all(p > lo) and np.all(p < hi)):
+            return False
+    d = b - a
+    for box in np.asarray(cspace.blocks, np.float64):
+        t0, t1, hit = 0.0, 1.0, True
+        for k in range(3):
+            if d[k] == 0.0:
+                if a[k] < box[k] or a[k] > box[k + 3]:
+                    hit = False
+                    break
+                continue
+            ta, tb = (box[k] - a[k]) / d[k], (box[k + 3] - a[k]) / d[k]
+            t0, t1 = max(t0, min(ta, tb)), min(t1, max(ta, tb))
+            if t0 > t1:
+                hit = False
+                break
+        if hit:
+            return False
+    return True
+
+
+def chain_length(positions, parent, i) -> float:
+    """Length of node i's parent chain, walked in Python in float64."""
+    pos = np.asarray(positions, np.float64)
+    total, seen = 0.0, 0
+    while parent[i] >= 0:
+        total += float(np.linalg.norm(pos[i] - pos[parent[i]]))
+        i = parent[i]
+        seen += 1
+        assert seen <= len(parent), "cycle in the parent pointers"
+    return total
+
+
+def used(path) -> np.ndarray:
+    return np.asarray(path.points)[: int(path.count)].astype(np.float64)
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+# Two offset walls across the room: the path must weave through a slot in each.
+WORLD = make_world(
+    [0, 0, 0, 12, 6, 4],
+    [
+        [3.0, 0.0, 0.0, 3.5, 4.0, 4.0],
+        [7.0, 2.0, 0.0, 7.5, 6.0, 4.0],
+        [5.0, 2.5, 0.0, 5.4, 3.5, 1.6],
+    ],
+)
+CSPACE = inflate(WORLD)
+START = jnp.array([1.0, 1.0, 2.0], jnp.float32)
+GOAL = jnp.array([11.0, 5.0, 2.0], jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return jax.jit(R.make_planner(CONFIG))
+
+
+@pytest.fixture(scope="module")
+def many(planner):
+    keys = jax.random.split(jax.random.key(7), K)
+    return jax.device_get(planner(CSPACE, START, GOAL, keys))
+
+
+def test_tree_edges_free_and_short(many):
+    res = many.results
+    for k in range(K):
+        pos, parent, valid = res.tree.positions[k], res.tree.parent[k], res.tree.valid[k]
+        n = int(res.num_nodes[k])
+        assert valid[:n].all() and not valid[n:].any()
+        assert parent[0] == -1 and np.all(parent[1:n] >= 0) and np.all(parent[n:] == -1)
+        for i in range(1, n):
+            j = parent[i]
+            assert np.linalg.norm(pos[i] - pos[j]) <= CONFIG.eta * (1 + 1e-6)
+            assert ref_segment_free(pos[j], pos[i], CSPACE), f"planner {k} edge {j}->{i}"
+        # SampleFree and steering keep every node in free space.
+        assert all(ref_segment_free(p, p, CSPACE) for p in pos[:n])
+
+
+def test_costs_equal_parent_chain_lengths(many):
+    res = many.results
+    for k in range(K):
+        pos, parent, cost = res.tree.positions[k], res.tree.parent[k], res.tree.cost[k]
+        n = int(res.num_nodes[k])
+        ref = np.array([chain_length(pos, parent, i) for i in range(n)])
+        np.testing.assert_allclose(cost[:n], ref, rtol=2e-6, atol=2e-5)
+        assert np.all(np.isinf(cost[n:]))
+
+
+def test_path_endpoints_cost_and_goal_edge(many):
+    res = many.results
+    assert res.solved.all()
+    for k in range(K):
+        path = used(jax.tree_util.tree_map(lambda x, k=k: x[k], res.path))
+        np.testing.assert_array_equal(path[0], START)
+        np.testing.assert_array_equal(path[-1], GOAL)
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        assert np.all(seg <= CONFIG.eta * (1 + 1e-6))
+        assert all(ref_segment_free(p, q, CSPACE) for p, q in zip(path[:-1], path[1:], strict=True))
+        assert float(res.cost[k]) == pytest.approx(seg.sum(), rel=2e-6)
+        # The best of the tree's goal connections, found by brute force.
+        tree = res.tree
+        total = np.where(tree.valid[k], tree.cost[k] + tree.goal_edge[k], np.inf)
+        assert float(res.cost[k]) == pytest.approx(total.min(), rel=1e-7)
+        assert 0 < res.first_solution_iteration[k] <= CONFIG.iterations
+    assert int(many.best) == int(np.argmin(res.cost))
+
+
+def test_same_seed_same_result(planner, many):
+    keys = jax.random.split(jax.random.key(7), K)
+    again = jax.device_get(planner(CSPACE, START, GOAL, keys))
+    for x, y in zip(jax.tree_util.tree_leaves(many), jax.tree_util.tree_leaves(again), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_plan_many_equals_per_key_plan(many):
+    keys = jax.random.split(jax.random.key(7), K)
+    single = jax.jit(lambda key: R.plan(CSPACE, START, GOAL, key, CONFIG))
+    for k in (0, K - 1):
+        one = jax.device_get(single(keys[k]))
+        batched = jax.tree_util.tree_map(lambda x, k=k: x[k], many.results)
+        # The same tree, node for node; costs agree to float rounding (the batch recomputes chain
+        # costs whenever any planner needs it, which can move a sum by an ulp).
+        for name in ("positions", "parent", "valid", "goal_edge"):
+            np.testing.assert_array_equal(getattr(one.tree, name), getattr(batched.tree, name))
+        for name in ("num_nodes", "first_solution_iteration", "iterations", "gamma"):
+            np.testing.assert_array_equal(getattr(one, name), getattr(batched, name))
+        np.testing.assert_array_equal(one.path.count, batched.path.count)
+        np.testing.assert_array_equal(one.path.points, batched.path.points)
+        finite = np.isfinite(one.tree.cost)
+        np.testing.assert_array_equal(finite, np.isfinite(batched.tree.cost))
+        np.testing.assert_allclose(one.tree.cost[finite], batched.tree.cost[finite], rtol=1e-6)
+        np.testing.assert_allclose(one.checkpoint_costs, batched.checkpoint_costs, rtol=1e-6)
+
+
+def test_median_cost_does_not_increase_with_iterations(many):
+    cp = np.asarray(many.results.checkpoint_costs)  # (K, 3) at 100, 200, 400 iterations
+    med = np.median(cp, axis=0)
+    assert np.all(np.diff(med) <= 0), med
+    # ...and the extra iterations do buy something: rewiring and informed sampling improve it.
+    assert med[-1] < med[0]
+    np.testing.assert_array_equal(cp[:, -1], many.results.cost)
+    # The tree is a straight-line lower bound away from the optimum, never below it.
+    assert np.all(many.results.cost >= float(np.linalg.norm(GOAL - START)))
+
+
+def test_chain_costs_pointer_doubling_matches_walk():
+    rng = np.random.default_rng(0)
+    n = 200
+    parent = np.full(n, -1, np.int32)
+    for i in range(1, 150):  # random tree over the first 150 slots, parents anywhere earlier
+        parent[i] = rng.integers(0, i)
+    perm = np.concatenate([[0], rng.permutation(np.arange(1, 150)), np.arange(150, n)])
+    inv = np.argsort(perm)  # relabel so parents can have larger indices (as after rewiring)
+    parent = np.where(parent[perm] >= 0, inv[np.maximum(parent[perm], 0)], -1).astype(np.int32)
+    edge = np.where(parent >= 0, rng.uniform(0.1, 1.5, n), 0.0).astype(np.float32)
+
+    def walk(i):
+        total = 0.0
+        while parent[i] >= 0:
+            total += float(edge[i])
+            i = parent[i]
+        return total
+
+    got = np.asarray(jax.jit(R._chain_costs)(jnp.asarray(edge), jnp.asarray(parent)))
+    np.testing.assert_allclose(got, [walk(i) for i in range(n)], rtol=1e-5)
+
+
+def test_near_radius_and_gamma_closed_form():
+    # An empty 2 x 3 x 4 box: mu = 24 m^3, gamma = 1.1 (2 (4/3) 24 / (4/3 pi))^(1/3).
+    box = make_world([0, 0, 0, 2, 3, 4])
+    gamma = float(R.kf_gamma(box, jax.random.key(0), 1 << 12, 1.1))
+    assert gamma == pytest.approx(1.1 * (2 * (4 / 3) * 24 / (4 / 3 * math.pi)) ** (1 / 3), rel=1e-6)
+    assert float(R.near_radius(100, 5.0, 1.5)) == pytest.approx(
+        min(5.0 * (math.log(100) / 100) ** (1 / 3), 1.5), rel=1e-6
+    )
+    assert float(R.near_radius(100, 50.0, 1.5)) == pytest.approx(1.5)
+
+
+def test_informed_samples_lie_in_the_spheroid_and_fill_it():
+    start, goal = jnp.array([1.0, 2.0, 0.5]), jnp.array([4.0, -1.0, 2.0])
+    c_min = float(jnp.linalg.norm(goal - start))
+    c_best = 1.3 * c_min
+    x = np.asarray(R.informed_samples(jax.random.key(3), start, goal, c_best, 20000), np.float64)
+    s = np.linalg.norm(x - np.asarray(start), axis=1) + np.linalg.norm(x - np.asarray(goal), axis=1)
+    assert np.all(s <= c_best * (1 + 1e-5))
+    # Uniform in volume: the fraction inside the half-size spheroid (same centre and axes) is 1/8.
+    centre = 0.5 * (np.asarray(start) + np.asarray(goal))
+    axis = (np.asarray(goal) - np.asarray(start)) / c_min
+    along = (x - centre) @ axis
+    across = np.linalg.norm((x - centre) - along[:, None] * axis[None, :], axis=1)
+    r1, r2 = c_best / 2, math.sqrt(c_best**2 - c_min**2) / 2
+    inner = (along / (r1 / 2)) ** 2 + (across / (r2 / 2)) ** 2 <= 1
+    assert inner.mean() == pytest.approx(1 / 8, abs=0.01)
+
+
+# ----------------------------------------------------------------------------- shortening
+
+SHORTEN = R.ShortenConfig()
+
+
+def test_tighten_reaches_closed_form_taut_path():
+    # A tall wall x in [4, 6], y in [-10, 1], full height: the shortest path from (0, 0) to
+    # (10, 0) at z = 2 wraps its two vertical edges at y = 1 (+ clearance).
+    world = make_world([-1, -12, 0, 11, 12, 4], [[4, -10, 0, 6, 1, 4]])
+    clear = R.clearance_world(world, SHORTEN.clearance)
+    c = SHORTEN.clearance
+    e1, e2 = np.array([4 - c, 1 + c]), np.array([6 + c, 1 + c])
+    optimum = np.linalg.norm(e1 - [0, 0]) + np.linalg.norm(e2 - e1) + np.linalg.norm([10, 0] - e2)
+    zig = np.array(
+        [[0, 0, 2], [1, 5, 2.5], [4, 8, 1.5], [7, 3, 2], [8, 6, 3], [10, 0, 2]], np.float32
+    )
+    m = SHORTEN.capacity
+    path = R.Path(jnp.asarray(np.concatenate([zig, np.repeat(zig[-1:], m - len(zig), 0)])), 6)
+    out = jax.jit(lambda p: R.shorten(p, clear, SHORTEN))(path)
+    pts = used(out)
+    np.testing.assert_array_equal(pts[0], zig[0])
+    np.testing.assert_array_equal(pts[-1], zig[-1])
+    assert all(ref_segment_free(p, q, clear) for p, q in zip(pts[:-1], pts[1:], strict=True))
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    assert float(R.path_length(out)) == pytest.approx(length, rel=1e-6)
+    assert optimum <= length <= optimum * (1 + 2e-4)
+
+
+def test_shortcut_never_lengthens_and_stays_free(many):
+    clear = R.clearance_world(CSPACE, SHORTEN.clearance)
+    paths = many.results.path
+    cut = jax.jit(jax.vmap(R.shortcut, in_axes=(0, None)))(paths, clear)
+    for k in range(K):
+        raw = used(jax.tree_util.tree_map(lambda x, k=k: x[k], paths))
+        new = used(jax.tree_util.tree_map(lambda x, k=k: x[k], cut))
+        assert len(new) <= len(raw)
+        np.testing.assert_array_equal(new[0], raw[0])
+        np.testing.assert_array_equal(new[-1], raw[-1])
+        # Every kept point is a point of the raw path, and every new segment is free.
+        assert all(any(np.array_equal(p, q) for q in raw) for p in new)
+        assert all(ref_segment_free(p, q, CSPACE) for p, q in zip(new[:-1], new[1:], strict=True))
+        assert np.linalg.norm(np.diff(new, axis=0), axis=1).sum() <= float(many.results.cost[k])
+
+
+# ----------------------------------------------------------------------------- problems and errors
+
+
+# One solver configuration for the course problems and the enclosed goal, every world padded to
+# the same block count: a single compilation (the second use hits the persistent cache).
+PROBLEM_CONFIG = R.RRTStarConfig(iterations=1000)
+PROBLEM_PLANNERS = 4
+PROBLEM_BLOCKS = 8
+
+
+def _pad_blocks(world, num):
+    """The same world with degenerate extra blocks far outside the boundary, so worlds with
+    different block counts share one compiled planner."""
+    extra = num - world.num_blocks
+    far = np.asarray(world.boundary[3:]) + 100.0
+    pad = np.tile(np.concatenate([far, far + 1.0]), (extra, 1))
+    return make_world(world.boundary, np.concatenate([np.asarray(world.blocks), pad]))
+
+
+def test_enclosed_goal_raises_planning_failed():
+    # The goal sits in a sealed box of walls inside the room.
+    walls = [
+        [7, 1, 0, 11, 5, 0.2], [7, 1, 3.8, 11, 5, 4], [7, 1, 0, 7.2, 5, 4],
+        [10.8, 1, 0, 11, 5, 4], [7, 1, 0, 11, 1.2, 4], [7, 4.8, 0, 11, 5, 4],
+    ]
+    world = _pad_blocks(make_world([0, 0, 0, 12, 6, 4], walls), PROBLEM_BLOCKS)
+    with pytest.raises(PlanningFailed, match="more iterations"):
+        R.solve(
+            world, [1, 3, 2], [9, 3, 2], jax.random.key(0), PROBLEM_PLANNERS, PROBLEM_CONFIG
+        )
+
+
+@pytest.mark.parametrize(
+    "start, match",
+    [
+        ((0.1, 3.0, 2.0), r"start \(0.1, 3, 2\) is 0.1 m from the boundary's xmin face.*0.15 m"),
+        ((1.0, 3.0, 3.9), r"start .* is 0.1 m from the boundary's zmax face.*0.25 m in z"),
+        ((13.0, 3.0, 2.0), r"start .* is outside the boundary in x"),
+        ((3.0, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.15 m in -x"),
+        ((3.6, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.05 m in \+x"),
+    ],
+)
+def test_infeasible_start_names_why(start, match):
+    with pytest.raises(InfeasibleProblem, match=match):
+        R.check_endpoints(WORLD, start, GOAL)
+
+
+def test_infeasible_goal_and_feasible_pair():
+    with pytest.raises(InfeasibleProblem, match=r"^goal .* into block 1"):
+        R.check_endpoints(WORLD, START, (7.2, 4.0, 2.0))
+    R.check_endpoints(WORLD, START, GOAL)  # both free: no exception
+
+
+def test_course_problems_solved_near_the_taut_optimum(shared_maps):
+    problems = read_problems(shared_maps / "problems.txt")
+    assert {p.name for p in problems} == set(TAUT)
+    solver = jax.jit(R.make_solver(PROBLEM_CONFIG, SHORTEN))
+    worlds = {p.name: load_map(p.map_path) for p in problems}
+    assert max(w.num_blocks for w in worlds.values()) <= PROBLEM_BLOCKS
+    for p in problems:
+        cspace = inflate(_pad_blocks(worlds[p.name], PROBLEM_BLOCKS))
+        start, goal = jnp.asarray(p.start, jnp.float32), jnp.asarray(p.goal, jnp.float32)
+        R.check_endpoints(worlds[p.name], p.start, p.goal)
+        out = solver(cspace, start, goal, jax.random.split(jax.random.key(0), PROBLEM_PLANNERS))
+        best = int(out.best)
+        path = used(jax.tree_util.tree_map(lambda x, best=best: x[best], out.paths))
+        assert bool(out.many.results.solved[best]), p.name
+        np.testing.assert_array_equal(path[0], start)
+        np.testing.assert_array_equal(path[-1], goal)
+        reference = inflate(worlds[p.name])
+        segments = zip(path[:-1], path[1:], strict=True)
+        assert all(ref_segment_free(a, b, reference) for a, b in segments), p.name
+        length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        assert TAUT[p.name] * 0.999 <= length <= TAUT[p.name] * 1.02, (p.name, length)
