@@ -1,4 +1,4 @@
-"""Files in and out: JSON results, the course's trajectory CSV, tables, run folders written atomically.
+"""Files in and out: JSON results, the course's trajectory CSV, tables, atomic run folders.
 
 Nothing else in the package touches the file system (plots are saved by plotting.py).
 """
@@ -132,34 +132,55 @@ def read_course_csv(path: str | Path, dt: float = COURSE_CSV_DT) -> CourseRefere
         raise InputError(f"{path}: no such file; check the path") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read as text ({e})") from None
-    rows = []
+    rows, linenos = [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         try:
             values = [float(v) for v in line.split(",")]
         except ValueError:
-            raise InputError(f"{path}:{lineno}: non-numeric value; the CSV holds numbers only") from None
+            raise InputError(
+                f"{path}:{lineno}: non-numeric value; the CSV holds comma-separated numbers only"
+            ) from None
         if not all(math.isfinite(v) for v in values):
             raise InputError(f"{path}:{lineno}: NaN or infinite value")
         rows.append(values)
+        linenos.append(lineno)
     if len(rows) != 9:
         raise InputError(
             f"{path}: {len(rows)} rows; the course CSV has 9 (px py pz vx vy vz ax ay az)"
         )
-    if len({len(r) for r in rows}) != 1 or len(rows[0]) < 2:
-        raise InputError(f"{path}: rows must have the same number (>= 2) of columns")
+    for lineno, values in zip(linenos, rows, strict=True):
+        if len(values) != len(rows[0]):
+            raise InputError(
+                f"{path}:{lineno}: {len(values)} values, but line {linenos[0]} has {len(rows[0])};"
+                " every row needs one value per sample"
+            )
+    if len(rows[0]) < 2:
+        raise InputError(f"{path}: {len(rows[0])} sample; the CSV needs at least 2 columns")
     data = np.asarray(rows, np.float64)
     return CourseReference(dt=dt, pos=data[0:3].T, vel=data[3:6].T, acc=data[6:9].T)
 
 
 def write_course_csv(path: str | Path, pos, vel, acc) -> None:
-    """Write (T, 3) position, velocity and acceleration in the course's 9-row CSV layout."""
-    data = np.concatenate([np.asarray(a, np.float64).T for a in (pos, vel, acc)], axis=0)
+    """Write (T, 3) position, velocity and acceleration in the course's 9-row CSV layout, one column
+    per sample (the caller samples at COURSE_CSV_DT). Values are written with the shortest repr
+    that reads back to the same float64, so `read_course_csv` returns them exactly.
+
+    Raises:
+      InputError: if the arrays are not (T, 3) with one common T >= 2, or hold NaN or inf.
+    """
+    arrays = [np.asarray(a, np.float64) for a in (pos, vel, acc)]
+    shapes = [a.shape for a in arrays]
+    if any(len(s) != 2 or s[1] != 3 for s in shapes) or len(set(shapes)) != 1 or shapes[0][0] < 2:
+        raise InputError(f"pos, vel, acc of shapes {shapes}; give three (T, 3) arrays, T >= 2")
+    data = np.concatenate([a.T for a in arrays], axis=0)
+    if not np.all(np.isfinite(data)):
+        raise InputError("the trajectory holds NaN or infinite values; nothing written")
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         for row in data:
-            writer.writerow([f"{v:.6g}" for v in row])
+            writer.writerow([repr(float(v)) for v in row])
 
 
 def write_table(path: str | Path, header: Sequence[str], columns) -> None:

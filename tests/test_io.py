@@ -1,0 +1,154 @@
+"""io.py: the course CSV (round trip, MP.csv, refusals), atomic run folders, JSON of arrays."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from p2a_jax import io
+from p2a_jax.errors import InputError
+
+
+def _write_rows(path, rows):
+    path.write_text("\n".join(",".join(str(v) for v in r) for r in rows) + "\n")
+    return path
+
+
+def test_course_csv_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    pos, vel, acc = (rng.normal(size=(37, 3)) * 10 ** rng.uniform(-6, 3) for _ in range(3))
+    path = tmp_path / "ref.csv"
+    io.write_course_csv(path, pos, vel, acc)
+    lines = path.read_text().splitlines()
+    assert len(lines) == 9 and all(len(line.split(",")) == 37 for line in lines)
+    ref = io.read_course_csv(path)
+    np.testing.assert_array_equal(ref.pos, pos)
+    np.testing.assert_array_equal(ref.vel, vel)
+    np.testing.assert_array_equal(ref.acc, acc)
+    assert ref.dt == io.COURSE_CSV_DT
+    assert ref.duration == pytest.approx(36 * 0.05)
+    np.testing.assert_allclose(ref.times, 0.05 * np.arange(37))
+
+
+def test_course_csv_rows_are_px_py_pz_vx_vy_vz_ax_ay_az(tmp_path):
+    rows = [[10 * r + c for c in range(4)] for r in range(9)]  # row r holds 10 r + column
+    ref = io.read_course_csv(_write_rows(tmp_path / "r.csv", rows))
+    np.testing.assert_array_equal(ref.pos[:, 1], [10, 11, 12, 13])  # py
+    np.testing.assert_array_equal(ref.vel[2], [32, 42, 52])  # (vx, vy, vz) at sample 2
+    np.testing.assert_array_equal(ref.acc[:, 2], [80, 81, 82, 83])  # az
+
+
+def test_mp_csv_loads(shared_reference):
+    ref = io.read_course_csv(shared_reference / "MP.csv")
+    assert ref.pos.shape == ref.vel.shape == ref.acc.shape == (401, 3)
+    assert ref.duration == pytest.approx(20.0)
+    # the course's helix: x from 0 to -4, z from 0 up to about 2.49 m
+    assert ref.pos[0, 0] == 0 and ref.pos[:, 0].min() == pytest.approx(-4.0, abs=0.05)
+    assert ref.pos[:, 2].max() == pytest.approx(2.49, abs=0.01)
+    # velocity is the derivative of position (central differences at dt = 0.05 s)
+    fd = (ref.pos[2:] - ref.pos[:-2]) / (2 * ref.dt)
+    np.testing.assert_allclose(fd, ref.vel[1:-1], atol=0.02 * np.abs(ref.vel).max())
+
+
+@pytest.mark.parametrize(
+    "rows, match",
+    [
+        ([[0, 1]] * 8, "8 rows"),
+        ([[0, 1]] * 10, "10 rows"),
+        ([[0, 1, 2]] * 4 + [[0, 1]] + [[0, 1, 2]] * 4, r":5: 2 values"),
+        ([[0, 1]] * 3 + [[0, "x"]] + [[0, 1]] * 5, r":4: non-numeric"),
+        ([[0, 1]] * 3 + [[0, ""]] + [[0, 1]] * 5, r":4: non-numeric"),
+        ([[0, 1]] * 6 + [[0, "nan"]] + [[0, 1]] * 2, r":7: NaN"),
+        ([[0, 1]] * 6 + [["inf", 1]] + [[0, 1]] * 2, r":7: NaN or infinite"),
+        ([[0]] * 9, "at least 2"),
+    ],
+)
+def test_course_csv_refusals(tmp_path, rows, match):
+    path = _write_rows(tmp_path / "bad.csv", rows)
+    with pytest.raises(InputError, match=match):
+        io.read_course_csv(path)
+
+
+def test_course_csv_missing_file(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        io.read_course_csv(tmp_path / "nope.csv")
+
+
+def test_write_course_csv_refuses_bad_arrays(tmp_path):
+    good = np.zeros((5, 3))
+    with pytest.raises(InputError, match="shapes"):
+        io.write_course_csv(tmp_path / "a.csv", good, good, np.zeros((4, 3)))
+    with pytest.raises(InputError, match="shapes"):
+        io.write_course_csv(tmp_path / "a.csv", good[:, :2], good[:, :2], good[:, :2])
+    with pytest.raises(InputError, match="NaN"):
+        io.write_course_csv(tmp_path / "a.csv", good, good + np.nan, good)
+    assert not (tmp_path / "a.csv").exists()
+
+
+def test_output_dir_leaves_nothing_on_error(tmp_path):
+    target = tmp_path / "run"
+    with pytest.raises(RuntimeError):
+        with io.output_dir(target) as out:
+            (out / "half.json").write_text("{")
+            raise RuntimeError("boom")
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_dir_keeps_existing_folder_on_error(tmp_path):
+    target = tmp_path / "run"
+    target.mkdir()
+    (target / "old.txt").write_text("old")
+    with pytest.raises(KeyboardInterrupt):
+        with io.output_dir(target) as out:
+            (out / "new.txt").write_text("new")
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in target.iterdir()) == ["old.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
+
+
+def test_output_dir_replaces_existing_folder_on_success(tmp_path):
+    target = tmp_path / "run"
+    target.mkdir()
+    (target / "old.txt").write_text("old")
+    with io.output_dir(target) as out:
+        assert out != target and not (out / "old.txt").exists()
+        (out / "new.txt").write_text("new")
+        assert (target / "old.txt").exists()  # untouched until the block succeeds
+    assert sorted(p.name for p in target.iterdir()) == ["new.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
+
+
+def test_write_json_arrays_nan_and_dataclasses(tmp_path):
+    ref = io.CourseReference(dt=0.5, pos=np.zeros((2, 3)), vel=np.ones((2, 3)), acc=np.eye(2, 3))
+    obj = {
+        "a": np.arange(3, dtype=np.int32),
+        "nan": float("nan"),
+        "arr": np.array([1.5, np.nan, np.inf], np.float32),
+        "scalar": np.float32(2.5),
+        "ref": ref,
+        "path": tmp_path,
+    }
+    io.write_json(tmp_path / "x.json", obj)
+    text = (tmp_path / "x.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text  # strict JSON
+    back = json.loads(text)
+    assert back["a"] == [0, 1, 2]
+    assert back["nan"] is None
+    assert back["arr"] == [1.5, None, None]
+    assert back["scalar"] == 2.5
+    assert back["ref"]["vel"] == [[1.0] * 3] * 2 and back["ref"]["dt"] == 0.5
+    assert back["path"] == str(tmp_path)
+    assert io.read_json(tmp_path / "x.json") == back
+    assert not any(isinstance(v, float) and math.isnan(v) for v in back.values())
+
+
+def test_read_json_refusals(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        io.read_json(tmp_path / "none.json")
+    (tmp_path / "bad.json").write_text('{"a":\n 1,,}')
+    with pytest.raises(InputError, match=r"bad.json:2"):
+        io.read_json(tmp_path / "bad.json")
