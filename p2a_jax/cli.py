@@ -86,6 +86,474 @@ def _cmd_make_forest(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- plan
+
+
+def _cmd_plan(args) -> int:
+    import jax
+    import numpy as np
+
+    from p2a_jax import io, plotting
+    from p2a_jax.errors import InputError
+    from p2a_jax.rrt_star import RRTStarConfig, solve
+    from p2a_jax.world import inflate, load_map
+
+    if args.planners < 1 or args.iterations < 1:
+        raise InputError("--planners and --iterations must be at least 1")
+    if not args.margin >= 0:
+        raise InputError(f"--margin {args.margin:g} must be >= 0 m")
+    world = load_map(args.map)
+    start, goal = _point(args.start), _point(args.goal)
+    config = RRTStarConfig(iterations=args.iterations)
+    print(
+        f"planning {args.map}: {args.planners} RRT* planners x {args.iterations} iterations "
+        f"(seed {args.seed}, margin {args.margin:g} m) ...",
+        flush=True,
+    )
+    sol = solve(
+        world, start, goal, jax.random.key(args.seed), args.planners, config, margin=args.margin
+    )
+    print(f"compiled in {sol.compile_time_s:.2f} s (once; cached for later runs)")
+    print(
+        f"planned in {sol.planning_time_s:.3f} s: {sol.solved_planners}/{args.planners} planners "
+        f"solved; RRT* {sol.raw_cost:.3f} m ({len(sol.raw_path)} points) -> shortened "
+        f"{sol.cost:.3f} m ({len(sol.path)} points)"
+    )
+    summary = {
+        "map": str(args.map),
+        "start": list(start),
+        "goal": list(goal),
+        "seed": args.seed,
+        "planners": args.planners,
+        "iterations": args.iterations,
+        "margin": args.margin,
+        "path": np.round(sol.path, 6),
+        "cost": sol.cost,
+        "raw_cost": sol.raw_cost,
+        "raw_path": np.round(sol.raw_path, 6),
+        "planning_time_s": sol.planning_time_s,
+        "compile_time_s": sol.compile_time_s,
+        "planner": sol.planner,
+        "solved_planners": sol.solved_planners,
+        "first_solution_iteration": sol.first_solution_iteration,
+        "tree_nodes": int(np.sum(sol.tree.valid)),
+    }
+    with io.output_dir(args.out) as tmp:
+        io.write_json(tmp / "path.json", summary)
+        plotting.plot_tree(
+            world, inflate(world, margin=args.margin), sol.tree.positions, sol.tree.parent,
+            sol.tree.valid, sol.path, tmp / "tree.png", raw_path=sol.raw_path,
+            title=f"{Path(args.map).name}: {sol.cost:.2f} m (RRT* {sol.raw_cost:.2f} m)",
+        )
+    print(f"wrote {args.out}/path.json and tree.png")
+    return 0
+
+
+def _add_plan(sub) -> None:
+    p = sub.add_parser("plan", help="plan a collision-free path with batched RRT* + shortening")
+    p.add_argument("map", help="map file (course boundary/block format)")
+    p.add_argument("--start", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
+    p.add_argument("--goal", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--planners", type=int, default=8, help="RRT* planners run at once (best kept)")
+    p.add_argument("--iterations", type=int, default=2000, help="iterations per planner")
+    p.add_argument("--margin", type=float, default=0.0, help="extra inflation margin, m")
+    p.add_argument("--out", default="runs/plan", help="output folder (default runs/plan)")
+    p.set_defaults(func=_cmd_plan)
+
+
+_SUBCOMMANDS.append(_add_plan)
+
+
+# ----------------------------------------------------------------------------- track
+
+#: Column names of flight.csv (`p2a track`, and `p2a fly` may reuse them).
+FLIGHT_CSV_HEADER = (
+    "t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz",
+    "x_ref", "y_ref", "z_ref", "vx_ref", "vy_ref", "vz_ref",
+)  # fmt: skip
+
+
+def _load_gains_arg(text: str):
+    from p2a_jax import control
+
+    return control.Gains.report() if text == "report" else control.load_gains(text)
+
+
+def _cmd_track(args) -> int:
+    import jax
+    import numpy as np
+
+    from p2a_jax import io, plotting
+    from p2a_jax import quadrotor as quad
+    from p2a_jax import rollout as ro
+    from p2a_jax.timing import compile_timed, run_timed
+
+    course = io.read_course_csv(args.ref)
+    gains = _load_gains_arg(args.gains)
+    reference = ro.reference_from_course(course, dt=args.dt)
+    config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
+    init = quad.rest_state(reference.pos[0])
+    params = quad.QuadParams.tello()
+    world = ro.open_world(reference.pos)
+    wind = np.zeros(3, np.float32)
+    print(
+        f"track      {args.ref}: {course.duration:g} s, {config.steps} steps at {args.dt:g} s, "
+        f"gains {args.gains}"
+    )
+    simulate = ro.make_rollout(config)
+    flight_args = (gains, reference, init, params, world, wind)
+    compiled, compile_s = compile_timed(simulate, *flight_args)
+    log, run_s = run_timed(compiled, *flight_args)
+    m = jax.device_get(ro.metrics(log, reference, config))
+    device = jax.devices()[0].platform
+    print(f"compile    {compile_s:.2f} s    flight {1e3 * run_s:.1f} ms ({device})")
+    summary = {
+        "reference": str(args.ref),
+        "steps": config.steps,
+        "dt": config.dt,
+        "duration_s": float(course.duration),
+        "tracking_rmse_m": float(m.pos_rmse),
+        "max_tracking_error_m": float(m.max_pos_error),
+        "velocity_rmse_mps": float(m.vel_rmse),
+        "final_error_m": float(m.final_pos_error),
+        "reached_goal": bool(m.reached_goal),
+        "goal_time_s": float(m.goal_time),
+        "saturated_fraction": float(m.saturated_fraction),
+        "diverged": bool(m.diverged),
+        "gains": gains.to_dict(),
+        "gains_source": args.gains,
+        "compile_s": compile_s,
+        "run_s": run_s,
+    }
+    log = jax.device_get(log)
+    table = np.concatenate(
+        [log.times[:, None], log.pos, log.vel, log.quat, log.ref_pos, log.ref_vel], axis=1
+    )
+    with io.output_dir(args.out) as out:
+        io.write_json(out / "summary.json", summary)
+        io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
+        plotting.plot_tracking(
+            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, out / "tracking.png",
+            title=f"track {Path(args.ref).name}",
+        )  # fmt: skip
+        plotting.plot_flight_3d(log.ref_pos, log.pos, out / "flight_3d.png")
+    print(
+        f"tracking   RMSE {m.pos_rmse:.3f} m, max {m.max_pos_error:.3f} m, "
+        f"velocity RMSE {m.vel_rmse:.3f} m/s, saturated {100 * m.saturated_fraction:.1f}% of steps"
+    )
+    goal = f"at {m.goal_time:.2f} s" if m.reached_goal else "not reached"
+    print(f"goal       {goal}; wrote {args.out}/ (summary.json, flight.csv, 2 PNGs)")
+    if m.diverged:
+        print("warning    the flight diverged (vehicle frozen at its last sane state); check gains")
+    return 0
+
+
+def _add_track(sub) -> None:
+    p = sub.add_parser(
+        "track", help="fly a course-format reference CSV from rest with the cascaded PID"
+    )
+    p.add_argument("ref", help="reference CSV (course 9-row format, 0.05 s spacing), e.g. MP.csv")
+    p.add_argument(
+        "--gains", default="report", help="'report' (the report's gains) or a gains JSON file"
+    )
+    p.add_argument("--dt", type=float, default=0.01, help="control period, s (default 0.01)")
+    p.add_argument("--out", default="runs/track", help="output folder (default runs/track)")
+    p.set_defaults(func=_cmd_track)
+
+
+_SUBCOMMANDS.append(_add_track)
+
+
+# ----------------------------------------------------------------------------- tune
+
+#: `p2a tune`'s default references (training split; validation uses the held-out split).
+TUNE_REFERENCES = ("hover", "line", "climb", "accel", "helix", "spline")
+
+
+def _cmd_tune(args) -> int:
+    import time
+
+    import jax
+    import numpy as np
+
+    from p2a_jax import control, io, plotting, tuning
+
+    start = time.perf_counter()
+    config = tuning.TuneConfig(
+        steps=args.steps, batch=args.batch, horizon=args.horizon, learning_rate=args.lr,
+        window=args.window,
+    )  # fmt: skip
+    init = _load_gains_arg(args.init)
+    val_names = args.validation or args.references
+    train = tuning.build_references(args.references, "train", args.seed)
+    held = tuning.build_references(val_names, "validation", args.seed)
+    # One length for both sets, so the before/after evaluation compiles once.
+    length = max(s.reference.num_samples for _, s in train + held)
+    train_full = tuning.stack_scenarios(train, length)
+    validation = tuning.stack_scenarios(held, length)
+    print(
+        f"tune       {len(train)} training references ({', '.join(train_full.names)}), "
+        f"{len(held)} held-out ({', '.join(validation.names)}); references built in "
+        f"{time.perf_counter() - start:.1f} s"
+    )
+    print(
+        f"           {config.steps} steps x {config.batch} flights of {config.horizon} steps "
+        f"(window {config.window or config.horizon}), Adam lr {config.learning_rate:g}, "
+        f"seed {args.seed}"
+    )
+    key = jax.random.key(args.seed)
+    result = tuning.tune(
+        train_full, init, key, config, validation, progress=not args.no_progress
+    )
+    print(
+        f"compile    {result.compile_s:.1f} s    run {result.run_s:.1f} s "
+        f"({result.steps_run} steps, {result.rollouts_used} training flights, "
+        f"{jax.devices()[0].platform})"
+    )
+
+    # Before / after on both sets, each under fixed conditions of its own (per reference mean).
+    report = {}
+    for label, scen in (("train", train_full), ("validation", validation)):
+        conds = tuning.validation_conditions(jax.random.fold_in(key, 7), config, scen)
+        before = tuning.evaluate_gains(init, scen, conds, config)
+        after = tuning.evaluate_gains(result.gains, scen, conds, config)
+        report[label] = {
+            name: {
+                "rmse_before_m": float(before.pos_rmse[i].mean()),
+                "rmse_after_m": float(after.pos_rmse[i].mean()),
+                "crashed_before": int(before.crashed[i].sum()),
+                "crashed_after": int(after.crashed[i].sum()),
+            }
+            for i, name in enumerate(scen.names)
+        }
+        report[label]["mean"] = {
+            "rmse_before_m": float(before.pos_rmse.mean()),
+            "rmse_after_m": float(after.pos_rmse.mean()),
+        }
+    summary = {
+        "references": list(args.references),
+        "validation_references": list(val_names),
+        "seed": args.seed,
+        "init": args.init,
+        "config": config,
+        "best_step": result.best_step,
+        "steps_run": result.steps_run,
+        "stopped_early": result.stopped_early,
+        "rollouts_used": result.rollouts_used,
+        "validation_rollouts_used": result.val_rollouts_used,
+        "loss_history": result.loss,
+        "grad_norm_history": result.grad_norm,
+        "validation_steps": result.val_steps,
+        "validation_rmse_m": result.val_rmse,
+        "rmse": report,
+        "gains": result.gains.to_dict(),
+        "init_gains": init.to_dict(),
+        "compile_s": result.compile_s,
+        "run_s": result.run_s,
+        "total_s": time.perf_counter() - start,
+    }
+    with io.output_dir(args.out) as out:
+        control.save_gains(out / "gains.json", result.gains)
+        io.write_json(out / "tuning.json", summary)
+        plotting.plot_tuning(
+            out / "tuning.png", result.loss, result.val_steps, result.val_rmse,
+            best_step=result.best_step, batch=config.batch,
+            title=f"p2a tune: {', '.join(train_full.names)}",
+        )  # fmt: skip
+    print(f"{'reference':14s} {'set':10s} {'before [m]':>10s} {'after [m]':>10s} {'ratio':>6s}")
+    for label in ("train", "validation"):
+        for name, row in report[label].items():
+            b, a = row["rmse_before_m"], row["rmse_after_m"]
+            print(f"{name:14s} {label:10s} {b:10.4f} {a:10.4f} {b / max(a, 1e-12):6.2f}")
+    gains = np.asarray(result.gains.stack())
+    for name, row in zip(control.GAIN_NAMES, gains, strict=True):
+        print(f"  {name:7s} " + " ".join(f"{v:7.3f}" for v in row))
+    print(
+        f"done       best step {result.best_step}; wrote {args.out}/ (gains.json, tuning.json, "
+        f"tuning.png) in {time.perf_counter() - start:.1f} s"
+    )
+    return 0
+
+
+def _add_tune(sub) -> None:
+    p = sub.add_parser(
+        "tune", help="tune the 18 PID gains by gradient descent through the simulator (optax)"
+    )
+    p.add_argument(
+        "--references", nargs="+", default=list(TUNE_REFERENCES), metavar="REF",
+        help="training references: built-in families (hover line climb accel helix spline map) "
+        "or course CSV files (default: all but map)",
+    )  # fmt: skip
+    p.add_argument(
+        "--validation", nargs="+", metavar="REF",
+        help="held-out references (default: the held-out variants of --references)",
+    )  # fmt: skip
+    p.add_argument("--steps", type=int, default=60, help="optimiser steps (default 60)")
+    p.add_argument("--batch", type=int, default=16, help="flights per step (default 16)")
+    p.add_argument("--horizon", type=int, default=600, help="control steps per flight (600)")
+    p.add_argument("--window", type=int, default=200, help="truncated-BPTT window (200)")
+    p.add_argument("--lr", type=float, default=0.03, help="Adam learning rate (default 0.03)")
+    p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/tune", help="output folder (default runs/tune)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_tune)
+
+
+_SUBCOMMANDS.append(_add_tune)
+
+
+# ----------------------------------------------------------------------------- fly
+
+
+def _problem_for(map_path: Path):
+    """The first problem in problems.txt beside the map that flies it, or None."""
+    from p2a_jax.maps import read_problems
+
+    problems = map_path.parent / "problems.txt"
+    if not problems.is_file():
+        return None
+    for problem in read_problems(problems):
+        if problem.map_path.resolve() == map_path.resolve():
+            return problem
+    return None
+
+
+def _cmd_fly(args) -> int:
+    import jax
+    import numpy as np
+
+    from p2a_jax import blender, control, io, mission, plotting, spline
+    from p2a_jax.errors import InputError
+    from p2a_jax.maps import DEFAULT_MAP
+
+    map_path = Path(args.map) if args.map else DEFAULT_MAP
+    if (args.start is None) != (args.goal is None):
+        raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
+    if args.start is None:
+        problem = _problem_for(map_path)
+        if problem is None:
+            raise InputError(
+                f"{map_path}: no problem for this map in problems.txt beside it; "
+                "give --start X Y Z --goal X Y Z"
+            )
+        start, goal = problem.start, problem.goal
+    else:
+        start, goal = _point(args.start), _point(args.goal)
+    if args.planners < 1 or args.iterations < 1 or not args.margin >= 0:
+        raise InputError("--planners and --iterations must be >= 1 and --margin >= 0")
+    gains = (
+        control.Gains.tuned() if args.gains == "tuned"
+        else control.Gains.report() if args.gains == "report"
+        else control.load_gains(args.gains)
+    )  # fmt: skip
+    config = mission.MissionConfig(
+        planners=args.planners, iterations=args.iterations, margin=args.margin,
+        trajectory=args.trajectory,
+    )  # fmt: skip
+    say = lambda line: print(line, flush=True)  # noqa: E731
+    say(f"fly        {map_path}: {_fmt(start)} -> {_fmt(goal)}, gains {args.gains}, seed {args.seed}")
+    result = mission.fly(map_path, start, goal, args.seed, gains, config, progress=say)
+    summary = result.summary()
+    log = result.log
+    traj = result.trajectory
+    course_t = np.arange(0.0, float(traj.duration) + 1e-9, io.COURSE_CSV_DT)
+    ref = jax.device_get(spline.evaluate(traj, course_t))
+    table = np.concatenate(
+        [log.times[:, None], log.pos, log.vel, log.quat, log.ref_pos, log.ref_vel], axis=1
+    )
+    plan = result.plan
+    with io.output_dir(args.out) as out:
+        io.write_json(out / "summary.json", summary)
+        io.write_json(
+            out / "path.json",
+            {
+                "path": np.round(plan.path, 6), "cost": plan.cost, "raw_path":
+                np.round(plan.raw_path, 6), "raw_cost": plan.raw_cost,
+                "waypoints": np.round(result.waypoints, 6),
+                "planning_time_s": plan.planning_time_s, "compile_time_s": plan.compile_time_s,
+                "planner": plan.planner, "solved_planners": plan.solved_planners,
+                "margin_m": result.margin,
+            },
+        )  # fmt: skip
+        io.write_course_csv(out / "trajectory.csv", ref[0], ref[1], ref[2])
+        io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
+        say("figures    tree.png, flight_3d.png, tracking.png ...")
+        name = map_path.name
+        plotting.plot_tree(
+            result.world, result.cspace, plan.tree.positions, plan.tree.parent, plan.tree.valid,
+            plan.path, out / "tree.png", raw_path=plan.raw_path,
+            title=f"{name}: RRT* tree and path ({plan.cost:.2f} m)",
+        )  # fmt: skip
+        plotting.plot_flight_3d(
+            log.ref_pos, log.pos, out / "flight_3d.png", world=result.world,
+            title=f"{name}: smoothed ({result.trajectory_kind}) vs flown",
+        )  # fmt: skip
+        plotting.plot_tracking(
+            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, out / "tracking.png",
+            title=name,
+        )  # fmt: skip
+        if args.video:
+            say("video      rendering (oblique + top view) ...")
+            written = plotting.animate_flight(
+                result.world, log.ref_pos, log.pos, log.times, out / "flight.mp4",
+                inflated=result.cspace, title=name,
+            )  # fmt: skip
+            say(f"           {written.name}")
+        if args.blender:
+            stride = max(1, round(1 / (25 * (float(log.times[1] - log.times[0])))))
+            (out / "scene_blender.py").write_text(
+                blender.scene_script(
+                    result.world, result.cspace, plan.path, _tree_edges(plan.tree),
+                    log.pos[::stride], log.quat[::stride], fps=25,
+                )
+            )  # fmt: skip
+    verdict = "SUCCESS" if result.success else "FAILED"
+    flight = f"{summary['flight_time_s']:.2f} s" if result.reached_goal else "goal not reached"
+    say(
+        f"{verdict:10s} {flight}, path {summary['path_length_m']:.2f} m, RMSE "
+        f"{summary['tracking_rmse_m']:.3f} m, min clearance {summary['min_clearance_m']:.3f} m, "
+        f"{'collision-free' if result.collision_free else 'COLLIDED'}; wrote {args.out}/"
+    )
+    return 0 if result.success else 1
+
+
+def _fmt(p) -> str:
+    return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
+
+
+def _tree_edges(tree):
+    import numpy as np
+
+    parent = np.asarray(tree.parent)
+    child = np.flatnonzero(np.asarray(tree.valid) & (parent >= 0))
+    pos = np.asarray(tree.positions)
+    return np.stack([pos[parent[child]], pos[child]], axis=1)
+
+
+def _add_fly(sub) -> None:
+    p = sub.add_parser(
+        "fly", help="plan, smooth, fly and verify (the main job); no arguments: the default map"
+    )
+    p.add_argument("map", nargs="?", help="map file (default: the project's forest)")
+    p.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gains", default="tuned", help="tuned (default), report, or a gains JSON file")
+    p.add_argument("--trajectory", choices=("cubic", "min-snap"), default="cubic")
+    p.add_argument("--planners", type=int, default=8, help="RRT* planners run at once")
+    p.add_argument("--iterations", type=int, default=2000, help="RRT* iterations per planner")
+    p.add_argument("--margin", type=float, default=0.15, help="planning margin beyond the robot, m")
+    p.add_argument("--video", action="store_true", help="also write flight.mp4 (GIF without ffmpeg)")
+    p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
+    p.add_argument("--out", default="runs/fly", help="output folder (default runs/fly)")
+    p.set_defaults(func=_cmd_fly)
+
+
+_SUBCOMMANDS.append(_add_fly)
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -101,7 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("make-forest", help="write a deterministic random forest map")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=float, nargs=3, default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z"))
-    p.add_argument("--trees", type=int, default=36)
+    p.add_argument("--trees", type=int, default=60)
     p.add_argument("--out", help="output file (default: standard output)")
     p.set_defaults(func=_cmd_make_forest)
 

@@ -75,6 +75,19 @@ class Gains:
             vel_kd=_vec3(0.0),
         )
 
+    @classmethod
+    def tuned(cls) -> Gains:
+        """The preset found by gradient-based tuning (`p2a tune`, see the README for the command),
+        shipped as p2a_jax/data/gains_tuned.json.
+
+        Raises:
+          InputError: if this installation ships no tuned preset.
+        """
+        path = Path(__file__).resolve().parent / "data" / "gains_tuned.json"
+        if not path.is_file():
+            raise InputError(f"{path}: no tuned preset in this installation; use --gains report")
+        return load_gains(path)
+
     def stack(self) -> jax.Array:
         """(6, 3) rows in GAIN_NAMES order (for optimisers and tables)."""
         return jnp.stack([getattr(self, n) for n in GAIN_NAMES])

@@ -1,0 +1,138 @@
+"""mission.py and `p2a fly` end to end on a small map: success, files, the summary contract, an
+independent re-check of the flown cuboid, and bad problems refused with nothing left behind."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from p2a_jax import mission
+from p2a_jax.cli import main
+from p2a_jax.control import Gains
+from p2a_jax.io import read_course_csv
+from p2a_jax.world import ROBOT_HALF_EXTENTS, parse_map
+
+# A 6 x 4 x 3 m room split by a wall with one doorway (x 2.8-3.2, y 1.5-2.5, z 0.6-2.2).
+SMALL_MAP = """# test room
+boundary 0 0 0 6 4 3
+block 2.8 0.0 0.0 3.2 1.5 3.0 200 0 0
+block 2.8 2.5 0.0 3.2 4.0 3.0 200 0 0
+block 2.8 1.5 0.0 3.2 2.5 0.6 200 0 0
+block 2.8 1.5 2.2 3.2 2.5 3.0 200 0 0
+"""
+START, GOAL = (0.8, 0.8, 1.0), (5.2, 3.2, 1.8)
+SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report"]
+
+SUMMARY_KEYS = {
+    "map", "start", "goal", "seed", "success", "collision_free", "reached_goal", "path_length_m",
+    "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
+    "max_tracking_error_m", "min_clearance_m", "gains",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    path = tmp_path_factory.mktemp("maps") / "room.txt"
+    path.write_text(SMALL_MAP)
+    (path.parent / "problems.txt").write_text(
+        f"room room.txt {' '.join(map(str, START))} {' '.join(map(str, GOAL))}\n"
+    )
+    return path
+
+
+def robot_touches_blocks(pos, world_text) -> bool:
+    """Brute force: does the robot cuboid at any flown sample overlap (closed) a block, or leave
+    the open boundary? (Independent of geometry.py.)"""
+    world = parse_map(world_text)
+    half = np.asarray(ROBOT_HALF_EXTENTS)
+    lo, hi = pos - half, pos + half
+    b = np.asarray(world.boundary)
+    if np.any(lo <= b[:3]) or np.any(hi >= b[3:]):
+        return True
+    for box in np.asarray(world.blocks):
+        if np.any(np.all((lo <= box[3:]) & (hi >= box[:3]), axis=1)):
+            return True
+    return False
+
+
+@pytest.fixture(scope="module")
+def flown(room, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "fly"
+    code = main(["fly", str(room), *SMALL, "--blender", "--out", str(out)])
+    return code, out
+
+
+def test_fly_succeeds_and_writes_the_contract(flown):
+    code, out = flown
+    assert code == 0
+    for name in ("summary.json", "path.json", "trajectory.csv", "flight.csv", "tree.png",
+                 "flight_3d.png", "tracking.png", "scene_blender.py"):  # fmt: skip
+        assert (out / name).is_file() and (out / name).stat().st_size > 100, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= summary.keys()
+    assert summary["success"] and summary["collision_free"] and summary["reached_goal"]
+    assert summary["start"] == list(START) and summary["goal"] == list(GOAL)
+    straight = float(np.linalg.norm(np.subtract(GOAL, START)))
+    assert summary["path_length_m"] >= straight  # the door is off the straight line
+    assert summary["flight_time_s"] <= summary["trajectory_duration_s"] + 3.0
+    assert summary["min_clearance_m"] > 0
+    assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
+
+
+def test_flown_positions_never_touch_a_block(flown):
+    _, out = flown
+    with open(out / "flight.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:4] == ["t", "x", "y", "z"] and "vz_ref" in rows[0]
+    data = np.asarray(rows[1:], float)
+    pos = data[:, 1:4]
+    assert not robot_touches_blocks(pos, SMALL_MAP)
+    # it went through the doorway and reached the goal
+    crossing = pos[np.argmin(np.abs(pos[:, 0] - 3.0))]
+    assert 1.5 + 0.15 < crossing[1] < 2.5 - 0.15 and 0.6 + 0.25 < crossing[2] < 2.2 - 0.25
+    assert np.linalg.norm(pos[-1] - GOAL) < 0.1
+
+
+def test_trajectory_csv_is_course_format_from_start_to_goal(flown):
+    _, out = flown
+    ref = read_course_csv(out / "trajectory.csv")
+    np.testing.assert_allclose(ref.pos[0], START, atol=1e-4)
+    np.testing.assert_allclose(ref.pos[-1], GOAL, atol=2e-3)
+    np.testing.assert_allclose(ref.vel[0], 0, atol=1e-4)
+
+
+def test_min_snap_mission_api(room):
+    config = mission.MissionConfig(planners=2, iterations=400, trajectory="min-snap")
+    result = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(), config=config)
+    assert result.success and result.trajectory_kind == "min_snap"
+    assert result.trajectory.coeffs.shape[-1] == 8  # septic pieces
+    assert not robot_touches_blocks(np.asarray(result.log.pos), SMALL_MAP)
+    chosen = result.trials[result.chosen]
+    assert chosen.safe and all(not t.safe for t in result.trials if t.v_max > chosen.v_max)
+
+
+@pytest.mark.parametrize(
+    "start, words",
+    [((3.0, 1.0, 1.0), "block"), ((0.1, 2.0, 1.0), "boundary"), ((7.0, 2.0, 1.0), "boundary")],
+)
+def test_bad_problems_exit_2_and_leave_nothing(room, tmp_path, capsys, start, words):
+    out = tmp_path / "run"
+    code = main(["fly", str(room), *SMALL, "--start", *map(str, start), "--goal",
+                 *map(str, GOAL), "--out", str(out)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and words in err and "Traceback" not in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_fly_needs_both_ends_or_a_problem(tmp_path, capsys):
+    lone = tmp_path / "lone.txt"
+    lone.write_text(SMALL_MAP)
+    assert main(["fly", str(lone), "--out", str(tmp_path / "o")]) == 2
+    assert "give --start X Y Z --goal X Y Z" in capsys.readouterr().err
+    assert main(["fly", str(lone), "--start", "1", "1", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "both --start and --goal" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
