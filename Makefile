@@ -15,7 +15,7 @@ $(STAMP): $(PY) pyproject.toml
 	touch $(STAMP)
 
 fly: $(STAMP)
-	$(VENV)/bin/p2a check-map maps/forest.txt
+	$(VENV)/bin/p2a fly --out runs/default
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -136,3 +136,22 @@ def test_fly_needs_both_ends_or_a_problem(tmp_path, capsys):
     assert main(["fly", str(lone), "--start", "1", "1", "1", "--out", str(tmp_path / "o")]) == 2
     assert "both --start and --goal" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_fly_all_experiment_at_small_size(room, tmp_path):
+    import importlib.util
+
+    from p2a_jax.maps import PROJECT_MAPS
+
+    spec = importlib.util.spec_from_file_location(
+        "fly_all", PROJECT_MAPS.parent / "experiments" / "fly_all.py"
+    )
+    fly_all = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fly_all)
+    rows = fly_all.main([
+        "--problems", str(room.parent / "problems.txt"), "--gains", "report", "--planners", "2",
+        "--iterations", "400", "--out", str(tmp_path / "out"),
+    ])  # fmt: skip
+    assert [r["problem"] for r in rows] == ["room"] and rows[0]["success"]
+    table = (tmp_path / "out" / "table.csv").read_text().splitlines()
+    assert table[0].startswith("problem,success") and table[1].startswith("room,True")
