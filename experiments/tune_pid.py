@@ -1,0 +1,182 @@
+"""Report gains vs random search vs gradient tuning, at equal (and 10x) flight budgets.
+
+Trains on the training split of the references, stops early on the validation split, and reports
+tracking RMSE on a third, held-out test split (other speeds, shapes, waypoints and map) under
+randomised conditions (and nominal ones), plus flights used and wall time. Also: how many flights
+the gradient method needed to reach the random search's best validation RMSE.
+
+    .venv/bin/python experiments/tune_pid.py [--steps 100] [--batch 16] [--out results/tune_pid]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from p2a_jax import control, io, plotting, tuning
+
+FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
+    ap.add_argument("--test-conditions", type=int, default=8)
+    ap.add_argument("--out", default="results/tune_pid")
+    ap.add_argument("--json", help="also write the summary here")
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    sets = {
+        s: tuning.build_references(FAMILIES, s, args.seed) for s in ("train", "validation", "test")
+    }
+    length = max(sc.reference.num_samples for named in sets.values() for _, sc in named)
+    train, val, test = (
+        tuning.stack_scenarios(sets[s], length) for s in ("train", "validation", "test")
+    )
+    print(
+        f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
+        f"validation {val.names}, test {test.names}"
+    )
+    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, patience=6)
+    key = jax.random.key(args.seed)
+    report = control.Gains.report()
+
+    grad = tuning.tune(train, report, key, config, val, progress=True)
+    budget = grad.steps_run * config.batch
+    print(
+        f"gradient: {grad.steps_run} steps, {grad.rollouts_used} flights, best step "
+        f"{grad.best_step}, compile {grad.compile_s:.1f} s, run {grad.run_s:.1f} s"
+    )
+
+    searches = {}
+    for label, factor in (
+        ("random (equal budget)", 1),
+        (f"random ({args.search_factor}x budget)", args.search_factor),
+    ):
+        rs_config = tuning.RandomSearchConfig(budget=budget * factor, conditions=1)
+        rs = tuning.random_search(
+            train, report, jax.random.fold_in(key, factor), config, rs_config, progress=True
+        )
+        searches[label] = rs
+        print(
+            f"{label}: {len(rs.objectives)} candidates, {rs.rollouts_used} flights, "
+            f"compile {rs.compile_s:.1f} s, run {rs.run_s:.1f} s"
+        )
+
+    # Validation RMSE of each search's incumbents (for the curve) and of its best.
+    k_val, _ = jax.random.split(key)
+    val_conds = tuning.validation_conditions(k_val, config, val)
+
+    def val_rmse(gains):
+        return float(tuning.evaluate_gains(gains, val, val_conds, config).pos_rmse.mean())
+
+    curves = {}
+    for label, rs in searches.items():
+        improved = np.flatnonzero(np.diff(np.concatenate([[np.inf], rs.best_so_far])) < 0)
+        rm = [val_rmse(control.Gains.unstack(rs.candidates[i])) for i in improved]
+        curves[label] = (rs.rollouts[improved], np.asarray(rm))
+
+    test_conds = tuning.draw_conditions(
+        jax.random.fold_in(key, 99), config, (len(test), args.test_conditions), length
+    )
+    nominal = jax.tree.map(
+        lambda x: np.broadcast_to(x, (len(test), 1) + x.shape), tuning.nominal_conditions(length)
+    )
+    methods = {
+        "report": (report, 0, 0.0),
+        "gradient": (grad.gains, grad.rollouts_used, grad.compile_s + grad.run_s),
+    }
+    for label, rs in searches.items():
+        methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
+    rows, per_ref = [], {}
+    for name, (gains, used, wall) in methods.items():
+        st = tuning.evaluate_gains(gains, test, test_conds, config)
+        nom = tuning.evaluate_gains(gains, test, nominal, config)
+        per_ref[name] = st.pos_rmse.mean(1)
+        rows.append(
+            dict(
+                method=name,
+                test_rmse_m=float(st.pos_rmse.mean()),
+                test_rmse_nominal_m=float(nom.pos_rmse.mean()),
+                worst_test_rmse_m=float(st.pos_rmse.max()),
+                crashes=int(st.crashed.sum()),
+                flights=used,
+                wall_s=wall,
+                val_rmse_m=val_rmse(gains),
+            )
+        )
+    base = rows[0]["test_rmse_m"]
+    big = searches[list(searches)[-1]]
+    big_best = val_rmse(big.gains)
+    reach = np.flatnonzero(grad.val_rmse <= big_best)
+    reach_flights = int(grad.val_steps[reach[0]] * config.batch) if reach.size else None
+
+    print(
+        f"\n{'method':24s} {'test RMSE':>10s} {'nominal':>8s} {'worst':>7s} {'x report':>8s} "
+        f"{'crash':>5s} {'flights':>8s} {'wall s':>7s}"
+    )
+    for r in rows:
+        print(
+            f"{r['method']:24s} {r['test_rmse_m']:10.4f} {r['test_rmse_nominal_m']:8.4f} "
+            f"{r['worst_test_rmse_m']:7.3f} {base / r['test_rmse_m']:8.2f} {r['crashes']:5d} "
+            f"{r['flights']:8d} {r['wall_s']:7.1f}"
+        )
+    print(f"\n{'test reference':16s} " + " ".join(f"{m[:14]:>14s}" for m in per_ref))
+    for i, n in enumerate(test.names):
+        print(f"{n:16s} " + " ".join(f"{per_ref[m][i]:14.4f}" for m in per_ref))
+    worse = [n for i, n in enumerate(test.names) if per_ref["gradient"][i] > per_ref["report"][i]]
+    print(
+        f"\ngradient vs report on test: {base / rows[1]['test_rmse_m']:.2f}x lower RMSE; "
+        f"references worse: {worse or 'none'}"
+    )
+    print(
+        f"big random search best validation RMSE {big_best:.4f} m after {big.rollouts_used} "
+        f"flights; gradient reached it after "
+        f"{reach_flights if reach_flights is not None else 'never (not within its run)'} flights"
+        + (f" = 1/{big.rollouts_used / reach_flights:.1f} of the search's" if reach_flights else "")
+    )
+
+    summary = dict(
+        rows=rows,
+        per_reference={k: v for k, v in per_ref.items()},
+        test_names=test.names,
+        gradient_val_steps=grad.val_steps,
+        gradient_val_rmse=grad.val_rmse,
+        gradient_loss=grad.loss,
+        search_best_val_rmse=big_best,
+        gradient_flights_to_reach=reach_flights,
+        search_flights=big.rollouts_used,
+        tuned_gains=grad.gains.to_dict(),
+        worse_references=worse,
+    )
+    with io.output_dir(args.out) as out:
+        io.write_json(out / "summary.json", summary)
+        control.save_gains(out / "gains_gradient.json", grad.gains)
+        label = list(curves)[-1]
+        plotting.plot_tuning(
+            out / "tuning.png",
+            grad.loss,
+            grad.val_steps,
+            grad.val_rmse,
+            best_step=grad.best_step,
+            search_rollouts=curves[label][0],
+            search_rmse=curves[label][1],
+            batch=config.batch,
+            title="gradient (Adam) vs random search: validation RMSE",
+        )
+    if args.json:
+        io.write_json(Path(args.json), summary)
+    print(f"wrote {args.out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,216 @@
+"""tuning.py: the flight against rollout.make_evaluate, gradients against central differences,
+positivity, loss decrease, early stopping, random search against a brute-force loop, and `p2a tune`.
+
+Sizes are tiny (flights of 60-100 steps, two scenarios) so the whole file compiles a few shapes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import control, tuning
+from p2a_jax import quadrotor as quad
+from p2a_jax import rollout as ro
+from p2a_jax.cli import main
+from p2a_jax.errors import InputError
+
+STEPS = 80
+
+
+@pytest.fixture(scope="module")
+def config():
+    return tuning.TuneConfig(
+        steps=6, batch=2, horizon=STEPS, window=40, val_every=2, patience=0, val_conditions=1,
+        learning_rate=0.1, loss="mean",
+    )  # fmt: skip
+
+
+def _open(reference, duration):
+    return tuning.make_scenario(reference, None, duration)
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    named = [
+        ("hover", _open(*tuning.hover((0.0, 0.0, 1.0), 0.8))),
+        ("line", _open(*tuning.line((0, 0, 1), (0.3, 0.15, 1.1), 0.8))),
+    ]
+    return tuning.stack_scenarios(named, STEPS)
+
+
+def _offset_conditions(steps, offset=(0.15, -0.1, 0.05)):
+    cond = tuning.nominal_conditions(steps)
+    return tuning.Conditions(
+        offset=jnp.asarray(offset, jnp.float32), mass=jnp.float32(0.088),
+        thrust_scale=jnp.float32(0.95), wind=cond.wind + jnp.asarray([[0.01, 0.0, -0.005]]),
+    )  # fmt: skip
+
+
+def test_flight_matches_rollout_evaluate(config, scenarios):
+    """Same physics as rollout.py: with every weight 1 the RMSEs equal make_evaluate's."""
+    scen = jax.tree.map(lambda x: x[1], scenarios.scenarios)
+    cond = _offset_conditions(STEPS)
+    gains = control.Gains.report()
+    mine = jax.jit(tuning.make_flight(config, STEPS, 0))(gains, scen, cond)
+    rc = ro.RolloutConfig(steps=STEPS, check_collisions=False)
+    params = quad.QuadParams.tello(mass=0.088, thrust_scale=0.95)
+    init = quad.rest_state(scen.reference.pos[0] + cond.offset)
+    world = ro.open_world(scen.reference.pos)
+    theirs = jax.jit(ro.make_evaluate(rc))(gains, scen.reference, init, params, world, cond.wind)
+    np.testing.assert_allclose(mine.pos_rmse, theirs.pos_rmse, rtol=1e-5)
+    np.testing.assert_allclose(mine.vel_rmse, theirs.vel_rmse, rtol=1e-5)
+    np.testing.assert_allclose(mine.max_pos_error, theirs.max_pos_error, rtol=1e-5)
+    assert not bool(mine.diverged) and not bool(mine.crashed)
+
+
+def test_gradient_matches_central_differences(config, scenarios):
+    """d objective / d theta (whole flight, no truncation) against central differences."""
+    loss = tuning.make_batch_loss(config, steps=STEPS, window=0)
+    # A small offset keeps every clamp (velocity, acceleration, rate, torque, motors) unsaturated,
+    # where the flight is smooth in the gains and central differences are accurate.
+    conds = jax.tree.map(
+        lambda x: jnp.stack([x, x]), _offset_conditions(STEPS, (0.03, -0.02, 0.01))
+    )
+    theta = tuning.params_from_gains(control.Gains.report(), 0.1)
+    f = jax.jit(lambda t: loss(t, scenarios.scenarios, conds)[0])
+    grad = np.asarray(jax.jit(jax.grad(f))(theta))
+    h = 1e-2
+    for idx in [(0, 0), (0, 2), (2, 1), (3, 0), (3, 2), (4, 2)]:
+        e = np.zeros((6, 3), np.float32)
+        e[idx] = h
+        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
+        tol = 1e-3 * float(np.abs(grad).max())
+        assert fd == pytest.approx(float(grad[idx]), rel=3e-2, abs=tol), idx
+    assert np.abs(grad).max() > 0
+
+
+def test_gains_stay_positive_and_round_trip():
+    theta = jnp.asarray(np.linspace(-30.0, 10.0, 18).reshape(6, 3), jnp.float32)
+    gains = tuning.gains_from_params(theta).stack()
+    assert bool(jnp.all(gains > 0)) and bool(jnp.all(jnp.isfinite(gains)))
+    report = control.Gains.report()
+    back = tuning.gains_from_params(tuning.params_from_gains(report, 0.05)).stack()
+    expect = np.where(np.asarray(report.stack()) > 0, report.stack(), 0.05)
+    np.testing.assert_allclose(back, expect, rtol=1e-6)
+
+
+def test_config_refuses_bad_settings():
+    with pytest.raises(InputError, match="window"):
+        tuning.TuneConfig(horizon=100, window=30)
+    with pytest.raises(InputError, match="steps"):
+        tuning.TuneConfig(steps=0)
+    with pytest.raises(InputError, match="unknown reference"):
+        tuning.build_references(["no-such-reference"])
+
+
+@pytest.fixture(scope="module")
+def tuned(config, scenarios):
+    return tuning.tune(scenarios, control.Gains.report(), jax.random.key(0), config, scenarios)
+
+
+def test_tuning_lowers_the_validation_rmse(tuned):
+    assert tuned.steps_run == 6 and tuned.rollouts_used == 12
+    assert tuned.val_rmse[0] > 0
+    # Short flights are dominated by the initial transient, which the inner loops bound, so the
+    # gain is small here; it must still be a real decrease of both objectives.
+    assert tuned.best_val_rmse < 0.995 * tuned.val_rmse[0]
+    assert tuned.loss[-1] < tuned.loss[0]
+    assert np.all(np.isfinite(tuned.loss))
+
+
+def test_early_stopping_keeps_the_best_validation_gains(config, scenarios, tuned):
+    """The returned gains are the ones validated best, re-measured independently."""
+    i = int(np.argmin(tuned.val_rmse))
+    assert tuned.best_step == tuned.val_steps[i]
+    assert tuned.best_val_rmse == pytest.approx(float(tuned.val_rmse[i]))
+    k_val, _ = jax.random.split(jax.random.key(0))
+    conds = tuning.validation_conditions(k_val, config, scenarios)
+    stats = tuning.evaluate_gains(tuned.gains, scenarios, conds, config)
+    assert float(stats.pos_rmse.mean()) == pytest.approx(tuned.best_val_rmse, rel=1e-5)
+    # With patience 1 and a learning rate that overshoots, the run stops one validation after
+    # its best and still returns the best gains, not the last.
+    wild = tuning.TuneConfig(**{**config.__dict__, "patience": 1, "learning_rate": 1.5})
+    res = tuning.tune(scenarios, control.Gains.report(), jax.random.key(0), wild, scenarios)
+    j = int(np.argmin(res.val_rmse))
+    assert res.best_step == res.val_steps[j]
+    if res.stopped_early:
+        assert res.steps_run == res.val_steps[-1] and len(res.val_steps) == j + 2
+    stats = tuning.evaluate_gains(res.gains, scenarios, conds, wild)
+    assert float(stats.pos_rmse.mean()) == pytest.approx(res.best_val_rmse, rel=1e-5)
+
+
+def test_random_search_is_the_best_of_its_candidates(config, scenarios):
+    rs = tuning.RandomSearchConfig(budget=13, conditions=1, chunk=4)
+    res = tuning.random_search(scenarios, control.Gains.report(), jax.random.key(3), config, rs)
+    assert res.rollouts_used == 12 and res.rollouts_used <= rs.budget  # 6 candidates x 2 flights
+    assert res.candidates.shape == (6, 6, 3)
+    # Brute force: regenerate the candidates and conditions, fly each one in a Python loop.
+    k_cand, k_cond = jax.random.split(jax.random.key(3))
+    cand = np.asarray(tuning.sample_candidates(k_cand, control.Gains.report(), 6, rs))
+    np.testing.assert_allclose(cand, res.candidates)
+    np.testing.assert_allclose(cand[0], control.Gains.report().stack())
+    conds = tuning.draw_conditions(k_cond, config, (2, 1), STEPS)
+    flight = jax.jit(tuning.make_flight(config, STEPS, 0))
+    brute = []
+    for g in cand:
+        losses = [
+            float(flight(control.Gains.unstack(jnp.asarray(g)),
+                         jax.tree.map(lambda x, r=r: x[r], scenarios.scenarios),
+                         jax.tree.map(lambda x, r=r: x[r, 0], conds)).loss)
+            for r in range(2)
+        ]  # fmt: skip
+        brute.append(np.mean(losses))
+    np.testing.assert_allclose(res.objectives, brute, rtol=1e-4)
+    assert int(np.argmin(brute)) == int(np.argmin(res.objectives))
+    np.testing.assert_allclose(res.gains.stack(), cand[int(np.argmin(brute))])
+    np.testing.assert_allclose(res.best_so_far, np.minimum.accumulate(brute), rtol=1e-4)
+    lo = np.where(cand[0] > 0, cand[0] / rs.spread, rs.zero_range[0])
+    hi = np.where(cand[0] > 0, cand[0] * rs.spread, rs.zero_range[1])
+    assert np.all((cand[1:] >= lo * (1 - 1e-6)) & (cand[1:] <= hi * (1 + 1e-6)))
+
+
+def _run(capsys, *argv):
+    try:
+        code = main(list(argv))
+    except SystemExit as e:
+        code = e.code
+    return (code, *capsys.readouterr())
+
+
+def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
+    out = tmp_path / "tune"
+    code, stdout, _ = _run(
+        capsys, "tune", "--references", "hover", "accel", "--validation", "line", "--steps", "2",
+        "--batch", "2", "--horizon", "60", "--window", "30", "--no-progress", "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, stdout
+    assert sorted(p.name for p in out.iterdir()) == ["gains.json", "tuning.json", "tuning.png"]
+    gains = control.load_gains(out / "gains.json")
+    assert bool(jnp.all(gains.stack() > 0))
+    summary = json.loads((out / "tuning.json").read_text())
+    assert len(summary["loss_history"]) == 2 and summary["rollouts_used"] == 4
+    assert set(summary["rmse"]["validation"]) == {"line", "mean"}
+    assert summary["rmse"]["train"]["hover"]["rmse_before_m"] > 0
+    assert "compile" in stdout
+
+
+@pytest.mark.parametrize(
+    "argv, expect",
+    [
+        (["--references", "nowhere"], "unknown reference 'nowhere'"),
+        (["--steps", "0"], "steps = 0"),
+        (["--horizon", "100", "--window", "30"], "window 30 must be 0 or divide horizon 100"),
+        (["--init", "missing.json"], "missing.json: no such file"),
+    ],
+)
+def test_cli_tune_refuses_bad_input(capsys, tmp_path, argv, expect):
+    out = tmp_path / "tune"
+    code, stdout, err = _run(capsys, "tune", *argv, "--out", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and expect in err
+    assert "Traceback" not in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
