@@ -177,7 +177,8 @@ FLIGHT_CSV_HEADER = (
 def _load_gains_arg(text: str):
     from p2a_jax import control
 
-    return control.Gains.report() if text == "report" else control.load_gains(text)
+    presets = {"report": control.Gains.report, "tuned": control.Gains.tuned}
+    return presets[text]() if text in presets else control.load_gains(text)
 
 
 def _cmd_track(args) -> int:
@@ -255,7 +256,7 @@ def _add_track(sub) -> None:
     )
     p.add_argument("ref", help="reference CSV (course 9-row format, 0.05 s spacing), e.g. MP.csv")
     p.add_argument(
-        "--gains", default="report", help="'report' (the report's gains) or a gains JSON file"
+        "--gains", default="report", help="report (default), tuned, or a gains JSON file"
     )
     p.add_argument("--dt", type=float, default=0.01, help="control period, s (default 0.01)")
     p.add_argument("--out", default="runs/track", help="output folder (default runs/track)")
@@ -443,11 +444,7 @@ def _cmd_fly(args) -> int:
         start, goal = _point(args.start), _point(args.goal)
     if args.planners < 1 or args.iterations < 1 or not args.margin >= 0:
         raise InputError("--planners and --iterations must be >= 1 and --margin >= 0")
-    gains = (
-        control.Gains.tuned() if args.gains == "tuned"
-        else control.Gains.report() if args.gains == "report"
-        else control.load_gains(args.gains)
-    )  # fmt: skip
+    gains = _load_gains_arg(args.gains)
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory,
