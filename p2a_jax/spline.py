@@ -44,7 +44,7 @@ import numpy as np
 
 from p2a_jax import geometry
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.world import World, inflate
+from p2a_jax.world import World, inflate, pad_blocks
 
 #: Shortest segment duration the allocators return (for repeated waypoints): s.
 MIN_DURATION = 1e-3
@@ -691,18 +691,6 @@ _chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
 _limits_factor_jit = jax.jit(limits_factor, static_argnames=("samples_per_segment",))
 
 
-def _pad_blocks(world: World, num: int) -> World:
-    """Pad the block list to `num` with tiny boxes far outside the boundary (never touched)."""
-    extra = num - world.num_blocks
-    far = world.boundary[3:] + 1e3
-    box = jnp.concatenate([far, far + 1.0])
-    return World(
-        boundary=world.boundary,
-        blocks=jnp.concatenate([world.blocks, jnp.broadcast_to(box, (extra, 6))]),
-        colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
-    )
-
-
 def _clean_path(waypoints) -> np.ndarray:
     path = np.asarray(waypoints, np.float64)
     if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
@@ -755,7 +743,7 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     if not (config.v_max > 0 and config.a_max > 0 and config.tolerance > 0):
         raise InputError("v_max, a_max and tolerance must be positive")
     path = _clean_path(waypoints)
-    world = _pad_blocks(world, _bucket(world.num_blocks, 8))
+    world = pad_blocks(world, _bucket(world.num_blocks, 8))
     margin = np.float32(config.margin)
 
     line_free = np.asarray(

@@ -254,6 +254,26 @@ def inflate_fraction(world: World, fraction: float = 0.1) -> World:
     )
 
 
+def pad_blocks(world: World, num: int) -> World:
+    """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
+    boundary, which no check inside the boundary ever touches: worlds of different block counts
+    then share one compiled shape (and stack for vmap). Works under jit (num is static).
+
+    Raises:
+      ValueError: if the world already has more than `num` blocks.
+    """
+    extra = num - world.num_blocks
+    if extra < 0:
+        raise ValueError(f"cannot pad {world.num_blocks} blocks down to {num}")
+    far = world.boundary[3:] + 1e3
+    box = jnp.broadcast_to(jnp.concatenate([far, far + 1.0]), (extra, 6))
+    return World(
+        boundary=world.boundary,
+        blocks=jnp.concatenate([world.blocks, box.astype(world.blocks.dtype)]),
+        colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
+    )
+
+
 def volume(world: World) -> float:
     """Volume of the boundary box, m^3."""
     size = world.boundary[3:] - world.boundary[:3]

@@ -169,3 +169,22 @@ def test_inflated_point_test_equals_robot_box_overlap(p, lo, size):
     b = np.asarray(c.blocks[0])
     inside = bool(np.all(b[:3] <= p) and np.all(p <= b[3:]))
     assert inside == overlap
+
+
+def test_pad_blocks_changes_no_answer_inside_the_boundary():
+    from p2a_jax.geometry import clearance, points_free, segments_free
+    from p2a_jax.world import pad_blocks
+
+    w = make_world([0, 0, 0, 4, 4, 4], [[1, 1, 1, 2, 2, 2]], [[10, 20, 30]])
+    padded = pad_blocks(w, 8)
+    assert padded.blocks.shape == (8, 6) and padded.colors.shape == (8, 3)
+    np.testing.assert_array_equal(padded.blocks[0], w.blocks[0])
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-1, 5, (200, 3)).astype(np.float32)
+    b = rng.uniform(-1, 5, (200, 3)).astype(np.float32)
+    np.testing.assert_array_equal(points_free(a, padded), points_free(a, w))
+    np.testing.assert_array_equal(segments_free(a, b, padded), segments_free(a, b, w))
+    inside = np.all((a > 0) & (a < 4), axis=1)
+    np.testing.assert_allclose(clearance(a, padded)[inside], clearance(a, w)[inside])
+    with pytest.raises(ValueError):
+        pad_blocks(padded, 4)
