@@ -10,8 +10,8 @@ Set XLA_FLAGS=--xla_force_host_platform_device_count=2 to shard the segments ove
 from __future__ import annotations
 
 import argparse
+import functools
 import json
-import time
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +19,7 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 from p2a_jax.geometry import segments_free
-from p2a_jax.timing import compile_timed
+from p2a_jax.timing import best_of, compile_timed
 from p2a_jax.world import make_world
 
 
@@ -51,15 +51,6 @@ def random_world(rng, num_blocks, size=30.0):
     return make_world([0, 0, 0, size, size, size], blocks)
 
 
-def time_best(fn, repeats):
-    best = np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--segments", type=int, default=100_000)
@@ -73,7 +64,10 @@ def main(argv=None):
     devices = jax.devices()
     a_np = rng.uniform(0, 30, (n, 3)).astype(np.float32)
     b_np = (a_np + rng.uniform(-1.5, 1.5, (n, 3))).astype(np.float32)
-    sharding = NamedSharding(jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,)), PartitionSpec("batch"))
+    sharding = NamedSharding(
+        jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,)),
+        PartitionSpec("batch"),
+    )
     a = jax.device_put(jnp.asarray(a_np), sharding)
     b = jax.device_put(jnp.asarray(b_np), sharding)
 
@@ -81,13 +75,18 @@ def main(argv=None):
     for num_blocks in args.blocks:
         world = random_world(rng, num_blocks)
         compiled, compile_s = compile_timed(segments_free, a, b, world)
-        jax_s = time_best(lambda: compiled(a, b, world), args.repeats)
+        jax_s = best_of(functools.partial(compiled, a, b, world), args.repeats)
         blocks_np, boundary_np = np.asarray(world.blocks), np.asarray(world.boundary)
-        numpy_s = time_best(
-            lambda: numpy_segments_free(a_np, b_np, blocks_np, boundary_np), max(1, args.repeats // 2)
+        numpy_s = best_of(
+            functools.partial(numpy_segments_free, a_np, b_np, blocks_np, boundary_np),
+            max(1, args.repeats // 2),
         )
-        same = bool(np.array_equal(np.asarray(compiled(a, b, world)), numpy_segments_free(
-            a_np, b_np, blocks_np, boundary_np)))
+        same = bool(
+            np.array_equal(
+                np.asarray(compiled(a, b, world)),
+                numpy_segments_free(a_np, b_np, blocks_np, boundary_np),
+            )
+        )
         rows.append(
             {
                 "segments": n,
@@ -103,11 +102,15 @@ def main(argv=None):
         )
 
     print(f"segment-box tests, {n} segments, {len(devices)} x {devices[0].platform} device(s)")
-    print(f"{'blocks':>7} {'compile s':>10} {'jax M/s':>9} {'numpy M/s':>10} {'speedup':>8} {'equal':>6}")
+    print(
+        f"{'blocks':>7} {'compile s':>10} {'jax M/s':>9} {'numpy M/s':>10} {'speedup':>8}"
+        f" {'equal':>6}"
+    )
     for r in rows:
         print(
             f"{r['blocks']:>7} {r['compile_s']:>10.3f} {r['jax_tests_per_s'] / 1e6:>9.0f}"
-            f" {r['numpy_tests_per_s'] / 1e6:>10.1f} {r['speedup']:>7.1f}x {str(r['results_equal']):>6}"
+            f" {r['numpy_tests_per_s'] / 1e6:>10.1f} {r['speedup']:>7.1f}x"
+            f" {str(r['results_equal']):>6}"
         )
     if args.json:
         with open(args.json, "w") as f:

@@ -43,7 +43,7 @@ def _chunked(kernel, n: int, num_blocks: int, *arrays):
 
 
 def _columns(blocks: jax.Array):
-    """(B, 6) -> six (1, B) rows: component-first block bounds, ready to broadcast against (N, 1)."""
+    """(B, 6) -> six (1, B) rows: component-first block bounds, to broadcast against (N, 1)."""
     return [blocks[None, :, i] for i in range(6)]
 
 
@@ -71,9 +71,7 @@ def points_free(points: jax.Array, world: World) -> jax.Array:
     def kernel(p):
         lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = _columns(world.blocks)
         x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-        hit = (
-            (x >= lo_x) & (x <= hi_x) & (y >= lo_y) & (y <= hi_y) & (z >= lo_z) & (z <= hi_z)
-        )
+        hit = (x >= lo_x) & (x <= hi_x) & (y >= lo_y) & (y <= hi_y) & (z >= lo_z) & (z <= hi_z)
         return ~jnp.any(hit, axis=1)
 
     free = _chunked(kernel, points.shape[0], world.num_blocks, points)

@@ -45,7 +45,8 @@ def read_problems(path: str | Path) -> list[Problem]:
             continue
         if len(line) != 8:
             raise InputError(
-                f"{path}:{lineno}: expected 'name map_file sx sy sz gx gy gz', got {len(line)} fields"
+                f"{path}:{lineno}: expected 'name map_file sx sy sz gx gy gz', "
+                f"got {len(line)} fields"
             )
         try:
             numbers = [float(v) for v in line[2:]]
@@ -108,7 +109,14 @@ def make_forest(
                 cx, cy = x0 + w / 2, y0 + w / 2
                 z0 = rng.uniform(0.55, 0.7) * sz
                 blocks.append(
-                    [cx - cw / 2, cy - cw / 2, z0, cx + cw / 2, cy + cw / 2, z0 + rng.uniform(0.6, 1.2)]
+                    [
+                        cx - cw / 2,
+                        cy - cw / 2,
+                        z0,
+                        cx + cw / 2,
+                        cy + cw / 2,
+                        z0 + rng.uniform(0.6, 1.2),
+                    ]
                 )
                 colors.append([30, 120 + rng.integers(0, 80), 40])
     blocks = np.round(np.asarray(blocks), 2)

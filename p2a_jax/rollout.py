@@ -33,6 +33,7 @@ metrics or their gradients.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -169,7 +170,14 @@ class RolloutConfig:
       remat: recompute each step in the backward pass instead of storing its intermediates
         (jax.checkpoint on the scan body): memory O(steps x carry) instead of O(steps x step
         intermediates) for gradients of large batches; slower gradients on a CPU (measured).
-      unroll: scan unroll factor (a speed knob; results are identical).
+      unroll: scan unroll factor (a speed knob; results are identical; measured no faster on a
+        CPU, and unroll >= 4 compiles for minutes under jax.grad).
+      packed_vjp: give each step a custom VJP (jax.custom_vjp around jax.vjp of the step) that
+        stores the step's residuals in one flat array per dtype instead of the ~170 separate
+        stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding),
+        measured 1.3x faster jax.grad on a CPU for one flight and for a batch of 32. Reverse mode
+        only: jax.jvp / jacfwd through the flight then raise (leave it off for forward mode).
+        Exclusive with remat.
     """
 
     steps: int
@@ -182,6 +190,7 @@ class RolloutConfig:
     max_rate: float = 200.0
     remat: bool = False
     unroll: int = 1
+    packed_vjp: bool = False
 
 
 # ----------------------------------------------------------------------------- results
@@ -283,11 +292,63 @@ def _sane(state: quad.QuadState, ref_pos: jax.Array, config: RolloutConfig) -> j
     )
 
 
+def _packed_vjp(step):
+    """`step(consts, carry, xs) -> (carry, record)` with a custom VJP whose residuals are one flat
+    array per dtype (see RolloutConfig.packed_vjp). Under lax.scan each residual leaf becomes its
+    own stacked (T, ...) buffer and, on XLA's CPU backend, its own kernel per step; packing them
+    keeps one buffer per dtype. The structure of the residuals is recorded while the forward rule
+    is traced (always before the backward rule) and is static."""
+    layout = {}
+
+    @jax.custom_vjp
+    def packed(consts, carry, xs):
+        return step(consts, carry, xs)
+
+    def fwd(consts, carry, xs):
+        out, vjp_fn = jax.vjp(step, consts, carry, xs)
+        leaves, treedef = jax.tree_util.tree_flatten(vjp_fn)
+        layout["treedef"] = treedef
+        layout["leaves"] = [(jnp.shape(x), jnp.result_type(x)) for x in leaves]
+        groups = {}
+        for x in leaves:
+            groups.setdefault(str(jnp.result_type(x)), []).append(jnp.ravel(x))
+        return out, {k: jnp.concatenate(v) for k, v in groups.items()}
+
+    def bwd(res, ct):
+        offsets, leaves = dict.fromkeys(res, 0), []
+        for shape, dtype in layout["leaves"]:
+            key, size = str(dtype), math.prod(shape)
+            leaves.append(res[key][offsets[key] : offsets[key] + size].reshape(shape))
+            offsets[key] += size
+        return jax.tree_util.tree_unflatten(layout["treedef"], leaves)(ct)
+
+    packed.defvjp(fwd, bwd)
+    return packed
+
+
 def _make_body(config: RolloutConfig, gains, params, inner, cspace: World, start: jax.Array):
     """The per-step transition of one vehicle: (carry, xs_k) -> (carry, step record)."""
-    dt = config.dt
+    if config.remat and config.packed_vjp:
+        raise ValueError("RolloutConfig: remat and packed_vjp are exclusive; choose one")
+    step = _make_step(config)
+    consts = (gains, params, inner, cspace, start)
+    if config.packed_vjp:
+        packed = _packed_vjp(step)
+        return lambda carry, xs: packed(consts, carry, xs)
 
     def body(carry, xs):
+        return step(consts, carry, xs)
+
+    return jax.checkpoint(body) if config.remat else body
+
+
+def _make_step(config: RolloutConfig):
+    """The transition with its loop-invariant inputs explicit (custom_vjp needs them as
+    arguments): (consts, carry, xs_k) -> (carry, step record)."""
+    dt = config.dt
+
+    def body(consts, carry, xs):
+        gains, params, inner, cspace, start = consts
         state, ctrl, started, diverged = carry
         ref_pos, ref_vel, ref_acc, ref_yaw, wind = xs
         u, new_ctrl, info = control.step(
@@ -321,7 +382,7 @@ def _make_body(config: RolloutConfig, gains, params, inner, cspace: World, start
         )
         return (new_state, new_ctrl, checking, now_diverged), record
 
-    return jax.checkpoint(body) if config.remat else body
+    return body
 
 
 def _prepare(config, gains, reference, init_state, params, world, wind, inner):

@@ -24,3 +24,14 @@ def run_timed(compiled, *args, **kwargs):
     start = time.perf_counter()
     out = jax.block_until_ready(compiled(*args, **kwargs))
     return out, time.perf_counter() - start
+
+
+def best_of(fn, repeats: int) -> float:
+    """Steady-state seconds of `fn()` (waited for): the best of `repeats` calls, the figure least
+    disturbed by other work on a shared machine."""
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return best

@@ -142,7 +142,8 @@ def parse_map(text: str, name: str = "<string>") -> World:
                 raise MapError(
                     name,
                     lineno,
-                    f"'boundary' needs 6 numbers (xmin ymin zmin xmax ymax zmax), got {len(fields)}",
+                    "'boundary' needs 6 numbers (xmin ymin zmin xmax ymax zmax), "
+                    f"got {len(fields)}",
                 )
             boundary = _numbers(fields, name, lineno, keyword)
             _check_box(boundary, name, lineno, keyword)
@@ -169,7 +170,9 @@ def parse_map(text: str, name: str = "<string>") -> World:
                 name, lineno, f"unknown keyword '{keyword}'; expected 'boundary' or 'block'"
             )
     if not saw_content:
-        raise MapError(name, None, "empty map; it needs a 'boundary' line and optional 'block' lines")
+        raise MapError(
+            name, None, "empty map; it needs a 'boundary' line and optional 'block' lines"
+        )
     if boundary is None:
         raise MapError(
             name, None, "no 'boundary' line; add 'boundary xmin ymin zmin xmax ymax zmax'"
@@ -196,7 +199,9 @@ def load_map(path: str | Path) -> World:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:
         line = data[: e.start].count(b"\n") + 1
-        raise MapError(str(path), line, "bytes that are not UTF-8 text; a map is a text file") from None
+        raise MapError(
+            str(path), line, "bytes that are not UTF-8 text; a map is a text file"
+        ) from None
     return parse_map(text, str(path))
 
 

@@ -61,7 +61,10 @@ def test_script_builds_the_scene_in_blender(script, tmp_path):
     path.write_text(source)
     blend = tmp_path / "scene.blend"
     done = subprocess.run(
-        [python, str(path), "--save", str(blend)], capture_output=True, text=True, timeout=300,
+        [python, str(path), "--save", str(blend)],
+        capture_output=True,
+        text=True,
+        timeout=300,
         cwd=tmp_path,
     )
     assert done.returncode == 0, done.stderr[-2000:]

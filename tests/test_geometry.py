@@ -149,7 +149,9 @@ def segments_near_blocks(draw, world):
 def test_segments_free_matches_separating_axis_reference(data):
     world = data.draw(grid_world())
     a, b = data.draw(segments_near_blocks(world))
-    got = np.asarray(_segments_free(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32), world))
+    got = np.asarray(
+        _segments_free(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32), world)
+    )
     blocks, boundary = np.asarray(world.blocks), np.asarray(world.boundary)
     want = [ref_segment_free(a[i], b[i], blocks, boundary) for i in range(N)]
     np.testing.assert_array_equal(got, want)
@@ -239,7 +241,9 @@ def test_chunked_equals_unchunked(monkeypatch):
 
 def test_vmap_over_worlds_equals_loop():
     rng = np.random.default_rng(2)
-    worlds = [make_world(BOUNDARY, rng.uniform(-3, 0, (B, 3)).repeat(2, 1) + [0, 1] * 3) for _ in range(4)]
+    worlds = [
+        make_world(BOUNDARY, rng.uniform(-3, 0, (B, 3)).repeat(2, 1) + [0, 1] * 3) for _ in range(4)
+    ]
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
     a = jnp.asarray(rng.uniform(-4, 4, (N, 3)), jnp.float32)
     b = jnp.asarray(rng.uniform(-4, 4, (N, 3)), jnp.float32)
@@ -271,4 +275,6 @@ def test_course_start_inside_inflated_block_is_detected(shared_maps):
     world = inflate(load_map(shared_maps / "map1.txt"))
     # map1: a wall at y 2..2.5 (inflated 1.85..2.65), so (5, 2.6, 1) is inside the c-space obstacle
     pts = jnp.asarray([(5, 17.5, 2), (5, -3, 3.5), (5, 2.6, 1.0)] + [(5, 17.5, 2)] * (N - 3))
-    np.testing.assert_array_equal(np.asarray(_points_free(pts.astype(jnp.float32), world))[:3], [True, True, False])
+    np.testing.assert_array_equal(
+        np.asarray(_points_free(pts.astype(jnp.float32), world))[:3], [True, True, False]
+    )

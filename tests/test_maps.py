@@ -29,7 +29,10 @@ def voxel_connected(world, start, goal, cell=0.05) -> bool:
         ok = [(box_lo[k] > lo[k] + half[k]) & (box_hi[k] < hi[k] - half[k]) for k in range(3)]
         free = ok[0][:, None, None] & ok[1][None, :, None] & ok[2][None, None, :]
         for box in blocks:
-            m = [(box_hi[k] >= box[k] - half[k]) & (box_lo[k] <= box[k + 3] + half[k]) for k in range(3)]
+            m = [
+                (box_hi[k] >= box[k] - half[k]) & (box_lo[k] <= box[k + 3] + half[k])
+                for k in range(3)
+            ]
             free &= ~(m[0][:, None, None] & m[1][None, :, None] & m[2][None, None, :])
         return free
 
@@ -82,7 +85,9 @@ def test_window_is_the_only_way_through(project_maps):
 
 def test_default_forest_is_reproducible_from_its_seed():
     assert DEFAULT_MAP.read_text().splitlines()[1:] == dump_map(make_forest(0)).splitlines()
-    assert find_problem(DEFAULT_MAP.parent / "problems.txt", DEFAULT_PROBLEM).map_path == DEFAULT_MAP
+    assert (
+        find_problem(DEFAULT_MAP.parent / "problems.txt", DEFAULT_PROBLEM).map_path == DEFAULT_MAP
+    )
     a, b = make_forest(seed=3), make_forest(seed=3)
     np.testing.assert_array_equal(a.blocks, b.blocks)
     assert not np.array_equal(make_forest(seed=4).blocks, a.blocks)

@@ -149,6 +149,38 @@ def test_gradient_matches_central_differences_in_float64():
         assert float(jnp.max(jnp.abs(g_flat))) > 1e-3  # the loss does depend on the gains
 
 
+def test_packed_vjp_gives_the_plain_gradient():
+    """RolloutConfig.packed_vjp only changes how residuals are stored: the same gradients, for
+    a vmapped batch of flights, with the collision/clearance path in the loss."""
+    steps = 60
+    ref = _line_reference(steps=steps, length=0.3)
+    start = quad.rest_state(np.asarray(ref.pos[0]) + [0.04, -0.03, 0.02])
+    wall = make_world(BIG.boundary, [[0.6, -1.0, 0.0, 1.0, 1.0, 2.0]])
+
+    def make_loss(packed):
+        evaluate = ro.make_evaluate(ro.RolloutConfig(steps=steps, packed_vjp=packed))
+
+        def loss(gains):
+            m = evaluate(gains, ref, start, PARAMS, wall, NO_WIND)
+            return m.pos_rmse + 0.5 * m.vel_rmse - 0.1 * m.min_clearance
+
+        return loss
+
+    gains = _gains(pos_ki=[0.1, 0.2, 0.1], vel_kd=[0.05] * 3)
+    batch = jax.tree_util.tree_map(lambda g: g[None] * jnp.asarray([[0.9], [1.2]]), gains)
+    plain, packed = (
+        jax.jit(jax.vmap(jax.grad(make_loss(p))))(batch) for p in (False, True)
+    )  # fmt: skip
+    for a, b in zip(jax.tree_util.tree_leaves(packed), jax.tree_util.tree_leaves(plain),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    assert float(jnp.max(jnp.abs(ravel_pytree(plain)[0]))) > 1e-3
+    with pytest.raises(ValueError, match="exclusive"):
+        ro.make_evaluate(ro.RolloutConfig(steps=steps, remat=True, packed_vjp=True))(
+            gains, ref, start, PARAMS, wall, NO_WIND
+        )
+
+
 # ----------------------------------------------------------------------------- collisions
 
 

@@ -94,7 +94,9 @@ def test_every_course_map_parses(shared_maps):
         w = load_map(path)
         if path.name in expected_blocks:
             assert w.num_blocks == expected_blocks[path.name], path.name
-    np.testing.assert_array_equal(load_map(shared_maps / "map1.txt").boundary, [0, -5, 0, 10, 20, 6])
+    np.testing.assert_array_equal(
+        load_map(shared_maps / "map1.txt").boundary, [0, -5, 0, 10, 20, 6]
+    )
 
 
 _coord = st.floats(-50, 50, allow_nan=False, width=32)
