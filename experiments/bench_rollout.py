@@ -7,7 +7,9 @@ in the same run.
 Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
 is imported), one 20 s flight (2000 steps) of `make_rollout` with its full log, and the cost of
-jax.grad of the tracking RMSE with respect to the 18 gains relative to the forward pass. JAX
+jax.grad of the tracking RMSE with respect to the 18 gains relative to the forward pass (one
+flight and a batch of 32; lax.scan's own autodiff and RolloutConfig.packed_vjp, which the
+grad_over_forward figure uses). JAX
 times are the best of --repeats steady-state calls, reported apart from compile time; the numpy
 loop is timed the same way and checked against the JAX flight.
 """
@@ -24,6 +26,7 @@ if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
     ).strip()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
@@ -204,16 +207,36 @@ def main(argv=None) -> dict:
     single_s = best_of(compiled, one, max(args.repeats, 5))
     log = run_timed(compiled, *one)[0]
 
-    # Gradient of the tracking RMSE with respect to the 18 gains, against its forward pass.
-    def loss(g):
-        return evaluate(g, ref, start, params, world, wind).pos_rmse
+    # Gradient of the tracking RMSE with respect to the 18 gains, against its forward pass: one
+    # flight (the issue's figure) and a batch of 32 (the tuning workload), with lax.scan's own
+    # autodiff ("plain") and with RolloutConfig.packed_vjp (what the figure reports).
+    packed_evaluate = ro.make_evaluate(dataclasses.replace(config, packed_vjp=True))
+    g1 = control.Gains.report()
+    g32 = batched_gains(32, seed=1)
+    grad_ms, compile_grad = {}, {}
+    for name, ev in (("plain", evaluate), ("packed", packed_evaluate)):
 
-    fwd, c_fwd = compile_timed(loss, control.Gains.report())
-    grad, c_grad = compile_timed(jax.grad(loss), control.Gains.report())
-    compile_s.update(loss_forward=c_fwd, loss_grad=c_grad)
-    t_fwd = best_of(fwd, (control.Gains.report(),), max(args.repeats, 5))
-    t_grad = best_of(grad, (control.Gains.report(),), max(args.repeats, 5))
-    grad_ok = all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(grad(one[0])))
+        def loss(g, ev=ev):
+            return ev(g, ref, start, params, world, wind).pos_rmse
+
+        def batch_loss(g, loss=loss):
+            return jnp.sum(jax.vmap(loss)(g))
+
+        for label, fn, arg in (("1", loss, g1), ("32", batch_loss, g32)):
+            if name == "plain":  # the forward passes, once
+                compiled, c = compile_timed(fn, arg)
+                compile_grad[f"loss_forward_{label}"] = c
+                grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), max(args.repeats, 5)) * 1e3
+            compiled, c = compile_timed(jax.grad(fn), arg)
+            compile_grad[f"loss_grad_{name}_{label}"] = c
+            grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), max(args.repeats, 5)) * 1e3
+            if name == "packed" and label == "1":
+                grad_ok = all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(
+                    run_timed(compiled, arg)[0]))  # fmt: skip
+    compile_s.update(compile_grad)
+    t_fwd, t_grad = grad_ms["forward_1"] / 1e3, grad_ms["grad_packed_1"] / 1e3
+    ratios = {k[5:]: v / grad_ms["forward_" + k.rsplit("_", 1)[1]]
+              for k, v in grad_ms.items() if k.startswith("grad_")}  # fmt: skip
 
     # The numpy loop of the same model (a short flight; the rate is per step).
     n_np = min(args.numpy_steps, args.steps)
@@ -238,14 +261,20 @@ def main(argv=None) -> dict:
         "forward_loss_ms": t_fwd * 1e3,
         "grad_loss_ms": t_grad * 1e3,
         "grad_finite": bool(grad_ok),
+        "grad_ms": grad_ms,
+        "grad_over_forward_by_mode": ratios,
+        "load_average_1min": os.getloadavg()[0],
         "numpy_vs_jax_max_position_deviation_m": deviation,
         "compile_s": compile_s,
     }
     if "4096" in rates:
         results["speedup_4096_vs_numpy"] = rates["4096"] / numpy_rate
     print(f"  single flight (full log): {results['single_flight_20s_ms']:.1f} ms per 2000 steps")
-    print(f"  grad / forward: {t_grad * 1e3:.1f} / {t_fwd * 1e3:.1f} ms = "
+    print(f"  grad / forward (packed_vjp, one flight): {t_grad * 1e3:.1f} / {t_fwd * 1e3:.1f} ms = "
           f"{results['grad_over_forward']:.1f}x (finite: {grad_ok})")  # fmt: skip
+    for k, v in ratios.items():
+        print(f"    grad {k:>10s}: {grad_ms['grad_' + k]:8.1f} ms  {v:5.1f}x its forward")
+    print(f"  load average (1 min) at the end: {results['load_average_1min']:.2f}")
     print(f"  numpy loop: {numpy_rate:,.0f} steps/s (max |x_numpy - x_jax| over {n_np} steps "
           f"{deviation:.1e} m)")  # fmt: skip
     if "speedup_4096_vs_numpy" in results:
