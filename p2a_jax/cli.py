@@ -58,7 +58,8 @@ def _cmd_check_map(args) -> int:
     raw_free = float(free_volume_fraction(world, jax.random.key(0)))
     free = float(free_volume_fraction(cspace, jax.random.key(0)))
     print(f"map        {args.map}")
-    print(f"boundary   x [{lo[0]:g}, {hi[0]:g}]  y [{lo[1]:g}, {hi[1]:g}]  z [{lo[2]:g}, {hi[2]:g}] m")
+    spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
+    print(f"boundary   {spans} m")
     print(f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3")
     print(f"blocks     {world.num_blocks}")
     print(f"free       {100 * raw_free:.1f}% of the boundary box (point robot)")
@@ -425,7 +426,7 @@ def _cmd_fly(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import blender, control, io, mission, plotting, spline
+    from p2a_jax import blender, io, mission, plotting, spline
     from p2a_jax.errors import InputError
     from p2a_jax.maps import DEFAULT_MAP
 
@@ -450,7 +451,10 @@ def _cmd_fly(args) -> int:
         trajectory=args.trajectory,
     )  # fmt: skip
     say = lambda line: print(line, flush=True)  # noqa: E731
-    say(f"fly        {map_path}: {_fmt(start)} -> {_fmt(goal)}, gains {args.gains}, seed {args.seed}")
+    say(
+        f"fly        {map_path}: {_fmt(start)} -> {_fmt(goal)}, gains {args.gains}, "
+        f"seed {args.seed}"
+    )
     result = mission.fly(map_path, start, goal, args.seed, gains, config, progress=say)
     summary = result.summary()
     log = result.log
@@ -542,7 +546,9 @@ def _add_fly(sub) -> None:
     p.add_argument("--planners", type=int, default=8, help="RRT* planners run at once")
     p.add_argument("--iterations", type=int, default=2000, help="RRT* iterations per planner")
     p.add_argument("--margin", type=float, default=0.15, help="planning margin beyond the robot, m")
-    p.add_argument("--video", action="store_true", help="also write flight.mp4 (GIF without ffmpeg)")
+    p.add_argument(
+        "--video", action="store_true", help="also write flight.mp4 (a GIF without ffmpeg)"
+    )
     p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
     p.add_argument("--out", default="runs/fly", help="output folder (default runs/fly)")
     p.set_defaults(func=_cmd_fly)
@@ -565,7 +571,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("make-forest", help="write a deterministic random forest map")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=float, nargs=3, default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z"))
+    p.add_argument(
+        "--size", type=float, nargs=3, default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z")
+    )
     p.add_argument("--trees", type=int, default=60)
     p.add_argument("--out", help="output file (default: standard output)")
     p.set_defaults(func=_cmd_make_forest)

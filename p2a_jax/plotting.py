@@ -45,12 +45,15 @@ def draw_world(ax, world: World, inflated: World | None = None, alpha: float = 0
         facecolors += [(*color, alpha)] * 6
     if faces:
         ax.add_collection3d(
-            Poly3DCollection(faces, facecolors=facecolors, edgecolors=(0, 0, 0, 0.2), linewidths=0.3)
+            Poly3DCollection(
+                faces, facecolors=facecolors, edgecolors=(0, 0, 0, 0.2), linewidths=0.3
+            )
         )
     if inflated is not None:
         edges = [e for box in np.asarray(inflated.blocks) for e in _box_edges(box)]
         if edges:
-            ax.add_collection3d(Line3DCollection(edges, colors=(0.4, 0.4, 0.4, 0.5), linewidths=0.4))
+            grey = (0.4, 0.4, 0.4, 0.5)
+            ax.add_collection3d(Line3DCollection(edges, colors=grey, linewidths=0.4))
     boundary = np.asarray(world.boundary)
     ax.add_collection3d(Line3DCollection(_box_edges(boundary), colors="k", linewidths=0.6))
     lo, hi = boundary[:3], boundary[3:]
@@ -74,7 +77,9 @@ def save(fig, path: str | Path, dpi: int = 110) -> None:
     plt.close(fig)
 
 
-def plot_map(world: World, path: str | Path, inflated: World | None = None, title: str = "") -> None:
+def plot_map(
+    world: World, path: str | Path, inflated: World | None = None, title: str = ""
+) -> None:
     """The map alone (blocks, inflated blocks, boundary) as a PNG."""
     fig, ax = new_3d_figure()
     draw_world(ax, world, inflated)

@@ -5,9 +5,6 @@ The loss of one flight (a reference flown under randomised conditions) is
     J = sum_k m_k (|x_k - r_k|^2 + w_v |v_k - r'_k|^2) / sum_k m_k      tracking, m^2
       + w_sat mean_k sum_i (relu(u_i - 1)^2 + relu(-u_i)^2)               saturation (pre-clip u)
       + w_clear sum_k m_k relu(c_min - c_k)^2 / sum_k m_k                 lost clearance, m^2
-      + w_exc sum_k m_k relu(|x_k - r_k| - e_0)^2 / sum_k m_k                large errors, m^2
-      + w_tilt mean_k relu(cos(tilt_max) - R_zz,k)^2                         tilt beyond tilt_max
-      + w_crash [the flight diverged]                                       crash
 
 with m_k the reference's sample weights (1 while the reference moves and for a settling second
 after it, 0 on the padding that brings every reference to one length), u the mixer's commands
@@ -54,26 +51,14 @@ from p2a_jax import control, geometry, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
 from p2a_jax.rollout import Reference, gust_wind, make_reference, reference_from_course
-from p2a_jax.world import World, inflate, make_world
+from p2a_jax.world import World, inflate, make_world, pad_blocks
 
 #: The report's tuning ladder, in order of difficulty.
 LADDER = ("hover", "line", "climb", "accel", "helix")
 #: Every built-in reference family `build_references` knows (`spline`: min-snap splines through
 #: random waypoints in open space; `map`: collision-free splines through random free paths in the
-#: project maps at 1.2 m/s; `fast`: the mission's regime, cubic splines through free paths of every
-#: project map time-scaled to FAST_SPEEDS as mission.fly does).
-FAMILIES = LADDER + ("spline", "map", "fast")
-#: m/s, the speed limits of the `fast` family per split (mission.fly flies 0.5 ... 4 m/s; the
-#: splits share no path, and their speeds interleave).
-FAST_SPEEDS = {
-    "train": (1.0, 2.0, 3.0),
-    "validation": (0.75, 1.5, 2.5, 3.0),
-    "test": (0.5, 1.25, 2.0, 2.5, 3.0),
-}
-#: m/s^2, the `fast` family's acceleration limit (mission.MissionConfig.a_max).
-FAST_A_MAX = 4.0
-#: m, longest free path of the `fast` family (so its slowest flight fits a validation horizon).
-FAST_PATH_LENGTH = 9.0
+#: project maps).
+FAMILIES = LADDER + ("spline", "map")
 #: The course's helix (next to a source checkout); `helix` falls back to an analytic one.
 COURSE_HELIX = Path(__file__).resolve().parent.parent.parent / "shared" / "reference" / "MP.csv"
 #: Seconds after a reference ends that still count in its tracking error (settling at the goal).
@@ -103,15 +88,6 @@ class TuneConfig:
       sat_weight: w_sat, m^2.
       clear_weight: w_clear.
       clear_margin: m, c_min, clearance below which the penalty starts.
-      excess_weight: w_exc, weight of the squared position error beyond excess_error (the tail
-        that decides whether mission.fly may keep a fast flight: it flags near-unstable gains
-        long before they crash).
-      excess_error: m, e_0, position error beyond which the excess penalty starts.
-      tilt_weight: w_tilt, weight of the tilt penalty (the step before a tumble: a crash the
-        truncated gradient cannot see coming still shows as tilt beyond max_tilt first).
-      max_tilt: deg, tilt of the body z axis from vertical beyond which the penalty starts.
-      crash_weight: w_crash, added to J of a flight that diverged (a value, not a gradient: it ranks
-        crashed gain sets last in validation-free objectives such as random search).
       offset: m, radius of the initial position offset.
       mass_range: relative half-range of the mass (0.1: +-10%).
       thrust_range: relative half-range of the thrust scale.
@@ -137,11 +113,6 @@ class TuneConfig:
     sat_weight: float = 0.1
     clear_weight: float = 100.0
     clear_margin: float = 0.05
-    excess_weight: float = 0.0
-    excess_error: float = 0.3
-    tilt_weight: float = 0.0
-    max_tilt: float = 50.0
-    crash_weight: float = 0.0
     offset: float = 0.2
     mass_range: float = 0.1
     thrust_range: float = 0.1
@@ -327,7 +298,6 @@ def make_flight(config: TuneConfig, steps: int, window: int | None = None):
     if steps % window:
         raise InputError(f"tuning: window {window} must divide the flight's {steps} steps")
     dt = config.dt
-    cos_tilt = math.cos(math.radians(config.max_tilt))
 
     def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:
         inner = control.InnerLoopParams.course() if inner is None else inner
@@ -353,9 +323,6 @@ def make_flight(config: TuneConfig, steps: int, window: int | None = None):
             raw = control.mix(info.throttle, info.torque)
             excess = jnp.sum(jnp.square(jax.nn.relu(raw - 1.0)) + jnp.square(jax.nn.relu(-raw)))
             clear = geometry.clearance(state.pos[None], scenario.cspace)[0]
-            q = state.quat  # (w, x, y, z): R_zz = 1 - 2 (x^2 + y^2), the body z axis' height
-            r_zz = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
-            tilt = jnp.square(jax.nn.relu(cos_tilt - r_zz))
             acc = dict(
                 pos=acc["pos"] + m * e_pos,
                 vel=acc["vel"] + m * _sq(state.vel - rv),
@@ -366,8 +333,6 @@ def make_flight(config: TuneConfig, steps: int, window: int | None = None):
                 + m * jnp.square(jax.nn.relu(config.clear_margin - clear)),
                 sat=acc["sat"] + excess,
                 clipped=acc["clipped"] + info.motor_clipped.astype(jnp.float32),
-                tilt=acc["tilt"] + tilt,
-                excess=acc["excess"] + m * jnp.square(jax.nn.relu(_sqrt(e_pos) - config.excess_error)),
             )
             return (new_state, new_ctrl, now_diverged, acc), None
 
@@ -383,7 +348,7 @@ def make_flight(config: TuneConfig, steps: int, window: int | None = None):
         zero = jnp.zeros((), jnp.float32)
         acc0 = dict(
             pos=zero, vel=zero, weight=zero, max=zero, clear=jnp.full((), jnp.inf), clear_pen=zero,
-            sat=zero, clipped=zero, tilt=zero, excess=zero,
+            sat=zero, clipped=zero,
         )  # fmt: skip
         carry = (state, control.ControllerState.zeros(), jnp.zeros((), bool), acc0)
         (_, _, diverged, acc), _ = jax.lax.scan(run_window, carry, xs)
@@ -393,9 +358,6 @@ def make_flight(config: TuneConfig, steps: int, window: int | None = None):
             (acc["pos"] + config.vel_weight * acc["vel"]) / w
             + config.sat_weight * sat
             + config.clear_weight * acc["clear_pen"] / w
-            + config.excess_weight * acc["excess"] / w
-            + config.tilt_weight * acc["tilt"] / steps
-            + config.crash_weight * diverged.astype(jnp.float32)
         )
         return FlightStats(
             loss=loss,
@@ -452,18 +414,6 @@ def make_evaluator(config: TuneConfig, steps: int):
 # ----------------------------------------------------------------------------- references
 
 
-def _pad_blocks(world: World, num: int) -> World:
-    """Pad the block list to `num` with unit boxes 1 km beyond the boundary (never near)."""
-    extra = num - world.num_blocks
-    far = world.boundary[3:] + 1e3
-    box = jnp.broadcast_to(jnp.concatenate([far, far + 1.0]), (extra, 6))
-    return World(
-        boundary=world.boundary,
-        blocks=jnp.concatenate([world.blocks, box]),
-        colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
-    )
-
-
 def make_scenario(reference: Reference, world: World | None = None, duration=None):
     """One unpadded scenario (host side).
 
@@ -516,7 +466,7 @@ def stack_scenarios(named: list[tuple[str, Scenario]], steps: int) -> ScenarioSe
         Scenario(
             _fit_reference(s.reference, steps),
             _fit_length(s.mask, steps, False),
-            _pad_blocks(s.cspace, num_blocks),
+            pad_blocks(s.cspace, num_blocks),
         )
         for _, s in named
     ]
@@ -644,76 +594,25 @@ def random_map_path(key, world: World, num_waypoints=4, v_max=1.2, a_max=1.0, ma
     first of 64 uniform free samples whose straight segment from the previous one is free for the
     robot at `margin`, then spline.refine (min-snap, limit-respecting) through the polyline.
     Host-level. Returns (Reference, duration)."""
-    path = _free_polyline(key, inflate(world, margin=margin), num_waypoints)
+    cspace = inflate(world, margin=margin)
+    keys = jax.random.split(key, num_waypoints)
+    pts, _ = geometry.sample_free(cspace, keys[0], 1)
+    path = [np.asarray(pts[0])]
+    for k in keys[1:]:
+        cand, ok = geometry.sample_free(cspace, k, 64)
+        prev = jnp.broadcast_to(jnp.asarray(path[-1]), cand.shape)
+        free = np.asarray(geometry.segments_free(prev, cand, cspace))
+        good = np.flatnonzero(free & np.asarray(ok))
+        if good.size:
+            path.append(np.asarray(cand[good[0]]))
+    if len(path) < 2:
+        raise InputError("tuning: found no free path in the map; use another seed or map")
     refined = spline.refine(
-        path, world, spline.RefineConfig(v_max=v_max, a_max=a_max, margin=margin / 2)
+        np.stack(path), world, spline.RefineConfig(v_max=v_max, a_max=a_max, margin=margin / 2)
     )
     total = float(refined.trajectory.duration)
     pos, vel, acc, _ = spline.evaluate(refined.trajectory, jnp.asarray(_times(total), jnp.float32))
     return make_reference(pos, vel, acc), total
-
-
-def _free_polyline(key, cspace: World, num_waypoints: int, max_length: float = np.inf):
-    """(W, 3) m: random waypoints in `cspace`, each the first of 64 uniform free samples whose
-    straight segment from the previous one is free, stopping before the length passes
-    `max_length`. Host-level."""
-    keys = jax.random.split(key, num_waypoints)
-    pts, _ = geometry.sample_free(cspace, keys[0], 1)
-    path, length = [np.asarray(pts[0])], 0.0
-    for k in keys[1:]:
-        cand, ok = geometry.sample_free(cspace, k, 64)
-        prev = jnp.broadcast_to(jnp.asarray(path[-1]), cand.shape)
-        free = np.asarray(geometry.segments_free(prev, cand, cspace)) & np.asarray(ok)
-        seg = np.linalg.norm(np.asarray(cand) - path[-1], axis=1)
-        good = np.flatnonzero(free & (length + seg <= max_length))
-        if good.size:
-            path.append(np.asarray(cand[good[0]]))
-            length += float(seg[good[0]])
-    if len(path) < 2:
-        raise InputError("tuning: found no free path in the map; use another seed or map")
-    return np.stack(path)
-
-
-def map_speed_references(
-    key, world: World, speeds, a_max: float = FAST_A_MAX, num_waypoints: int = 6,
-    max_length: float = FAST_PATH_LENGTH, margin: float = 0.15,
-):  # fmt: skip
-    """The mission's regime: one free path through `world`, smoothed as mission.fly smooths a plan
-    (spline.refine, cubic with proportional times, collision-free at `margin`), then time-scaled
-    to each speed limit v of `speeds` with acceleration limit min(a_max, 1.5 v)
-    (mission.candidate_factors, spline.scale_time). Host-level.
-
-    Returns:
-      [(Reference, duration s)] per speed, sampled at 0.01 s.
-    """
-    from p2a_jax.mission import candidate_factors
-
-    path = _free_polyline(key, inflate(world, margin=2 * margin), num_waypoints, max_length)
-    refined = spline.refine(
-        path, world,
-        spline.RefineConfig(
-            method="cubic", allocation="proportional", v_max=1.0, a_max=a_max, margin=margin
-        ),
-    )  # fmt: skip
-    n = int(refined.trajectory.durations.shape[0])
-    cap = max(_SPLINE_SEGMENTS, 1 << (n - 1).bit_length())
-    traj = spline.pad_trajectory(refined.trajectory, cap)
-    out = []
-    for f in candidate_factors(refined.trajectory, list(speeds), a_max):
-        scaled = spline.scale_time(traj, f)
-        total = float(scaled.duration)
-        t = _times(total)
-        size = max(_SPLINE_SAMPLES, 1 << (len(t) - 1).bit_length())  # few compiled shapes
-        tt = np.full(size, total, np.float32)
-        tt[: len(t)] = t
-        pos, vel, acc = (x[: len(t)] for x in _sample_trajectory(scaled, tt))
-        out.append((make_reference(pos, vel, acc), total))
-    return out
-
-
-@jax.jit
-def _sample_trajectory(traj, times):
-    return spline.evaluate(traj, times)[:3]
 
 
 def _map_worlds() -> list[tuple[str, World]]:
@@ -776,15 +675,6 @@ def build_references(names, split: str = "train", seed: int = 0) -> list[tuple[s
                 (f"spline{i}", random_spline(k, 5, v_max=vm, a_max=am))
                 for i, (k, (vm, am)) in enumerate(zip(ks, speeds, strict=True))
             ]
-        elif name == "fast":
-            for i, (wname, world) in enumerate(_map_worlds()):
-                k = jax.random.fold_in(jax.random.fold_in(key, 3), i)
-                refs = map_speed_references(k, world, FAST_SPEEDS[split])
-                out += [
-                    (f"fast-{wname}-{v:g}", make_scenario(ref, world, dur))
-                    for v, (ref, dur) in zip(FAST_SPEEDS[split], refs, strict=True)
-                ]
-            continue
         else:  # map
             worlds = _map_worlds()
             wname, world = worlds[v % len(worlds)]

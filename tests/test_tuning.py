@@ -89,65 +89,6 @@ def test_gradient_matches_central_differences(config, scenarios):
     assert np.abs(grad).max() > 0
 
 
-def test_tilt_and_crash_penalties_match_an_independent_log(config, scenarios):
-    """J grows by w_tilt x mean_k relu(cos(tilt_max) - R_zz(q_k))^2, with R_zz computed here from
-    rollout.make_rollout's logged quaternions, and by exactly w_crash for a flight that diverges."""
-    scen = jax.tree.map(lambda x: x[1], scenarios.scenarios)
-    cond = _offset_conditions(STEPS)
-    gains = control.Gains.report()
-    plain = tuning.TuneConfig(**{**config.__dict__, "max_tilt": 1.0})
-    tilted = tuning.TuneConfig(**{**plain.__dict__, "tilt_weight": 2.0, "crash_weight": 10.0})
-    j0 = float(jax.jit(tuning.make_flight(plain, STEPS, 0))(gains, scen, cond).loss)
-    j1 = float(jax.jit(tuning.make_flight(tilted, STEPS, 0))(gains, scen, cond).loss)
-    rc = ro.RolloutConfig(steps=STEPS, check_collisions=False)
-    params = quad.QuadParams.tello(mass=0.088, thrust_scale=0.95)
-    init = quad.rest_state(scen.reference.pos[0] + cond.offset)
-    log = jax.jit(ro.make_rollout(rc))(
-        gains, scen.reference, init, params, ro.open_world(scen.reference.pos), cond.wind
-    )
-    q = np.asarray(log.quat, np.float64)
-    r_zz = q[:, 0] ** 2 - q[:, 1] ** 2 - q[:, 2] ** 2 + q[:, 3] ** 2
-    pen = np.mean(np.maximum(np.cos(np.radians(1.0)) - r_zz, 0.0) ** 2)
-    assert pen > 1e-8  # the line tilts the vehicle past 1 degree
-    assert j1 - j0 == pytest.approx(2.0 * pen, rel=2e-3, abs=1e-9)
-    # 25 m from the reference at once: past runaway_distance, the flight diverges on step 0.
-    far = _offset_conditions(STEPS, (25.0, 0.0, 0.0))
-    s0 = jax.jit(tuning.make_flight(plain, STEPS, 0))(gains, scen, far)
-    s1 = jax.jit(tuning.make_flight(tilted, STEPS, 0))(gains, scen, far)
-    assert bool(s0.diverged) and bool(s1.crashed)
-    assert float(s1.loss) - float(s0.loss) == pytest.approx(10.0, rel=1e-5)
-
-
-def test_fast_references_follow_the_mission_speed_limits():
-    """map_speed_references: one curve, time-scaled so each speed limit v (and the acceleration
-    limit min(a_max, 1.5 v)) holds and one of them binds; every sample is free for the robot."""
-    from p2a_jax import geometry
-    from p2a_jax.world import inflate, make_world
-
-    world = make_world([0, 0, 0, 8, 6, 3], [[3.5, 2.5, 0.0, 4.5, 3.5, 3.0]])
-    speeds = (1.0, 2.5)
-    refs = tuning.map_speed_references(jax.random.key(4), world, speeds, max_length=8.0)
-    lengths, ends = [], []
-    for v, (ref, dur) in zip(speeds, refs, strict=True):
-        pos = np.asarray(ref.pos, np.float64)
-        assert pos.shape[0] == int(round(dur / 0.01)) + 1
-        fd_vel = np.diff(pos, axis=0) / 0.01  # independent of the spline's own derivative
-        fd_acc = np.diff(pos, 2, axis=0) / 0.01**2
-        speed, acc = np.linalg.norm(fd_vel, axis=1).max(), np.linalg.norm(fd_acc, axis=1).max()
-        a_lim = min(tuning.FAST_A_MAX, 1.5 * v)
-        assert speed <= 1.02 * v and acc <= 1.05 * a_lim
-        assert max(speed / v, acc / a_lim) >= 0.9  # a limit binds: as fast as allowed
-        np.testing.assert_allclose(np.asarray(ref.vel)[1:-1], (pos[2:] - pos[:-2]) / 0.02,
-                                   atol=0.02 * v)  # fmt: skip
-        free = geometry.clearance(jnp.asarray(pos, jnp.float32), inflate(world))
-        assert float(jnp.min(free)) > 0
-        lengths.append(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum())
-        ends.append(pos[[0, -1]])
-    # The same curve at both speeds: equal length and end points.
-    assert lengths[0] == pytest.approx(lengths[1], rel=1e-3) and lengths[0] <= 8.0 * 1.5
-    np.testing.assert_allclose(ends[0], ends[1], atol=1e-4)
-
-
 def test_gains_stay_positive_and_round_trip():
     theta = jnp.asarray(np.linspace(-30.0, 10.0, 18).reshape(6, 3), jnp.float32)
     gains = tuning.gains_from_params(theta).stack()
