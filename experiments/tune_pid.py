@@ -25,6 +25,7 @@ FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
         f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
         f"validation {val.names}, test {test.names}"
     )
-    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, patience=6)
+    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr)
     key = jax.random.key(args.seed)
     report = control.Gains.report()
 
@@ -96,6 +97,8 @@ def main(argv=None) -> int:
     }
     for label, rs in searches.items():
         methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
+    # The shipped preset (Gains.tuned(), made by `p2a tune` with its defaults), on the same test.
+    methods["shipped preset"] = (control.Gains.tuned(), 0, 0.0)
     rows, per_ref = [], {}
     for name, (gains, used, wall) in methods.items():
         st = tuning.evaluate_gains(gains, test, test_conds, config)

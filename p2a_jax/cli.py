@@ -391,11 +391,11 @@ def _add_tune(sub) -> None:
         "--validation", nargs="+", metavar="REF",
         help="held-out references (default: the held-out variants of --references)",
     )  # fmt: skip
-    p.add_argument("--steps", type=int, default=60, help="optimiser steps (default 60)")
+    p.add_argument("--steps", type=int, default=100, help="optimiser steps (default 100)")
     p.add_argument("--batch", type=int, default=16, help="flights per step (default 16)")
     p.add_argument("--horizon", type=int, default=600, help="control steps per flight (600)")
     p.add_argument("--window", type=int, default=200, help="truncated-BPTT window (200)")
-    p.add_argument("--lr", type=float, default=0.03, help="Adam learning rate (default 0.03)")
+    p.add_argument("--lr", type=float, default=0.015, help="Adam learning rate (default 0.015)")
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/tune", help="output folder (default runs/tune)")

@@ -99,14 +99,14 @@ class TuneConfig:
       runaway_distance: m, farther than this from the reference freezes the flight (diverged).
     """
 
-    steps: int = 60
-    learning_rate: float = 0.03
+    steps: int = 100
+    learning_rate: float = 0.015
     batch: int = 16
     horizon: int = 600
     window: int = 200
     clip_norm: float = 1.0
     val_every: int = 5
-    patience: int = 4
+    patience: int = 6
     val_conditions: int = 8
     loss: str = "log"
     vel_weight: float = 0.05
