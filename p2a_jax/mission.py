@@ -13,6 +13,7 @@ from the modules it calls. Nothing here prints or writes files: progress goes to
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -192,6 +193,18 @@ def candidate_factors(traj: spline.Trajectory, v_limits, a_max: float) -> list[f
     return [max(speed / v, math.sqrt(acc / min(a_max, 1.5 * v)), 1e-3) for v in v_limits]
 
 
+@functools.lru_cache(maxsize=16)
+def _speed_evaluator(config: ro.RolloutConfig):
+    """evaluate vmapped over references (one per candidate speed); cached per configuration so
+    later flights of the same length reuse the compiled executable."""
+    return jax.vmap(ro.make_evaluate(config), in_axes=(None, 0, None, None, None, None))
+
+
+@functools.lru_cache(maxsize=16)
+def _simulator(config: ro.RolloutConfig):
+    return ro.make_rollout(config)
+
+
 def speed_references(traj: spline.Trajectory, factors, dt: float, settle: float):
     """The same curve time-stretched by each factor, sampled at the control period.
 
@@ -322,7 +335,7 @@ def fly(
     init = quad.rest_state(jnp.asarray(start, jnp.float32))
     params = quad.QuadParams.tello()
     wind = jnp.zeros(3, jnp.float32)
-    evaluate = jax.vmap(ro.make_evaluate(rollout_config), in_axes=(None, 0, None, None, None, None))
+    evaluate = _speed_evaluator(rollout_config)
     args = (gains, refs, init, params, world, wind)
     progress(f"speeds     flying {len(speeds)} candidate speeds {speeds} m/s at once ...")
     compiled, compile_s = compile_timed(evaluate, *args)
@@ -368,7 +381,7 @@ def fly(
     traj = jax.tree_util.tree_map(lambda x: x[0], one)
     ref = jax.tree_util.tree_map(lambda x: x[0], refs)
     rollout_config = dataclasses.replace(rollout_config, steps=steps)
-    simulate = ro.make_rollout(rollout_config)
+    simulate = _simulator(rollout_config)
     fargs = (gains, ref, init, params, world, wind)
     compiled, compile_s = compile_timed(simulate, *fargs)
     log, run_s = run_timed(compiled, *fargs)

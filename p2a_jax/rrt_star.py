@@ -24,6 +24,7 @@ descendant in the same iteration.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -822,6 +823,11 @@ def _fmt_point(p) -> str:
     return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
 
 
+#: One solver function per configuration, so repeated `solve` calls (several problems, margin
+#: retries) reuse its compiled executable instead of tracing a fresh closure each time.
+_shared_solver = functools.lru_cache(maxsize=16)(make_solver)
+
+
 def check_endpoints(
     world: World, start, goal, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0
 ) -> None:
@@ -942,7 +948,7 @@ def solve(
     start = jnp.asarray(start, jnp.float32)
     goal = jnp.asarray(goal, jnp.float32)
     keys = jax.random.split(key, planners)
-    solver = make_solver(config, shorten_config)
+    solver = _shared_solver(config, shorten_config)
     compiled, compile_s = compile_timed(solver, cspace, start, goal, keys)
     out, run_s = run_timed(compiled, cspace, start, goal, keys)
     results = out.many.results
