@@ -7,9 +7,14 @@ Per problem, medians over seeds:
   first_ms     time to the first solution (JAX: one planner, loop stopped at the first solution;
                "batch": K planners stopped when any has one)
   cost@t       best raw RRT* cost after t = 0.5, 1, 2 s (JAX: best of K batched planners at the
-               checkpoint iteration reached at t, from the measured time per batched iteration)
+               checkpoint iteration reached at t, from the mean time per batched iteration of a
+               16000-iteration run; also curve_s, that run's time)
   plan         the `p2a plan` pipeline with its defaults (K planners + shortening): cost and time
-  v/s          tree vertices per second, one planner and in aggregate over `--batch` planners
+  v/s          tree vertices per second: one planner; in aggregate over `--batch` planners split
+               over one XLA device per core (vps_batch); and the same batch on one device
+               (vps_batch_1dev, the baseline of the same run)
+
+Batched runs (first_batch, cost@t, plan, vps_batch) split their planners over the cores.
 
 Compile time is reported apart. The worlds are padded to one block count (degenerate blocks far
 outside) so one compilation serves every problem; JAX therefore checks more blocks than there are.
@@ -19,19 +24,24 @@ outside) so one compilation serves every problem; JAX therefore checks more bloc
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
-from pathlib import Path
+from p2a_jax.devices import use_all_cores
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+use_all_cores()  # before JAX starts: one XLA CPU device per core
 
-from p2a_jax import rrt_star as R
-from p2a_jax.maps import read_problems
-from p2a_jax.timing import compile_timed, run_timed
-from p2a_jax.world import inflate, load_map, make_world
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from p2a_jax import rrt_star as R  # noqa: E402
+from p2a_jax.devices import make_mesh  # noqa: E402
+from p2a_jax.maps import read_problems  # noqa: E402
+from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
+from p2a_jax.world import inflate, load_map, make_world  # noqa: E402
 
 TAUT = {"map1": 21.73, "map2": 36.05, "map3": 25.42, "map4": 21.75}
 BUDGETS = (0.5, 1.0, 2.0)
@@ -148,13 +158,15 @@ def main(argv=None):
     worlds = {p.name: load_map(p.map_path) for p in problems}
     nb = max(w.num_blocks for w in worlds.values())
     seeds = range(args.seeds)
+    mesh = make_mesh()
     print(f"device {jax.devices()[0].device_kind}, {len(jax.devices())} JAX device(s); "
           f"{args.seeds} seeds; worlds padded to {nb} blocks", flush=True)
 
     first_cfg = R.RRTStarConfig(iterations=4000, stop_when_solved=True)
-    curve_iters = 4000
+    # Long enough that 2 s of batched planning ends inside the run on this CPU.
+    curve_iters = 16000
     curve_cfg = R.RRTStarConfig(
-        iterations=curve_iters, checkpoints=tuple(range(100, curve_iters + 1, 100))
+        iterations=curve_iters, checkpoints=tuple(range(200, curve_iters + 1, 200))
     )
     plan_cfg = R.RRTStarConfig(iterations=args.iterations)
     rate_cfg = R.RRTStarConfig(iterations=1000)
@@ -172,8 +184,8 @@ def main(argv=None):
 
         # First solution, one planner and the default batch.
         for label, k in (("first_ms", 1), ("first_batch_ms", args.planners)):
-            f = compiled(label, R.make_planner(first_cfg), cspace, start, goal,
-                         jax.random.split(key(0), k))
+            f = compiled(label, R.make_planner(first_cfg, mesh if k > 1 else None), cspace,
+                         start, goal, jax.random.split(key(0), k))
             times = []
             for s in seeds:
                 out, t = run_timed(f, cspace, start, goal, jax.random.split(key(100 + s), k))
@@ -181,22 +193,24 @@ def main(argv=None):
             row[label] = 1e3 * float(np.nanmedian(times))
 
         # Raw cost against time: K planners with checkpoints every 100 iterations.
-        f = compiled("curve", R.make_planner(curve_cfg), cspace, start, goal,
+        f = compiled("curve", R.make_planner(curve_cfg, mesh), cspace, start, goal,
                      jax.random.split(key(0), args.planners))
         at = {b: [] for b in BUDGETS}
         for s in seeds:
             keys = jax.random.split(key(200 + s), args.planners)
             out, t = run_timed(f, cspace, start, goal, keys)
+            # Iterations get dearer as the tree grows, so the mean time per iteration
+            # reaches a checkpoint no later than assumed: conservative for every budget.
             per_iter = t / curve_iters
             best = np.min(np.asarray(out.results.checkpoint_costs), axis=0)  # (C,)
             for b in BUDGETS:
-                i = min(int(b / per_iter) // 100, len(best)) - 1
+                i = min(int(b / per_iter) // 200, len(best)) - 1
                 at[b].append(best[i] if i >= 0 else np.inf)
         for b in BUDGETS:
             row[f"cost@{b:g}s"] = float(np.median(at[b]))
 
         # The `p2a plan` pipeline with its defaults.
-        solver = R.make_solver(plan_cfg)
+        solver = R.make_solver(plan_cfg, mesh=mesh)
         f = compiled("plan", solver, cspace, start, goal, jax.random.split(key(0), args.planners))
         costs, times = [], []
         for s in seeds:
@@ -209,8 +223,9 @@ def main(argv=None):
         row["taut"] = TAUT.get(p.name, np.nan)
 
         # Vertex rates.
-        for label, k in (("vps_1", 1), ("vps_batch", args.batch)):
-            f = compiled(label, R.make_planner(rate_cfg), cspace, start, goal,
+        for label, k, m in (("vps_1", 1, None), ("vps_batch", args.batch, mesh),
+                            ("vps_batch_1dev", args.batch, None)):
+            f = compiled(label, R.make_planner(rate_cfg, m), cspace, start, goal,
                          jax.random.split(key(0), k))
             out, t = run_timed(f, cspace, start, goal, jax.random.split(key(300), k))
             out, t = run_timed(f, cspace, start, goal, jax.random.split(key(301), k))
@@ -228,7 +243,7 @@ def main(argv=None):
 
     print("\ncompile s:", {k: round(v, 2) for k, v in compile_s.items()})
     head = ["problem", "first_ms", "first_batch_ms", "cost@0.5s", "cost@1s", "cost@2s",
-            "plan_cost", "plan_s", "taut", "vps_1", "vps_batch"]
+            "plan_cost", "plan_s", "taut", "vps_1", "vps_batch", "vps_batch_1dev"]
     if not args.no_ompl:
         for name in args.ompl:
             head += [f"ompl_{name}_first_ms", f"ompl_{name}_cost@0.5s", f"ompl_{name}_cost@1s",

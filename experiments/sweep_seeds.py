@@ -1,21 +1,26 @@
 """RRT* over many seeds on a project problem, OMPL-benchmark style: success rate, final cost
 distribution, and median / quartiles of the best cost against iterations. The planners run in
-batches (rrt_star.plan_many, one compiled loop per batch), the batches sharded over all JAX devices.
+batches (rrt_star.plan_many, one compiled loop per batch), each batch split over all JAX devices
+(one per core).
 
     .venv/bin/python experiments/sweep_seeds.py [--problem slalom] [--seeds 1000]
 """
 
 from __future__ import annotations
 
-import argparse
-import time
+from p2a_jax.devices import use_all_cores
 
-import jax
-import numpy as np
+use_all_cores()  # before JAX starts: one XLA CPU device per core
 
-from p2a_jax import io, plotting, rrt_star, sweep
-from p2a_jax.maps import PROJECT_MAPS, find_problem
-from p2a_jax.world import inflate, load_map
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from p2a_jax import io, plotting, rrt_star, sweep  # noqa: E402
+from p2a_jax.maps import PROJECT_MAPS, find_problem  # noqa: E402
+from p2a_jax.world import inflate, load_map  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -33,7 +38,8 @@ def main(argv=None) -> int:
     cspace = inflate(world, margin=0.05)
     checkpoints = tuple(range(args.every, args.iterations + 1, args.every))
     config = rrt_star.RRTStarConfig(iterations=args.iterations, checkpoints=checkpoints)
-    planner = rrt_star.make_planner(config)
+    # Each device runs its share of a batch in its own loop (shard_map inside the planner).
+    planner = rrt_star.make_planner(config, mesh=sweep.make_mesh())
     start, goal = np.asarray(problem.start, np.float32), np.asarray(problem.goal, np.float32)
 
     def batch(seeds):  # (chunk,) uint32 -> per-planner results

@@ -585,6 +585,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # Before JAX starts: one XLA device per core, so batched planners run on every core.
+    from p2a_jax.devices import use_all_cores
+
+    use_all_cores()
     enable_compilation_cache()
     try:
         return args.func(args) or 0

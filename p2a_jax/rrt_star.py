@@ -16,9 +16,9 @@ shortest few -> keep the shortest.
 Tree invariants (checked by the tests against a Python walk of the parent chain): node 0 is the
 start, `parent[i] < 0` only for the root and unused slots, every edge parent -> child is free and at
 most `eta` long, and after every rewire `cost[i]` equals the length of i's parent chain: costs are
-recomputed from the parent pointers by pointer doubling (log2(depth) rounds) whenever a rewired node
-has children (a rewired leaf's new cost is already exact), so a cost change reaches every
-descendant in the same iteration.
+re-summed from the parent pointers (sweeps of cost[i] = cost[parent[i]] + edge[i] over the planners
+whose rewired nodes have children; a rewired leaf's new cost is already exact), so a cost change
+reaches every descendant in the same iteration.
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate
 _DIM = 3
 #: Volume of the unit ball in R^3.
 _ZETA_3 = 4.0 / 3.0 * math.pi
+#: Iterations whose random draws are made together (one threefry call for the whole batch).
+_RNG_CHUNK = 32
 #: A rewire must shorten a node's cost by more than this (m), so float noise never churns the tree.
 _REWIRE_TOL = 1e-5
 #: Axis subsets (x, y, z kept = 1) of the descent direction `tighten` tries: all axes, a face
@@ -75,6 +77,9 @@ class RRTStarConfig:
       stop_when_solved: end the loop as soon as any planner of the batch has a solution (to time
         the first solution).
       volume_samples: Monte Carlo samples for mu(X_free) when gamma is None.
+      growth_stages: the tree arrays grow in up to this many doubling stages (none under 128
+        slots), so early iterations scan only the slots in reach; each stage compiles its own copy
+        of the loop body. 1 allocates every slot from the start. The result is the same.
     """
 
     iterations: int = 2000
@@ -89,6 +94,7 @@ class RRTStarConfig:
     checkpoints: tuple[int, ...] = ()
     stop_when_solved: bool = False
     volume_samples: int = 1 << 14
+    growth_stages: int = 4
 
     @property
     def num_slots(self) -> int:
@@ -311,73 +317,120 @@ class _State(NamedTuple):
     key: jax.Array
 
 
-def _nearest(d2: jax.Array) -> jax.Array:
+def _nearest(d2: jax.Array, index_bits: int) -> jax.Array:
     """Index of the smallest of (N,) non-negative squared distances (inf allowed).
 
     XLA's argmin is a variadic reduction and slow on CPU; this packs the index into the low
-    mantissa bits of the (monotone) float bit pattern and takes one integer min. The result is a
-    nearest node up to a relative 2^-(24 - log2 N) in squared distance, which is all RRT* needs.
+    `index_bits` mantissa bits of the (monotone) float bit pattern and takes one integer min. The
+    result is a nearest node up to a relative 2^-(24 - index_bits) in squared distance, which is
+    all RRT* needs. `index_bits` is fixed by the final capacity, so a tree that grows in stages
+    picks the same nodes as one allocated at full size.
     """
-    n = d2.shape[0]
-    bits = max(1, (n - 1).bit_length())
-    low = (1 << bits) - 1
+    low = (1 << index_bits) - 1
     key = jax.lax.bitcast_convert_type(d2, jnp.int32) & jnp.int32(~low)
-    return jnp.min(key | jnp.arange(n, dtype=jnp.int32)) & jnp.int32(low)
+    return jnp.min(key | jnp.arange(d2.shape[0], dtype=jnp.int32)) & jnp.int32(low)
 
 
-def _chain_costs(edge: jax.Array, parent: jax.Array) -> jax.Array:
-    """(..., N) length of every node's parent chain, by pointer doubling (ceil(log2 depth) rounds).
+def _relax_costs(cost: jax.Array, edge: jax.Array, parent: jax.Array) -> jax.Array:
+    """(B, N) costs after sweeping cost[i] = cost[parent[i]] + edge[i] until nothing changes.
+
+    Nodes outside the rewired subtrees already hold exactly that value (it is how their cost was
+    computed), so the sweeps touch only the subtrees and stop after their height + 1 sweeps:
+    typically a few, where pointer doubling needs log2 of the whole tree's depth rounds.
 
     Args:
-      edge: (..., N) m, length of the edge to the parent (0 for the root and unused slots).
-      parent: (..., N) int32, -1 for the root and unused slots.
+      cost: (B, N) m, exact except in the subtrees of rewired nodes; inf in unused slots.
+      edge: (B, N) m; parent: (B, N) int32, -1 for the root and unused slots.
     """
-    batch = edge.shape[:-1]
-    n = edge.shape[-1]
-    flat_e = edge.reshape(-1, n)
-    flat_p = parent.reshape(-1, n)
-    # Gather from the flattened batch with global indices: one plain 1-D gather per round.
-    offset = (jnp.arange(flat_e.shape[0], dtype=jnp.int32) * n)[:, None]
+    has_parent = parent >= 0
+    up = jnp.maximum(parent, 0)
+
+    def sweep(state):
+        c, _ = state
+        new = jnp.where(has_parent, jnp.take_along_axis(c, up, axis=-1) + edge, c)
+        return new, jnp.any(new != c)
+
+    return jax.lax.while_loop(lambda st: st[1], sweep, sweep((cost, None)))[0]
+
+
+def _propagate_costs(cost, edge, parent, goal_edge, best, need, width: int):
+    """Re-sum every parent chain in the planners where `need` is set.
+
+    Only 13-21 % of planner iterations rewire a node that has children (measured on the course
+    maps), so the planners that need it are gathered `width` at a time and only those run the
+    sweeps: the work follows the planners that changed, not the batch size.
+
+    Args:
+      cost, edge, goal_edge: (K, N) m; parent: (K, N) int32; best: (K,) m, the best cost + goal
+        edge; need: (K,) bool.
+
+    Returns:
+      (cost (K, N), best (K,)) with the re-summed planners' costs and best costs replaced.
+    """
+    k = cost.shape[0]
 
     def cond(state):
-        _, ptr = state
-        return jnp.any(ptr >= 0)
+        return jnp.any(state[2])
 
     def body(state):
-        acc, ptr = state
-        up = ptr >= 0
-        idx = (jnp.maximum(ptr, 0) + offset).reshape(-1)
-        acc_up = jnp.take(acc.reshape(-1), idx, mode="clip").reshape(acc.shape)
-        ptr_up = jnp.take(ptr.reshape(-1), idx, mode="clip").reshape(ptr.shape)
-        return jnp.where(up, acc + acc_up, acc), jnp.where(up, ptr_up, -1)
+        cost, best, need = state
+        rows = jnp.nonzero(need, size=width, fill_value=k)[0]  # k: padding, dropped below
+        take = jnp.minimum(rows, k - 1)
+        sub = _relax_costs(cost[take], edge[take], parent[take])
+        sub_best = jnp.min(sub + goal_edge[take], axis=-1)
+        return (
+            cost.at[rows].set(sub, mode="drop"),
+            best.at[rows].set(sub_best, mode="drop"),
+            need.at[rows].set(False, mode="drop"),
+        )
 
-    acc, _ = jax.lax.while_loop(cond, body, (flat_e, flat_p))
-    return acc.reshape(batch + (n,))
+    cost, best, _ = jax.lax.while_loop(cond, body, (cost, best, need))
+    return cost, best
 
 
-def make_planner(config: RRTStarConfig):
+def _stage_capacities(n_slots: int, stages: int) -> tuple[int, ...]:
+    """Slot counts of the growth stages: doubling up to `n_slots`, none below 128."""
+    caps = [n_slots]
+    while len(caps) < stages and caps[0] // 2 >= 128:
+        caps.insert(0, -(-caps[0] // 2))
+    return tuple(caps)
+
+
+def make_planner(config: RRTStarConfig, mesh=None):
     """Build the RRT* planner for `config`.
+
+    Args:
+      config: the static settings.
+      mesh: optional one-axis mesh (`devices.make_mesh`): the K planners are split over its
+        devices (padded to a multiple of their number), each device running its share's loop on
+        its own core. Planner k's result is the same either way, except that `stop_when_solved`
+        then stops each device's loop at its own first solution.
 
     Returns:
       plan_many(world, start, goal, keys) -> ManyResult, pure: K planners (one per key, keys (K,))
       advanced together in one compiled loop. world: the configuration space; start, goal: (3,) m,
-      assumed free (`check_endpoints` says why not). Works under jit and vmap.
+      assumed free (`check_endpoints` says why not). Works under jit, and under vmap without a
+      mesh.
 
     The loop runs over the batch rather than vmapping a loop per planner, so the iteration count is
-    shared (no per-planner predication of the whole state) and the cost propagation after rewiring
-    runs once for the batch.
+    shared and the batch-level decisions below are taken once per iteration:
+      - the tree arrays grow in stages (`config.growth_stages`, doubling): iteration i only scans
+        the slots a tree of i + 2 nodes can use;
+      - cost propagation runs only for the planners whose rewired nodes have children.
+    The result does not depend on the stages (tests compare them).
     """
     n_slots = config.num_slots
     k_near = min(config.max_neighbours, n_slots)
     attempts = config.sample_attempts
     eta = float(config.eta)
     checkpoints = jnp.asarray(config.checkpoints or (config.iterations,), jnp.int32)
+    index_bits = max(1, (n_slots - 1).bit_length())
 
-    def sample(key, world, frame, goal, c_best):
-        """A free sample (3,) and whether one was found, from one uniform draw: `attempts`
-        candidates in the boundary box, or (informed) in the hyperspheroid by rejection from the
-        cube around the unit ball, mapped by `frame`; with probability goal_bias the goal."""
-        u = jax.random.uniform(key, (attempts * _DIM + 1,))
+    def sample(u, world, frame, goal, c_best):
+        """A free sample (3,) and whether one was found, from one uniform draw u
+        (attempts * 3 + 1,): `attempts` candidates in the boundary box, or (informed) in the
+        hyperspheroid by rejection from the cube around the unit ball, mapped by `frame`; with
+        probability goal_bias the goal."""
         to_goal = u[-1] < config.goal_bias
         u = u[:-1].reshape(attempts, _DIM)
         lo, hi = world.boundary[:3], world.boundary[3:]
@@ -399,91 +452,134 @@ def make_planner(config: RRTStarConfig):
         x = cand[jnp.argmax(free)]
         return jnp.where(to_goal, goal, x), jnp.any(free) | to_goal
 
-    def grow(world, frame, goal, gamma, i, s: _State):
-        """Sample, steer, choose a parent, add, rewire. Returns the state (costs of the rewired
-        nodes' descendants not yet updated) and whether a rewired node has descendants."""
-        slots = jnp.arange(n_slots)
-        valid = slots < s.num_nodes
-        x_rand, sampled = sample(jax.random.fold_in(s.key, i), world, frame, goal, s.best_cost)
+    class _Proposal(NamedTuple):
+        x_new: jax.Array  # (3,) m, the steered sample
+        sampled: jax.Array  # () bool, a free sample was drawn
+        nearest: jax.Array  # () int32
+        gap: jax.Array  # () m, |x_rand - x_nearest|
+        d2_new: jax.Array  # (n,) m^2, squared distances of the slots to x_new
+        in_ball: jax.Array  # (n,) bool, valid slots within the near radius of x_new
 
-        # Nearest node and steering.
+    def draws(key, i0):
+        """(RNG_CHUNK, attempts * 3 + 1) uniforms of iterations i0, i0 + 1, ...: iteration i
+        always draws from fold_in(key, i), however the loop is cut into chunks and stages."""
+        its = i0 + jnp.arange(_RNG_CHUNK)
+        return jax.vmap(
+            lambda i: jax.random.uniform(jax.random.fold_in(key, i), (attempts * _DIM + 1,))
+        )(its)
+
+    def propose(world, frame, goal, gamma, u, s: _State) -> _Proposal:
+        """Sample, find the nearest node, steer, and mark the near ball."""
+        valid = jnp.arange(s.parent.shape[0]) < s.num_nodes
+        x_rand, sampled = sample(u, world, frame, goal, s.best_cost)
         d2 = sum(jnp.square(s.pos[k] - x_rand[k]) for k in range(_DIM))
-        nearest = _nearest(jnp.where(valid, d2, jnp.inf))
+        nearest = _nearest(jnp.where(valid, d2, jnp.inf), index_bits)
         x_near = s.pos[:, nearest]
         gap = jnp.sqrt(d2[nearest])
         x_new = x_near + (x_rand - x_near) * jnp.minimum(1.0, eta / jnp.maximum(gap, 1e-12))
-
-        # The K nearest nodes within the radius, plus the nearest node, as parent candidates.
         radius = near_radius(s.num_nodes + 1, gamma, eta)
         d2_new = sum(jnp.square(s.pos[k] - x_new[k]) for k in range(_DIM))
         in_ball = valid & (d2_new <= radius * radius)
-        score, near = jax.lax.top_k(jnp.where(in_ball, -d2_new, -jnp.inf), k_near)
-        near_ok = score > -jnp.inf
-        cand = jnp.concatenate([near, nearest[None]])
+        return _Proposal(x_new, sampled, nearest, gap, d2_new, in_ball)
+
+    def near(p: _Proposal):
+        """The K nearest in-ball slots (K,) and which of them are real."""
+        score, idx = jax.lax.top_k(jnp.where(p.in_ball, -p.d2_new, -jnp.inf), k_near)
+        return idx, score > -jnp.inf
+
+    def extend(world, goal, s: _State, p: _Proposal, near, near_ok):
+        """Choose a parent, add the node, rewire. Returns the state (costs of the rewired
+        nodes' descendants not yet updated) and whether a rewired node has descendants.
+
+        Every read of the old slot arrays comes before the writes and each array is written by
+        one scatter: XLA then updates the loop state in place instead of copying it."""
+        n = s.parent.shape[0]
+        x_new = p.x_new
+        cand = jnp.concatenate([near, p.nearest[None]])
         cand_ok = jnp.concatenate([near_ok, jnp.ones((1,), bool)])
+        cand_cost = s.cost[cand]
+        near_parent = s.parent[near]
+        near_children = s.children[near]
+        near_goal_edge = s.goal_edge[near]
         # One exact check for every candidate edge and the goal edge.
         ends_a = jnp.concatenate([s.pos[:, cand].T, goal[None, :]])
         ends_b = jnp.broadcast_to(x_new[None, :], ends_a.shape)
         free = geometry.segments_free(ends_a, ends_b, world)
-        cand_len = jnp.sqrt(d2_new[cand])
+        cand_len = jnp.sqrt(p.d2_new[cand])
         cand_free = free[:-1] & cand_ok & (cand_len <= eta)
 
         # Choose parent.
-        via = jnp.where(cand_free, s.cost[cand] + cand_len, jnp.inf)
+        via = jnp.where(cand_free, cand_cost + cand_len, jnp.inf)
         pick = jnp.argmin(via)
         parent_new = cand[pick]
         cost_new = via[pick]
         idx = s.num_nodes
-        add = sampled & jnp.isfinite(cost_new) & (idx < n_slots) & (gap > 1e-6)
+        add = p.sampled & jnp.isfinite(cost_new) & (idx < n_slots) & (p.gap > 1e-6)
 
         d_goal = _norm(goal - x_new)
         goal_new = jnp.where(free[-1] & (d_goal <= eta), d_goal, jnp.inf)
 
-        at = jnp.where(add, idx, n_slots)  # out of range: dropped
-        pos = s.pos.at[:, at].set(x_new, mode="drop")
-        parent = s.parent.at[at].set(parent_new.astype(jnp.int32), mode="drop")
-        edge = s.edge.at[at].set(cand_len[pick], mode="drop")
-        cost = s.cost.at[at].set(cost_new, mode="drop")
-        goal_edge = s.goal_edge.at[at].set(goal_new, mode="drop")
-        children = s.children.at[jnp.where(add, parent_new, n_slots)].add(1, mode="drop")
-
         # Rewire: near nodes that are cheaper through the new node.
         near_len = cand_len[:-1]
         new_near_cost = cost_new + near_len
-        rewire = add & cand_free[:-1] & (new_near_cost < s.cost[near] - _REWIRE_TOL)
-        target = jnp.where(rewire, near, n_slots)
-        old_parent = jnp.where(rewire, s.parent[near], n_slots)
-        children = children.at[old_parent].add(-1, mode="drop")
-        children = children.at[at].add(jnp.sum(rewire).astype(jnp.int32), mode="drop")
-        parent = parent.at[target].set(idx.astype(jnp.int32), mode="drop")
-        edge = edge.at[target].set(near_len, mode="drop")
-        cost = cost.at[target].set(new_near_cost, mode="drop")
+        rewire = add & cand_free[:-1] & (new_near_cost < cand_cost[:-1] - _REWIRE_TOL)
+
+        # The new node (slot `at`) and the rewired near nodes, written together; out-of-range
+        # indices (n) are dropped.
+        at = jnp.where(add, idx, n)
+        slots = jnp.concatenate([at[None], jnp.where(rewire, near, n)])
+        pos = s.pos.at[:, at].set(x_new, mode="drop")
+        goal_edge = s.goal_edge.at[at].set(goal_new, mode="drop")
+        parent = s.parent.at[slots].set(
+            jnp.concatenate([parent_new[None], jnp.broadcast_to(idx, near.shape)]).astype(
+                jnp.int32
+            ),
+            mode="drop",
+        )
+        edge = s.edge.at[slots].set(jnp.concatenate([cand_len[pick][None], near_len]), mode="drop")
+        cost = s.cost.at[slots].set(jnp.concatenate([cost_new[None], new_near_cost]), mode="drop")
+        # Child counts: +1 for the new node's parent, -1 for each rewired node's old parent, and
+        # the rewired nodes for the new node.
+        counted = jnp.concatenate([
+            jnp.where(add, parent_new, n)[None], jnp.where(rewire, near_parent, n), at[None]
+        ])
+        counts = jnp.concatenate([
+            jnp.ones((1,), jnp.int32), -jnp.ones(near.shape, jnp.int32),
+            jnp.sum(rewire).astype(jnp.int32)[None],
+        ])
+        children = s.children.at[counted].add(counts, mode="drop")
         # A rewired leaf has its exact cost already; only subtrees need the propagation.
-        propagate = jnp.any(rewire & (s.children[near] > 0))
+        propagate = jnp.any(rewire & (near_children > 0))
+        # Costs only fall, so the best total can only move to a node whose cost changed here;
+        # descendants of rewired nodes are covered by the propagation.
+        best_cost = jnp.minimum(
+            jnp.minimum(s.best_cost, jnp.where(add, cost_new + goal_new, jnp.inf)),
+            jnp.min(jnp.where(rewire, new_near_cost + near_goal_edge, jnp.inf)),
+        )
         state = s._replace(
             pos=pos, parent=parent, cost=cost, edge=edge, goal_edge=goal_edge,
             children=children, num_nodes=s.num_nodes + add.astype(jnp.int32),
+            best_cost=best_cost,
         )
         return state, propagate
 
     def record(i, s: _State) -> _State:
-        best_cost = jnp.min(s.cost + s.goal_edge)
-        first = jnp.where((s.first < 0) & jnp.isfinite(best_cost), i + 1, s.first)
-        checkpoint_costs = jnp.where(checkpoints == i + 1, best_cost, s.checkpoint_costs)
-        return s._replace(best_cost=best_cost, first=first, checkpoint_costs=checkpoint_costs)
+        first = jnp.where((s.first < 0) & jnp.isfinite(s.best_cost), i + 1, s.first)
+        checkpoint_costs = jnp.where(checkpoints == i + 1, s.best_cost, s.checkpoint_costs)
+        return s._replace(first=first, checkpoint_costs=checkpoint_costs)
 
-    def init(world, start, goal, key):
+    def init(world, start, goal, key, n: int):
         d_goal = _norm(goal - start)
         root_goal = geometry.segments_free(start[None, :], goal[None, :], world)[0]
         goal_edge0 = jnp.where(root_goal & (d_goal <= eta), d_goal, jnp.inf)
         inf = jnp.float32(jnp.inf)
         state = _State(
-            pos=jnp.broadcast_to(start[:, None], (_DIM, n_slots)),
-            parent=jnp.full((n_slots,), -1, jnp.int32),
-            cost=jnp.full((n_slots,), inf).at[0].set(0.0),
-            edge=jnp.zeros((n_slots,), jnp.float32),
-            goal_edge=jnp.full((n_slots,), inf).at[0].set(goal_edge0),
-            children=jnp.zeros((n_slots,), jnp.int32),
+            pos=jnp.broadcast_to(start[:, None], (_DIM, n)),
+            parent=jnp.full((n,), -1, jnp.int32),
+            cost=jnp.full((n,), inf).at[0].set(0.0),
+            edge=jnp.zeros((n,), jnp.float32),
+            goal_edge=jnp.full((n,), inf).at[0].set(goal_edge0),
+            children=jnp.zeros((n,), jnp.int32),
             num_nodes=jnp.int32(1),
             best_cost=goal_edge0,
             first=jnp.where(jnp.isfinite(goal_edge0), 0, -1).astype(jnp.int32),
@@ -491,6 +587,22 @@ def make_planner(config: RRTStarConfig):
             key=key,
         )
         return state
+
+    def grow_slots(s: _State, start, n: int) -> _State:
+        """The batched state with its (K, .., N) slot arrays padded to n slots (empty slots)."""
+        extra = n - s.parent.shape[-1]
+        if extra == 0:
+            return s
+
+        def pad(x, value):
+            return jnp.concatenate([x, jnp.full(x.shape[:-1] + (extra,), value, x.dtype)], -1)
+
+        pos_pad = jnp.broadcast_to(start[None, :, None], s.pos.shape[:2] + (extra,))
+        return s._replace(
+            pos=jnp.concatenate([s.pos, pos_pad], -1), parent=pad(s.parent, -1),
+            cost=pad(s.cost, jnp.inf), edge=pad(s.edge, 0.0), goal_edge=pad(s.goal_edge, jnp.inf),
+            children=pad(s.children, 0),
+        )
 
     def finish(s: _State, gamma, goal, iterations) -> PlanResult:
         tree = Tree(s.pos.T, s.parent, s.cost, jnp.arange(n_slots) < s.num_nodes, s.goal_edge)
@@ -506,10 +618,13 @@ def make_planner(config: RRTStarConfig):
             gamma=gamma,
         )
 
-    def plan_many(world: World, start, goal, keys) -> ManyResult:
+    def plan_local(world: World, start, goal, keys) -> PlanResult:
         start = jnp.asarray(start, jnp.float32)
         goal = jnp.asarray(goal, jnp.float32)
-        state = jax.vmap(init, in_axes=(None, None, None, 0))(world, start, goal, keys)
+        capacities = _stage_capacities(n_slots, config.growth_stages)
+        state = jax.vmap(init, in_axes=(None, None, None, 0, None))(
+            world, start, goal, keys, capacities[0]
+        )
         if config.gamma is None:
             # A property of the world, not of a planner: one estimate with a fixed key serves all
             # planners (and plan == plan_many[k] exactly).
@@ -517,27 +632,66 @@ def make_planner(config: RRTStarConfig):
         else:
             gamma = jnp.float32(config.gamma)
         frame = _informed_frame(start, goal)
-        batch_grow = jax.vmap(grow, in_axes=(None, None, None, None, None, 0))
+        num_planners = keys.shape[0]
+        propagate_width = max(1, -(-num_planners // 4))
 
-        def cond(carry):
-            i, s = carry
-            more = i < config.iterations
+        def step(i, s, u):
+            p = jax.vmap(propose, in_axes=(None, None, None, None, 0, 0))(
+                world, frame, goal, gamma, u, s
+            )
+            near_idx, near_ok = jax.vmap(near)(p)
+            s, propagate = jax.vmap(extend, in_axes=(None, None, 0, 0, 0, 0))(
+                world, goal, s, p, near_idx, near_ok
+            )
+            cost, best = _propagate_costs(
+                s.cost, s.edge, s.parent, s.goal_edge, s.best_cost, propagate, propagate_width
+            )
+            s = s._replace(cost=cost, best_cost=best)
+            return jax.vmap(record, in_axes=(None, 0))(i, s)
+
+        def running(i, s, stop):
+            more = i < stop
             if config.stop_when_solved:
                 more &= ~jnp.any(jnp.isfinite(s.best_cost))
             return more
 
-        def body(carry):
-            i, s = carry
-            s, propagate = batch_grow(world, frame, goal, gamma, i, s)
-            cost = jax.lax.cond(
-                jnp.any(propagate),
-                lambda: jnp.where(s.cost < jnp.inf, _chain_costs(s.edge, s.parent), jnp.inf),
-                lambda: s.cost,
-            )
-            return i + 1, jax.vmap(record, in_axes=(None, 0))(i, s._replace(cost=cost))
+        def run_stage(i, s, stop):
+            """Iterations i .. stop - 1; the random draws come RNG_CHUNK iterations at a time (one
+            batched threefry call instead of one small one per iteration)."""
 
-        iterations, state = jax.lax.while_loop(cond, body, (jnp.int32(0), state))
-        results = jax.vmap(finish, in_axes=(0, None, None, None))(state, gamma, goal, iterations)
+            def chunk(carry):
+                i0, s = carry
+                u = jax.vmap(draws, in_axes=(0, None))(s.key, i0)  # (K, RNG_CHUNK, .)
+                end = jnp.minimum(i0 + _RNG_CHUNK, stop)
+                return jax.lax.while_loop(
+                    lambda c: running(c[0], c[1], end),
+                    lambda c: (c[0] + 1, step(c[0], c[1], u[:, c[0] - i0])),
+                    (i0, s),
+                )
+
+            return jax.lax.while_loop(lambda c: running(c[0], c[1], stop), chunk, (i, s))
+
+        i = jnp.int32(0)
+        for n in capacities:
+            # Iteration i adds node i + 1 at most, so a stage of n slots serves i < n - 1.
+            stop = config.iterations if n == n_slots else min(n - 1, config.iterations)
+            i, state = run_stage(i, grow_slots(state, start, n), stop)
+        return jax.vmap(finish, in_axes=(0, None, None, None))(state, gamma, goal, i)
+
+    def plan_many(world: World, start, goal, keys) -> ManyResult:
+        if mesh is None or mesh.devices.size == 1:
+            results = plan_local(world, start, goal, keys)
+        else:
+            num, devices = keys.shape[0], mesh.devices.size
+            padded = jnp.concatenate([keys, keys[: (-num) % devices]])
+            spec = jax.sharding.PartitionSpec(mesh.axis_names[0])
+            replicated = jax.sharding.PartitionSpec()
+            # Each device's loop carries only its own planners: no collectives inside.
+            results = jax.shard_map(
+                plan_local, mesh=mesh, in_specs=(replicated, replicated, replicated, spec),
+                out_specs=spec, check_vma=False,
+            )(world, start, goal, padded)
+            results = jax.tree_util.tree_map(lambda x: x[:num], results)
         best = jnp.argmin(results.cost).astype(jnp.int32)
         return ManyResult(results, best, results.cost[best])
 
@@ -788,15 +942,19 @@ def clearance_world(cspace: World, clearance: float) -> World:
     return inflate(cspace, half_extents=(0.0, 0.0, 0.0), margin=clearance)
 
 
-def make_solver(config: RRTStarConfig = RRTStarConfig(), shorten_config=ShortenConfig()):
+def make_solver(
+    config: RRTStarConfig = RRTStarConfig(), shorten_config=ShortenConfig(), mesh=None
+):
     """Build the whole planning step: K planners, every path shortened, the shortest kept.
+
+    `mesh` splits the planners over devices (`make_planner`).
 
     Returns:
       solve(cspace, start, goal, keys) -> Solved, pure; cspace: the configuration space, keys: (K,).
       Every path is shortcut, the `shorten_config.candidates` shortest are tightened, all in
       `clearance_world(cspace, shorten_config.clearance)`. Works under jit.
     """
-    planner = make_planner(config)
+    planner = make_planner(config, mesh)
 
     def solve(cspace: World, start, goal, keys) -> Solved:
         many = planner(cspace, start, goal, keys)
@@ -817,6 +975,13 @@ def make_solver(config: RRTStarConfig = RRTStarConfig(), shorten_config=ShortenC
 
 
 # ----------------------------------------------------------------------------- host side
+
+
+def _planner_mesh(planners: int):
+    """All devices when there are several and more than one planner, else None (one device)."""
+    from p2a_jax.devices import make_mesh
+
+    return make_mesh() if planners > 1 and len(jax.devices()) > 1 else None
 
 
 def _fmt_point(p) -> str:
@@ -948,7 +1113,7 @@ def solve(
     start = jnp.asarray(start, jnp.float32)
     goal = jnp.asarray(goal, jnp.float32)
     keys = jax.random.split(key, planners)
-    solver = _shared_solver(config, shorten_config)
+    solver = _shared_solver(config, shorten_config, _planner_mesh(planners))
     compiled, compile_s = compile_timed(solver, cspace, start, goal, keys)
     out, run_s = run_timed(compiled, cspace, start, goal, keys)
     results = out.many.results

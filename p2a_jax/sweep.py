@@ -24,17 +24,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from p2a_jax import control
+from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.errors import InputError
-
-#: The mesh axis a sweep's batch is split over.
-AXIS = "batch"
-
-
-def make_mesh(devices=None) -> Mesh:
-    """A one-axis mesh named "batch" over `devices` (default all of jax.devices()), with Auto
-    axis types so jit partitions along it (jax 0.10's make_mesh defaults to explicit axes)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), (AXIS,), axis_types=(jax.sharding.AxisType.Auto,))
 
 
 def sharded_map(fn, inputs, chunk: int = 1024, mesh: Mesh | None = None, vectorized=False):

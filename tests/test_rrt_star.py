@@ -3,7 +3,11 @@ Python walks of the parent chain, closed-form taut paths, and the course problem
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -178,26 +182,101 @@ def test_median_cost_does_not_increase_with_iterations(many):
     assert np.all(many.results.cost >= float(np.linalg.norm(GOAL - START)))
 
 
-def test_chain_costs_pointer_doubling_matches_walk():
-    rng = np.random.default_rng(0)
-    n = 200
+def _random_tree(rng, n, used):
+    """parent (n,) int32 and edge (n,) float32 of a random tree over the first `used` slots whose
+    parents may have larger indices (as after rewiring); the other slots unused (-1, 0)."""
     parent = np.full(n, -1, np.int32)
-    for i in range(1, 150):  # random tree over the first 150 slots, parents anywhere earlier
+    for i in range(1, used):
         parent[i] = rng.integers(0, i)
-    perm = np.concatenate([[0], rng.permutation(np.arange(1, 150)), np.arange(150, n)])
-    inv = np.argsort(perm)  # relabel so parents can have larger indices (as after rewiring)
+    perm = np.concatenate([[0], rng.permutation(np.arange(1, used)), np.arange(used, n)])
+    inv = np.argsort(perm)
     parent = np.where(parent[perm] >= 0, inv[np.maximum(parent[perm], 0)], -1).astype(np.int32)
     edge = np.where(parent >= 0, rng.uniform(0.1, 1.5, n), 0.0).astype(np.float32)
+    return parent, edge
 
-    def walk(i):
-        total = 0.0
-        while parent[i] >= 0:
-            total += float(edge[i])
-            i = parent[i]
-        return total
 
-    got = np.asarray(jax.jit(R._chain_costs)(jnp.asarray(edge), jnp.asarray(parent)))
-    np.testing.assert_allclose(got, [walk(i) for i in range(n)], rtol=1e-5)
+def _walk(parent, edge, i) -> float:
+    total = 0.0
+    while parent[i] >= 0:
+        total += float(edge[i])
+        i = parent[i]
+    return total
+
+
+def test_cost_propagation_matches_walk_after_rewiring():
+    # Four planners' trees; in planners 0, 2 and 3 a few nodes are "rewired" (new parent, new
+    # exact cost) leaving their descendants stale, planner 1 untouched. A width of 2 makes the
+    # propagation take two batches.
+    rng = np.random.default_rng(0)
+    k, n, used_slots = 4, 200, 150
+    parents, edges, costs, truths = [], [], [], []
+    for j in range(k):
+        parent, edge = _random_tree(rng, n, used_slots)
+        exact = np.array([_walk(parent, edge, i) if i < used_slots else np.inf for i in range(n)])
+        stale = exact.copy()
+        if j != 1:
+            for node in rng.choice(np.arange(1, used_slots), 5, replace=False):
+                # Re-hang `node` under the root: only its own cost is updated here.
+                parent[node], edge[node] = 0, np.float32(rng.uniform(0.1, 1.5))
+                stale[node] = edge[node]
+            exact = np.array(
+                [_walk(parent, edge, i) if i < used_slots else np.inf for i in range(n)]
+            )
+        parents.append(parent)
+        edges.append(edge)
+        costs.append(stale.astype(np.float32))
+        truths.append(exact)
+    goal_edge = np.where(rng.uniform(size=(k, n)) < 0.1, 1.0, np.inf).astype(np.float32)
+    need = jnp.array([True, False, True, True])
+    best0 = jnp.min(jnp.asarray(costs) + goal_edge, axis=1)
+    cost, best = jax.jit(R._propagate_costs, static_argnums=6)(
+        jnp.asarray(costs), jnp.asarray(edges), jnp.asarray(parents), jnp.asarray(goal_edge),
+        best0, need, 2,
+    )
+    truths = np.asarray(truths)
+    np.testing.assert_allclose(np.asarray(cost), truths, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(best), np.min(truths + goal_edge, axis=1), rtol=1e-5)
+
+
+def test_growth_stages_do_not_change_the_result(many):
+    # The default config grows the tree in stages (201 then 401 slots); one full-size stage must
+    # build exactly the same trees.
+    flat = R.make_planner(dataclasses.replace(CONFIG, growth_stages=1))
+    keys = jax.random.split(jax.random.key(7), K)
+    ref = jax.device_get(jax.jit(flat)(CSPACE, START, GOAL, keys))
+    assert R._stage_capacities(CONFIG.num_slots, CONFIG.growth_stages) == (201, 401)
+    for name in ("positions", "parent", "cost", "valid", "goal_edge"):
+        np.testing.assert_array_equal(
+            getattr(many.results.tree, name), getattr(ref.results.tree, name), err_msg=name
+        )
+    np.testing.assert_array_equal(many.results.first_solution_iteration,
+                                  ref.results.first_solution_iteration)
+
+
+SHARDED_SCRIPT = """
+import dataclasses, jax, jax.numpy as jnp, numpy as np
+from p2a_jax import rrt_star as R
+from p2a_jax.devices import make_mesh
+from p2a_jax.world import inflate, make_world
+assert len(jax.devices()) == 2
+world = inflate(make_world([0, 0, 0, 8, 4, 3], [[3.0, 0.0, 0.0, 3.5, 3.0, 3.0]]))
+cfg = R.RRTStarConfig(iterations=150)
+keys = jax.random.split(jax.random.key(3), 3)  # not a multiple of 2: padded
+args = (world, jnp.array([1.0, 1.0, 1.5]), jnp.array([7.0, 1.0, 1.5]), keys)
+a = jax.device_get(jax.jit(R.make_planner(cfg))(*args))
+b = jax.device_get(jax.jit(R.make_planner(cfg, make_mesh()))(*args))
+for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(x, y)
+assert a.results.cost.shape == (3,) and bool(np.all(a.results.solved))
+print("OK")
+"""
+
+
+def test_planners_sharded_over_two_devices_equal_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out.stderr[-2000:]
 
 
 def test_near_radius_and_gamma_closed_form():
