@@ -11,6 +11,7 @@ the gradient method needed to reach the random search's best validation RMSE.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -29,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
+    ap.add_argument("--rollback", type=float, default=1.1,
+                    help="TuneConfig.rollback of the second gradient run")
     ap.add_argument("--test-conditions", type=int, default=8)
     ap.add_argument("--out", default="results/tune_pid")
     ap.add_argument("--json", help="also write the summary here")
@@ -50,12 +53,16 @@ def main(argv=None) -> int:
     key = jax.random.key(args.seed)
     report = control.Gains.report()
 
-    grad = tuning.tune(train, report, key, config, val, progress=True)
+    grads = {}
+    for label, rollback in (("gradient", 0.0), ("gradient (rollback)", args.rollback)):
+        cfg = dataclasses.replace(config, rollback=rollback)
+        g = grads[label] = tuning.tune(train, report, key, cfg, val, progress=True)
+        print(
+            f"{label}: {g.steps_run} steps = {g.rollouts_used} flights, {g.rollbacks} rollbacks, "
+            f"best step {g.best_step}, compile {g.compile_s:.1f} s, run {g.run_s:.1f} s"
+        )
+    grad = grads["gradient"]
     budget = grad.steps_run * config.batch
-    print(
-        f"gradient: {grad.steps_run} steps, {grad.rollouts_used} flights, best step "
-        f"{grad.best_step}, compile {grad.compile_s:.1f} s, run {grad.run_s:.1f} s"
-    )
 
     searches = {}
     for label, factor in (
@@ -91,10 +98,9 @@ def main(argv=None) -> int:
     nominal = jax.tree.map(
         lambda x: np.broadcast_to(x, (len(test), 1) + x.shape), tuning.nominal_conditions(length)
     )
-    methods = {
-        "report": (report, 0, 0.0),
-        "gradient": (grad.gains, grad.rollouts_used, grad.compile_s + grad.run_s),
-    }
+    methods = {"report": (report, 0, 0.0)}
+    for label, g in grads.items():
+        methods[label] = (g.gains, g.rollouts_used, g.compile_s + g.run_s)
     for label, rs in searches.items():
         methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
     # The shipped preset (Gains.tuned(), made by `p2a tune` with its defaults), on the same test.
@@ -119,16 +125,30 @@ def main(argv=None) -> int:
     base = rows[0]["test_rmse_m"]
     big = searches[list(searches)[-1]]
     big_best = val_rmse(big.gains)
-    reach = np.flatnonzero(grad.val_rmse <= big_best)
-    reach_flights = int(grad.val_steps[reach[0]] * config.batch) if reach.size else None
+    # How soon each gradient run reached the big search's best, on held-out validation RMSE and on
+    # the search's own objective (the training scenarios under its fixed condition draws).
+    big_obj = big.best_objective
+    reach_flights, reach_objective = {}, {}
+    for label, g in grads.items():
+        reach = np.flatnonzero(g.val_rmse <= big_best)
+        reach_flights[label] = int(g.val_rollouts[reach[0]]) if reach.size else None
+        obj = tuning.score_candidates(g.val_gains, train, big.conditions, config)
+        hit = np.flatnonzero(obj <= big_obj)
+        reach_objective[label] = (int(g.val_rollouts[hit[0]]) if hit.size else None, obj)
+    objectives = {
+        name: float(tuning.score_candidates(gains.stack()[None], train, big.conditions, config)[0])
+        for name, (gains, _, _) in methods.items()
+    }
+    for r in rows:
+        r["train_objective"] = objectives[r["method"]]
 
     print(
-        f"\n{'method':24s} {'test RMSE':>10s} {'nominal':>8s} {'worst':>7s} {'x report':>8s} "
+        f"\n{'method':26s} {'test RMSE':>10s} {'nominal':>8s} {'worst':>7s} {'x report':>8s} "
         f"{'crash':>5s} {'flights':>8s} {'wall s':>7s}"
     )
     for r in rows:
         print(
-            f"{r['method']:24s} {r['test_rmse_m']:10.4f} {r['test_rmse_nominal_m']:8.4f} "
+            f"{r['method']:26s} {r['test_rmse_m']:10.4f} {r['test_rmse_nominal_m']:8.4f} "
             f"{r['worst_test_rmse_m']:7.3f} {base / r['test_rmse_m']:8.2f} {r['crashes']:5d} "
             f"{r['flights']:8d} {r['wall_s']:7.1f}"
         )
@@ -140,24 +160,33 @@ def main(argv=None) -> int:
         f"\ngradient vs report on test: {base / rows[1]['test_rmse_m']:.2f}x lower RMSE; "
         f"references worse: {worse or 'none'}"
     )
-    print(
-        f"big random search best validation RMSE {big_best:.4f} m after {big.rollouts_used} "
-        f"flights; gradient reached it after "
-        f"{reach_flights if reach_flights is not None else 'never (not within its run)'} flights"
-        + (f" = 1/{big.rollouts_used / reach_flights:.1f} of the search's" if reach_flights else "")
-    )
+    def when(flights):
+        if flights is None:
+            return "never (not within its run)"
+        share = big.rollouts_used / max(flights, 1)
+        return f"after {flights} flights = 1/{share:.1f} of the search's"
 
+    print(f"\nbig random search ({big.rollouts_used} flights): best objective {big_obj:.4f}, "
+          f"its validation RMSE {big_best:.4f} m")
+    for label in grads:
+        print(f"  {label}: reached the search's objective {when(reach_objective[label][0])}; "
+              f"its validation RMSE {when(reach_flights[label])}")
+    print("training objective (the search's draws): "
+          + ", ".join(f"{k} {v:.4f}" for k, v in objectives.items()))
     summary = dict(
         rows=rows,
         per_reference={k: v for k, v in per_ref.items()},
         test_names=test.names,
-        gradient_val_steps=grad.val_steps,
-        gradient_val_rmse=grad.val_rmse,
-        gradient_loss=grad.loss,
+        gradient_val_flights={k: g.val_rollouts for k, g in grads.items()},
+        gradient_val_rmse={k: g.val_rmse for k, g in grads.items()},
+        gradient_loss={k: g.loss for k, g in grads.items()},
         search_best_val_rmse=big_best,
-        gradient_flights_to_reach=reach_flights,
+        search_best_objective=big_obj,
+        gradient_flights_to_reach_val_rmse=reach_flights,
+        gradient_flights_to_reach_objective={k: v[0] for k, v in reach_objective.items()},
+        gradient_objective_at_validations={k: v[1] for k, v in reach_objective.items()},
         search_flights=big.rollouts_used,
-        tuned_gains=grad.gains.to_dict(),
+        tuned_gains={k: g.gains.to_dict() for k, g in grads.items()},
         worse_references=worse,
     )
     with io.output_dir(args.out) as out:

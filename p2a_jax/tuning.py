@@ -97,6 +97,10 @@ class TuneConfig:
       zero_gain: the value a gain that is exactly 0 starts from.
       dt: s, control period.
       runaway_distance: m, farther than this from the reference freezes the flight (diverged).
+      rollback: when a validation RMSE exceeds `rollback` times the best so far, return to the
+        best-validated gains and optimiser state and halve the step (0: off). The objective
+        keeps improving as the gains approach the stability boundary and then falls off a cliff;
+        rolling back lets the descent creep along the edge instead of stopping at the first fall.
     """
 
     steps: int = 100
@@ -122,6 +126,7 @@ class TuneConfig:
     zero_gain: float = 0.05
     dt: float = 0.01
     runaway_distance: float = 20.0
+    rollback: float = 0.0
 
     def __post_init__(self):
         positive = ("steps", "batch", "horizon", "val_every", "val_conditions")
@@ -138,6 +143,8 @@ class TuneConfig:
             raise InputError("tuning: learning_rate, clip_norm and dt must be positive")
         if not 0 < self.zero_gain < 1:
             raise InputError(f"tuning: zero_gain {self.zero_gain}; use a small positive value")
+        if self.rollback and self.rollback <= 1.0:
+            raise InputError(f"tuning: rollback {self.rollback}; use 0 (off) or a factor > 1")
 
 
 # ----------------------------------------------------------------------------- pytrees
@@ -702,7 +709,10 @@ class TuneResult:
       grad_norm: (S,) gradient global norm per step (before clipping).
       val_steps: (V,) steps at which validation ran (0 = before the first).
       val_rmse: (V,) m, mean validation position RMSE there.
+      val_rollouts: (V,) training flights used by then.
+      val_gains: (V, 6, 3) the gains validated there (Gains.stack layout).
       rollouts_used: training flights simulated (steps run x batch).
+      rollbacks: how many times `rollback` returned to the best gains.
       val_rollouts_used: validation flights simulated.
       steps_run: optimiser steps run.
       stopped_early: patience ran out.
@@ -719,7 +729,10 @@ class TuneResult:
     grad_norm: np.ndarray
     val_steps: np.ndarray
     val_rmse: np.ndarray
+    val_rollouts: np.ndarray
+    val_gains: np.ndarray
     rollouts_used: int
+    rollbacks: int
     val_rollouts_used: int
     steps_run: int
     stopped_early: bool
@@ -728,10 +741,14 @@ class TuneResult:
 
 
 def make_optimizer(config: TuneConfig) -> optax.GradientTransformation:
-    """clip_by_global_norm, then Adam with a cosine-decayed step; a non-finite update is skipped."""
+    """clip_by_global_norm, then Adam with a cosine-decayed step; a non-finite update is skipped.
+    With config.rollback a final scale (`step_size` in the state, 1 at first) lets `tune` halve
+    the step."""
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.1)
-    opt = optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule))
-    return optax.apply_if_finite(opt, max_consecutive_errors=10)
+    parts = [optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)]
+    if config.rollback:
+        parts.append(optax.inject_hyperparams(optax.scale)(step_size=1.0))
+    return optax.apply_if_finite(optax.chain(*parts), max_consecutive_errors=10)
 
 
 def make_train_step(config: TuneConfig, num_scenarios: int):
@@ -808,8 +825,10 @@ def tune(
 
     t0 = time.perf_counter()
     best_theta, best_val = theta, float(val_c(theta, validation.scenarios, val_conds))
+    best_state, step_size, rollbacks = opt_state, 1.0, 0
     best_step, bad, stopped = 0, 0, False
     losses, norms, val_steps, val_rmse = [], [], [0], [best_val]
+    val_gains = [np.asarray(gains_from_params(theta).stack())]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -825,10 +844,18 @@ def tune(
             rmse = float(val_c(theta, validation.scenarios, val_conds))
             val_steps.append(step)
             val_rmse.append(rmse)
+            val_gains.append(np.asarray(gains_from_params(theta).stack()))
             if rmse < best_val:
                 best_theta, best_val, best_step, bad = theta, rmse, step, 0
+                best_state = opt_state
             else:
                 bad += 1
+                if config.rollback and rmse > config.rollback * best_val:
+                    step_size, rollbacks = 0.5 * step_size, rollbacks + 1
+                    theta = best_theta
+                    opt_state = optax.tree_utils.tree_set(
+                        best_state, step_size=jnp.asarray(step_size, jnp.float32)
+                    )
             if config.patience and bad >= config.patience:
                 stopped = True
         if bar is not None:
@@ -850,7 +877,10 @@ def tune(
         grad_norm=np.asarray(norms),
         val_steps=np.asarray(val_steps),
         val_rmse=np.asarray(val_rmse),
+        val_rollouts=np.asarray(val_steps) * config.batch,
+        val_gains=np.stack(val_gains),
         rollouts_used=steps_run * config.batch,
+        rollbacks=rollbacks,
         val_rollouts_used=len(val_steps) * len(validation) * config.val_conditions,
         steps_run=steps_run,
         stopped_early=stopped,
@@ -934,6 +964,8 @@ class RandomSearchResult:
       best_so_far: (K,) the lowest objective among candidates 0..k.
       rollouts: (K,) flights used after candidate k.
       rollouts_used: K x flights per candidate (<= budget).
+      conditions: the (N, C) condition draws every candidate was flown under (score other gains
+        on the same objective with `score_candidates`).
       compile_s, run_s: s.
     """
 
@@ -944,6 +976,7 @@ class RandomSearchResult:
     best_so_far: np.ndarray
     rollouts: np.ndarray
     rollouts_used: int
+    conditions: Conditions
     compile_s: float
     run_s: float
 
@@ -959,6 +992,33 @@ def sample_candidates(key, init_gains: control.Gains, num: int, config: RandomSe
     if config.include_init:
         cand = cand.at[0].set(g)
     return cand
+
+
+def _make_scorer(train: ScenarioSet, conditions: Conditions, config: TuneConfig, inner=None):
+    """(M, 6, 3) gain stacks -> (M,) objective over every training scenario (N,) under the
+    given (N, C) conditions, horizon config.horizon. Pure (vmapped over candidates)."""
+    evaluate = make_evaluator(config, config.horizon)
+
+    def score(stack):
+        def one(g):
+            stats = evaluate(control.Gains.unstack(g), train.scenarios, conditions, inner)
+            return objective(stats.loss, config)
+
+        return jax.vmap(one)(stack)
+
+    return score
+
+
+def score_candidates(
+    candidates, train: ScenarioSet, conditions: Conditions, config: TuneConfig, inner=None
+) -> np.ndarray:
+    """(M,) the random-search objective of (M, 6, 3) gain stacks: every training scenario flown
+    under `conditions` (e.g. RandomSearchResult.conditions), so gains found any other way can be
+    compared with the search's on its own terms. Host-level (one compiled call)."""
+    if train.num_samples != config.horizon:
+        train = _recut(train, config.horizon)
+    values = jax.jit(_make_scorer(train, conditions, config, inner))(jnp.asarray(candidates))
+    return np.where(np.isfinite(values), np.asarray(values), np.inf)
 
 
 def random_search(
@@ -987,14 +1047,7 @@ def random_search(
     cand = sample_candidates(k_cand, init_gains, num, config)
     shape = (len(train), config.conditions)
     conds = draw_conditions(k_cond, tune_config, shape, tune_config.horizon)
-    evaluate = make_evaluator(tune_config, tune_config.horizon)
-
-    def score(stack):  # (chunk, 6, 3) -> (chunk,)
-        def one(g):
-            stats = evaluate(control.Gains.unstack(g), train.scenarios, conds, inner)
-            return objective(stats.loss, tune_config)
-
-        return jax.vmap(one)(stack)
+    score = _make_scorer(train, conds, tune_config, inner)
 
     chunk = min(config.chunk, num)
     padded = -(-num // chunk) * chunk
@@ -1020,6 +1073,7 @@ def random_search(
         best_so_far=np.minimum.accumulate(values),
         rollouts=per * np.arange(1, num + 1),
         rollouts_used=num * per,
+        conditions=conds,
         compile_s=compile_s,
         run_s=run_s,
     )

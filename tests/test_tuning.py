@@ -6,6 +6,7 @@ Sizes are tiny (flights of 60-100 steps, two scenarios) so the whole file compil
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -142,6 +143,32 @@ def test_early_stopping_keeps_the_best_validation_gains(config, scenarios, tuned
         assert res.steps_run == res.val_steps[-1] and len(res.val_steps) == j + 2
     stats = tuning.evaluate_gains(res.gains, scenarios, conds, wild)
     assert float(stats.pos_rmse.mean()) == pytest.approx(res.best_val_rmse, rel=1e-5)
+
+
+def test_rollback_returns_to_the_best_gains_with_a_smaller_step(config, scenarios, tuned):
+    # A step that overshoots: validations regress, and each regression beyond 1.02 x the best
+    # so far must have triggered one rollback (the rule re-derived from the recorded history).
+    cfg = dataclasses.replace(config, learning_rate=1.5, rollback=1.02, patience=0)
+    res = tuning.tune(scenarios, control.Gains.report(), jax.random.key(0), cfg, scenarios)
+    best, expected = res.val_rmse[0], 0
+    for r in res.val_rmse[1:]:
+        if r < best:
+            best = r
+        elif r > 1.02 * best:
+            expected += 1
+    assert res.rollbacks == expected >= 1
+    # A rollback returns to the best gains: the next validated gains are one (halved) step from
+    # them, so closer to them than the regressed gains were.
+    i = 1 + int(np.flatnonzero([r > 1.02 * np.min(res.val_rmse[: j + 1])
+                                for j, r in enumerate(res.val_rmse[1:])])[0])
+    best_i = int(np.argmin(res.val_rmse[:i]))
+    far = np.abs(np.log(res.val_gains[i] / res.val_gains[best_i])).max()
+    if i + 1 < len(res.val_gains):
+        near = np.abs(np.log(res.val_gains[i + 1] / res.val_gains[best_i])).max()
+        assert near < far
+    assert tuned.rollbacks == 0
+    with pytest.raises(InputError, match="rollback"):
+        tuning.TuneConfig(rollback=0.5)
 
 
 def test_random_search_is_the_best_of_its_candidates(config, scenarios):
