@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
+    ap.add_argument("--lbfgs-steps", type=int, default=30)
     ap.add_argument("--rollback", type=float, default=1.1,
                     help="TuneConfig.rollback of the second gradient run")
     ap.add_argument("--test-conditions", type=int, default=8)
@@ -79,6 +80,18 @@ def main(argv=None) -> int:
             f"compile {rs.compile_s:.1f} s, run {rs.run_s:.1f} s"
         )
 
+    # L-BFGS on exactly the big search's objective (its training scenarios under its condition
+    # draws), every line-search evaluation counted; validated every step, no early stop, so the
+    # whole path is scored.
+    big = searches[list(searches)[-1]]
+    cfg = dataclasses.replace(config, optimizer="lbfgs", steps=args.lbfgs_steps, val_every=1,
+                              patience=0)
+    label = "gradient (L-BFGS, search objective)"
+    g = grads[label] = tuning.tune(train, report, key, cfg, val, progress=True,
+                                   conditions=big.conditions)
+    print(f"{label}: {g.steps_run} steps = {g.rollouts_used} flights, best step {g.best_step}, "
+          f"compile {g.compile_s:.1f} s, run {g.run_s:.1f} s")
+
     # Validation RMSE of each search's incumbents (for the curve) and of its best.
     k_val, _ = jax.random.split(key)
     val_conds = tuning.validation_conditions(k_val, config, val)
@@ -123,7 +136,6 @@ def main(argv=None) -> int:
             )
         )
     base = rows[0]["test_rmse_m"]
-    big = searches[list(searches)[-1]]
     big_best = val_rmse(big.gains)
     # How soon each gradient run reached the big search's best, on held-out validation RMSE and on
     # the search's own objective (the training scenarios under its fixed condition draws).

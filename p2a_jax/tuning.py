@@ -97,6 +97,11 @@ class TuneConfig:
       zero_gain: the value a gain that is exactly 0 starts from.
       dt: s, control period.
       runaway_distance: m, farther than this from the reference freezes the flight (diverged).
+      optimizer: "adam" (stochastic: `batch` flights a step under fresh conditions) or "lbfgs"
+        (L-BFGS with a zoom line search on a deterministic objective: every training scenario
+        under fixed conditions each evaluation, `tune`'s `conditions` or one draw of
+        max(1, batch // N) per scenario; every line-search evaluation's flights are counted).
+        learning_rate, clip_norm and rollback apply to Adam only.
       rollback: when a validation RMSE exceeds `rollback` times the best so far, return to the
         best-validated gains and optimiser state and halve the step (0: off). The objective
         keeps improving as the gains approach the stability boundary and then falls off a cliff;
@@ -127,6 +132,7 @@ class TuneConfig:
     dt: float = 0.01
     runaway_distance: float = 20.0
     rollback: float = 0.0
+    optimizer: str = "adam"
 
     def __post_init__(self):
         positive = ("steps", "batch", "horizon", "val_every", "val_conditions")
@@ -143,6 +149,10 @@ class TuneConfig:
             raise InputError("tuning: learning_rate, clip_norm and dt must be positive")
         if not 0 < self.zero_gain < 1:
             raise InputError(f"tuning: zero_gain {self.zero_gain}; use a small positive value")
+        if self.optimizer not in ("adam", "lbfgs"):
+            raise InputError(f"tuning: optimizer {self.optimizer!r}; use 'adam' or 'lbfgs'")
+        if self.optimizer == "lbfgs" and self.rollback:
+            raise InputError("tuning: rollback is for Adam; L-BFGS has its own line search")
         if self.rollback and self.rollback <= 1.0:
             raise InputError(f"tuning: rollback {self.rollback}; use 0 (off) or a factor > 1")
 
@@ -711,7 +721,8 @@ class TuneResult:
       val_rmse: (V,) m, mean validation position RMSE there.
       val_rollouts: (V,) training flights used by then.
       val_gains: (V, 6, 3) the gains validated there (Gains.stack layout).
-      rollouts_used: training flights simulated (steps run x batch).
+      rollouts_used: training flights simulated (Adam: steps run x batch; L-BFGS: every
+        evaluation's flights).
       rollbacks: how many times `rollback` returned to the best gains.
       val_rollouts_used: validation flights simulated.
       steps_run: optimiser steps run.
@@ -744,6 +755,8 @@ def make_optimizer(config: TuneConfig) -> optax.GradientTransformation:
     """clip_by_global_norm, then Adam with a cosine-decayed step; a non-finite update is skipped.
     With config.rollback a final scale (`step_size` in the state, 1 at first) lets `tune` halve
     the step."""
+    if config.optimizer == "lbfgs":
+        return optax.lbfgs()
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.1)
     parts = [optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)]
     if config.rollback:
@@ -771,6 +784,30 @@ def make_train_step(config: TuneConfig, num_scenarios: int):
     return train_step
 
 
+def make_lbfgs_step(config: TuneConfig):
+    """Build `lbfgs_step(theta, opt_state, scenarios, conditions, inner=None) -> (theta,
+    opt_state, objective, grad_norm, evaluations)`: one L-BFGS step on the deterministic objective
+    of `scenarios` (B,) flown under `conditions` (B,), its zoom line search included;
+    `evaluations` counts the objective-and-gradient evaluations it made (the first step's extra
+    evaluation at the start point aside). Pure."""
+    loss_fn = make_batch_loss(config)
+    opt = make_optimizer(config)
+
+    def lbfgs_step(theta, opt_state, scenarios, conditions, inner=None):
+        def value_fn(th):
+            return loss_fn(th, scenarios, conditions, inner)[0]
+
+        value, grads = optax.value_and_grad_from_state(value_fn)(theta, state=opt_state)
+        updates, opt_state = opt.update(
+            grads, opt_state, theta, value=value, grad=grads, value_fn=value_fn
+        )
+        evaluations = optax.tree_utils.tree_get(opt_state, "num_linesearch_steps")
+        return (optax.apply_updates(theta, updates), opt_state, value, optax.tree.norm(grads),
+                evaluations)  # fmt: skip
+
+    return lbfgs_step
+
+
 def validation_conditions(key, config: TuneConfig, validation: ScenarioSet) -> Conditions:
     """The fixed (N, C) conditions validation flies under (C = config.val_conditions)."""
     shape = (len(validation), config.val_conditions)
@@ -785,8 +822,10 @@ def tune(
     validation: ScenarioSet | None = None,
     inner=None,
     progress: bool = False,
+    conditions: Conditions | None = None,
 ) -> TuneResult:
-    """Tune the 18 gains by Adam on the batch objective, keeping the best-validation gains.
+    """Tune the 18 gains by Adam (or L-BFGS, config.optimizer) on the batch objective, keeping the
+    best-validation gains.
 
     Host-level loop (Python early stopping), not jit/vmap-able; each step is one compiled call.
     Validation flies every validation scenario under config.val_conditions fixed conditions, over
@@ -801,8 +840,12 @@ def tune(
       validation: held-out scenarios (default: the training ones, over their whole length).
       inner: control.InnerLoopParams (default the course's).
       progress: show a tqdm progress bar on stderr.
+      conditions: L-BFGS only: (N, C) fixed conditions for the N training scenarios (e.g. a
+        random search's, RandomSearchResult.conditions, to minimise exactly its objective).
     """
     validation = train if validation is None else validation
+    if conditions is not None and config.optimizer != "lbfgs":
+        raise InputError("tuning: fixed conditions are for optimizer='lbfgs'")
     if train.num_samples != config.horizon:
         train = _recut(train, config.horizon)
     k_val, k_train = jax.random.split(key)
@@ -816,16 +859,49 @@ def tune(
     theta = params_from_gains(init_gains, config.zero_gain)
     opt = make_optimizer(config)
     opt_state = opt.init(theta)
-    step_fn = make_train_step(config, len(train))
-
+    lbfgs = config.optimizer == "lbfgs"
     t0 = time.perf_counter()
-    step_c = jax.jit(step_fn).lower(theta, opt_state, train.scenarios, k_train, inner).compile()
+    if lbfgs:
+        n = len(train)
+        if conditions is None:
+            shape = (n, max(1, config.batch // n))
+            conditions = draw_conditions(k_train, config, shape, config.horizon)
+        if jax.tree.leaves(conditions)[0].shape[0] != n:
+            raise InputError(f"tuning: conditions must have a leading axis of {n} scenarios")
+        per_cond = jax.tree.leaves(conditions)[0].shape[1]
+        flat_conds = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), conditions)
+        flat_scen = jax.tree.map(lambda x: jnp.repeat(x, per_cond, axis=0), train.scenarios)
+        flights_per_eval = n * per_cond
+        lbfgs_c = (
+            jax.jit(make_lbfgs_step(config))
+            .lower(theta, opt_state, flat_scen, flat_conds, inner)
+            .compile()
+        )
+
+        def step_c(theta, opt_state, _scenarios, _key, inner):
+            theta, opt_state, value, norm, evals = lbfgs_c(
+                theta, opt_state, flat_scen, flat_conds, inner
+            )
+            return theta, opt_state, value, norm, int(evals) * flights_per_eval
+    else:
+        adam_c = (
+            jax.jit(make_train_step(config, len(train)))
+            .lower(theta, opt_state, train.scenarios, k_train, inner)
+            .compile()
+        )
+
+        def step_c(theta, opt_state, scenarios, key, inner):
+            return (*adam_c(theta, opt_state, scenarios, key, inner), config.batch)
+
     val_c = jax.jit(val_rmse_fn).lower(theta, validation.scenarios, val_conds).compile()
     compile_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     best_theta, best_val = theta, float(val_c(theta, validation.scenarios, val_conds))
     best_state, step_size, rollbacks = opt_state, 1.0, 0
+    # L-BFGS evaluates the start point once before its first step.
+    flights = flights_per_eval if lbfgs else 0
+    val_flights = [0]
     best_step, bad, stopped = 0, 0, False
     losses, norms, val_steps, val_rmse = [], [], [0], [best_val]
     val_gains = [np.asarray(gains_from_params(theta).stack())]
@@ -836,13 +912,17 @@ def tune(
         bar = tqdm(total=config.steps, desc="tune", unit="step", leave=False)
     keys = jax.random.split(k_train, config.steps)
     for i in range(config.steps):
-        theta, opt_state, value, norm = step_c(theta, opt_state, train.scenarios, keys[i], inner)
+        theta, opt_state, value, norm, used = step_c(
+            theta, opt_state, train.scenarios, keys[i], inner
+        )
+        flights += used
         losses.append(float(value))
         norms.append(float(norm))
         step = i + 1
         if step % config.val_every == 0 or step == config.steps:
             rmse = float(val_c(theta, validation.scenarios, val_conds))
             val_steps.append(step)
+            val_flights.append(flights)
             val_rmse.append(rmse)
             val_gains.append(np.asarray(gains_from_params(theta).stack()))
             if rmse < best_val:
@@ -877,9 +957,9 @@ def tune(
         grad_norm=np.asarray(norms),
         val_steps=np.asarray(val_steps),
         val_rmse=np.asarray(val_rmse),
-        val_rollouts=np.asarray(val_steps) * config.batch,
+        val_rollouts=np.asarray(val_flights),
         val_gains=np.stack(val_gains),
-        rollouts_used=steps_run * config.batch,
+        rollouts_used=flights,
         rollbacks=rollbacks,
         val_rollouts_used=len(val_steps) * len(validation) * config.val_conditions,
         steps_run=steps_run,

@@ -171,6 +171,30 @@ def test_rollback_returns_to_the_best_gains_with_a_smaller_step(config, scenario
         tuning.TuneConfig(rollback=0.5)
 
 
+def test_lbfgs_descends_the_search_objective_and_counts_every_evaluation(config, scenarios):
+    # L-BFGS on exactly a random search's objective (its scenarios under its condition draws).
+    rs = tuning.random_search(scenarios, control.Gains.report(), jax.random.key(3), config,
+                              tuning.RandomSearchConfig(budget=4, conditions=1))
+    cfg = dataclasses.replace(config, optimizer="lbfgs", steps=3, val_every=1)
+    res = tuning.tune(scenarios, control.Gains.report(), jax.random.key(0), cfg, scenarios,
+                      conditions=rs.conditions)
+    per_eval = 2  # 2 scenarios x 1 condition
+    # One evaluation at the start, then at least one line-search evaluation per step.
+    assert res.rollouts_used % per_eval == 0 and res.rollouts_used >= per_eval * (1 + 3)
+    assert np.all(np.diff(res.val_rollouts) >= per_eval) and res.val_rollouts[-1] == (
+        res.rollouts_used)
+    # The line search only accepts decreases (Wolfe): the recorded objective falls monotonically,
+    # and it is the search's own objective, re-scored independently.
+    scored = tuning.score_candidates(res.val_gains, scenarios, rs.conditions, cfg)
+    np.testing.assert_allclose(scored[:-1], res.loss, rtol=1e-4)
+    assert np.all(np.diff(scored) <= 1e-6) and scored[-1] < scored[0]
+    with pytest.raises(InputError, match="lbfgs"):
+        tuning.tune(scenarios, control.Gains.report(), jax.random.key(0), config, scenarios,
+                    conditions=rs.conditions)
+    with pytest.raises(InputError, match="rollback"):
+        tuning.TuneConfig(optimizer="lbfgs", rollback=1.1)
+
+
 def test_random_search_is_the_best_of_its_candidates(config, scenarios):
     rs = tuning.RandomSearchConfig(budget=13, conditions=1, chunk=4)
     res = tuning.random_search(scenarios, control.Gains.report(), jax.random.key(3), config, rs)
