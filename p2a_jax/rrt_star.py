@@ -335,8 +335,9 @@ def _relax_costs(cost: jax.Array, edge: jax.Array, parent: jax.Array) -> jax.Arr
     """(B, N) costs after sweeping cost[i] = cost[parent[i]] + edge[i] until nothing changes.
 
     Nodes outside the rewired subtrees already hold exactly that value (it is how their cost was
-    computed), so the sweeps touch only the subtrees and stop after their height + 1 sweeps:
-    typically a few, where pointer doubling needs log2 of the whole tree's depth rounds.
+    computed), so only the subtrees change and the loop ends after the tallest one's height + 1
+    sweeps (about 16 for 16 planners on map3, measured). Each sweep is one gather, where pointer
+    doubling needs two per round and a depth pointer per node; measured faster per planner here.
 
     Args:
       cost: (B, N) m, exact except in the subtrees of rewired nodes; inf in unused slots.
