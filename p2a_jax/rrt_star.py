@@ -317,6 +317,17 @@ class _State(NamedTuple):
     key: jax.Array
 
 
+class _Proposal(NamedTuple):
+    """One planner's new sample before it joins the tree (n: the current stage's slots)."""
+
+    x_new: jax.Array  # (3,) m, the steered sample
+    sampled: jax.Array  # () bool, a free sample was drawn
+    nearest: jax.Array  # () int32
+    gap: jax.Array  # () m, |x_rand - x_nearest|
+    d2_new: jax.Array  # (n,) m^2, squared distances of the slots to x_new
+    in_ball: jax.Array  # (n,) bool, valid slots within the near radius of x_new
+
+
 def _nearest(d2: jax.Array, index_bits: int) -> jax.Array:
     """Index of the smallest of (N,) non-negative squared distances (inf allowed).
 
@@ -453,14 +464,6 @@ def make_planner(config: RRTStarConfig, mesh=None):
         free = geometry.points_free(cand, world) & ok
         x = cand[jnp.argmax(free)]
         return jnp.where(to_goal, goal, x), jnp.any(free) | to_goal
-
-    class _Proposal(NamedTuple):
-        x_new: jax.Array  # (3,) m, the steered sample
-        sampled: jax.Array  # () bool, a free sample was drawn
-        nearest: jax.Array  # () int32
-        gap: jax.Array  # () m, |x_rand - x_nearest|
-        d2_new: jax.Array  # (n,) m^2, squared distances of the slots to x_new
-        in_ball: jax.Array  # (n,) bool, valid slots within the near radius of x_new
 
     def draws(key, i0):
         """(RNG_CHUNK, attempts * 3 + 1) uniforms of iterations i0, i0 + 1, ...: iteration i
