@@ -7,10 +7,10 @@ in the same run.
 Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
 is imported), one 20 s flight (2000 steps) of `make_rollout` with its full log, and the cost of
-jax.grad of the tracking RMSE with respect to the 18 gains relative to the forward pass (one
-flight and a batch of 32; lax.scan's own autodiff and RolloutConfig.packed_vjp, which the
-grad_over_forward figure uses). JAX
-times are the best of --repeats steady-state calls, reported apart from compile time; the numpy
+the gradient of the tracking RMSE with respect to the 18 gains relative to the forward pass (one
+flight and a batch of 32) three ways: reverse mode with lax.scan's own autodiff, reverse mode with
+RolloutConfig.packed_vjp, and forward mode (jax.jacfwd, 18 tangents carried with the state);
+grad_over_forward is the fastest for one flight (grad_mode says which). JAX times are the best of --repeats steady-state calls, reported apart from compile time; the numpy
 loop is timed the same way and checked against the JAX flight.
 """
 
@@ -233,10 +233,30 @@ def main(argv=None) -> dict:
             if name == "packed" and label == "1":
                 grad_ok = all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(
                     run_timed(compiled, arg)[0]))  # fmt: skip
+    # Forward mode: 18 tangents pushed through the flight with the state (jax.jacfwd on the flat
+    # gains); one flight's gradient, and a batch's as per-flight forward-mode gradients.
+    def flat_loss(v):
+        return evaluate(control.Gains.unstack(v.reshape(6, 3)), ref, start, params, world,
+                        wind).pos_rmse
+
+    v1 = g1.stack().reshape(-1)
+    v32 = g32.stack().reshape(32, -1)
+    reverse_1 = np.asarray(run_timed(jax.jit(jax.grad(flat_loss)), v1)[0])
+    for label, fn, arg in (("1", jax.jacfwd(flat_loss), v1),
+                           ("32", jax.vmap(jax.jacfwd(flat_loss)), v32)):
+        compiled, c = compile_timed(fn, arg)
+        compile_grad[f"loss_grad_forward_mode_{label}"] = c
+        seconds = best_of(compiled, (arg,), max(args.repeats, 5))
+        grad_ms[f"grad_forward-mode_{label}"] = seconds * 1e3
+        if label == "1":
+            forward_mode_error = float(np.max(np.abs(np.asarray(run_timed(compiled, arg)[0])
+                                                     - reverse_1)))
     compile_s.update(compile_grad)
-    t_fwd, t_grad = grad_ms["forward_1"] / 1e3, grad_ms["grad_packed_1"] / 1e3
     ratios = {k[5:]: v / grad_ms["forward_" + k.rsplit("_", 1)[1]]
               for k, v in grad_ms.items() if k.startswith("grad_")}  # fmt: skip
+    # The headline: the fastest way to one flight's gradient.
+    grad_mode = min((k for k in ratios if k.endswith("_1")), key=ratios.get)
+    t_fwd, t_grad = grad_ms["forward_1"] / 1e3, grad_ms["grad_" + grad_mode] / 1e3
 
     # The numpy loop of the same model (a short flight; the rate is per step).
     n_np = min(args.numpy_steps, args.steps)
@@ -255,6 +275,8 @@ def main(argv=None) -> dict:
         "numpy_loop_steps_per_s": numpy_rate,
         "single_flight_20s_ms": single_s * 1e3 * 2000 / args.steps,
         "grad_over_forward": t_grad / t_fwd,
+        "grad_mode": grad_mode[:-2],
+        "forward_mode_vs_reverse_max_abs_diff": forward_mode_error,
         "devices": len(devices),
         "device_kind": devices[0].device_kind,
         "steps": args.steps,
@@ -270,8 +292,9 @@ def main(argv=None) -> dict:
     if "4096" in rates:
         results["speedup_4096_vs_numpy"] = rates["4096"] / numpy_rate
     print(f"  single flight (full log): {results['single_flight_20s_ms']:.1f} ms per 2000 steps")
-    print(f"  grad / forward (packed_vjp, one flight): {t_grad * 1e3:.1f} / {t_fwd * 1e3:.1f} ms = "
-          f"{results['grad_over_forward']:.1f}x (finite: {grad_ok})")  # fmt: skip
+    print(f"  grad / forward ({grad_mode[:-2]}, one flight): {t_grad * 1e3:.1f} / "
+          f"{t_fwd * 1e3:.1f} ms = {results['grad_over_forward']:.1f}x (packed reverse finite: "
+          f"{grad_ok}; forward vs reverse max |diff| {forward_mode_error:.1e})")  # fmt: skip
     for k, v in ratios.items():
         print(f"    grad {k:>10s}: {grad_ms['grad_' + k]:8.1f} ms  {v:5.1f}x its forward")
     print(f"  load average (1 min) at the end: {results['load_average_1min']:.2f}")

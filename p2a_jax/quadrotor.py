@@ -167,6 +167,21 @@ def quat_mul(p: jax.Array, q: jax.Array) -> jax.Array:
     )
 
 
+def quat_rate(q: jax.Array, omega: jax.Array) -> jax.Array:
+    """(4,) dq/dt = 0.5 q (x) (0, omega) for body rates omega (3,) rad/s, written out (the pure
+    quaternion's zero real part dropped)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    p, r, s = omega[0], omega[1], omega[2]
+    return 0.5 * jnp.stack(
+        [
+            -x * p - y * r - z * s,
+            w * p + y * s - z * r,
+            w * r - x * s + z * p,
+            w * s + x * r - y * p,
+        ]
+    )
+
+
 def quat_conj(q: jax.Array) -> jax.Array:
     """(4,) conjugate (the inverse of a unit quaternion)."""
     return q * jnp.asarray([1.0, -1.0, -1.0, -1.0], q.dtype)
@@ -262,7 +277,7 @@ def derivative(state: QuadState, u: jax.Array, params: QuadParams, wind_force: j
     acc = (thrust * quat_body_z(q) + wind_force) / params.mass - gravity
     w = state.omega
     domega = (torque - _cross(w, params.inertia * w)) / params.inertia
-    dq = 0.5 * quat_mul(q, jnp.concatenate([0.0 * w[:1], w]))
+    dq = quat_rate(q, w)
     dmotor = jnp.where(lag, (u - state.motor) / tau, 0.0 * u)
     return QuadState(pos=state.vel, vel=acc, quat=dq, omega=domega, motor=dmotor)
 

@@ -33,6 +33,7 @@ metrics or their gradients.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -281,8 +282,8 @@ def _safe_sqrt(x: jax.Array) -> jax.Array:
 
 def _sane(state: quad.QuadState, ref_pos: jax.Array, config: RolloutConfig) -> jax.Array:
     """() bool: finite and not running away."""
-    finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(state)])
+    finite = functools.reduce(
+        jnp.logical_and, [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(state)]
     )
     return (
         finite

@@ -146,6 +146,18 @@ def test_quaternion_helpers_match_rotation_matrices():
     np.testing.assert_allclose(quad.quat_to_yaw(quad.quat_from_yaw(0.7)), 0.7, atol=1e-6)
 
 
+def test_quaternion_rate_is_half_q_times_pure_omega():
+    # Against the general Hamilton product with the pure quaternion (0, omega), in float64 numpy:
+    # q (x) (0, w) = (-r . w, q_w w + r x w) for q = (q_w, r).
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        w = rng.normal(size=3)
+        expect = 0.5 * np.concatenate([[-q[1:] @ w], q[0] * w + np.cross(q[1:], w)])
+        got = np.asarray(quad.quat_rate(jnp.asarray(q, jnp.float32), jnp.asarray(w, jnp.float32)))
+        np.testing.assert_allclose(got, expect, rtol=1e-5, atol=1e-6)
+
+
 def test_motor_lag_is_first_order():
     tau = 0.05
     params = quad.QuadParams.tello(motor_tau=tau)
