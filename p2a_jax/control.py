@@ -282,18 +282,18 @@ class StepInfo:
 
 def _pid(err, mem: PIDState, kp, ki, kd, limit, alpha, dt):
     """One course PID step per axis: returns (clamped output, new memory, any-axis saturated)."""
-    raw_deriv = (err - mem.prev_err) / dt
+    raw_deriv = (err - mem.prev_err) * (1.0 / dt)
     deriv = alpha * raw_deriv + (1.0 - alpha) * mem.deriv
     integral = mem.integral + err * dt
     out = kp * err + kd * deriv + ki * integral
     saturated = jnp.any(jnp.abs(out) > limit)
-    new = PIDState(prev_err=err, deriv=deriv, integral=jnp.clip(integral, -limit, limit))
-    return jnp.clip(out, -limit, limit), new, saturated
+    new = PIDState(prev_err=err, deriv=deriv, integral=quad.clamp(integral, -limit, limit))
+    return quad.clamp(out, -limit, limit), new, saturated
 
 
 def _safe_norm(v: jax.Array) -> jax.Array:
     """|v| for (3,) v, with a finite gradient at v = 0."""
-    return jnp.sqrt(jnp.maximum(v[0] * v[0] + v[1] * v[1] + v[2] * v[2], 1e-12))
+    return jnp.sqrt(quad.at_least(v[0] * v[0] + v[1] * v[1] + v[2] * v[2], 1e-12))
 
 
 def tilt_quaternion(n: jax.Array) -> jax.Array:
@@ -301,7 +301,7 @@ def tilt_quaternion(n: jax.Array) -> jax.Array:
     normalise(1 + n_z, -n_y, n_x, 0). Finite (and with finite gradients) unless n = -e_z exactly."""
     one = 1.0 + n[2]
     q = jnp.stack([one, -n[1], n[0], jnp.zeros_like(one)])
-    return q * jax.lax.rsqrt(jnp.maximum(2.0 * one, 1e-12))
+    return q * jax.lax.rsqrt(quad.at_least(2.0 * one, 1e-12))
 
 
 def mix(throttle: jax.Array, torque: jax.Array) -> jax.Array:
@@ -364,14 +364,14 @@ def step(
     g = inner.gravity
     f = jnp.stack([acc_sp[0], acc_sp[1], acc_sp[2] + g])
     f_norm = _safe_norm(f)
-    q_sp = quad.quat_mul(tilt_quaternion(f / f_norm), quad.quat_from_yaw(ref_yaw))
-    throttle = inner.hover_throttle * f_norm / g
+    q_sp = quad.quat_mul(tilt_quaternion(f * (1.0 / f_norm)), quad.quat_from_yaw(ref_yaw))
+    throttle = inner.hover_throttle * f_norm * (1.0 / g)
     # Quaternion attitude P -> body-rate set-point.
     q_err = quad.quat_mul(quad.quat_conj(state.quat), q_sp)
     sign = jnp.where(q_err[0] >= 0.0, 1.0, -1.0)
     rate_raw = (2.0 / inner.att_tau) * sign * q_err[1:] * inner.att_scale
     rate_clamped = jnp.any(jnp.abs(rate_raw) > inner.rate_limit)
-    rate_sp = jnp.clip(rate_raw, -inner.rate_limit, inner.rate_limit)
+    rate_sp = quad.clamp(rate_raw, -inner.rate_limit, inner.rate_limit)
     # Body-rate PID -> normalised torques -> mixer.
     torque, rate_mem, torque_clamped = _pid(
         rate_sp - state.omega, ctrl.rate, inner.rate_kp, inner.rate_ki, inner.rate_kd,
@@ -379,7 +379,7 @@ def step(
     )
     raw_u = mix(throttle, torque)
     motor_clipped = jnp.any((raw_u < 0.0) | (raw_u > 1.0))
-    u = jnp.clip(raw_u, 0.0, 1.0)
+    u = quad.clamp(raw_u, 0.0, 1.0)
     info = StepInfo(
         vel_clamped=vel_clamped,
         acc_clamped=acc_clamped,

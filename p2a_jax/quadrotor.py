@@ -57,6 +57,20 @@ def _f32(x) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
+def clamp(x, lo, hi) -> jax.Array:
+    """jnp.clip(x, lo, hi) with a plain select as its derivative (1 inside, 0 outside).
+
+    jnp.clip / maximum / minimum split the derivative at exact ties, and their JVP rule builds
+    that with divisions; under jacfwd every such division became its own XLA CPU kernel per
+    control step (measured). The values are identical; only the derivative at a tie differs."""
+    return jnp.where(x < lo, lo, jnp.where(x > hi, hi, x))
+
+
+def at_least(x, lo) -> jax.Array:
+    """jnp.maximum(x, lo) for a floor that guards a division or root (see `clamp`)."""
+    return jnp.where(x > lo, x, lo)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class QuadParams:
@@ -221,7 +235,7 @@ def quat_to_yaw(q: jax.Array) -> jax.Array:
 
 def quat_normalize(q: jax.Array) -> jax.Array:
     """(4,) q / |q|, safe at |q| = 0 (returns a finite value with finite gradients)."""
-    return q * jax.lax.rsqrt(jnp.maximum(jnp.sum(q * q), 1e-12))
+    return q * jax.lax.rsqrt(at_least(jnp.sum(q * q), 1e-12))
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -238,7 +252,7 @@ def rotor_wrench(motor: jax.Array, params: QuadParams):
       thrust: () N along body +z.
       torque: (3,) N m, body frame.
     """
-    f = params.thrust_scale * params.max_rotor_thrust * jnp.clip(motor, 0.0, 1.0)  # (4,) N
+    f = params.thrust_scale * params.max_rotor_thrust * clamp(motor, 0.0, 1.0)  # (4,) N
     arms = params.arms
     # tau = sum r_i x (0, 0, f_i) = sum (y_i f_i, -x_i f_i, 0), plus the rotors' reaction torque.
     torque = jnp.stack(
@@ -274,11 +288,13 @@ def derivative(state: QuadState, u: jax.Array, params: QuadParams, wind_force: j
     thrust, torque = rotor_wrench(motor, params)
     q = state.quat
     gravity = params.gravity * jnp.asarray([0.0, 0.0, 1.0], q.dtype)
-    acc = (thrust * quat_body_z(q) + wind_force) / params.mass - gravity
+    # Multiplications by reciprocals of the (undifferentiated) parameters, not divisions: XLA's
+    # CPU backend keeps each division of the tangents (jax.jvp / jacfwd) as its own kernel.
+    acc = (thrust * quat_body_z(q) + wind_force) * (1.0 / params.mass) - gravity
     w = state.omega
-    domega = (torque - _cross(w, params.inertia * w)) / params.inertia
+    domega = (torque - _cross(w, params.inertia * w)) * (1.0 / params.inertia)
     dq = quat_rate(q, w)
-    dmotor = jnp.where(lag, (u - state.motor) / tau, 0.0 * u)
+    dmotor = jnp.where(lag, (u - state.motor) * (1.0 / tau), 0.0 * u)
     return QuadState(pos=state.vel, vel=acc, quat=dq, omega=domega, motor=dmotor)
 
 
@@ -297,7 +313,9 @@ def rk4_step(
     k2 = derivative(_axpy(0.5 * dt, k1, state), u, params, wind_force)
     k3 = derivative(_axpy(0.5 * dt, k2, state), u, params, wind_force)
     k4 = derivative(_axpy(dt, k3, state), u, params, wind_force)
-    incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2.0 * (b + c) + d) / 6.0, k1, k2, k3, k4)
+    incr = jax.tree_util.tree_map(
+        lambda a, b, c, d: (a + 2.0 * (b + c) + d) * (1.0 / 6.0), k1, k2, k3, k4
+    )
     new = _axpy(dt, incr, state)
     lag, _ = _lagged(params)
     return dataclasses.replace(
