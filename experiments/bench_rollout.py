@@ -10,7 +10,8 @@ is imported), one 20 s flight (2000 steps) of `make_rollout` with its full log, 
 the gradient of the tracking RMSE with respect to the 18 gains relative to the forward pass (one
 flight and a batch of 32) three ways: reverse mode with lax.scan's own autodiff, reverse mode with
 RolloutConfig.packed_vjp, and forward mode (jax.jacfwd, 18 tangents carried with the state);
-grad_over_forward is the fastest for one flight (grad_mode says which). JAX times are the best of --repeats steady-state calls, reported apart from compile time; the numpy
+grad_over_forward is the fastest for one flight (grad_mode says which). JAX times are the
+best of --repeats steady-state calls, reported apart from compile time; the numpy
 loop is timed the same way and checked against the JAX flight.
 """
 
@@ -231,8 +232,8 @@ def main(argv=None) -> dict:
             compile_grad[f"loss_grad_{name}_{label}"] = c
             grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), max(args.repeats, 5)) * 1e3
             if name == "packed" and label == "1":
-                grad_ok = all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(
-                    run_timed(compiled, arg)[0]))  # fmt: skip
+                reverse_1 = np.asarray(run_timed(compiled, arg)[0].stack()).reshape(-1)
+                grad_ok = bool(np.all(np.isfinite(reverse_1)))
     # Forward mode: 18 tangents pushed through the flight with the state (jax.jacfwd on the flat
     # gains); one flight's gradient, and a batch's as per-flight forward-mode gradients.
     def flat_loss(v):
@@ -241,7 +242,6 @@ def main(argv=None) -> dict:
 
     v1 = g1.stack().reshape(-1)
     v32 = g32.stack().reshape(32, -1)
-    reverse_1 = np.asarray(run_timed(jax.jit(jax.grad(flat_loss)), v1)[0])
     for label, fn, arg in (("1", jax.jacfwd(flat_loss), v1),
                            ("32", jax.vmap(jax.jacfwd(flat_loss)), v32)):
         compiled, c = compile_timed(fn, arg)

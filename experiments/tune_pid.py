@@ -140,17 +140,22 @@ def main(argv=None) -> int:
     # How soon each gradient run reached the big search's best, on held-out validation RMSE and on
     # the search's own objective (the training scenarios under its fixed condition draws).
     big_obj = big.best_objective
+    # Every gain set scored on the search's objective in one compiled call.
+    names = list(methods)
+    stacks = [g.val_gains for g in grads.values()] + [
+        np.asarray(methods[n][0].stack())[None] for n in names
+    ]
+    scores = np.split(
+        tuning.score_candidates(np.concatenate(stacks), train, big.conditions, config),
+        np.cumsum([len(x) for x in stacks])[:-1],
+    )
     reach_flights, reach_objective = {}, {}
-    for label, g in grads.items():
+    for (label, g), obj in zip(grads.items(), scores, strict=False):
         reach = np.flatnonzero(g.val_rmse <= big_best)
         reach_flights[label] = int(g.val_rollouts[reach[0]]) if reach.size else None
-        obj = tuning.score_candidates(g.val_gains, train, big.conditions, config)
         hit = np.flatnonzero(obj <= big_obj)
         reach_objective[label] = (int(g.val_rollouts[hit[0]]) if hit.size else None, obj)
-    objectives = {
-        name: float(tuning.score_candidates(gains.stack()[None], train, big.conditions, config)[0])
-        for name, (gains, _, _) in methods.items()
-    }
+    objectives = {n: float(x[0]) for n, x in zip(names, scores[len(grads):], strict=True)}
     for r in rows:
         r["train_objective"] = objectives[r["method"]]
 

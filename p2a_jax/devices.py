@@ -28,11 +28,14 @@ def use_all_cores(count: int | None = None) -> bool:
     flags = os.environ.get("XLA_FLAGS", "")
     if _FLAG in flags:
         return False
-    jax_mod = sys.modules.get("jax")
-    if jax_mod is not None:
-        from jax._src import xla_bridge
+    if "jax" in sys.modules:
+        try:  # not public API; if it moves, assume the backend may have started
+            from jax._src import xla_bridge
 
-        if xla_bridge.backends_are_initialized():
+            started = xla_bridge.backends_are_initialized()
+        except (ImportError, AttributeError):
+            started = True
+        if started:
             return False
     count = count or os.cpu_count() or 1
     os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={count}".strip()

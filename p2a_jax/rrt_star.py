@@ -487,7 +487,7 @@ def make_planner(config: RRTStarConfig, mesh=None):
         in_ball = valid & (d2_new <= radius * radius)
         return _Proposal(x_new, sampled, nearest, gap, d2_new, in_ball)
 
-    def near(p: _Proposal):
+    def near_in_ball(p: _Proposal):
         """The K nearest in-ball slots (K,) and which of them are real."""
         score, idx = jax.lax.top_k(jnp.where(p.in_ball, -p.d2_new, -jnp.inf), k_near)
         return idx, score > -jnp.inf
@@ -644,7 +644,7 @@ def make_planner(config: RRTStarConfig, mesh=None):
             p = jax.vmap(propose, in_axes=(None, None, None, None, 0, 0))(
                 world, frame, goal, gamma, u, s
             )
-            near_idx, near_ok = jax.vmap(near)(p)
+            near_idx, near_ok = jax.vmap(near_in_ball)(p)
             s, propagate = jax.vmap(extend, in_axes=(None, None, 0, 0, 0, 0))(
                 world, goal, s, p, near_idx, near_ok
             )
