@@ -3,6 +3,7 @@ per-step collision checks + online metrics) against a plain per-step numpy loop 
 in the same run.
 
     python experiments/bench_rollout.py [--batches 1 256 4096 16384] [--steps 2000] [--json FILE]
+    python experiments/bench_rollout.py --batches 1 --pin-one-core [--json FILE]
 
 Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
@@ -11,19 +12,29 @@ the gradient of the tracking RMSE with respect to the 18 gains relative to the f
 flight and a batch of 32) three ways: reverse mode with lax.scan's own autodiff, reverse mode with
 RolloutConfig.packed_vjp, and forward mode (jax.jacfwd, 18 tangents carried with the state);
 grad_over_forward is the fastest for one flight (grad_mode says which). JAX times are the
-best of --repeats steady-state calls, reported apart from compile time; the numpy
-loop is timed the same way and checked against the JAX flight.
+best of --repeats steady-state calls (--grad-repeats for the gradient table), reported apart from
+compile time; the numpy loop is timed the same way and checked against the JAX flight.
+
+One flight is a chain of tiny kernels, and on this 2-core machine its forward pass runs at either
+~3.5 ms or ~7 ms per 2000 steps depending on how the runtime's threads land on the cores (both
+modes seen in one process; the forward-mode gradient barely changes, ~30-34 ms). --pin-one-core
+pins the process to one core before JAX starts, which holds the fast mode: use it (with
+--batches 1) for the one-flight figures and grad_over_forward; the batch rows need every core.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
+if "--pin-one-core" in sys.argv[1:]:
+    # Before JAX starts its threads, so they all inherit the mask.
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     # Must precede the JAX import: one XLA CPU device per core, so a sharded batch uses both.
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        + f" --xla_force_host_platform_device_count={len(os.sched_getaffinity(0))}"
     ).strip()
 
 import argparse  # noqa: E402
@@ -169,8 +180,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 256, 4096, 16384])
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--grad-repeats", type=int, default=15,
+                        help="best of this many calls for each entry of the gradient table")
     parser.add_argument("--numpy-steps", type=int, default=400, help="steps of the numpy loop")
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--pin-one-core", action="store_true",
+                        help="run on one core (for the one-flight and gradient timings)")
     args = parser.parse_args(argv)
 
     devices = jax.devices()
@@ -227,10 +242,10 @@ def main(argv=None) -> dict:
             if name == "plain":  # the forward passes, once
                 compiled, c = compile_timed(fn, arg)
                 compile_grad[f"loss_forward_{label}"] = c
-                grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), max(args.repeats, 5)) * 1e3
+                grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
             compiled, c = compile_timed(jax.grad(fn), arg)
             compile_grad[f"loss_grad_{name}_{label}"] = c
-            grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), max(args.repeats, 5)) * 1e3
+            grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
             if name == "packed" and label == "1":
                 reverse_1 = np.asarray(run_timed(compiled, arg)[0].stack()).reshape(-1)
                 grad_ok = bool(np.all(np.isfinite(reverse_1)))
@@ -246,7 +261,7 @@ def main(argv=None) -> dict:
                            ("32", jax.vmap(jax.jacfwd(flat_loss)), v32)):
         compiled, c = compile_timed(fn, arg)
         compile_grad[f"loss_grad_forward_mode_{label}"] = c
-        seconds = best_of(compiled, (arg,), max(args.repeats, 5))
+        seconds = best_of(compiled, (arg,), args.grad_repeats)
         grad_ms[f"grad_forward-mode_{label}"] = seconds * 1e3
         if label == "1":
             forward_mode_error = float(np.max(np.abs(np.asarray(run_timed(compiled, arg)[0])
@@ -278,6 +293,7 @@ def main(argv=None) -> dict:
         "grad_mode": grad_mode[:-2],
         "forward_mode_vs_reverse_max_abs_diff": forward_mode_error,
         "devices": len(devices),
+        "pinned_to_one_core": args.pin_one_core,
         "device_kind": devices[0].device_kind,
         "steps": args.steps,
         "forward_loss_ms": t_fwd * 1e3,
