@@ -5,7 +5,12 @@ tracking RMSE on a third, held-out test split (other speeds, shapes, waypoints a
 randomised conditions (and nominal ones), plus flights used and wall time. Also: how many flights
 the gradient method needed to reach the random search's best validation RMSE.
 
-    .venv/bin/python experiments/tune_pid.py [--steps 100] [--batch 16] [--out results/tune_pid]
+    .venv/bin/python experiments/tune_pid.py [--seeds 0 1 2] [--steps 100] [--out results/tune_pid]
+
+Each seed draws its own training, validation and test references (random splines and map paths)
+and conditions; rankings on one split can flip on another, so the closing table aggregates the
+seeds: mean test RMSE, the spread of the improvement over the report's gains, crashes, and how
+many held-out references got worse than with the report's gains.
 """
 
 from __future__ import annotations
@@ -23,24 +28,12 @@ from p2a_jax import control, io, plotting, tuning
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
-    ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
-    ap.add_argument("--lbfgs-steps", type=int, default=30)
-    ap.add_argument("--rollback", type=float, default=1.1,
-                    help="TuneConfig.rollback of the second gradient run")
-    ap.add_argument("--test-conditions", type=int, default=8)
-    ap.add_argument("--out", default="results/tune_pid")
-    ap.add_argument("--json", help="also write the summary here")
-    args = ap.parse_args(argv)
-
+def run_seed(seed: int, args):
+    """Every method on one seed's references: (summary dict, the Adam TuneResult, the big
+    search's validation curve (flights, RMSE))."""
     t0 = time.perf_counter()
     sets = {
-        s: tuning.build_references(FAMILIES, s, args.seed) for s in ("train", "validation", "test")
+        s: tuning.build_references(FAMILIES, s, seed) for s in ("train", "validation", "test")
     }
     length = max(sc.reference.num_samples for named in sets.values() for _, sc in named)
     train, val, test = (
@@ -51,7 +44,7 @@ def main(argv=None) -> int:
         f"validation {val.names}, test {test.names}"
     )
     config = tuning.TuneConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr)
-    key = jax.random.key(args.seed)
+    key = jax.random.key(seed)
     report = control.Gains.report()
 
     grads = {}
@@ -130,6 +123,7 @@ def main(argv=None) -> int:
                 test_rmse_nominal_m=float(nom.pos_rmse.mean()),
                 worst_test_rmse_m=float(st.pos_rmse.max()),
                 crashes=int(st.crashed.sum()),
+                references_worse=int(np.sum(per_ref[name] > per_ref["report"])),
                 flights=used,
                 wall_s=wall,
                 val_rmse_m=val_rmse(gains),
@@ -161,13 +155,13 @@ def main(argv=None) -> int:
 
     print(
         f"\n{'method':26s} {'test RMSE':>10s} {'nominal':>8s} {'worst':>7s} {'x report':>8s} "
-        f"{'crash':>5s} {'flights':>8s} {'wall s':>7s}"
+        f"{'crash':>5s} {'worse':>5s} {'flights':>8s} {'wall s':>7s}"
     )
     for r in rows:
         print(
             f"{r['method']:26s} {r['test_rmse_m']:10.4f} {r['test_rmse_nominal_m']:8.4f} "
             f"{r['worst_test_rmse_m']:7.3f} {base / r['test_rmse_m']:8.2f} {r['crashes']:5d} "
-            f"{r['flights']:8d} {r['wall_s']:7.1f}"
+            f"{r['references_worse']:5d} {r['flights']:8d} {r['wall_s']:7.1f}"
         )
     print(f"\n{'test reference':16s} " + " ".join(f"{m[:14]:>14s}" for m in per_ref))
     for i, n in enumerate(test.names):
@@ -191,6 +185,7 @@ def main(argv=None) -> int:
     print("training objective (the search's draws): "
           + ", ".join(f"{k} {v:.4f}" for k, v in objectives.items()))
     summary = dict(
+        seed=seed,
         rows=rows,
         per_reference={k: v for k, v in per_ref.items()},
         test_names=test.names,
@@ -206,23 +201,77 @@ def main(argv=None) -> int:
         tuned_gains={k: g.gains.to_dict() for k, g in grads.items()},
         worse_references=worse,
     )
+    return summary, grad, curves[list(curves)[-1]]
+
+
+def summarise(runs: dict) -> dict:
+    """Aggregate per-seed summaries: per method, the mean test RMSE, the improvement over the
+    report's gains (mean, least, most), crashes and held-out references worse than the report's."""
+    methods = [r["method"] for r in next(iter(runs.values()))[0]["rows"]]
+    table = []
+    for m in methods:
+        rmse, ratio, crashes, worse, flights = [], [], 0, 0, []
+        for summary, _, _ in runs.values():
+            row = next(r for r in summary["rows"] if r["method"] == m)
+            base = summary["rows"][0]["test_rmse_m"]
+            rmse.append(row["test_rmse_m"])
+            ratio.append(base / row["test_rmse_m"])
+            crashes += row["crashes"]
+            worse += row["references_worse"]
+            flights.append(row["flights"])
+        table.append(dict(
+            method=m, test_rmse_m=float(np.mean(rmse)), vs_report_mean=float(np.mean(ratio)),
+            vs_report_min=float(np.min(ratio)), vs_report_max=float(np.max(ratio)),
+            crashes=crashes, references_worse=worse, flights_mean=float(np.mean(flights)),
+        ))  # fmt: skip
+    seeds = list(runs)
+    n_refs = len(next(iter(runs.values()))[0]["test_names"])
+    print(f"\nover seeds {seeds} ({n_refs} test references x {len(seeds)} seeds):")
+    print(f"{'method':38s} {'test RMSE':>9s} {'x report mean (min-max)':>24s} {'crash':>5s} "
+          f"{'worse':>5s} {'flights':>8s}")  # fmt: skip
+    for r in table:
+        spread = f"{r['vs_report_mean']:.2f} ({r['vs_report_min']:.2f}-{r['vs_report_max']:.2f})"
+        print(f"{r['method']:38s} {r['test_rmse_m']:9.4f} {spread:>24s} {r['crashes']:5d} "
+              f"{r['references_worse']:5d} {r['flights_mean']:8.0f}")  # fmt: skip
+    reach = {
+        seed: summary["gradient_flights_to_reach_objective"] for seed, (summary, _, _) in runs.items()
+    }
+    return dict(seeds=seeds, table=table, gradient_flights_to_reach_objective=reach,
+                search_flights={seed: s["search_flights"] for seed, (s, _, _) in runs.items()})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
+    ap.add_argument("--lbfgs-steps", type=int, default=30)
+    ap.add_argument("--rollback", type=float, default=1.1,
+                    help="TuneConfig.rollback of the second gradient run")
+    ap.add_argument("--test-conditions", type=int, default=8)
+    ap.add_argument("--out", default="results/tune_pid")
+    ap.add_argument("--json", help="also write the summary here")
+    args = ap.parse_args(argv)
+
+    runs = {seed: run_seed(seed, args) for seed in args.seeds}
+    aggregate = summarise(runs)
     with io.output_dir(args.out) as out:
-        io.write_json(out / "summary.json", summary)
-        control.save_gains(out / "gains_gradient.json", grad.gains)
-        label = list(curves)[-1]
-        plotting.plot_tuning(
-            out / "tuning.png",
-            grad.loss,
-            grad.val_steps,
-            grad.val_rmse,
-            best_step=grad.best_step,
-            search_rollouts=curves[label][0],
-            search_rmse=curves[label][1],
-            batch=config.batch,
-            title="gradient (Adam) vs random search: validation RMSE",
-        )
+        for seed, (summary, grad, curve) in runs.items():
+            folder = out / f"seed{seed}"
+            folder.mkdir()
+            io.write_json(folder / "summary.json", summary)
+            control.save_gains(folder / "gains_gradient.json", grad.gains)
+            plotting.plot_tuning(
+                folder / "tuning.png", grad.loss, grad.val_steps, grad.val_rmse,
+                best_step=grad.best_step, search_rollouts=curve[0], search_rmse=curve[1],
+                batch=args.batch, title=f"gradient (Adam) vs random search: validation RMSE, "
+                f"seed {seed}",
+            )  # fmt: skip
+        io.write_json(out / "summary.json", aggregate)
     if args.json:
-        io.write_json(Path(args.json), summary)
+        io.write_json(Path(args.json), aggregate)
     print(f"wrote {args.out}/")
     return 0
 

@@ -512,15 +512,24 @@ def _sample_min_snap(waypoints, durations, mask, times):
     return spline.evaluate(traj, times)[:3]
 
 
-def _min_snap_reference(waypoints, durations, dt=0.01):
-    """Sample the min-snap spline through waypoints (n + 1, 3) with durations (n,) s at dt."""
+@jax.jit
+def _min_snap_limits_factor(waypoints, durations, mask, v_max, a_max):
+    return spline.limits_factor(spline.min_snap(waypoints, durations, mask), v_max, a_max)
+
+
+def _min_snap_reference(waypoints, durations, dt=0.01, limits=None):
+    """Sample the min-snap spline through waypoints (n + 1, 3) with durations (n,) s at dt;
+    with limits = (v_max, a_max), first stretched in time (spline.limits_factor) until its peak
+    speed and acceleration respect them."""
     waypoints = np.asarray(waypoints, np.float32)
     n = waypoints.shape[0] - 1
     cap = max(_SPLINE_SEGMENTS, 1 << (n - 1).bit_length())
     padded, mask = spline.pad_path(waypoints, cap)
     dur = np.zeros(cap, np.float32)
     dur[:n] = durations
-    total = float(np.sum(durations))
+    if limits is not None:
+        dur *= float(_min_snap_limits_factor(padded, dur, mask, *map(np.float32, limits)))
+    total = float(np.sum(dur))
     t = _times(total, dt)
     size = max(_SPLINE_SAMPLES, 1 << (len(t) - 1).bit_length())
     tt = np.full(size, total, np.float32)
@@ -597,12 +606,15 @@ def course_reference(path):
 
 def random_spline(key, num_waypoints=5, box=((-3, -3, 0.5), (3, 3, 3)), v_max=2.0, a_max=2.0):
     """A min-snap spline through `num_waypoints` uniform random points in `box` (open space), times
-    from a trapezoidal profile at v_max, a_max. Returns (Reference, duration)."""
+    from a trapezoidal profile at v_max, a_max, then stretched until the spline's own peak speed
+    and acceleration respect v_max and a_max (the min-snap curve overshoots the trapezoid's
+    profile: by up to 3.3x in acceleration on the splines this module used to draw). Returns
+    (Reference, duration)."""
     lo, hi = np.asarray(box[0], np.float32), np.asarray(box[1], np.float32)
     u = np.asarray(jax.random.uniform(key, (num_waypoints, 3)))
     pts = lo + u * (hi - lo)
     durations = spline.allocate_times_trapezoidal(jnp.asarray(pts), v_max, a_max)
-    return _min_snap_reference(pts, np.asarray(durations))
+    return _min_snap_reference(pts, np.asarray(durations), limits=(v_max, a_max))
 
 
 def random_map_path(key, world: World, num_waypoints=4, v_max=1.2, a_max=1.0, margin=0.3):
@@ -685,8 +697,11 @@ def build_references(names, split: str = "train", seed: int = 0) -> list[tuple[s
                          (2.5, 1.5, 3.0, 18.0, 1.0)][v]  # fmt: skip
                 items = [("helix", helix(*shape, start=(0, 0, 0.5)))]
         elif name == "spline":
-            ks = jax.random.split(jax.random.fold_in(key, 1), 2)
-            speeds = [(1.0, 1.0), (1.5, 1.2)] if v == 0 else [(1.2, 1.0), (1.4, 1.2)]
+            # (v_max m/s, a_max m/s^2): a gentle spline and fast ones at the acceleration limit
+            # of the mission's fast candidates (mission.MissionConfig: 4 m/s, up to 4 m/s^2).
+            speeds = [[(1.0, 1.0), (4.0, 3.5), (4.0, 3.5)], [(1.5, 1.5), (4.0, 3.5)],
+                      [(1.2, 1.2), (4.0, 3.5)]][v]  # fmt: skip
+            ks = jax.random.split(jax.random.fold_in(key, 1), len(speeds))
             items = [
                 (f"spline{i}", random_spline(k, 5, v_max=vm, a_max=am))
                 for i, (k, (vm, am)) in enumerate(zip(ks, speeds, strict=True))

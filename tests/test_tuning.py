@@ -69,6 +69,18 @@ def test_flight_matches_rollout_evaluate(config, scenarios):
     assert not bool(mine.diverged) and not bool(mine.crashed)
 
 
+def test_random_spline_respects_its_limits():
+    """Stretched until the sampled spline's peaks meet v_max and a_max (the unstretched min-snap
+    curve overshoots the trapezoid's acceleration by 1.5-3x), and no further."""
+    for seed in range(3):
+        ref, duration = tuning.random_spline(jax.random.key(seed), 5, v_max=1.5, a_max=2.0)
+        speed = np.linalg.norm(np.asarray(ref.vel), axis=1).max()
+        acc = np.linalg.norm(np.asarray(ref.acc), axis=1).max()
+        assert speed <= 1.5 * 1.01 and acc <= 2.0 * 1.02
+        assert max(speed / 1.5, np.sqrt(acc / 2.0)) > 0.97
+        assert ref.num_samples == int(round(duration / 0.01)) + 1
+
+
 def test_gradient_matches_central_differences(config, scenarios):
     """d objective / d theta (whole flight, no truncation) against central differences."""
     loss = tuning.make_batch_loss(config, steps=STEPS, window=0)
