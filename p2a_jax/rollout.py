@@ -176,10 +176,11 @@ class RolloutConfig:
         unchanged (15 ms); unroll >= 4 compiles for minutes under jax.grad.
       packed_vjp: give each step a custom VJP (jax.custom_vjp around jax.vjp of the step) that
         stores the step's residuals in one flat array per dtype instead of the ~170 separate
-        stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding),
-        measured 1.3x faster jax.grad on a CPU for one flight and for a batch of 32. Reverse mode
-        only: jax.jvp / jacfwd through the flight then raise (leave it off for forward mode).
-        Exclusive with remat.
+        stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding).
+        Measured 1.3x faster jax.grad on a CPU while the divergence freeze still selected the
+        controller's memory; since that went, slower (one flight on one core 48-68 vs 44 ms, a
+        batch of 32 328 vs 287 ms). Reverse mode only: jax.jvp / jacfwd through the flight then
+        raise (leave it off for forward mode). Exclusive with remat.
     """
 
     steps: int
