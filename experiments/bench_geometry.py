@@ -16,8 +16,9 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import AxisType, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
+from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.geometry import segments_free
 from p2a_jax.timing import best_of, compile_timed
 from p2a_jax.world import make_world
@@ -65,8 +66,8 @@ def main(argv=None):
     a_np = rng.uniform(0, 30, (n, 3)).astype(np.float32)
     b_np = (a_np + rng.uniform(-1.5, 1.5, (n, 3))).astype(np.float32)
     sharding = NamedSharding(
-        jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,)),
-        PartitionSpec("batch"),
+        make_mesh(devices),
+        PartitionSpec(AXIS),
     )
     a = jax.device_put(jnp.asarray(a_np), sharding)
     b = jax.device_put(jnp.asarray(b_np), sharding)

@@ -27,18 +27,16 @@ from __future__ import annotations
 import os
 import sys
 
+from p2a_jax.devices import use_all_cores
+
 if "--pin-one-core" in sys.argv[1:]:
-    # Before JAX starts its threads, so they all inherit the mask.
+    # Before JAX starts its threads, so they all inherit the mask (argparse below documents it).
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    # Must precede the JAX import: one XLA CPU device per core, so a sharded batch uses both.
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={len(os.sched_getaffinity(0))}"
-    ).strip()
+use_all_cores()  # before JAX starts: one XLA CPU device per usable core
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
@@ -47,11 +45,12 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
-from p2a_jax import control, io  # noqa: E402
+from p2a_jax import control, io, timing  # noqa: E402
 from p2a_jax import quadrotor as quad  # noqa: E402
 from p2a_jax import rollout as ro  # noqa: E402
+from p2a_jax.devices import AXIS, make_mesh  # noqa: E402
 from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
 
 MP_CSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "MP.csv"
@@ -166,7 +165,7 @@ def helix_reference(steps: int, dt: float) -> ro.Reference:
 
 
 def best_of(compiled, args, repeats: int) -> float:
-    return min(run_timed(compiled, *args)[1] for _ in range(repeats))
+    return timing.best_of(functools.partial(compiled, *args), repeats)
 
 
 def batched_gains(batch: int, seed: int = 0) -> control.Gains:
@@ -189,7 +188,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     devices = jax.devices()
-    mesh = Mesh(np.asarray(devices), ("batch",))
+    mesh = make_mesh(devices)
     dt = 0.01
     ref = helix_reference(args.steps, dt)
     config = ro.RolloutConfig(steps=args.steps, dt=dt)
@@ -207,7 +206,7 @@ def main(argv=None) -> dict:
     for batch in args.batches:
         gains = batched_gains(batch)
         if batch % len(devices) == 0 and batch > 1:
-            gains = jax.device_put(gains, NamedSharding(mesh, PartitionSpec("batch")))
+            gains = jax.device_put(gains, NamedSharding(mesh, PartitionSpec(AXIS)))
         fargs = (gains, ref, start, params, world, wind)
         compiled, c = compile_timed(batched, *fargs)
         seconds = best_of(compiled, fargs, args.repeats)

@@ -20,7 +20,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import time  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -28,7 +27,7 @@ import numpy as np  # noqa: E402
 from scipy.interpolate import CubicSpline  # noqa: E402
 
 from p2a_jax import spline  # noqa: E402
-from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
+from p2a_jax.timing import best_of, compile_timed, run_timed  # noqa: E402
 
 
 def numpy_min_snap(waypoints: np.ndarray, durations: np.ndarray) -> np.ndarray:
@@ -81,15 +80,6 @@ def numpy_evaluate(coeffs: np.ndarray, durations: np.ndarray, t: np.ndarray):
         out.append(val)
         c = c[:, 1:] * np.arange(1, k)[None, :, None]
     return out
-
-
-def best_of(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main(argv=None):

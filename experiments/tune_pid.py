@@ -233,11 +233,14 @@ def summarise(runs: dict) -> dict:
         spread = f"{r['vs_report_mean']:.2f} ({r['vs_report_min']:.2f}-{r['vs_report_max']:.2f})"
         print(f"{r['method']:38s} {r['test_rmse_m']:9.4f} {spread:>24s} {r['crashes']:5d} "
               f"{r['references_worse']:5d} {r['flights_mean']:8.0f}")  # fmt: skip
-    reach = {
-        seed: summary["gradient_flights_to_reach_objective"] for seed, (summary, _, _) in runs.items()
-    }
-    return dict(seeds=seeds, table=table, gradient_flights_to_reach_objective=reach,
-                search_flights={seed: s["search_flights"] for seed, (s, _, _) in runs.items()})
+    summaries = {seed: summary for seed, (summary, _, _) in runs.items()}
+    return dict(
+        seeds=seeds, table=table,
+        gradient_flights_to_reach_objective={
+            seed: s["gradient_flights_to_reach_objective"] for seed, s in summaries.items()
+        },
+        search_flights={seed: s["search_flights"] for seed, s in summaries.items()},
+    )  # fmt: skip
 
 
 def main(argv=None) -> int:

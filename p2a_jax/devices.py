@@ -20,7 +20,8 @@ _FLAG = "--xla_force_host_platform_device_count"
 
 
 def use_all_cores(count: int | None = None) -> bool:
-    """Ask XLA for `count` (default: one per CPU core) host devices, by XLA_FLAGS.
+    """Ask XLA for `count` (default: one per CPU core this process may run on) host devices, by
+    XLA_FLAGS.
 
     Only possible before JAX initialises its backends; afterwards, or when XLA_FLAGS already sets
     the count, nothing changes. Returns whether the flag was set here.
@@ -37,9 +38,17 @@ def use_all_cores(count: int | None = None) -> bool:
             started = True
         if started:
             return False
-    count = count or os.cpu_count() or 1
+    count = count or _usable_cores()
     os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={count}".strip()
     return True
+
+
+def _usable_cores() -> int:
+    """Cores in this process's CPU affinity mask (taskset, cgroups), else os.cpu_count()."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def make_mesh(devices=None):
