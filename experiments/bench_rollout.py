@@ -3,7 +3,7 @@ per-step collision checks + online metrics) against a plain per-step numpy loop 
 in the same run.
 
     python experiments/bench_rollout.py [--batches 1 256 4096 16384] [--steps 2000] [--json FILE]
-    python experiments/bench_rollout.py --batches 1 --pin-one-core [--json FILE]
+    python experiments/bench_rollout.py --batches 1 --pin-one-core [--json FILE] [--xla-defaults]
 
 Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
@@ -20,6 +20,9 @@ One flight is a chain of tiny kernels, and on this 2-core machine its forward pa
 modes seen in one process; the forward-mode gradient barely changes, ~30-34 ms). --pin-one-core
 pins the process to one core before JAX starts, which holds the fast mode: use it (with
 --batches 1) for the one-flight figures and grad_over_forward; the batch rows need every core.
+
+Everything is compiled with rollout.compiler_options(), what the project's commands use;
+--xla-defaults compiles with XLA's defaults instead (the baseline for those options).
 """
 
 from __future__ import annotations
@@ -185,10 +188,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--pin-one-core", action="store_true",
                         help="run on one core (for the one-flight and gradient timings)")
+    parser.add_argument("--xla-defaults", action="store_true",
+                        help="compile with XLA's default options instead of "
+                             "rollout.compiler_options() (the baseline for those options)")
     args = parser.parse_args(argv)
 
     devices = jax.devices()
     mesh = make_mesh(devices)
+    xla_options = {} if args.xla_defaults else ro.compiler_options()
     dt = 0.01
     ref = helix_reference(args.steps, dt)
     config = ro.RolloutConfig(steps=args.steps, dt=dt)
@@ -197,7 +204,7 @@ def main(argv=None) -> dict:
     world = ro.open_world(ref.pos)
     wind = jnp.zeros(3)
     print(f"device: {len(devices)} x {devices[0].device_kind} ({devices[0].platform}), "
-          f"{args.steps} steps at {dt} s")  # fmt: skip
+          f"{args.steps} steps at {dt} s, compiler options {xla_options or 'XLA defaults'}")  # fmt: skip
 
     # Batched flights with online metrics (the sweep / tuning workload).
     evaluate = ro.make_evaluate(config)
@@ -208,7 +215,7 @@ def main(argv=None) -> dict:
         if batch % len(devices) == 0 and batch > 1:
             gains = jax.device_put(gains, NamedSharding(mesh, PartitionSpec(AXIS)))
         fargs = (gains, ref, start, params, world, wind)
-        compiled, c = compile_timed(batched, *fargs)
+        compiled, c = compile_timed(batched, *fargs, compiler_options=xla_options)
         seconds = best_of(compiled, fargs, args.repeats)
         rates[str(batch)] = batch * args.steps / seconds
         compile_s[f"evaluate_{batch}"] = c
@@ -217,7 +224,7 @@ def main(argv=None) -> dict:
 
     # One 20 s flight with the full log (what `p2a track` / `p2a fly` run).
     one = (control.Gains.report(), ref, start, params, world, wind)
-    compiled, c = compile_timed(ro.make_rollout(config), *one)
+    compiled, c = compile_timed(ro.make_rollout(config), *one, compiler_options=xla_options)
     compile_s["simulate_1"] = c
     single_s = best_of(compiled, one, max(args.repeats, 5))
     log = run_timed(compiled, *one)[0]
@@ -239,10 +246,10 @@ def main(argv=None) -> dict:
 
         for label, fn, arg in (("1", loss, g1), ("32", batch_loss, g32)):
             if name == "plain":  # the forward passes, once
-                compiled, c = compile_timed(fn, arg)
+                compiled, c = compile_timed(fn, arg, compiler_options=xla_options)
                 compile_grad[f"loss_forward_{label}"] = c
                 grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
-            compiled, c = compile_timed(jax.grad(fn), arg)
+            compiled, c = compile_timed(jax.grad(fn), arg, compiler_options=xla_options)
             compile_grad[f"loss_grad_{name}_{label}"] = c
             grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
             if name == "packed" and label == "1":
@@ -258,7 +265,7 @@ def main(argv=None) -> dict:
     v32 = g32.stack().reshape(32, -1)
     for label, fn, arg in (("1", jax.jacfwd(flat_loss), v1),
                            ("32", jax.vmap(jax.jacfwd(flat_loss)), v32)):
-        compiled, c = compile_timed(fn, arg)
+        compiled, c = compile_timed(fn, arg, compiler_options=xla_options)
         compile_grad[f"loss_grad_forward_mode_{label}"] = c
         seconds = best_of(compiled, (arg,), args.grad_repeats)
         grad_ms[f"grad_forward-mode_{label}"] = seconds * 1e3
@@ -293,6 +300,7 @@ def main(argv=None) -> dict:
         "forward_mode_vs_reverse_max_abs_diff": forward_mode_error,
         "devices": len(devices),
         "pinned_to_one_core": args.pin_one_core,
+        "compiler_options": xla_options,
         "device_kind": devices[0].device_kind,
         "steps": args.steps,
         "forward_loss_ms": t_fwd * 1e3,

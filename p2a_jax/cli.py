@@ -205,7 +205,9 @@ def _cmd_track(args) -> int:
     )
     simulate = ro.make_rollout(config)
     flight_args = (gains, reference, init, params, world, wind)
-    compiled, compile_s = compile_timed(simulate, *flight_args)
+    compiled, compile_s = compile_timed(
+        simulate, *flight_args, compiler_options=ro.compiler_options()
+    )
     log, run_s = run_timed(compiled, *flight_args)
     m = jax.device_get(ro.metrics(log, reference, config))
     device = jax.devices()[0].platform

@@ -338,7 +338,7 @@ def fly(
     evaluate = _speed_evaluator(rollout_config)
     args = (gains, refs, init, params, world, wind)
     progress(f"speeds     flying {len(speeds)} candidate speeds {speeds} m/s at once ...")
-    compiled, compile_s = compile_timed(evaluate, *args)
+    compiled, compile_s = compile_timed(evaluate, *args, compiler_options=ro.compiler_options())
     batch, run_s = run_timed(compiled, *args)
     timings["speeds_compile"], timings["speeds"] = compile_s, run_s
     batch = jax.device_get(batch)
@@ -383,7 +383,7 @@ def fly(
     rollout_config = dataclasses.replace(rollout_config, steps=steps)
     simulate = _simulator(rollout_config)
     fargs = (gains, ref, init, params, world, wind)
-    compiled, compile_s = compile_timed(simulate, *fargs)
+    compiled, compile_s = compile_timed(simulate, *fargs, compiler_options=ro.compiler_options())
     log, run_s = run_timed(compiled, *fargs)
     timings["flight_compile"], timings["flight"] = compile_s, run_s
     log = jax.device_get(log)

@@ -171,15 +171,16 @@ class RolloutConfig:
       remat: recompute each step in the backward pass instead of storing its intermediates
         (jax.checkpoint on the scan body): memory O(steps x carry) instead of O(steps x step
         intermediates) for gradients of large batches; slower gradients on a CPU (measured).
-      unroll: scan unroll factor (a speed knob; results are identical). Measured on one core:
-        one flight's forward pass 2.5 ms with 2 against 3.1 ms with 1, its forward-mode gradient
-        unchanged (15 ms); unroll >= 4 compiles for minutes under jax.grad.
+      unroll: scan unroll factor (a speed knob; results are identical). Measured on one core
+        with `compiler_options()`, one 2000-step flight: forward pass 2.7 / 2.3-2.6 / 2.2 ms with
+        1 / 2 / 3, its forward-mode gradient 10.4 / 9.8 / 10.9 ms; unroll >= 4 compiles for
+        minutes under jax.grad.
       packed_vjp: give each step a custom VJP (jax.custom_vjp around jax.vjp of the step) that
         stores the step's residuals in one flat array per dtype instead of the ~170 separate
         stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding).
         Measured 1.3x faster jax.grad on a CPU while the divergence freeze still selected the
-        controller's memory; since that went, slower (one flight on one core 48-68 vs 44 ms, a
-        batch of 32 328 vs 287 ms). Reverse mode only: jax.jvp / jacfwd through the flight then
+        controller's memory; since that went, slower (one flight on one core 39 vs 37 ms, a
+        batch of 32 230 vs 185 ms, with `compiler_options()`). Reverse mode only: jax.jvp / jacfwd through the flight then
         raise (leave it off for forward mode). Exclusive with remat.
     """
 
@@ -194,6 +195,32 @@ class RolloutConfig:
     remat: bool = False
     unroll: int = 1
     packed_vjp: bool = False
+
+
+#: XLA options for compiling flights on a CPU (see `compiler_options`).
+CPU_COMPILER_OPTIONS = {
+    # The classic elemental fusion emitter: the per-step kernels of forward-mode tangents run
+    # faster than with the newer fusion emitters.
+    "xla_cpu_use_fusion_emitters": False,
+    # AVX-512-wide vectors where the CPU has them (the 18 tangents of a forward-mode gradient).
+    "xla_cpu_prefer_vector_width": 512,
+    # Region-analysis copy insertion: fewer copies of the loop carry per step.
+    "xla_cpu_copy_insertion_use_region_analysis": True,
+}
+
+
+def compiler_options() -> dict:
+    """XLA compiler options for jit-compiling flights on the default backend: pass them as
+    `jax.jit(fn, compiler_options=compiler_options())`. Speed only; results agree to float32
+    rounding.
+
+    On a CPU, `CPU_COMPILER_OPTIONS`. Measured on this project's 2-core Xeon (one core, one 2000
+    step flight, best of 9): forward pass 3.05 -> 2.7-2.8 ms, its forward-mode gradient over the 18
+    gains 14.6 -> 10.2 ms, reverse mode 43.5 -> 36.5 ms. Per compilation rather than in XLA_FLAGS
+    because the same options make the planner's loop compile 4x slower (1.7 -> 7.8 s). Elsewhere
+    (GPU), none.
+    """
+    return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
 # ----------------------------------------------------------------------------- results

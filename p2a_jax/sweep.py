@@ -28,7 +28,10 @@ from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.errors import InputError
 
 
-def sharded_map(fn, inputs, chunk: int = 1024, mesh: Mesh | None = None, vectorized=False):
+def sharded_map(
+    fn, inputs, chunk: int = 1024, mesh: Mesh | None = None, vectorized=False,
+    compiler_options=None,
+):  # fmt: skip
     """Map `fn` over the leading axis of `inputs`, chunk by chunk, sharded over the mesh.
 
     Host-level (the chunk loop); each chunk is one compiled call (compiled once: every chunk has
@@ -40,6 +43,7 @@ def sharded_map(fn, inputs, chunk: int = 1024, mesh: Mesh | None = None, vectori
       chunk: items per call, rounded up to a multiple of the device count.
       mesh: default make_mesh().
       vectorized: fn already takes a batch.
+      compiler_options: XLA options for the compiled call (e.g. rollout.compiler_options()).
 
     Returns:
       fn's outputs stacked over the N items, as numpy arrays.
@@ -57,7 +61,9 @@ def sharded_map(fn, inputs, chunk: int = 1024, mesh: Mesh | None = None, vectori
     chunk = -(-min(chunk, n) // devices) * devices
     sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     batched = fn if vectorized else jax.vmap(fn)
-    call = jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
+    call = jax.jit(
+        batched, in_shardings=sharding, out_shardings=sharding, compiler_options=compiler_options
+    )
     outs = []
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
@@ -177,6 +183,7 @@ def sweep_gains(
       crashed.
     """
     from p2a_jax import tuning
+    from p2a_jax.rollout import compiler_options
 
     config = tuning.TuneConfig() if config is None else config
     seeds = np.asarray(seeds, np.int64).reshape(-1)
@@ -202,7 +209,7 @@ def sweep_gains(
         ri.reshape(-1).astype(np.int32),
         seeds[si.reshape(-1)].astype(np.uint32),
     )
-    stats = sharded_map(one, items, chunk=chunk, mesh=mesh)
+    stats = sharded_map(one, items, chunk=chunk, mesh=mesh, compiler_options=compiler_options())
     columns = {"gain": items[0], "scenario": items[1], "seed": items[2]}
     for f in dataclasses.fields(stats):
         columns[f.name] = np.asarray(getattr(stats, f.name)).astype(np.float64)

@@ -7,15 +7,16 @@ import time
 import jax
 
 
-def compile_timed(fn, *args, **kwargs):
-    """Lower and compile `jax.jit(fn)` for these arguments.
+def compile_timed(fn, *args, compiler_options=None, **kwargs):
+    """Lower and compile `jax.jit(fn, compiler_options=compiler_options)` for these arguments
+    (`compiler_options`: XLA options, e.g. rollout.compiler_options() for flights).
 
     Returns:
       (compiled, seconds): the compiled executable (call it with the same args) and the compile time
       (near zero when the persistent compilation cache already holds it).
     """
     start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args, **kwargs).compile()
+    compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args, **kwargs).compile()
     return compiled, time.perf_counter() - start
 
 

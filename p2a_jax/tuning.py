@@ -50,7 +50,13 @@ import optax
 from p2a_jax import control, geometry, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
-from p2a_jax.rollout import Reference, gust_wind, make_reference, reference_from_course
+from p2a_jax.rollout import (
+    Reference,
+    compiler_options,
+    gust_wind,
+    make_reference,
+    reference_from_course,
+)
 from p2a_jax.world import World, inflate, make_world, pad_blocks
 
 #: The report's tuning ladder, in order of difficulty.
@@ -887,7 +893,7 @@ def tune(
         flat_scen = jax.tree.map(lambda x: jnp.repeat(x, per_cond, axis=0), train.scenarios)
         flights_per_eval = n * per_cond
         lbfgs_c = (
-            jax.jit(make_lbfgs_step(config))
+            jax.jit(make_lbfgs_step(config), compiler_options=compiler_options())
             .lower(theta, opt_state, flat_scen, flat_conds, inner)
             .compile()
         )
@@ -899,7 +905,7 @@ def tune(
             return theta, opt_state, value, norm, int(evals) * flights_per_eval
     else:
         adam_c = (
-            jax.jit(make_train_step(config, len(train)))
+            jax.jit(make_train_step(config, len(train)), compiler_options=compiler_options())
             .lower(theta, opt_state, train.scenarios, k_train, inner)
             .compile()
         )
@@ -907,7 +913,7 @@ def tune(
         def step_c(theta, opt_state, scenarios, key, inner):
             return (*adam_c(theta, opt_state, scenarios, key, inner), config.batch)
 
-    val_c = jax.jit(val_rmse_fn).lower(theta, validation.scenarios, val_conds).compile()
+    val_c = jax.jit(val_rmse_fn, compiler_options=compiler_options()).lower(theta, validation.scenarios, val_conds).compile()
     compile_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -995,7 +1001,7 @@ def _recut(scenarios: ScenarioSet, steps: int) -> ScenarioSet:
 
 @functools.lru_cache(maxsize=8)
 def _jitted_evaluator(config: TuneConfig, steps: int):
-    return jax.jit(make_evaluator(config, steps))
+    return jax.jit(make_evaluator(config, steps), compiler_options=compiler_options())
 
 
 def evaluate_gains(
@@ -1111,7 +1117,8 @@ def score_candidates(
     compared with the search's on its own terms. Host-level (one compiled call)."""
     if train.num_samples != config.horizon:
         train = _recut(train, config.horizon)
-    values = jax.jit(_make_scorer(train, conditions, config, inner))(jnp.asarray(candidates))
+    scorer = _make_scorer(train, conditions, config, inner)
+    values = jax.jit(scorer, compiler_options=compiler_options())(jnp.asarray(candidates))
     return np.where(np.isfinite(values), np.asarray(values), np.inf)
 
 
@@ -1147,7 +1154,7 @@ def random_search(
     padded = -(-num // chunk) * chunk
     cand_p = jnp.concatenate([cand, jnp.broadcast_to(cand[:1], (padded - num,) + cand.shape[1:])])
     t0 = time.perf_counter()
-    score_c = jax.jit(score).lower(cand_p[:chunk]).compile()
+    score_c = jax.jit(score, compiler_options=compiler_options()).lower(cand_p[:chunk]).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     chunks = range(0, padded, chunk)

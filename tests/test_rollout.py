@@ -181,6 +181,33 @@ def test_packed_vjp_gives_the_plain_gradient():
         )
 
 
+def test_compiler_options_change_speed_not_results():
+    """rollout.compiler_options() (what the project compiles flights with) against XLA's
+    defaults: the same flight metrics and forward-mode gradient to float32 rounding, with a wall
+    and a start offset so the collision and PID paths are exercised."""
+    steps = 80
+    ref = _line_reference(steps=steps, length=0.3)
+    start = quad.rest_state(np.asarray(ref.pos[0]) + [0.04, -0.03, 0.02])
+    wall = make_world(BIG.boundary, [[0.6, -1.0, 0.0, 1.0, 1.0, 2.0]])
+    evaluate = ro.make_evaluate(ro.RolloutConfig(steps=steps))
+
+    def loss(v):
+        m = evaluate(control.Gains.unstack(v.reshape(6, 3)), ref, start, PARAMS, wall, NO_WIND)
+        return jnp.stack([m.pos_rmse, m.vel_rmse, m.min_clearance, m.saturated_fraction])
+
+    v = _gains(pos_ki=[0.1, 0.2, 0.1], vel_kd=[0.05] * 3).stack().reshape(-1)
+    options = ro.compiler_options()
+    assert options == (ro.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {})
+    results = [
+        (jax.jit(loss, compiler_options=o)(v), jax.jit(jax.jacfwd(loss), compiler_options=o)(v))
+        for o in (None, options)
+    ]
+    (m0, j0), (m1, j1) = results
+    np.testing.assert_allclose(m1, m0, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(j1, j0, rtol=1e-4, atol=1e-6)
+    assert float(jnp.max(jnp.abs(j0[0]))) > 1e-3
+
+
 # ----------------------------------------------------------------------------- collisions
 
 
