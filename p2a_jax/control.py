@@ -89,14 +89,18 @@ class Gains:
         return load_gains(path)
 
     def stack(self) -> jax.Array:
-        """(6, 3) rows in GAIN_NAMES order (for optimisers and tables)."""
-        return jnp.stack([getattr(self, n) for n in GAIN_NAMES])
+        """(..., 6, 3): rows in GAIN_NAMES order (for optimisers and tables); a batch of gain
+        settings with (..., 3) leaves gives a batch of stacks."""
+        return jnp.stack([getattr(self, n) for n in GAIN_NAMES], axis=-2)
 
     @classmethod
     def unstack(cls, array) -> Gains:
-        """Inverse of `stack`: (6, 3) -> Gains (works under jit, vmap and grad)."""
+        """Inverse of `stack`: (..., 6, 3) -> Gains with (..., 3) leaves, so a (K, 6, 3) batch
+        of stacks gives a batch of K gain settings (works under jit, vmap and grad)."""
         array = jnp.asarray(array)
-        return cls(*(array[i] for i in range(len(GAIN_NAMES))))
+        if array.shape[-2:] != (len(GAIN_NAMES), 3):
+            raise ValueError(f"Gains.unstack: expected (..., 6, 3), got {array.shape}")
+        return cls(*(array[..., i, :] for i in range(len(GAIN_NAMES))))
 
     def to_dict(self) -> dict[str, list[float]]:
         """{name: [x, y, z]} of plain floats (host side; not under jit)."""

@@ -51,6 +51,19 @@ def test_report_gains_are_the_seed_reports():
     np.testing.assert_array_equal(control.Gains.unstack(g.stack()).pos_kd, g.pos_kd)
 
 
+def test_unstack_keeps_leading_batch_axes():
+    """A (K, 6, 3) batch of stacks unstacks to K gain settings, row by row (not to the first six
+    rows of the batch) and stacks back, and a wrong shape is refused."""
+    stacks = np.arange(2 * 4 * 6 * 3, dtype=np.float32).reshape(2, 4, 6, 3)
+    batch = control.Gains.unstack(stacks)
+    assert batch.vel_kp.shape == (2, 4, 3)
+    for i, name in enumerate(control.GAIN_NAMES):
+        np.testing.assert_array_equal(getattr(batch, name), stacks[..., i, :])
+    np.testing.assert_array_equal(batch.stack(), stacks)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 6, 3\)"):
+        control.Gains.unstack(np.zeros((3, 6)))
+
+
 def test_pid_matches_a_hand_worked_sequence():
     """kp 2, ki 1, kd 0.5, limit 1, dt 0.1, alpha 0.25, errors 0.2, 0.4, 0.8."""
     mem = control.PIDState.zeros()
