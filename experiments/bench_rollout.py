@@ -204,7 +204,8 @@ def main(argv=None) -> dict:
     world = ro.open_world(ref.pos)
     wind = jnp.zeros(3)
     print(f"device: {len(devices)} x {devices[0].device_kind} ({devices[0].platform}), "
-          f"{args.steps} steps at {dt} s, compiler options {xla_options or 'XLA defaults'}")  # fmt: skip
+          f"{args.steps} steps at {dt} s")  # fmt: skip
+    print(f"compiler options: {xla_options or 'XLA defaults'}")
 
     # Batched flights with online metrics (the sweep / tuning workload).
     evaluate = ro.make_evaluate(config)

@@ -180,8 +180,9 @@ class RolloutConfig:
         stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding).
         Measured 1.3x faster jax.grad on a CPU while the divergence freeze still selected the
         controller's memory; since that went, slower (one flight on one core 39 vs 37 ms, a
-        batch of 32 230 vs 185 ms, with `compiler_options()`). Reverse mode only: jax.jvp / jacfwd through the flight then
-        raise (leave it off for forward mode). Exclusive with remat.
+        batch of 32 230 vs 185 ms, with `compiler_options()`). Reverse mode only: jax.jvp /
+        jacfwd through the flight then raise (leave it off for forward mode). Exclusive with
+        remat.
     """
 
     steps: int

@@ -913,7 +913,11 @@ def tune(
         def step_c(theta, opt_state, scenarios, key, inner):
             return (*adam_c(theta, opt_state, scenarios, key, inner), config.batch)
 
-    val_c = jax.jit(val_rmse_fn, compiler_options=compiler_options()).lower(theta, validation.scenarios, val_conds).compile()
+    val_c = (
+        jax.jit(val_rmse_fn, compiler_options=compiler_options())
+        .lower(theta, validation.scenarios, val_conds)
+        .compile()
+    )
     compile_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
