@@ -15,9 +15,9 @@ grad_over_forward is the fastest for one flight (grad_mode says which). JAX time
 best of --repeats steady-state calls (--grad-repeats for the gradient table), reported apart from
 compile time; the numpy loop is timed the same way and checked against the JAX flight.
 
-One flight is a chain of tiny kernels, and on this 2-core machine its forward pass runs at either
-~3.5 ms or ~7 ms per 2000 steps depending on how the runtime's threads land on the cores (both
-modes seen in one process; the forward-mode gradient barely changes, ~30-34 ms). --pin-one-core
+One flight is a chain of tiny kernels, and on this 2-core machine it runs up to 2x slower when the
+runtime's threads land on both cores (forward pass ~3 ms or ~7 ms per 2000 steps, both modes seen
+in one process; the forward-mode gradient 10 ms pinned, 18-24 ms unpinned). --pin-one-core
 pins the process to one core before JAX starts, which holds the fast mode: use it (with
 --batches 1) for the one-flight figures and grad_over_forward; the batch rows need every core.
 
