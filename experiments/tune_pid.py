@@ -43,7 +43,8 @@ def run_seed(seed: int, args):
         f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
         f"validation {val.names}, test {test.names}"
     )
-    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr)
+    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr,
+                               gain_margin=args.gain_margin)
     key = jax.random.key(seed)
     report = control.Gains.report()
 
@@ -247,6 +248,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
+    ap.add_argument("--gain-margin", type=float, default=0.0, help="TuneConfig.gain_margin")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")

@@ -286,7 +286,7 @@ def _cmd_tune(args) -> int:
     start = time.perf_counter()
     config = tuning.TuneConfig(
         steps=args.steps, batch=args.batch, horizon=args.horizon, learning_rate=args.lr,
-        window=args.window,
+        window=args.window, gain_margin=args.gain_margin,
     )  # fmt: skip
     init = _load_gains_arg(args.init)
     val_names = args.validation or args.references
@@ -398,6 +398,11 @@ def _add_tune(sub) -> None:
     p.add_argument("--horizon", type=int, default=600, help="control steps per flight (600)")
     p.add_argument("--window", type=int, default=200, help="truncated-BPTT window (200)")
     p.add_argument("--lr", type=float, default=0.015, help="Adam learning rate (default 0.015)")
+    p.add_argument(
+        "--gain-margin", type=float, default=0.0,
+        help="fly every other training flight with the gains (1 + this) times higher "
+        "(default 0: off; 0.5 generalised best over tune_pid's ten seeds)",
+    )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/tune", help="output folder (default runs/tune)")

@@ -112,6 +112,11 @@ class TuneConfig:
         best-validated gains and optimiser state and halve the step (0: off). The objective
         keeps improving as the gains approach the stability boundary and then falls off a cliff;
         rolling back lets the descent creep along the edge instead of stopping at the first fall.
+      gain_margin: fly every other training flight with all 18 gains (1 + gain_margin) times
+        higher (0: off), so the objective prices gains whose stability edge lies close above
+        them, like a classical gain margin. Off by default; measured over tune_pid's ten seeds
+        (README): 0.5 meets ">= 3.5x, none worse" on 6 of 10 seeds against 5 for 0, mean 3.17x
+        against 2.78x, 2 test references worse in all against 5.
     """
 
     steps: int = 100
@@ -139,6 +144,7 @@ class TuneConfig:
     runaway_distance: float = 20.0
     rollback: float = 0.0
     optimizer: str = "adam"
+    gain_margin: float = 0.0
 
     def __post_init__(self):
         positive = ("steps", "batch", "horizon", "val_every", "val_conditions")
@@ -161,6 +167,8 @@ class TuneConfig:
             raise InputError("tuning: rollback is for Adam; L-BFGS has its own line search")
         if self.rollback and self.rollback <= 1.0:
             raise InputError(f"tuning: rollback {self.rollback}; use 0 (off) or a factor > 1")
+        if not 0.0 <= self.gain_margin <= 10.0:
+            raise InputError(f"tuning: gain_margin {self.gain_margin}; use 0 (off) to 10")
 
 
 # ----------------------------------------------------------------------------- pytrees
@@ -408,13 +416,22 @@ def make_batch_loss(config: TuneConfig, steps: int | None = None, window: int | 
 
     theta: (6, 3) log-gains; scenarios: Scenario with leading (B,); conditions: leading (B,).
     steps: flight length (default config.horizon). Pure; differentiate with jax.grad.
+    With config.gain_margin, flights 1, 3, 5, ... of the batch fly the gains times
+    (1 + gain_margin).
     """
     steps = config.horizon if steps is None else steps
     flight = make_flight(config, steps, window)
 
     def loss(theta, scenarios, conditions, inner=None):
         gains = gains_from_params(theta)
-        stats = jax.vmap(flight, in_axes=(None, 0, 0, None))(gains, scenarios, conditions, inner)
+        if config.gain_margin:
+            batch = jax.tree.leaves(conditions)[0].shape[0]
+            scale = jnp.where(jnp.arange(batch) % 2 == 1, 1.0 + config.gain_margin, 1.0)
+            gains = jax.tree.map(lambda g: scale[:, None] * g[None], gains)
+            fly = jax.vmap(flight, in_axes=(0, 0, 0, None))
+        else:
+            fly = jax.vmap(flight, in_axes=(None, 0, 0, None))
+        stats = fly(gains, scenarios, conditions, inner)
         return objective(stats.loss, config), stats
 
     return loss

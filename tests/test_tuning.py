@@ -102,6 +102,34 @@ def test_gradient_matches_central_differences(config, scenarios):
     assert np.abs(grad).max() > 0
 
 
+def test_gain_margin_flies_every_other_flight_with_higher_gains(config, scenarios):
+    """gain_margin m: the batch objective is the mean of flight 0 at the gains and flight 1 at
+    (1 + m) times the gains, each flown alone by make_flight; m = 0 is the plain loss; bad m is
+    refused."""
+    conds = jax.tree.map(
+        lambda x: jnp.stack([x, x]), _offset_conditions(STEPS, (0.05, -0.02, 0.01))
+    )
+    theta = tuning.params_from_gains(control.Gains.report(), 0.1)
+    margin = dataclasses.replace(config, gain_margin=0.5)
+    value, stats = jax.jit(tuning.make_batch_loss(margin, steps=STEPS, window=0))(
+        theta, scenarios.scenarios, conds
+    )
+    flight = jax.jit(tuning.make_flight(config, STEPS, 0))
+    pick = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    gains = tuning.gains_from_params(theta)
+    higher = jax.tree.map(lambda g: 1.5 * g, gains)
+    j0 = flight(gains, pick(scenarios.scenarios, 0), pick(conds, 0)).loss
+    j1 = flight(higher, pick(scenarios.scenarios, 1), pick(conds, 1)).loss
+    np.testing.assert_allclose(stats.loss, [j0, j1], rtol=1e-5)
+    np.testing.assert_allclose(value, 0.5 * (j0 + j1), rtol=1e-5)  # config.loss == "mean"
+    plain = tuning.make_batch_loss(config, steps=STEPS, window=0)(theta, scenarios.scenarios, conds)
+    j1_plain = flight(gains, pick(scenarios.scenarios, 1), pick(conds, 1)).loss
+    np.testing.assert_allclose(plain[1].loss, [j0, j1_plain], rtol=1e-5)
+    assert abs(float(j1) - float(j1_plain)) > 1e-6 * abs(float(j1_plain))
+    with pytest.raises(InputError, match="gain_margin"):
+        tuning.TuneConfig(gain_margin=-0.1)
+
+
 def test_gains_stay_positive_and_round_trip():
     theta = jnp.asarray(np.linspace(-30.0, 10.0, 18).reshape(6, 3), jnp.float32)
     gains = tuning.gains_from_params(theta).stack()
