@@ -218,7 +218,7 @@ def compiler_options() -> dict:
     On a CPU, `CPU_COMPILER_OPTIONS`. Measured on this project's 2-core Xeon (bench_rollout.py
     --pin-one-core against --xla-defaults, one 2000-step flight): forward pass 3.0-3.1 -> 2.7-2.8
     ms, its forward-mode gradient over the 18 gains 14.7-14.9 -> 10.2-10.4 ms, reverse mode
-    41-42 -> 37-38 ms. Per compilation rather than in XLA_FLAGS because the same options make the
+    41-42 -> 37-38 ms. Per compilation rather than in XLA_FLAGS because there the first two make the
     planner's loop compile 4x slower (1.7 -> 7.8 s). Elsewhere (GPU), none.
     """
     return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
