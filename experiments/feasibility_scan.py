@@ -20,29 +20,22 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tune_pid import scoring_conditions, seed_splits
 
 from p2a_jax import control, tuning
 from p2a_jax.rollout import compiler_options
-
-FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 
 
 def scan_seed(seed: int, args) -> dict:
     """Per-reference mean test RMSE of the report's gains and of every candidate on one seed."""
     t0 = time.perf_counter()
-    named = {s: tuning.build_references(FAMILIES, s, seed) for s in ("train", "validation", "test")}
-    # tune_pid pads every split to the longest reference of the three; the same here, so the
-    # flights (and their conditions) are the ones tune_pid scores.
-    length = max(sc.reference.num_samples for refs in named.values() for _, sc in refs)
-    test = tuning.stack_scenarios(named["test"], length)
+    _, _, test = seed_splits(seed)  # tune_pid's splits and test conditions: the flights it scores
     config = tuning.TuneConfig()
-    conds = tuning.draw_conditions(
-        jax.random.fold_in(jax.random.key(seed), 99), config, (len(test), 8), length
-    )
+    conds = scoring_conditions(seed, test, 8, config)
     conds = jax.tree.map(lambda x: x[:, : args.conditions], conds)
-    evaluate = tuning.make_evaluator(config, length)
+    evaluate = tuning.make_evaluator(config, test.num_samples)
     per_ref = jax.jit(
-        jax.vmap(lambda g: evaluate(g, test.scenarios, conds).pos_rmse.mean(1)),
+        jax.vmap(lambda g, sc, c: evaluate(g, sc, c).pos_rmse.mean(1), in_axes=(0, None, None)),
         compiler_options=compiler_options(),
     )
     report = control.Gains.report()
@@ -52,7 +45,8 @@ def scan_seed(seed: int, args) -> dict:
     )
     stacks = np.concatenate([np.asarray(report.stack())[None], cands])  # row 0: the report's
     rmse = np.concatenate([
-        np.asarray(per_ref(control.Gains.unstack(jnp.asarray(stacks[i:i + args.chunk]))))
+        np.asarray(per_ref(control.Gains.unstack(jnp.asarray(stacks[i:i + args.chunk])),
+                           test.scenarios, conds))
         for i in range(0, len(stacks), args.chunk)
     ])  # fmt: skip
     base, rmse, stacks = rmse[0], rmse[1:], stacks[1:]

@@ -28,17 +28,28 @@ from p2a_jax import control, io, plotting, tuning
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 
 
-def run_seed(seed: int, args):
-    """Every method on one seed's references: (summary dict, the Adam TuneResult, the big
-    search's validation curve (flights, RMSE))."""
-    t0 = time.perf_counter()
+def seed_splits(seed: int):
+    """One seed's (train, validation, test) ScenarioSets, all padded to the longest reference of
+    the three (one flight length, so each evaluation compiles once)."""
     sets = {
         s: tuning.build_references(FAMILIES, s, seed) for s in ("train", "validation", "test")
     }
     length = max(sc.reference.num_samples for named in sets.values() for _, sc in named)
-    train, val, test = (
-        tuning.stack_scenarios(sets[s], length) for s in ("train", "validation", "test")
-    )
+    return tuple(tuning.stack_scenarios(sets[s], length) for s in ("train", "validation", "test"))
+
+
+def scoring_conditions(seed: int, test, count: int, config: tuning.TuneConfig):
+    """The (len(test), count) randomised conditions a seed's test split is scored under."""
+    key = jax.random.fold_in(jax.random.key(seed), 99)
+    return tuning.draw_conditions(key, config, (len(test), count), test.num_samples)
+
+
+def run_seed(seed: int, args):
+    """Every method on one seed's references: (summary dict, the Adam TuneResult, the big
+    search's validation curve (flights, RMSE))."""
+    t0 = time.perf_counter()
+    train, val, test = seed_splits(seed)
+    length = test.num_samples
     print(
         f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
         f"validation {val.names}, test {test.names}"
@@ -99,9 +110,7 @@ def run_seed(seed: int, args):
         rm = [val_rmse(control.Gains.unstack(rs.candidates[i])) for i in improved]
         curves[label] = (rs.rollouts[improved], np.asarray(rm))
 
-    test_conds = tuning.draw_conditions(
-        jax.random.fold_in(key, 99), config, (len(test), args.test_conditions), length
-    )
+    test_conds = scoring_conditions(seed, test, args.test_conditions, config)
     nominal = jax.tree.map(
         lambda x: np.broadcast_to(x, (len(test), 1) + x.shape), tuning.nominal_conditions(length)
     )
