@@ -26,6 +26,7 @@ import numpy as np
 from p2a_jax import control, io, plotting, tuning
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
+TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gains, none worse
 
 
 def seed_splits(seed: int):
@@ -218,10 +219,11 @@ def summarise(runs: dict) -> dict:
     """Aggregate per-seed summaries: per method, the mean test RMSE, the improvement over the
     report's gains (mean, least, most), crashes and held-out references worse than the report's."""
     methods = [r["method"] for r in next(iter(runs.values()))[0]["rows"]]
+    seeds = list(runs)
     table = []
     for m in methods:
-        rmse, ratio, crashes, worse, flights = [], [], 0, 0, []
-        for summary, _, _ in runs.values():
+        rmse, ratio, crashes, worse, flights, met = [], [], 0, 0, [], []
+        for seed, (summary, _, _) in runs.items():
             row = next(r for r in summary["rows"] if r["method"] == m)
             base = summary["rows"][0]["test_rmse_m"]
             rmse.append(row["test_rmse_m"])
@@ -229,20 +231,27 @@ def summarise(runs: dict) -> dict:
             crashes += row["crashes"]
             worse += row["references_worse"]
             flights.append(row["flights"])
+            if ratio[-1] >= TARGET_RATIO and row["references_worse"] == 0:
+                met.append(seed)
         table.append(dict(
             method=m, test_rmse_m=float(np.mean(rmse)), vs_report_mean=float(np.mean(ratio)),
-            vs_report_min=float(np.min(ratio)), vs_report_max=float(np.max(ratio)),
+            vs_report_median=float(np.median(ratio)), vs_report_min=float(np.min(ratio)),
+            vs_report_max=float(np.max(ratio)), vs_report=[float(r) for r in ratio],
             crashes=crashes, references_worse=worse, flights_mean=float(np.mean(flights)),
+            seeds_meeting_targets=met,
         ))  # fmt: skip
-    seeds = list(runs)
     n_refs = len(next(iter(runs.values()))[0]["test_names"])
     print(f"\nover seeds {seeds} ({n_refs} test references x {len(seeds)} seeds):")
-    print(f"{'method':38s} {'test RMSE':>9s} {'x report mean (min-max)':>24s} {'crash':>5s} "
-          f"{'worse':>5s} {'flights':>8s}")  # fmt: skip
+    print(f"{'method':38s} {'test RMSE':>9s} {'x report mean (min-max)':>24s} {'median':>6s} "
+          f"{'crash':>5s} {'worse':>5s} {'met':>5s} {'flights':>8s}")  # fmt: skip
     for r in table:
         spread = f"{r['vs_report_mean']:.2f} ({r['vs_report_min']:.2f}-{r['vs_report_max']:.2f})"
-        print(f"{r['method']:38s} {r['test_rmse_m']:9.4f} {spread:>24s} {r['crashes']:5d} "
-              f"{r['references_worse']:5d} {r['flights_mean']:8.0f}")  # fmt: skip
+        met = f"{len(r['seeds_meeting_targets'])}/{len(seeds)}"
+        print(f"{r['method']:38s} {r['test_rmse_m']:9.4f} {spread:>24s} "
+              f"{r['vs_report_median']:6.2f} {r['crashes']:5d} {r['references_worse']:5d} "
+              f"{met:>5s} {r['flights_mean']:8.0f}")  # fmt: skip
+    print(f"met: seeds with >= {TARGET_RATIO}x lower mean test RMSE than the report's gains and "
+          "no test reference worse")
     summaries = {seed: summary for seed, (summary, _, _) in runs.items()}
     return dict(
         seeds=seeds, table=table,

@@ -411,19 +411,17 @@ def objective(losses: jax.Array, config: TuneConfig) -> jax.Array:
     return jnp.mean(losses)
 
 
-def make_batch_loss(config: TuneConfig, steps: int | None = None, window: int | None = None):
-    """Build `loss(theta, scenarios, conditions, inner=None) -> (objective, FlightStats)`.
+def make_gains_loss(config: TuneConfig, steps: int | None = None, window: int | None = None):
+    """Build `loss(gains, scenarios, conditions, inner=None) -> (objective, FlightStats)`.
 
-    theta: (6, 3) log-gains; scenarios: Scenario with leading (B,); conditions: leading (B,).
-    steps: flight length (default config.horizon). Pure; differentiate with jax.grad.
-    With config.gain_margin, flights 1, 3, 5, ... of the batch fly the gains times
-    (1 + gain_margin).
+    gains: control.Gains; scenarios: Scenario with leading (B,); conditions: leading (B,).
+    steps: flight length (default config.horizon). Pure. With config.gain_margin, flights
+    1, 3, 5, ... of the batch fly the gains times (1 + gain_margin).
     """
     steps = config.horizon if steps is None else steps
     flight = make_flight(config, steps, window)
 
-    def loss(theta, scenarios, conditions, inner=None):
-        gains = gains_from_params(theta)
+    def loss(gains, scenarios, conditions, inner=None):
         if config.gain_margin:
             batch = jax.tree.leaves(conditions)[0].shape[0]
             scale = jnp.where(jnp.arange(batch) % 2 == 1, 1.0 + config.gain_margin, 1.0)
@@ -435,6 +433,27 @@ def make_batch_loss(config: TuneConfig, steps: int | None = None, window: int | 
         return objective(stats.loss, config), stats
 
     return loss
+
+
+def make_batch_loss(config: TuneConfig, steps: int | None = None, window: int | None = None):
+    """`make_gains_loss` of theta (6, 3) log-gains (gains_from_params): what the optimisers
+    differentiate with jax.grad."""
+    gains_loss = make_gains_loss(config, steps, window)
+
+    def loss(theta, scenarios, conditions, inner=None):
+        return gains_loss(gains_from_params(theta), scenarios, conditions, inner)
+
+    return loss
+
+
+def flat_flights(scenarios: Scenario, conditions: Conditions) -> tuple[Scenario, Conditions]:
+    """Scenarios (N,) under conditions (N, C) as N x C flights in one batch axis, scenario-major
+    (flight n * C + c is scenario n under its condition c): the batch a deterministic objective
+    (L-BFGS's, a random search's) flies, so both put the gain margin on the same flights."""
+    per = jax.tree.leaves(conditions)[0].shape[1]
+    flat_conds = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), conditions)
+    flat_scen = jax.tree.map(lambda x: jnp.repeat(x, per, axis=0), scenarios)
+    return flat_scen, flat_conds
 
 
 def make_evaluator(config: TuneConfig, steps: int):
@@ -905,10 +924,8 @@ def tune(
             conditions = draw_conditions(k_train, config, shape, config.horizon)
         if jax.tree.leaves(conditions)[0].shape[0] != n:
             raise InputError(f"tuning: conditions must have a leading axis of {n} scenarios")
-        per_cond = jax.tree.leaves(conditions)[0].shape[1]
-        flat_conds = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), conditions)
-        flat_scen = jax.tree.map(lambda x: jnp.repeat(x, per_cond, axis=0), train.scenarios)
-        flights_per_eval = n * per_cond
+        flat_scen, flat_conds = flat_flights(train.scenarios, conditions)
+        flights_per_eval = jax.tree.leaves(flat_conds)[0].shape[0]
         lbfgs_c = (
             jax.jit(make_lbfgs_step(config), compiler_options=compiler_options())
             .lower(theta, opt_state, flat_scen, flat_conds, inner)
@@ -1117,13 +1134,15 @@ def sample_candidates(key, init_gains: control.Gains, num: int, config: RandomSe
 
 def _make_scorer(train: ScenarioSet, conditions: Conditions, config: TuneConfig, inner=None):
     """(M, 6, 3) gain stacks -> (M,) objective over every training scenario (N,) under the
-    given (N, C) conditions, horizon config.horizon. Pure (vmapped over candidates)."""
-    evaluate = make_evaluator(config, config.horizon)
+    given (N, C) conditions, horizon config.horizon: the batch objective of `flat_flights` (the
+    gain margin included), which L-BFGS on these conditions minimises. Pure (vmapped over
+    candidates)."""
+    loss = make_gains_loss(config, config.horizon, window=0)
+    flat_scen, flat_conds = flat_flights(train.scenarios, conditions)
 
     def score(stack):
         def one(g):
-            stats = evaluate(control.Gains.unstack(g), train.scenarios, conditions, inner)
-            return objective(stats.loss, config)
+            return loss(control.Gains.unstack(g), flat_scen, flat_conds, inner)[0]
 
         return jax.vmap(one)(stack)
 

@@ -211,8 +211,13 @@ def test_rollback_returns_to_the_best_gains_with_a_smaller_step(config, scenario
         tuning.TuneConfig(rollback=0.5)
 
 
-def test_lbfgs_descends_the_search_objective_and_counts_every_evaluation(config, scenarios):
-    # L-BFGS on exactly a random search's objective (its scenarios under its condition draws).
+@pytest.mark.parametrize("gain_margin", [0.0, 0.5])
+def test_lbfgs_descends_the_search_objective_and_counts_every_evaluation(
+    config, scenarios, gain_margin
+):
+    # L-BFGS on exactly a random search's objective (its scenarios under its condition draws),
+    # the gain margin's higher-gain flights included: the same flights in both.
+    config = dataclasses.replace(config, gain_margin=gain_margin)
     rs = tuning.random_search(scenarios, control.Gains.report(), jax.random.key(3), config,
                               tuning.RandomSearchConfig(budget=4, conditions=1))
     cfg = dataclasses.replace(config, optimizer="lbfgs", steps=3, val_every=1)
