@@ -266,7 +266,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
-    ap.add_argument("--gain-margin", type=float, default=0.0, help="TuneConfig.gain_margin")
+    ap.add_argument("--gain-margin", type=float, default=tuning.TuneConfig.gain_margin,
+                    help="TuneConfig.gain_margin (0: off)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")

@@ -399,9 +399,9 @@ def _add_tune(sub) -> None:
     p.add_argument("--window", type=int, default=200, help="truncated-BPTT window (200)")
     p.add_argument("--lr", type=float, default=0.015, help="Adam learning rate (default 0.015)")
     p.add_argument(
-        "--gain-margin", type=float, default=0.0,
+        "--gain-margin", type=float, default=0.5,
         help="fly every other training flight with the gains (1 + this) times higher "
-        "(default 0: off; 0.5 generalised best over tune_pid's ten seeds)",
+        "(default 0.5; 0: off)",
     )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
     p.add_argument("--seed", type=int, default=0)

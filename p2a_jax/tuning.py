@@ -114,9 +114,9 @@ class TuneConfig:
         rolling back lets the descent creep along the edge instead of stopping at the first fall.
       gain_margin: fly every other training flight with all 18 gains (1 + gain_margin) times
         higher (0: off), so the objective prices gains whose stability edge lies close above
-        them, like a classical gain margin. Off by default; measured over tune_pid's ten seeds
-        (README): 0.5 meets ">= 3.5x, none worse" on 6 of 10 seeds against 5 for 0, mean 3.17x
-        against 2.78x, 2 test references worse in all against 5.
+        them, like a classical gain margin. Measured over tune_pid's ten seeds (README): 0.5
+        meets ">= 3.5x, none worse" on 6 of 10 seeds against 5 for 0, mean 3.17x against 2.78x,
+        2 test references worse in all against 5.
     """
 
     steps: int = 100
@@ -144,7 +144,7 @@ class TuneConfig:
     runaway_distance: float = 20.0
     rollback: float = 0.0
     optimizer: str = "adam"
-    gain_margin: float = 0.0
+    gain_margin: float = 0.5
 
     def __post_init__(self):
         positive = ("steps", "batch", "horizon", "val_every", "val_conditions")

@@ -27,7 +27,7 @@ STEPS = 80
 def config():
     return tuning.TuneConfig(
         steps=6, batch=2, horizon=STEPS, window=40, val_every=2, patience=0, val_conditions=1,
-        learning_rate=0.1, loss="mean",
+        learning_rate=0.1, loss="mean", gain_margin=0.0,
     )  # fmt: skip
 
 
