@@ -217,7 +217,8 @@ def run_seed(seed: int, args):
 
 def summarise(runs: dict) -> dict:
     """Aggregate per-seed summaries: per method, the mean test RMSE, the improvement over the
-    report's gains (mean, least, most), crashes and held-out references worse than the report's."""
+    report's gains (per seed, mean, median, least, most), crashes, held-out references worse than
+    the report's, and the seeds that meet both targets (>= TARGET_RATIO, none worse)."""
     methods = [r["method"] for r in next(iter(runs.values()))[0]["rows"]]
     seeds = list(runs)
     table = []

@@ -115,8 +115,8 @@ class TuneConfig:
       gain_margin: fly every other training flight with all 18 gains (1 + gain_margin) times
         higher (0: off), so the objective prices gains whose stability edge lies close above
         them, like a classical gain margin. Measured over tune_pid's ten seeds (README): 0.5
-        meets ">= 3.5x, none worse" on 6 of 10 seeds against 5 for 0, mean 3.17x against 2.78x,
-        2 test references worse in all against 5.
+        (the default) meets ">= 3.5x, none worse" on 6 of 10 seeds against 5 for 0, mean 3.17x
+        against 2.78x, 2 test references worse in all against 5.
     """
 
     steps: int = 100
