@@ -323,6 +323,43 @@ def plot_cost_vs_iterations(
     save(fig, path)
 
 
+def plot_recovery(path: str | Path, radii, fractions: dict, tradeoff=None, title: str = "") -> None:
+    """Hover recovery: the fraction of offset directions recovered against the initial offset, one
+    line per gain set (left); optionally the accuracy / robustness trade-off, improvement over the
+    report's gains against the least recovery radius, one point per gain set (right).
+
+    Args:
+      radii: (R,) m.
+      fractions: {label: (R,) fraction of directions recovered at each radius}.
+      tradeoff: None or {label: ((K,) least recovery radius m, (K,) x lower test RMSE)}.
+    """
+    fig, axes = plt.subplots(1, 2 if tradeoff else 1, figsize=(11 if tradeoff else 6, 4),
+                             squeeze=False)  # fmt: skip
+    ax = axes[0, 0]
+    for label, frac in fractions.items():
+        ax.plot(radii, 100 * np.asarray(frac), "o-", ms=3, label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("initial offset from hover [m]")
+    ax.set_ylabel("directions recovered [%]")
+    ax.set_ylim(-5, 105)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    ax.set_title("recovery from rest at an offset")
+    if tradeoff:
+        ax = axes[0, 1]
+        for label, (radius, ratio) in tradeoff.items():
+            ax.plot(radius, ratio, "o", ms=5, alpha=0.7, label=label)
+        ax.axhline(1.0, color="0.5", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel("least recovery radius over directions [m]")
+        ax.set_ylabel("x lower test RMSE than the report's gains")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        ax.set_title("accuracy vs region of attraction")
+    fig.suptitle(title)
+    save(fig, path)
+
+
 # ----------------------------------------------------------------------------- flight video
 
 
