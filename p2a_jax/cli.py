@@ -281,7 +281,7 @@ def _cmd_tune(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import control, io, plotting, tuning
+    from p2a_jax import control, io, plotting, recovery, tuning
 
     start = time.perf_counter()
     config = tuning.TuneConfig(
@@ -335,6 +335,11 @@ def _cmd_tune(args) -> int:
             "rmse_before_m": float(before.pos_rmse.mean()),
             "rmse_after_m": float(after.pos_rmse.mean()),
         }
+    # Tracking RMSE under small disturbances cannot see a shrunken region of attraction.
+    settle = {
+        label: recovery.recovery(g, recovery.DEFAULT_RADII)
+        for label, g in (("before", init), ("after", result.gains))
+    }
     summary = {
         "references": list(args.references),
         "validation_references": list(val_names),
@@ -351,6 +356,11 @@ def _cmd_tune(args) -> int:
         "validation_steps": result.val_steps,
         "validation_rmse_m": result.val_rmse,
         "rmse": report,
+        "recovery": {
+            "radii_m": list(recovery.DEFAULT_RADII),
+            **{f"least_radius_{k}_m": r.min_radius for k, r in settle.items()},
+            **{f"radius_{k}_m": r.radius for k, r in settle.items()},
+        },
         "gains": result.gains.to_dict(),
         "init_gains": init.to_dict(),
         "compile_s": result.compile_s,
@@ -370,6 +380,10 @@ def _cmd_tune(args) -> int:
         for name, row in report[label].items():
             b, a = row["rmse_before_m"], row["rmse_after_m"]
             print(f"{name:14s} {label:10s} {b:10.4f} {a:10.4f} {b / max(a, 1e-12):6.2f}")
+    print(
+        f"recovery   hover settles from rest at offsets up to {settle['after'].min_radius:.2f} m "
+        f"in every direction ({settle['before'].min_radius:.2f} m before tuning)"
+    )
     gains = np.asarray(result.gains.stack())
     for name, row in zip(control.GAIN_NAMES, gains, strict=True):
         print(f"  {name:7s} " + " ".join(f"{v:7.3f}" for v in row))

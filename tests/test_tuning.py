@@ -292,6 +292,9 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
     assert len(summary["loss_history"]) == 2 and summary["rollouts_used"] == 4
     assert set(summary["rmse"]["validation"]) == {"line", "mean"}
     assert summary["rmse"]["train"]["hover"]["rmse_before_m"] > 0
+    # The report's gains settle from 3 m (test_recovery); two tiny steps barely move them.
+    assert summary["recovery"]["least_radius_before_m"] == pytest.approx(3.0)
+    assert len(summary["recovery"]["radius_after_m"]) == 14
     assert "compile" in stdout
 
 
