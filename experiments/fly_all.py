@@ -15,7 +15,7 @@ from pathlib import Path
 
 from p2a_jax import io, mission
 from p2a_jax.cli import enable_compilation_cache
-from p2a_jax.control import Gains, load_gains
+from p2a_jax.control import resolve_gains
 from p2a_jax.maps import PROJECT_MAPS, read_problems
 
 SHARED_PROBLEMS = PROJECT_MAPS.parent.parent / "shared" / "maps" / "problems.txt"
@@ -36,8 +36,7 @@ def main(argv=None):
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
     enable_compilation_cache()
-    gains = {"tuned": Gains.tuned, "report": Gains.report}.get(args.gains)
-    gains = gains() if gains else load_gains(args.gains)
+    gains = resolve_gains(args.gains)
 
     files = args.problems or [PROJECT_MAPS / "problems.txt"] + (
         [SHARED_PROBLEMS] if SHARED_PROBLEMS.is_file() else []

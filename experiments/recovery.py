@@ -27,11 +27,6 @@ from p2a_jax.errors import P2AError
 RADII = recovery.DEFAULT_RADII
 
 
-def load(text: str) -> control.Gains:
-    presets = {"report": control.Gains.report, "tuned": control.Gains.tuned}
-    return presets[text]() if text in presets else control.load_gains(text)
-
-
 def tune_pid_gains(folder: Path) -> dict:
     """{method: [(seed, Gains, x lower test RMSE than the report's), ...]} from a tune_pid run."""
     seeds = sorted(folder.glob("seed*/summary.json"))
@@ -59,7 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/recovery")
     args = ap.parse_args(argv)
     try:
-        named = {text: load(text) for text in args.gains}
+        named = {text: control.resolve_gains(text) for text in args.gains}
         runs = tune_pid_gains(Path(args.tune_pid)) if args.tune_pid else {}
     except P2AError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -175,24 +175,17 @@ FLIGHT_CSV_HEADER = (
 )  # fmt: skip
 
 
-def _load_gains_arg(text: str):
-    from p2a_jax import control
-
-    presets = {"report": control.Gains.report, "tuned": control.Gains.tuned}
-    return presets[text]() if text in presets else control.load_gains(text)
-
-
 def _cmd_track(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import io, plotting
+    from p2a_jax import control, io, plotting
     from p2a_jax import quadrotor as quad
     from p2a_jax import rollout as ro
     from p2a_jax.timing import compile_timed, run_timed
 
     course = io.read_course_csv(args.ref)
-    gains = _load_gains_arg(args.gains)
+    gains = control.resolve_gains(args.gains)
     reference = ro.reference_from_course(course, dt=args.dt)
     config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
     init = quad.rest_state(reference.pos[0])
@@ -288,7 +281,7 @@ def _cmd_tune(args) -> int:
         steps=args.steps, batch=args.batch, horizon=args.horizon, learning_rate=args.lr,
         window=args.window, gain_margin=args.gain_margin,
     )  # fmt: skip
-    init = _load_gains_arg(args.init)
+    init = control.resolve_gains(args.init)
     val_names = args.validation or args.references
     train = tuning.build_references(args.references, "train", args.seed)
     held = tuning.build_references(val_names, "validation", args.seed)
@@ -447,7 +440,7 @@ def _cmd_fly(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import blender, io, mission, plotting, spline
+    from p2a_jax import blender, control, io, mission, plotting, spline
     from p2a_jax.errors import InputError
     from p2a_jax.maps import DEFAULT_MAP
 
@@ -466,7 +459,7 @@ def _cmd_fly(args) -> int:
         start, goal = _point(args.start), _point(args.goal)
     if args.planners < 1 or args.iterations < 1 or not args.margin >= 0:
         raise InputError("--planners and --iterations must be >= 1 and --margin >= 0")
-    gains = _load_gains_arg(args.gains)
+    gains = control.resolve_gains(args.gains)
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory,

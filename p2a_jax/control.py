@@ -173,6 +173,17 @@ def load_gains(path: str | Path) -> Gains:
     return Gains.from_dict(data, source=str(path))
 
 
+def resolve_gains(text: str) -> Gains:
+    """Gains named on a command line: "report" (Gains.report), "tuned" (Gains.tuned) or the path
+    of a gains JSON file (load_gains).
+
+    Raises:
+      InputError: as Gains.tuned and load_gains do.
+    """
+    presets = {"report": Gains.report, "tuned": Gains.tuned}
+    return presets[text]() if text in presets else load_gains(text)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class InnerLoopParams:

@@ -220,3 +220,14 @@ def test_non_object_gains_file_is_refused(tmp_path):
         control.load_gains(path)
     with pytest.raises(InputError, match="no such file"):
         control.load_gains(tmp_path / "missing.json")
+
+
+def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
+    for name, preset in (("report", control.Gains.report()), ("tuned", control.Gains.tuned())):
+        np.testing.assert_array_equal(control.resolve_gains(name).stack(), preset.stack())
+    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
+    path = tmp_path / "mine.json"
+    control.save_gains(path, g)
+    np.testing.assert_allclose(control.resolve_gains(str(path)).stack(), g.stack(), rtol=1e-7)
+    with pytest.raises(InputError, match="no such file"):
+        control.resolve_gains("tunde")  # a typo of a preset name is taken as a path
