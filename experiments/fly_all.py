@@ -10,12 +10,14 @@ prints the table. The persistent compilation cache is on, as in the CLI.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 from p2a_jax import io, mission
 from p2a_jax.cli import enable_compilation_cache
 from p2a_jax.control import resolve_gains
+from p2a_jax.errors import P2AError
 from p2a_jax.maps import PROJECT_MAPS, read_problems
 
 SHARED_PROBLEMS = PROJECT_MAPS.parent.parent / "shared" / "maps" / "problems.txt"
@@ -72,4 +74,8 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except P2AError as e:  # a bad map, problem or gains file: one line, nothing written
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
