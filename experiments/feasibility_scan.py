@@ -7,23 +7,44 @@ sets that leave every test reference no worse. If such sets exist, a tuner that 
 targets on that split fails by generalisation, not because the 18 gains cannot do it.
 
     .venv/bin/python experiments/feasibility_scan.py [--seeds 1 4 9] [--candidates 1024]
-        [--conditions 8] [--out results/feasibility_scan]
+        [--around-preset] [--conditions 8] [--out results/feasibility_scan]
+
+The candidates are the same on every seed, so it also reports the single set that meets both
+targets on the most seeds. --around-preset flies a 64-set structured grid around the shipped
+preset (`preset_grid`) instead of random sets.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import itertools
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tune_pid import scoring_conditions, seed_splits
 
-from p2a_jax import control, tuning
+from p2a_jax import control, io, tuning
 from p2a_jax.rollout import compiler_options
+
+
+def preset_grid() -> np.ndarray:
+    """(64, 6, 3) gain stacks around the shipped preset, varying what the attitude loop's
+    saturation bounds (recovery.py): the horizontal position kp (1-2), velocity kp (2-3.7) and
+    position kd (0.1, 0.2), and the vertical position and velocity kp (x1, x1.5; the z loop does
+    not tilt). The other gains stay the preset's."""
+    preset = np.asarray(control.Gains.tuned().stack())
+    rows = control.GAIN_NAMES.index
+    out = []
+    for kp, kv, kd, z in itertools.product((1.0, 1.3, 1.6, 2.0), (2.0, 2.5, 3.0, 3.7),
+                                           (0.1, 0.2), (1.0, 1.5)):  # fmt: skip
+        g = preset.copy()
+        g[rows("pos_kp")] = (kp, kp, preset[rows("pos_kp"), 2] * z)
+        g[rows("vel_kp")] = (kv, kv, preset[rows("vel_kp"), 2] * z)
+        g[rows("pos_kd"), :2] = kd
+        out.append(g)
+    return np.stack(out)
 
 
 def scan_seed(seed: int, args) -> dict:
@@ -39,10 +60,14 @@ def scan_seed(seed: int, args) -> dict:
         compiler_options=compiler_options(),
     )
     report = control.Gains.report()
-    rs_config = tuning.RandomSearchConfig(budget=args.candidates, conditions=1, include_init=False)
-    cands = np.asarray(
-        tuning.sample_candidates(jax.random.key(args.key), report, args.candidates, rs_config)
-    )
+    if args.around_preset:
+        cands = preset_grid()
+    else:
+        rs_config = tuning.RandomSearchConfig(budget=args.candidates, conditions=1,
+                                              include_init=False)  # fmt: skip
+        cands = np.asarray(
+            tuning.sample_candidates(jax.random.key(args.key), report, args.candidates, rs_config)
+        )
     stacks = np.concatenate([np.asarray(report.stack())[None], cands])  # row 0: the report's
     rmse = np.concatenate([
         np.asarray(per_ref(control.Gains.unstack(jnp.asarray(stacks[i:i + args.chunk])),
@@ -66,6 +91,9 @@ def scan_seed(seed: int, args) -> dict:
         best_none_worse_rmse_m=None if best is None else rmse[best].tolist(),
         best_none_worse_gains=best_gains,
         count_ratio_ge_3_5_none_worse=int(np.sum(none_worse & (ratio >= 3.5))),
+        # per candidate (the same candidates on every seed): meets both targets here
+        meets=(none_worse & (ratio >= 3.5)).tolist(),
+        candidate_gains=[control.Gains.unstack(g).to_dict() for g in stacks],
         seconds=time.perf_counter() - t0,
     )
 
@@ -77,6 +105,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--conditions", type=int, default=8, help="of tune_pid's 8 test conditions")
     ap.add_argument("--chunk", type=int, default=64, help="gain sets per compiled call")
     ap.add_argument("--key", type=int, default=5, help="seeds the candidates")
+    ap.add_argument("--around-preset", action="store_true",
+                    help="a 64-set structured grid around the preset instead (preset_grid)")
     ap.add_argument("--out", default="results/feasibility_scan")
     args = ap.parse_args(argv)
     if not 1 <= args.conditions <= 8:
@@ -91,10 +121,20 @@ def main(argv=None) -> list[dict]:
         print(f"{r['seed']:4d} {r['best_ratio']:13.2f} {r['none_worse_count']:10d} "
               f"{'-' if bnw is None else f'{bnw:.2f}':>15s} "
               f"{r['count_ratio_ge_3_5_none_worse']:18d} {r['seconds']:5.0f}")  # fmt: skip
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"wrote {out}/summary.json")
+    # The candidates are the same on every seed: how many seeds does the best single set meet?
+    tally = np.sum([r["meets"] for r in rows], axis=0)
+    top = int(np.argmax(tally))
+    best_single = dict(
+        seeds_met=int(tally[top]), of=len(rows), gains=rows[0]["candidate_gains"][top],
+        seeds=[r["seed"] for r in rows if r["meets"][top]],
+    )  # fmt: skip
+    print(f"best single set meets both targets on {tally[top]} of {len(rows)} seeds "
+          f"({best_single['seeds']}): {best_single['gains']}")
+    for r in rows:
+        del r["candidate_gains"]
+    with io.output_dir(args.out) as out:
+        io.write_json(out / "summary.json", dict(seeds=rows, best_single_set=best_single))
+    print(f"wrote {args.out}/summary.json")
     return rows
 
 
