@@ -21,12 +21,10 @@ import itertools
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tune_pid import scoring_conditions, seed_splits
 
 from p2a_jax import control, io, tuning
-from p2a_jax.rollout import compiler_options
 
 
 def preset_grid() -> np.ndarray:
@@ -54,11 +52,6 @@ def scan_seed(seed: int, args) -> dict:
     config = tuning.TuneConfig()
     conds = scoring_conditions(seed, test, 8, config)
     conds = jax.tree.map(lambda x: x[:, : args.conditions], conds)
-    evaluate = tuning.make_evaluator(config, test.num_samples)
-    per_ref = jax.jit(
-        jax.vmap(lambda g, sc, c: evaluate(g, sc, c).pos_rmse.mean(1), in_axes=(0, None, None)),
-        compiler_options=compiler_options(),
-    )
     report = control.Gains.report()
     if args.around_preset:
         cands = preset_grid()
@@ -70,8 +63,7 @@ def scan_seed(seed: int, args) -> dict:
         )
     stacks = np.concatenate([np.asarray(report.stack())[None], cands])  # row 0: the report's
     rmse = np.concatenate([
-        np.asarray(per_ref(control.Gains.unstack(jnp.asarray(stacks[i:i + args.chunk])),
-                           test.scenarios, conds))
+        tuning.per_reference_rmse(stacks[i:i + args.chunk], test, conds, config)
         for i in range(0, len(stacks), args.chunk)
     ])  # fmt: skip
     base, rmse, stacks = rmse[0], rmse[1:], stacks[1:]

@@ -14,7 +14,6 @@ not sit on a stability edge that the validation flights happen to miss.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 
 import jax
@@ -23,7 +22,6 @@ import numpy as np
 
 from p2a_jax import control, tuning
 from p2a_jax.errors import InputError
-from p2a_jax.rollout import compiler_options
 
 _ROW = control.GAIN_NAMES.index
 
@@ -83,17 +81,6 @@ class RefineResult:
     flights: int
 
 
-@functools.lru_cache(maxsize=4)
-def _per_reference(config: tuning.TuneConfig, steps: int):
-    evaluate = tuning.make_evaluator(config, steps)
-
-    def per_ref(stacks, scenarios, conditions):
-        rmse = lambda s: evaluate(control.Gains.unstack(s), scenarios, conditions).pos_rmse  # noqa: E731
-        return jax.vmap(rmse)(stacks).mean(axis=-1)
-
-    return jax.jit(per_ref, compiler_options=compiler_options())
-
-
 def refine(
     gains: control.Gains,
     baseline: control.Gains,
@@ -124,8 +111,7 @@ def refine(
     if grid.ndim != 3 or grid.shape[1:] != (len(control.GAIN_NAMES), 3) or not len(grid):
         raise InputError(f"refine: grid must be (K, 6, 3) gain stacks, got {grid.shape}")
     stacks = np.concatenate([np.asarray(baseline.stack())[None], grid, (1.0 + margin) * grid])
-    per_ref = _per_reference(config, validation.num_samples)
-    rmse = np.asarray(per_ref(jnp.asarray(stacks), validation.scenarios, conditions))
+    rmse = tuning.per_reference_rmse(stacks, validation, conditions, config)
     k = len(grid)
     base, nominal, high = rmse[0], rmse[1 : k + 1], rmse[k + 1 :]
     qualified = np.all(nominal <= base[None], axis=1)

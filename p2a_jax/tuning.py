@@ -1057,6 +1057,26 @@ def evaluate_gains(
     return jax.tree.map(np.asarray, stats)
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted_per_reference(config: TuneConfig, steps: int):
+    evaluate = make_evaluator(config, steps)
+
+    def per_reference(stacks, scenarios, conditions):
+        rmse = lambda s: evaluate(control.Gains.unstack(s), scenarios, conditions).pos_rmse  # noqa: E731
+        return jax.vmap(rmse)(stacks).mean(axis=-1)
+
+    return jax.jit(per_reference, compiler_options=compiler_options())
+
+
+def per_reference_rmse(
+    stacks, scenarios: ScenarioSet, conditions: Conditions, config: TuneConfig = TuneConfig()
+) -> np.ndarray:
+    """(K, N) m: the position RMSE of each of K gain sets (stacks (K, 6, 3), Gains.stack layout)
+    on each scenario (N,), averaged over its conditions (N, C); one compiled call per shape."""
+    fn = _jitted_per_reference(config, scenarios.num_samples)
+    return np.asarray(fn(jnp.asarray(stacks), scenarios.scenarios, conditions))
+
+
 # ----------------------------------------------------------------------------- random search
 
 
