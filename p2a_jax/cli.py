@@ -274,8 +274,11 @@ def _cmd_tune(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import control, io, plotting, recovery, tuning
+    from p2a_jax import control, io, plotting, recovery, refine, tuning
+    from p2a_jax.errors import InputError
 
+    if args.refine_margin < 0:
+        raise InputError(f"--refine-margin {args.refine_margin:g} must be >= 0")
     start = time.perf_counter()
     config = tuning.TuneConfig(
         steps=args.steps, batch=args.batch, horizon=args.horizon, learning_rate=args.lr,
@@ -308,16 +311,38 @@ def _cmd_tune(args) -> int:
         f"({result.steps_run} steps, {result.rollouts_used} training flights, "
         f"{jax.devices()[0].platform})"
     )
+    gains, refined = result.gains, None
+    if not args.no_refine:
+        t0 = time.perf_counter()
+        # The same validation flights early stopping used; no reference may get worse than init.
+        refined = refine.refine(
+            result.gains, init, validation, result.val_draws, config, margin=args.refine_margin
+        )
+        gains = refined.gains
+        pick = (
+            "kept the gradient's gains (no candidate beat them with no reference worse)"
+            if refined.index < 0
+            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}".format(
+                *refine.grid_factors()[refined.index]
+            )
+        )
+        print(
+            f"refine     {len(refined.grid)} candidates on validation (also at "
+            f"x{1 + args.refine_margin:g} gains): {pick}; {refined.flights} flights, "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
 
     # Before / after on both sets, each under fixed conditions of its own (per reference mean).
     report = {}
     for label, scen in (("train", train_full), ("validation", validation)):
         conds = tuning.validation_conditions(jax.random.fold_in(key, 7), config, scen)
         before = tuning.evaluate_gains(init, scen, conds, config)
-        after = tuning.evaluate_gains(result.gains, scen, conds, config)
+        grad = tuning.evaluate_gains(result.gains, scen, conds, config)
+        after = tuning.evaluate_gains(gains, scen, conds, config)
         report[label] = {
             name: {
                 "rmse_before_m": float(before.pos_rmse[i].mean()),
+                "rmse_gradient_m": float(grad.pos_rmse[i].mean()),
                 "rmse_after_m": float(after.pos_rmse[i].mean()),
                 "crashed_before": int(before.crashed[i].sum()),
                 "crashed_after": int(after.crashed[i].sum()),
@@ -326,13 +351,28 @@ def _cmd_tune(args) -> int:
         }
         report[label]["mean"] = {
             "rmse_before_m": float(before.pos_rmse.mean()),
+            "rmse_gradient_m": float(grad.pos_rmse.mean()),
             "rmse_after_m": float(after.pos_rmse.mean()),
         }
     # Tracking RMSE under small disturbances cannot see a shrunken region of attraction.
     settle = {
         label: recovery.recovery(g, recovery.DEFAULT_RADII)
-        for label, g in (("before", init), ("after", result.gains))
+        for label, g in (("before", init), ("after", gains))
     }
+    refine_info = None
+    if refined is not None:
+        refine_info = {
+            "margin": args.refine_margin,
+            "candidates": len(refined.grid),
+            "index": refined.index,
+            "factors_kp_xy_z_kd_xy": None
+            if refined.index < 0
+            else list(refine.grid_factors()[refined.index]),
+            "rollouts_used": refined.flights,
+            "validation_rmse_baseline_m": refined.baseline_rmse,
+            "validation_rmse_m": None if refined.index < 0 else refined.val_rmse[refined.index],
+            "gradient_gains": result.gains.to_dict(),
+        }
     summary = {
         "references": list(args.references),
         "validation_references": list(val_names),
@@ -348,37 +388,42 @@ def _cmd_tune(args) -> int:
         "grad_norm_history": result.grad_norm,
         "validation_steps": result.val_steps,
         "validation_rmse_m": result.val_rmse,
+        "refine": refine_info,
         "rmse": report,
         "recovery": {
             "radii_m": list(recovery.DEFAULT_RADII),
             **{f"least_radius_{k}_m": r.min_radius for k, r in settle.items()},
             **{f"radius_{k}_m": r.radius for k, r in settle.items()},
         },
-        "gains": result.gains.to_dict(),
+        "gains": gains.to_dict(),
         "init_gains": init.to_dict(),
         "compile_s": result.compile_s,
         "run_s": result.run_s,
         "total_s": time.perf_counter() - start,
     }
     with io.output_dir(args.out) as out:
-        control.save_gains(out / "gains.json", result.gains)
+        control.save_gains(out / "gains.json", gains)
         io.write_json(out / "tuning.json", summary)
         plotting.plot_tuning(
             out / "tuning.png", result.loss, result.val_steps, result.val_rmse,
             best_step=result.best_step, batch=config.batch,
+            refined_rmse=None if refined is None or refined.index < 0
+            else float(refined.val_rmse[refined.index].mean()),
             title=f"p2a tune: {', '.join(train_full.names)}",
         )  # fmt: skip
-    print(f"{'reference':14s} {'set':10s} {'before [m]':>10s} {'after [m]':>10s} {'ratio':>6s}")
+    print(
+        f"{'reference':14s} {'set':10s} {'before [m]':>10s} {'gradient':>10s} {'after [m]':>10s} "
+        f"{'ratio':>6s}"
+    )
     for label in ("train", "validation"):
         for name, row in report[label].items():
-            b, a = row["rmse_before_m"], row["rmse_after_m"]
-            print(f"{name:14s} {label:10s} {b:10.4f} {a:10.4f} {b / max(a, 1e-12):6.2f}")
+            b, g, a = row["rmse_before_m"], row["rmse_gradient_m"], row["rmse_after_m"]
+            print(f"{name:14s} {label:10s} {b:10.4f} {g:10.4f} {a:10.4f} {b / max(a, 1e-12):6.2f}")
     print(
         f"recovery   hover settles from rest at offsets up to {settle['after'].min_radius:.2f} m "
         f"in every direction ({settle['before'].min_radius:.2f} m before tuning)"
     )
-    gains = np.asarray(result.gains.stack())
-    for name, row in zip(control.GAIN_NAMES, gains, strict=True):
+    for name, row in zip(control.GAIN_NAMES, np.asarray(gains.stack()), strict=True):
         print(f"  {name:7s} " + " ".join(f"{v:7.3f}" for v in row))
     print(
         f"done       best step {result.best_step}; wrote {args.out}/ (gains.json, tuning.json, "
@@ -409,6 +454,15 @@ def _add_tune(sub) -> None:
         "--gain-margin", type=float, default=0.5,
         help="fly every other training flight with the gains (1 + this) times higher "
         "(default 0.5; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--refine-margin", type=float, default=0.2,
+        help="refinement's gain margin: each candidate also flies (1 + this) x its gains "
+        "(default 0.2; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-refine", action="store_true",
+        help="keep the gradient's gains (skip the structured refinement on validation)",
     )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
     p.add_argument("--seed", type=int, default=0)

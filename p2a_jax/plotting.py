@@ -213,6 +213,7 @@ def plot_tuning(
     search_rmse=None,
     batch: int | None = None,
     title: str = "",
+    refined_rmse: float | None = None,
 ) -> None:
     """Tuning curves: the training objective per step (left) and the validation RMSE (right),
     against optimiser steps or, given `batch`, flights used; optionally a random search's
@@ -224,6 +225,7 @@ def plot_tuning(
       best_step: the step whose gains were kept (marked).
       search_rollouts, search_rmse: (K,) flights used and RMSE (m) of a random search, or None.
       batch: flights per step (x axis in flights when given).
+      refined_rmse: m, the validation RMSE after refinement (refine.py; a dashed line), or None.
     """
     loss = np.asarray(loss)
     scale = 1 if batch is None else batch
@@ -237,6 +239,8 @@ def plot_tuning(
     if best_step is not None:
         i = int(np.flatnonzero(np.asarray(val_steps) == best_step)[0])
         ax1.plot(scale * best_step, np.asarray(val_rmse)[i], "r*", ms=12, label="kept")
+    if refined_rmse is not None:
+        ax1.axhline(refined_rmse, color="g", ls="--", lw=1, label="after refinement")
     if search_rollouts is not None:
         ax1.step(search_rollouts, search_rmse, where="post", label="random search (best so far)")
         ax1.set_xscale("log")
@@ -247,6 +251,7 @@ def plot_tuning(
     ax1.legend()
     ax1.grid(True, which="both", alpha=0.3)
     fig.suptitle(title)
+    fig.tight_layout()  # the log axis' minor tick labels otherwise run into the left panel
     save(fig, path)
 
 

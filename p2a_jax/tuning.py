@@ -777,6 +777,8 @@ class TuneResult:
       val_rmse: (V,) m, mean validation position RMSE there.
       val_rollouts: (V,) training flights used by then.
       val_gains: (V, 6, 3) the gains validated there (Gains.stack layout).
+      val_draws: the fixed (N, C) condition draws validation flew under (a later stage that
+        selects on the same flights, e.g. refine.refine, reuses them).
       rollouts_used: training flights simulated (Adam: steps run x batch; L-BFGS: every
         evaluation's flights).
       rollbacks: how many times `rollback` returned to the best gains.
@@ -798,6 +800,7 @@ class TuneResult:
     val_rmse: np.ndarray
     val_rollouts: np.ndarray
     val_gains: np.ndarray
+    val_draws: Conditions
     rollouts_used: int
     rollbacks: int
     val_rollouts_used: int
@@ -870,6 +873,12 @@ def validation_conditions(key, config: TuneConfig, validation: ScenarioSet) -> C
     return draw_conditions(key, config, shape, validation.num_samples)
 
 
+def tune_validation_draws(key, config: TuneConfig, validation: ScenarioSet) -> Conditions:
+    """The (N, C) validation draws `tune(..., key, config, validation)` flies
+    (TuneResult.val_draws), for scoring other gains on exactly those flights without tuning."""
+    return validation_conditions(jax.random.split(key)[0], config, validation)
+
+
 def tune(
     train: ScenarioSet,
     init_gains: control.Gains,
@@ -904,8 +913,8 @@ def tune(
         raise InputError("tuning: fixed conditions are for optimizer='lbfgs'")
     if train.num_samples != config.horizon:
         train = _recut(train, config.horizon)
-    k_val, k_train = jax.random.split(key)
-    val_conds = validation_conditions(k_val, config, validation)
+    k_train = jax.random.split(key)[1]
+    val_conds = tune_validation_draws(key, config, validation)
     evaluate = make_evaluator(config, validation.num_samples)
 
     def val_rmse_fn(theta, scenarios, conds):
@@ -1017,6 +1026,7 @@ def tune(
         val_rmse=np.asarray(val_rmse),
         val_rollouts=np.asarray(val_flights),
         val_gains=np.stack(val_gains),
+        val_draws=val_conds,
         rollouts_used=flights,
         rollbacks=rollbacks,
         val_rollouts_used=len(val_steps) * len(validation) * config.val_conditions,

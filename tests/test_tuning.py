@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax import control, tuning
+from p2a_jax import control, refine, tuning
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.cli import main
@@ -171,6 +171,9 @@ def test_early_stopping_keeps_the_best_validation_gains(config, scenarios, tuned
     assert tuned.best_val_rmse == pytest.approx(float(tuned.val_rmse[i]))
     k_val, _ = jax.random.split(jax.random.key(0))
     conds = tuning.validation_conditions(k_val, config, scenarios)
+    # The result hands later stages (refine) exactly these validation draws.
+    for got, want in zip(jax.tree.leaves(tuned.val_draws), jax.tree.leaves(conds), strict=True):
+        np.testing.assert_array_equal(got, want)
     stats = tuning.evaluate_gains(tuned.gains, scenarios, conds, config)
     assert float(stats.pos_rmse.mean()) == pytest.approx(tuned.best_val_rmse, rel=1e-5)
     # With patience 1 and a learning rate that overshoots, the run stops one validation after
@@ -295,7 +298,28 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
     # The report's gains settle from 3 m (test_recovery); two tiny steps barely move them.
     assert summary["recovery"]["least_radius_before_m"] == pytest.approx(3.0)
     assert len(summary["recovery"]["radius_after_m"]) == 14
-    assert "compile" in stdout
+    # Refinement ran on the validation flights, and gains.json holds its pick.
+    refined = summary["refine"]
+    assert refined["candidates"] == 27 and refined["rollouts_used"] == 55 * 8
+    grad = control.Gains.from_dict(refined["gradient_gains"])
+    pick = refined["index"]
+    expected = grad.stack() if pick < 0 else refine.refine_grid(grad)[pick]
+    np.testing.assert_allclose(gains.stack(), expected, rtol=1e-6)
+    assert "compile" in stdout and "refine" in stdout
+
+
+def test_cli_tune_no_refine_keeps_the_gradient_gains(capsys, tmp_path):
+    out = tmp_path / "tune"
+    code, stdout, _ = _run(
+        capsys, "tune", "--references", "hover", "--validation", "line", "--steps", "1",
+        "--batch", "2", "--horizon", "60", "--window", "30", "--no-progress", "--no-refine",
+        "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, stdout
+    summary = json.loads((out / "tuning.json").read_text())
+    assert summary["refine"] is None
+    row = summary["rmse"]["validation"]["line"]
+    assert row["rmse_after_m"] == row["rmse_gradient_m"]
 
 
 @pytest.mark.parametrize(
@@ -305,6 +329,7 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
         (["--steps", "0"], "steps = 0"),
         (["--horizon", "100", "--window", "30"], "window 30 must be 0 or divide horizon 100"),
         (["--init", "missing.json"], "missing.json: no such file"),
+        (["--refine-margin", "-1"], "--refine-margin -1 must be >= 0"),
     ],
 )
 def test_cli_tune_refuses_bad_input(capsys, tmp_path, argv, expect):
