@@ -7,17 +7,20 @@ sets that leave every test reference no worse. If such sets exist, a tuner that 
 targets on that split fails by generalisation, not because the 18 gains cannot do it.
 
     .venv/bin/python experiments/feasibility_scan.py [--seeds 1 4 9] [--candidates 1024]
-        [--around-preset] [--conditions 8] [--out results/feasibility_scan]
+        [--around GAINS] [--split test] [--conditions 8] [--out results/feasibility_scan]
 
 The candidates are the same on every seed, so it also reports the single set that meets both
-targets on the most seeds. --around-preset flies a 64-set structured grid around the shipped
-preset (`preset_grid`) instead of random sets.
+targets on the most seeds. --around GAINS (tuned, report or a gains file) flies a 64-set
+structured grid around those gains (`structured_grid`) instead of random sets. --split validation
+flies the validation split under the draws tuning.tune validates on: where no set reaches the
+targets there, no selection on validation can certify them.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 import time
 
 import jax
@@ -25,14 +28,15 @@ import numpy as np
 from tune_pid import scoring_conditions, seed_splits
 
 from p2a_jax import control, io, tuning
+from p2a_jax.errors import P2AError
 
 
-def preset_grid() -> np.ndarray:
-    """(64, 6, 3) gain stacks around the shipped preset, varying what the attitude loop's
-    saturation bounds (recovery.py): the horizontal position kp (1-2), velocity kp (2-3.7) and
-    position kd (0.1, 0.2), and the vertical position and velocity kp (x1, x1.5; the z loop does
-    not tilt). The other gains stay the preset's."""
-    preset = np.asarray(control.Gains.tuned().stack())
+def structured_grid(center: control.Gains) -> np.ndarray:
+    """(64, 6, 3) gain stacks around `center`, varying what the attitude loop's saturation
+    bounds (recovery.py): the horizontal position kp (1-2), velocity kp (2-3.7) and position kd
+    (0.1, 0.2), absolute; the vertical position and velocity kp x1 and x1.5 the centre's (the z
+    loop does not tilt). The other gains stay the centre's."""
+    preset = np.asarray(center.stack())
     rows = control.GAIN_NAMES.index
     out = []
     for kp, kv, kd, z in itertools.product((1.0, 1.3, 1.6, 2.0), (2.0, 2.5, 3.0, 3.7),
@@ -45,16 +49,22 @@ def preset_grid() -> np.ndarray:
     return np.stack(out)
 
 
-def scan_seed(seed: int, args) -> dict:
-    """Per-reference mean test RMSE of the report's gains and of every candidate on one seed."""
+def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
+    """Per-reference mean RMSE of the report's gains and of every candidate on one seed's test
+    (or validation) split."""
     t0 = time.perf_counter()
-    _, _, test = seed_splits(seed)  # tune_pid's splits and test conditions: the flights it scores
+    _, val, test = seed_splits(seed)
     config = tuning.TuneConfig()
-    conds = scoring_conditions(seed, test, 8, config)
+    # Exactly the flights tune_pid scores (test) or tunes' early stopping flies (validation).
+    if args.split == "test":
+        conds = scoring_conditions(seed, test, 8, config)
+    else:
+        test = val
+        conds = tuning.tune_validation_draws(jax.random.key(seed), config, val)
     conds = jax.tree.map(lambda x: x[:, : args.conditions], conds)
     report = control.Gains.report()
-    if args.around_preset:
-        cands = preset_grid()
+    if around is not None:
+        cands = structured_grid(around)
     else:
         rs_config = tuning.RandomSearchConfig(budget=args.candidates, conditions=1,
                                               include_init=False)  # fmt: skip
@@ -90,22 +100,31 @@ def scan_seed(seed: int, args) -> dict:
     )
 
 
-def main(argv=None) -> list[dict]:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 4, 9])
     ap.add_argument("--candidates", type=int, default=1024)
-    ap.add_argument("--conditions", type=int, default=8, help="of tune_pid's 8 test conditions")
+    ap.add_argument("--split", choices=("test", "validation"), default="test",
+                    help="which of tune_pid's splits to fly (default test)")
+    ap.add_argument("--conditions", type=int, default=8,
+                    help="of the split's 8 conditions per reference")
     ap.add_argument("--chunk", type=int, default=64, help="gain sets per compiled call")
     ap.add_argument("--key", type=int, default=5, help="seeds the candidates")
-    ap.add_argument("--around-preset", action="store_true",
-                    help="a 64-set structured grid around the preset instead (preset_grid)")
+    ap.add_argument("--around", metavar="GAINS",
+                    help="a 64-set structured grid around these gains (tuned, report or a gains "
+                    "file) instead of random sets (structured_grid)")  # fmt: skip
     ap.add_argument("--out", default="results/feasibility_scan")
     args = ap.parse_args(argv)
     if not 1 <= args.conditions <= 8:
         ap.error("--conditions must be 1..8")
     if args.candidates < 1 or args.chunk < 1:
         ap.error("--candidates and --chunk must be >= 1")
-    rows = [scan_seed(seed, args) for seed in args.seeds]
+    try:
+        around = None if args.around is None else control.resolve_gains(args.around)
+    except P2AError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = [scan_seed(seed, args, around) for seed in args.seeds]
     print(f"{'seed':>4s} {'best x report':>13s} {'none worse':>10s} {'best none worse':>15s} "
           f"{'>=3.5x, none worse':>18s} {'s':>5s}")  # fmt: skip
     for r in rows:
@@ -125,10 +144,12 @@ def main(argv=None) -> list[dict]:
     for r in rows:
         del r["candidate_gains"]
     with io.output_dir(args.out) as out:
-        io.write_json(out / "summary.json", dict(seeds=rows, best_single_set=best_single))
+        summary = dict(around=args.around, split=args.split, seeds=rows,
+                       best_single_set=best_single)  # fmt: skip
+        io.write_json(out / "summary.json", summary)
     print(f"wrote {args.out}/summary.json")
-    return rows
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

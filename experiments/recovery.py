@@ -37,7 +37,10 @@ def tune_pid_gains(folder: Path) -> dict:
         s = io.read_json(path)
         base = s["rows"][0]["test_rmse_m"]
         ratio = {r["method"]: base / r["test_rmse_m"] for r in s["rows"]}
-        for method, gains in s["tuned_gains"].items():
+        tuned = dict(s["tuned_gains"])
+        if "refined_gains" in s:
+            tuned["gradient + refinement"] = s["refined_gains"]
+        for method, gains in tuned.items():
             g = control.Gains.from_dict(gains, source=f"{path}: {method}")
             out.setdefault(method, []).append((s["seed"], g, ratio[method]))
     return out

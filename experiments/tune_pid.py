@@ -1,4 +1,7 @@
-"""Report gains vs random search vs gradient tuning, at equal (and 10x) flight budgets.
+"""Report gains vs random search vs gradient tuning (+ refinement), at equal and 10x budgets.
+
+The gradient runs: Adam (`p2a tune`'s first stage), Adam followed by `p2a tune`'s refinement on
+validation (refine.py), Adam with rollback, and L-BFGS on the big random search's objective.
 
 Trains on the training split of the references, stops early on the validation split, and reports
 tracking RMSE on a third, held-out test split (other speeds, shapes, waypoints and map) under
@@ -23,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from p2a_jax import control, io, plotting, tuning
+from p2a_jax import control, io, plotting, refine, tuning
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gains, none worse
@@ -70,6 +73,13 @@ def run_seed(seed: int, args):
         )
     grad = grads["gradient"]
     budget = grad.steps_run * config.batch
+    # `p2a tune`'s second stage: the structured refinement of Adam's gains on the same validation
+    # flights (refine.py); its flights are validation flights, counted in its row.
+    t_ref = time.perf_counter()
+    refined = refine.refine(grad.gains, report, val, grad.val_draws, config)
+    t_ref = time.perf_counter() - t_ref
+    pick = "none" if refined.index < 0 else refine.grid_factors()[refined.index]
+    print(f"refinement: pick (kp_xy, z, kd_xy) {pick}, {refined.flights} flights, {t_ref:.1f} s")
 
     searches = {}
     for label, factor in (
@@ -98,12 +108,10 @@ def run_seed(seed: int, args):
     print(f"{label}: {g.steps_run} steps = {g.rollouts_used} flights, best step {g.best_step}, "
           f"compile {g.compile_s:.1f} s, run {g.run_s:.1f} s")
 
-    # Validation RMSE of each search's incumbents (for the curve) and of its best.
-    k_val, _ = jax.random.split(key)
-    val_conds = tuning.validation_conditions(k_val, config, val)
-
+    # Validation RMSE (on the flights every tune run validated on) of each search's incumbents
+    # (for the curve) and of its best.
     def val_rmse(gains):
-        return float(tuning.evaluate_gains(gains, val, val_conds, config).pos_rmse.mean())
+        return float(tuning.evaluate_gains(gains, val, grad.val_draws, config).pos_rmse.mean())
 
     curves = {}
     for label, rs in searches.items():
@@ -118,6 +126,10 @@ def run_seed(seed: int, args):
     methods = {"report": (report, 0, 0.0)}
     for label, g in grads.items():
         methods[label] = (g.gains, g.rollouts_used, g.compile_s + g.run_s)
+        if label == "gradient":
+            methods["gradient + refinement"] = (
+                refined.gains, g.rollouts_used + refined.flights, g.compile_s + g.run_s + t_ref
+            )
     for label, rs in searches.items():
         methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
     # The shipped preset (Gains.tuned(), made by `p2a tune` with its defaults), on the same test.
@@ -210,6 +222,9 @@ def run_seed(seed: int, args):
         gradient_objective_at_validations={k: v[1] for k, v in reach_objective.items()},
         search_flights=big.rollouts_used,
         tuned_gains={k: g.gains.to_dict() for k, g in grads.items()},
+        refined_gains=refined.gains.to_dict(),
+        refine_pick=None if refined.index < 0 else list(refine.grid_factors()[refined.index]),
+        refine_flights=refined.flights,
         worse_references=worse,
     )
     return summary, grad, curves[list(curves)[-1]]
