@@ -55,12 +55,11 @@ def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
     t0 = time.perf_counter()
     _, val, test = seed_splits(seed)
     config = tuning.TuneConfig()
-    # Exactly the flights tune_pid scores (test) or tunes' early stopping flies (validation).
+    # Exactly the flights tune_pid scores (test) or tune's early stopping flies (validation).
     if args.split == "test":
-        conds = scoring_conditions(seed, test, 8, config)
+        split, conds = test, scoring_conditions(seed, test, 8, config)
     else:
-        test = val
-        conds = tuning.tune_validation_draws(jax.random.key(seed), config, val)
+        split, conds = val, tuning.tune_validation_draws(jax.random.key(seed), config, val)
     conds = jax.tree.map(lambda x: x[:, : args.conditions], conds)
     report = control.Gains.report()
     if around is not None:
@@ -73,7 +72,7 @@ def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
         )
     stacks = np.concatenate([np.asarray(report.stack())[None], cands])  # row 0: the report's
     rmse = np.concatenate([
-        tuning.per_reference_rmse(stacks[i:i + args.chunk], test, conds, config)
+        tuning.per_reference_rmse(stacks[i:i + args.chunk], split, conds, config)
         for i in range(0, len(stacks), args.chunk)
     ])  # fmt: skip
     base, rmse, stacks = rmse[0], rmse[1:], stacks[1:]
@@ -83,7 +82,7 @@ def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
     best_gains = None if best is None else control.Gains.unstack(stacks[best]).to_dict()
     return dict(
         seed=seed,
-        test_names=list(test.names),
+        names=list(split.names),
         report_rmse_m=base.tolist(),
         candidates=len(ratio),
         conditions=args.conditions,
@@ -139,8 +138,11 @@ def main(argv=None) -> int:
         seeds_met=int(tally[top]), of=len(rows), gains=rows[0]["candidate_gains"][top],
         seeds=[r["seed"] for r in rows if r["meets"][top]],
     )  # fmt: skip
-    print(f"best single set meets both targets on {tally[top]} of {len(rows)} seeds "
-          f"({best_single['seeds']}): {best_single['gains']}")
+    if tally[top]:
+        print(f"best single set meets both targets on {tally[top]} of {len(rows)} seeds "
+              f"({best_single['seeds']}): {best_single['gains']}")
+    else:
+        print("no candidate meets both targets on any seed")
     for r in rows:
         del r["candidate_gains"]
     with io.output_dir(args.out) as out:

@@ -319,12 +319,11 @@ def _cmd_tune(args) -> int:
             result.gains, init, validation, result.val_draws, config, margin=args.refine_margin
         )
         gains = refined.gains
+        factors = None if refined.index < 0 else refine.grid_factors()[refined.index]
         pick = (
             "kept the gradient's gains (no candidate beat them with no reference worse)"
-            if refined.index < 0
-            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}".format(
-                *refine.grid_factors()[refined.index]
-            )
+            if factors is None
+            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}".format(*factors)
         )
         print(
             f"refine     {len(refined.grid)} candidates on validation (also at "
@@ -365,9 +364,7 @@ def _cmd_tune(args) -> int:
             "margin": args.refine_margin,
             "candidates": len(refined.grid),
             "index": refined.index,
-            "factors_kp_xy_z_kd_xy": None
-            if refined.index < 0
-            else list(refine.grid_factors()[refined.index]),
+            "factors_kp_xy_z_kd_xy": factors,
             "rollouts_used": refined.flights,
             "validation_rmse_baseline_m": refined.baseline_rmse,
             "validation_rmse_m": None if refined.index < 0 else refined.val_rmse[refined.index],
