@@ -78,8 +78,9 @@ def run_seed(seed: int, args):
     t_ref = time.perf_counter()
     refined = refine.refine(grad.gains, report, val, grad.val_draws, config)
     t_ref = time.perf_counter() - t_ref
-    pick = "none" if refined.index < 0 else refine.grid_factors()[refined.index]
-    print(f"refinement: pick (kp_xy, z, kd_xy) {pick}, {refined.flights} flights, {t_ref:.1f} s")
+    pick = None if refined.index < 0 else list(refine.grid_factors()[refined.index])
+    print(f"refinement: pick (kp_xy, z, kd_xy) {pick or 'none'}, {refined.flights} flights, "
+          f"{t_ref:.1f} s")
 
     searches = {}
     for label, factor in (
@@ -126,10 +127,8 @@ def run_seed(seed: int, args):
     methods = {"report": (report, 0, 0.0)}
     for label, g in grads.items():
         methods[label] = (g.gains, g.rollouts_used, g.compile_s + g.run_s)
-        if label == "gradient":
-            methods["gradient + refinement"] = (
-                refined.gains, g.rollouts_used + refined.flights, g.compile_s + g.run_s + t_ref
-            )
+    used, wall = methods["gradient"][1:]
+    methods["gradient + refinement"] = (refined.gains, used + refined.flights, wall + t_ref)
     for label, rs in searches.items():
         methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
     # The shipped preset (Gains.tuned(), made by `p2a tune` with its defaults), on the same test.
@@ -223,7 +222,7 @@ def run_seed(seed: int, args):
         search_flights=big.rollouts_used,
         tuned_gains={k: g.gains.to_dict() for k, g in grads.items()},
         refined_gains=refined.gains.to_dict(),
-        refine_pick=None if refined.index < 0 else list(refine.grid_factors()[refined.index]),
+        refine_pick=pick,
         refine_flights=refined.flights,
         worse_references=worse,
     )

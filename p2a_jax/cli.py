@@ -337,7 +337,8 @@ def _cmd_tune(args) -> int:
         conds = tuning.validation_conditions(jax.random.fold_in(key, 7), config, scen)
         before = tuning.evaluate_gains(init, scen, conds, config)
         grad = tuning.evaluate_gains(result.gains, scen, conds, config)
-        after = tuning.evaluate_gains(gains, scen, conds, config)
+        # The refinement may keep Adam's gains (or be off): then there is nothing new to fly.
+        after = grad if gains is result.gains else tuning.evaluate_gains(gains, scen, conds, config)
         report[label] = {
             name: {
                 "rmse_before_m": float(before.pos_rmse[i].mean()),
