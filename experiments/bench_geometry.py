@@ -1,7 +1,8 @@
 """Segment-vs-box tests per second: the jitted geometry kernel against a numpy broadcast baseline
 of the same slab test, in the same run.
 
-    python experiments/bench_geometry.py [--segments 100000] [--blocks 8 64 512] [--json FILE]
+    python experiments/bench_geometry.py [--segments 100000] [--blocks 8 64 512]
+        [--out results/bench_geometry]
 
 Set XLA_FLAGS=--xla_force_host_platform_device_count=2 to shard the segments over two CPU devices
 (both cores); the default is JAX's single CPU device.
@@ -11,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from p2a_jax import io
+from p2a_jax.cli import add_output_options, guarded
 from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.geometry import segments_free
 from p2a_jax.timing import best_of, compile_timed
@@ -57,8 +59,9 @@ def main(argv=None):
     parser.add_argument("--segments", type=int, default=100_000)
     parser.add_argument("--blocks", type=int, nargs="+", default=[8, 64, 512])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--json", help="write the results here")
+    add_output_options(parser, "results/bench_geometry")
     args = parser.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     rng = np.random.default_rng(0)
     n = args.segments
@@ -113,11 +116,15 @@ def main(argv=None):
             f" {r['numpy_tests_per_s'] / 1e6:>10.1f} {r['speedup']:>7.1f}x"
             f" {str(r['results_equal']):>6}"
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"devices": len(devices), "rows": rows}, f, indent=2)
+    _write(args, {"devices": len(devices), "rows": rows})
     return rows
 
 
+def _write(args, results) -> None:
+    with io.output_dir(args.out, args.overwrite, "experiments/bench_geometry.py") as out:
+        io.write_json(out / "bench.json", results)
+    print(f"wrote {args.out}/bench.json")
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(guarded("experiments/bench_geometry.py", main))

@@ -19,11 +19,14 @@ Batched runs (first_batch, cost@t, plan, vps_batch) split their planners over th
 Compile time is reported apart. The worlds are padded to one block count (degenerate blocks far
 outside) so one compilation serves every problem; JAX therefore checks more blocks than there are.
 
-  .venv/bin/python experiments/bench_planner.py [--seeds 5] [--json FILE] [--no-ompl]
+  .venv/bin/python experiments/bench_planner.py [--seeds 5] [--no-ompl]
+      [--out results/bench_planner]
 """
 
 from __future__ import annotations
 
+from p2a_jax import io
+from p2a_jax.cli import add_output_options, guarded
 from p2a_jax.devices import use_all_cores
 
 use_all_cores()  # before JAX starts: one XLA CPU device per core
@@ -151,8 +154,9 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=64, help="planners for the aggregate rate")
     parser.add_argument("--ompl", nargs="*", default=["RRTstar", "InformedRRTstar"])
     parser.add_argument("--no-ompl", action="store_true")
-    parser.add_argument("--json", help="write the results here")
+    add_output_options(parser, "results/bench_planner")
     args = parser.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     problems = read_problems(args.problems)
     worlds = {p.name: load_map(p.map_path) for p in problems}
@@ -262,10 +266,15 @@ def main(argv=None):
             print(f"{row['problem']}: p2a plan / best OMPL cost at 2 s = "
                   f"{row['plan_cost'] / ompl:.3f}; aggregate v/s ratio JAX batch / OMPL = "
                   f"{row['vps_batch'] / max(row[f'ompl_{n}_vps'] for n in args.ompl):.1f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "compile_s": compile_s}, indent=2))
+    _write(args, {"rows": rows, "compile_s": compile_s})
     return rows
 
 
+def _write(args, results) -> None:
+    with io.output_dir(args.out, args.overwrite, "experiments/bench_planner.py") as out:
+        io.write_json(out / "bench.json", results)
+    print(f"wrote {args.out}/bench.json")
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(guarded("experiments/bench_planner.py", main))

@@ -2,8 +2,10 @@
 per-step collision checks + online metrics) against a plain per-step numpy loop of the same model,
 in the same run.
 
-    python experiments/bench_rollout.py [--batches 1 256 4096 16384] [--steps 2000] [--json FILE]
-    python experiments/bench_rollout.py --batches 1 --pin-one-core [--json FILE] [--xla-defaults]
+    python experiments/bench_rollout.py [--batches 1 256 4096 16384] [--steps 2000]
+        [--out results/bench_rollout]
+    python experiments/bench_rollout.py --batches 1 --pin-one-core --out results/bench_pinned
+        [--xla-defaults]
 
 Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed per drone, the batch
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
@@ -30,6 +32,8 @@ from __future__ import annotations
 import os
 import sys
 
+from p2a_jax import io
+from p2a_jax.cli import add_output_options, guarded
 from p2a_jax.devices import use_all_cores
 
 if "--pin-one-core" in sys.argv[1:]:
@@ -40,7 +44,6 @@ use_all_cores()  # before JAX starts: one XLA CPU device per usable core
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
-import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -50,7 +53,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
-from p2a_jax import control, io, timing  # noqa: E402
+from p2a_jax import control, timing  # noqa: E402
 from p2a_jax import quadrotor as quad  # noqa: E402
 from p2a_jax import rollout as ro  # noqa: E402
 from p2a_jax.devices import AXIS, make_mesh  # noqa: E402
@@ -185,13 +188,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--grad-repeats", type=int, default=15,
                         help="best of this many calls for each entry of the gradient table")
     parser.add_argument("--numpy-steps", type=int, default=400, help="steps of the numpy loop")
-    parser.add_argument("--json", help="write the results here")
+    add_output_options(parser, "results/bench_rollout")
     parser.add_argument("--pin-one-core", action="store_true",
                         help="run on one core (for the one-flight and gradient timings)")
     parser.add_argument("--xla-defaults", action="store_true",
                         help="compile with XLA's default options instead of "
                              "rollout.compiler_options() (the baseline for those options)")
     args = parser.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     devices = jax.devices()
     mesh = make_mesh(devices)
@@ -326,12 +330,15 @@ def main(argv=None) -> dict:
           f"{deviation:.1e} m)")  # fmt: skip
     if "speedup_4096_vs_numpy" in results:
         print(f"  batch 4096 vs numpy loop: {results['speedup_4096_vs_numpy']:,.0f}x")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    _write(args, results)
     return results
 
 
+def _write(args, results) -> None:
+    with io.output_dir(args.out, args.overwrite, "experiments/bench_rollout.py") as out:
+        io.write_json(out / "bench.json", results)
+    print(f"wrote {args.out}/bench.json")
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(guarded("experiments/bench_rollout.py", main))

@@ -2,7 +2,8 @@
 (scipy.interpolate.CubicSpline for the cubic, a numpy dense 8m x 8m solve for min-snap), in the
 same run.
 
-    python experiments/bench_spline.py [--paths 1000] [--segments 20] [--samples 256] [--json FILE]
+    python experiments/bench_spline.py [--paths 1000] [--segments 20] [--samples 256]
+        [--out results/bench_spline]
 
 Rows: fit only, and fit + evaluate (position, velocity, acceleration, jerk at --samples times per
 path). JAX times are the best of --repeats steady-state calls, reported apart from compile time;
@@ -19,14 +20,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.interpolate import CubicSpline  # noqa: E402
 
-from p2a_jax import spline  # noqa: E402
+from p2a_jax import io, spline  # noqa: E402
+from p2a_jax.cli import add_output_options, guarded  # noqa: E402
 from p2a_jax.timing import best_of, compile_timed, run_timed  # noqa: E402
 
 
@@ -89,8 +90,9 @@ def main(argv=None):
     parser.add_argument("--samples", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--baseline-repeats", type=int, default=2)
-    parser.add_argument("--json", help="write the results here")
+    add_output_options(parser, "results/bench_spline")
     args = parser.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     rng = np.random.default_rng(0)
     p, m = args.paths, args.segments
@@ -151,11 +153,15 @@ def main(argv=None):
             f"{r['method']:9} {r['task']:13} {r['jax_compile_s']:9.2f} {1e3 * r['jax_s']:9.2f}"
             f" {1e3 * r['baseline_s']:12.1f} {r['speedup']:7.1f}  {r['baseline']}"
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": device, "rows": rows}, f, indent=2)
+    _write(args, {"device": device, "rows": rows})
     return rows
 
 
+def _write(args, results) -> None:
+    with io.output_dir(args.out, args.overwrite, "experiments/bench_spline.py") as out:
+        io.write_json(out / "bench.json", results)
+    print(f"wrote {args.out}/bench.json")
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(guarded("experiments/bench_spline.py", main))

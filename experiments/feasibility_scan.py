@@ -28,6 +28,7 @@ import numpy as np
 from tune_pid import scoring_conditions, seed_splits
 
 from p2a_jax import control, io, tuning
+from p2a_jax.cli import add_output_options, guarded
 from p2a_jax.errors import P2AError
 
 
@@ -112,8 +113,9 @@ def main(argv=None) -> int:
     ap.add_argument("--around", metavar="GAINS",
                     help="a 64-set structured grid around these gains (tuned, report or a gains "
                     "file) instead of random sets (structured_grid)")  # fmt: skip
-    ap.add_argument("--out", default="results/feasibility_scan")
+    add_output_options(ap, "results/feasibility_scan")
     args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
     if not 1 <= args.conditions <= 8:
         ap.error("--conditions must be 1..8")
     if args.candidates < 1 or args.chunk < 1:
@@ -145,7 +147,7 @@ def main(argv=None) -> int:
         print("no candidate meets both targets on any seed")
     for r in rows:
         del r["candidate_gains"]
-    with io.output_dir(args.out) as out:
+    with io.output_dir(args.out, args.overwrite, "experiments/feasibility_scan.py") as out:
         summary = dict(around=args.around, split=args.split, seeds=rows,
                        best_single_set=best_single)  # fmt: skip
         io.write_json(out / "summary.json", summary)
@@ -154,4 +156,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(guarded("experiments/feasibility_scan.py", main))

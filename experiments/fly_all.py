@@ -10,14 +10,12 @@ prints the table. The persistent compilation cache is on, as in the CLI.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 from p2a_jax import io, mission
-from p2a_jax.cli import enable_compilation_cache
+from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded
 from p2a_jax.control import resolve_gains
-from p2a_jax.errors import P2AError
 from p2a_jax.maps import PROJECT_MAPS, read_problems
 
 SHARED_PROBLEMS = PROJECT_MAPS.parent.parent / "shared" / "maps" / "problems.txt"
@@ -29,7 +27,7 @@ COLUMNS = (
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", default="results/fly_all")
+    add_output_options(parser, "results/fly_all")
     parser.add_argument("--gains", default="tuned")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only", nargs="*", help="problem names to fly (default: all)")
@@ -37,6 +35,7 @@ def main(argv=None):
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
     enable_compilation_cache()
     gains = resolve_gains(args.gains)
 
@@ -63,7 +62,7 @@ def main(argv=None):
             flush=True,
         )
     out = Path(args.out)
-    with io.output_dir(out) as tmp:
+    with io.output_dir(out, args.overwrite, "experiments/fly_all.py") as tmp:
         io.write_json(tmp / "summary.json", {"gains": args.gains, "seed": args.seed, "rows": rows})
         with open(tmp / "table.csv", "w") as f:
             f.write(",".join(COLUMNS) + "\n")
@@ -74,8 +73,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except P2AError as e:  # a bad map, problem or gains file: one line, nothing written
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    raise SystemExit(guarded("experiments/fly_all.py", main))

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from p2a_jax import control, io, plotting, recovery
+from p2a_jax.cli import add_output_options, guarded
 from p2a_jax.errors import P2AError
 
 RADII = recovery.DEFAULT_RADII
@@ -54,8 +55,9 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="s, each flight")
     ap.add_argument("--tolerance", type=float, default=0.05,
                     help="m, error bound over the last 2 s that counts as recovered")
-    ap.add_argument("--out", default="results/recovery")
+    add_output_options(ap, "results/recovery")
     args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
     try:
         named = {text: control.resolve_gains(text) for text in args.gains}
         runs = tune_pid_gains(Path(args.tune_pid)) if args.tune_pid else {}
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
     for method, (radius, ratio) in tradeoff.items():
         print(f"{method}: least radius {radius.min():.2f}-{radius.max():.2f} m over seeds, "
               f"{ratio.min():.2f}-{ratio.max():.2f}x lower test RMSE")  # fmt: skip
-    with io.output_dir(args.out) as out:
+    with io.output_dir(args.out, args.overwrite, "experiments/recovery.py") as out:
         io.write_json(out / "summary.json", dict(radii_m=list(RADII), duration_s=args.duration,
                                                  tolerance_m=args.tolerance, rows=rows,
                                                  wall_s=wall))  # fmt: skip
@@ -104,4 +106,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(guarded("experiments/recovery.py", main))

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from p2a_jax import control, io, plotting, sweep, tuning
+from p2a_jax.cli import add_output_options, guarded
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline")
 
@@ -24,8 +25,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=48, help="grid points per axis")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=2048)
-    ap.add_argument("--out", default="results/sweep_gains")
+    add_output_options(ap, "results/sweep_gains")
     args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     named = tuning.build_references(FAMILIES, "validation", 0)
     scen = tuning.stack_scenarios(named, max(s.reference.num_samples for _, s in named))
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
             )
         ).columns["mean_pos_rmse"][0]
     )
-    with io.output_dir(args.out) as out:
+    with io.output_dir(args.out, args.overwrite, "experiments/sweep_gains.py") as out:
         sweep.write_table(table, out, "flights")
         sweep.write_table(agg, out, "settings")
         plotting.plot_gain_heatmap(
@@ -99,4 +101,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(guarded("experiments/sweep_gains.py", main))

@@ -19,6 +19,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from p2a_jax import io, plotting, rrt_star, sweep  # noqa: E402
+from p2a_jax.cli import add_output_options, guarded  # noqa: E402
 from p2a_jax.maps import PROJECT_MAPS, find_problem  # noqa: E402
 from p2a_jax.world import inflate, load_map  # noqa: E402
 
@@ -30,8 +31,9 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--every", type=int, default=100, help="checkpoint spacing, iterations")
     ap.add_argument("--chunk", type=int, default=250, help="planners per compiled batch")
-    ap.add_argument("--out", default="results/sweep_seeds")
+    add_output_options(ap, "results/sweep_seeds")
     args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     problem = find_problem(PROJECT_MAPS / "problems.txt", args.problem)
     world = load_map(problem.map_path)
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
     cost = out["cost"]
     ok = np.isfinite(cost)
     straight = float(np.linalg.norm(goal - start))
-    with io.output_dir(args.out) as folder:
+    with io.output_dir(args.out, args.overwrite, "experiments/sweep_seeds.py") as folder:
         io.write_table(
             folder / "seeds.csv",
             ["seed", "cost", "solved", "first_solution", "nodes"],
@@ -121,4 +123,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(guarded("experiments/sweep_seeds.py", main))

@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from p2a_jax import control, io, plotting, refine, tuning
+from p2a_jax.cli import add_output_options, guarded
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gains, none worse
@@ -290,13 +291,14 @@ def main(argv=None) -> int:
     ap.add_argument("--rollback", type=float, default=1.1,
                     help="TuneConfig.rollback of the second gradient run")
     ap.add_argument("--test-conditions", type=int, default=8)
-    ap.add_argument("--out", default="results/tune_pid")
+    add_output_options(ap, "results/tune_pid")
     ap.add_argument("--json", help="also write the summary here")
     args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
 
     runs = {seed: run_seed(seed, args) for seed in args.seeds}
     aggregate = summarise(runs)
-    with io.output_dir(args.out) as out:
+    with io.output_dir(args.out, args.overwrite, "experiments/tune_pid.py") as out:
         for seed, (summary, grad, curve) in runs.items():
             folder = out / f"seed{seed}"
             folder.mkdir()
@@ -316,4 +318,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(guarded("experiments/tune_pid.py", main))

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from p2a_jax.errors import P2AError
+from p2a_jax.world import MAX_COORDINATE
 
 EXIT_USAGE = 2
 
@@ -23,14 +27,40 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def enable_compilation_cache() -> Path:
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt, so every open run folder is
+    cleaned up on the way out."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
+def enable_compilation_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
-    of the same command does not compile again. P2A_CACHE_DIR overrides the folder."""
+    of the same command does not compile again. P2A_CACHE_DIR overrides the folder.
+
+    A location that cannot be used (not a folder, read-only, no home) turns the cache off with a
+    one-line warning on stderr; the command still runs. Returns the folder, or None when off.
+    """
     import jax
 
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    folder = Path(os.environ.get("P2A_CACHE_DIR") or Path(base) / "p2a_jax" / "jax")
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = None
+    try:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        folder = Path(os.environ.get("P2A_CACHE_DIR") or Path(base) / "p2a_jax" / "jax")
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".p2a-probe-{os.getpid()}"
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        probe.unlink()
+    except (OSError, RuntimeError) as e:
+        reason = getattr(e, "strerror", None) or str(e)
+        print(
+            f"p2a: warning: compilation cache off ({folder or 'no home folder'}: {reason}); "
+            "set P2A_CACHE_DIR to a writable folder to keep compiled code between runs",
+            file=sys.stderr,
+        )
+        return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -39,6 +69,82 @@ def enable_compilation_cache() -> Path:
 
 def _point(text_values) -> tuple[float, float, float]:
     return tuple(float(v) for v in text_values)
+
+
+# ----------------------------------------------------------------------------- option types
+# argparse calls these on the text of an option; a ValueError / ArgumentTypeError becomes the
+# parser's one-line usage error (exit 2), before any work.
+
+#: The largest seed: jax.random.key takes a 32-bit unsigned integer.
+MAX_SEED = 2**32 - 1
+#: s, the longest control period: the PIDs' derivative low-pass (tau 0.04 s, forward Euler) is
+#: unstable beyond it.
+MAX_DT = 0.04
+#: The most trunks `make-forest` places.
+MAX_TREES = 100_000
+
+
+def seed_type(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seed {text} must be in 0 ... {MAX_SEED}")
+    return value
+
+
+def int_at_least(low: int, high: int | None = None):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in {low} ... {high}"
+            raise argparse.ArgumentTypeError(f"{text} must be {span}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def float_in(low: float | None = None, high: float | None = None, open_low: bool = False):
+    """A finite float with low <= x (low < x when open_low) and x <= high."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text} must be a finite number")
+        if low is not None and (value <= low if open_low else value < low):
+            raise argparse.ArgumentTypeError(f"{text} must be {'>' if open_low else '>='} {low:g}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{text} must be <= {high:g}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+finite_float = float_in()
+non_negative = float_in(0.0)
+positive = float_in(0.0, open_low=True)
+
+
+def add_output_options(p, default: str, what: str = "folder") -> None:
+    """--out and --overwrite, with the rules every output follows."""
+    p.add_argument(
+        "--out", default=default,
+        help=f"output {what} (default {default}); an existing {what} p2a did not write is refused "
+        "unless --overwrite",
+    )  # fmt: skip
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help=f"replace an existing {what} at --out even if p2a did not write it",
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- check-map
@@ -63,10 +169,16 @@ def _cmd_check_map(args) -> int:
     print(f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3")
     print(f"blocks     {world.num_blocks}")
     print(f"free       {100 * raw_free:.1f}% of the boundary box (point robot)")
-    print(
-        f"c-space    {100 * free:.1f}% free for the 0.3 x 0.3 x 0.5 m robot"
-        f" (margin {args.margin:g} m, Monte Carlo +-0.1%)"
-    )
+    room = np.asarray(cspace.upper) - np.asarray(cspace.lower)
+    if np.any(room <= 0):
+        axis = "xyz"[int(np.argmin(room))]
+        print(f"c-space    no room for the 0.3 x 0.3 x 0.5 m robot in {axis} at margin "
+              f"{args.margin:g} m")  # fmt: skip
+    else:
+        print(
+            f"c-space    {100 * free:.1f}% free for the 0.3 x 0.3 x 0.5 m robot"
+            f" (margin {args.margin:g} m, Monte Carlo +-0.1%)"
+        )
     return 0
 
 
@@ -74,15 +186,18 @@ def _cmd_check_map(args) -> int:
 
 
 def _cmd_make_forest(args) -> int:
+    from p2a_jax import io
     from p2a_jax.maps import make_forest
     from p2a_jax.world import dump_map
 
+    if args.out is not None:
+        io.check_output_file(args.out, args.overwrite)
     world = make_forest(seed=args.seed, size=tuple(args.size), num_trees=args.trees)
     text = dump_map(world, comment=f"forest made by `p2a make-forest --seed {args.seed}`")
     if args.out is None:
         sys.stdout.write(text)
     else:
-        Path(args.out).write_text(text)
+        io.write_text_atomic(args.out, text, args.overwrite)
         print(f"wrote {args.out}: {world.num_blocks} blocks")
     return 0
 
@@ -95,14 +210,9 @@ def _cmd_plan(args) -> int:
     import numpy as np
 
     from p2a_jax import io, plotting
-    from p2a_jax.errors import InputError
     from p2a_jax.rrt_star import RRTStarConfig, solve
     from p2a_jax.world import inflate, load_map
 
-    if args.planners < 1 or args.iterations < 1:
-        raise InputError("--planners and --iterations must be at least 1")
-    if not args.margin >= 0:
-        raise InputError(f"--margin {args.margin:g} must be >= 0 m")
     world = load_map(args.map)
     start, goal = _point(args.start), _point(args.goal)
     config = RRTStarConfig(iterations=args.iterations)
@@ -139,7 +249,7 @@ def _cmd_plan(args) -> int:
         "first_solution_iteration": sol.first_solution_iteration,
         "tree_nodes": int(np.sum(sol.tree.valid)),
     }
-    with io.output_dir(args.out) as tmp:
+    with _run_folder(args) as tmp:
         io.write_json(tmp / "path.json", summary)
         plotting.plot_tree(
             world, inflate(world, margin=args.margin), sol.tree.positions, sol.tree.parent,
@@ -155,12 +265,16 @@ def _add_plan(sub) -> None:
     p.add_argument("map", help="map file (course boundary/block format)")
     p.add_argument("--start", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
     p.add_argument("--goal", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--planners", type=int, default=8, help="RRT* planners run at once (best kept)")
-    p.add_argument("--iterations", type=int, default=2000, help="iterations per planner")
-    p.add_argument("--margin", type=float, default=0.0, help="extra inflation margin, m")
-    p.add_argument("--out", default="runs/plan", help="output folder (default runs/plan)")
-    p.set_defaults(func=_cmd_plan)
+    p.add_argument("--seed", type=seed_type, default=0)
+    p.add_argument(
+        "--planners", type=int_at_least(1), default=8, help="RRT* planners run at once (best kept)"
+    )
+    p.add_argument(
+        "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
+    )
+    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
+    add_output_options(p, "runs/plan")
+    p.set_defaults(func=_cmd_plan, writes="folder", inputs=("map",))
 
 
 _SUBCOMMANDS.append(_add_plan)
@@ -179,12 +293,16 @@ def _cmd_track(args) -> int:
     import jax
     import numpy as np
 
-    from p2a_jax import control, io, plotting
+    from p2a_jax import budget, control, io, plotting
     from p2a_jax import quadrotor as quad
     from p2a_jax import rollout as ro
     from p2a_jax.timing import compile_timed, run_timed
 
     course = io.read_course_csv(args.ref)
+    budget.check_flight(
+        int(round(course.duration / args.dt)) + 1, logged=True,
+        what=f"--dt {args.dt:g} on the {course.duration:g} s reference",
+    )  # fmt: skip
     gains = control.resolve_gains(args.gains)
     reference = ro.reference_from_course(course, dt=args.dt)
     config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
@@ -227,7 +345,7 @@ def _cmd_track(args) -> int:
     table = np.concatenate(
         [log.times[:, None], log.pos, log.vel, log.quat, log.ref_pos, log.ref_vel], axis=1
     )
-    with io.output_dir(args.out) as out:
+    with _run_folder(args) as out:
         io.write_json(out / "summary.json", summary)
         io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
         plotting.plot_tracking(
@@ -254,9 +372,12 @@ def _add_track(sub) -> None:
     p.add_argument(
         "--gains", default="report", help="report (default), tuned, or a gains JSON file"
     )
-    p.add_argument("--dt", type=float, default=0.01, help="control period, s (default 0.01)")
-    p.add_argument("--out", default="runs/track", help="output folder (default runs/track)")
-    p.set_defaults(func=_cmd_track)
+    p.add_argument(
+        "--dt", type=float_in(0.0, MAX_DT, open_low=True), default=0.01,
+        help=f"control period, s (default 0.01; at most {MAX_DT:g}, the PIDs' derivative filter)",
+    )  # fmt: skip
+    add_output_options(p, "runs/track")
+    p.set_defaults(func=_cmd_track, writes="folder", inputs=("ref", "gains"))
 
 
 _SUBCOMMANDS.append(_add_track)
@@ -275,10 +396,7 @@ def _cmd_tune(args) -> int:
     import numpy as np
 
     from p2a_jax import control, io, plotting, recovery, refine, tuning
-    from p2a_jax.errors import InputError
 
-    if args.refine_margin < 0:
-        raise InputError(f"--refine-margin {args.refine_margin:g} must be >= 0")
     start = time.perf_counter()
     config = tuning.TuneConfig(
         steps=args.steps, batch=args.batch, horizon=args.horizon, learning_rate=args.lr,
@@ -399,7 +517,7 @@ def _cmd_tune(args) -> int:
         "run_s": result.run_s,
         "total_s": time.perf_counter() - start,
     }
-    with io.output_dir(args.out) as out:
+    with _run_folder(args) as out:
         control.save_gains(out / "gains.json", gains)
         io.write_json(out / "tuning.json", summary)
         plotting.plot_tuning(
@@ -443,18 +561,24 @@ def _add_tune(sub) -> None:
         "--validation", nargs="+", metavar="REF",
         help="held-out references (default: the held-out variants of --references)",
     )  # fmt: skip
-    p.add_argument("--steps", type=int, default=100, help="optimiser steps (default 100)")
-    p.add_argument("--batch", type=int, default=16, help="flights per step (default 16)")
-    p.add_argument("--horizon", type=int, default=600, help="control steps per flight (600)")
-    p.add_argument("--window", type=int, default=200, help="truncated-BPTT window (200)")
-    p.add_argument("--lr", type=float, default=0.015, help="Adam learning rate (default 0.015)")
     p.add_argument(
-        "--gain-margin", type=float, default=0.5,
+        "--steps", type=int_at_least(1), default=100, help="optimiser steps (default 100)"
+    )
+    p.add_argument("--batch", type=int_at_least(1), default=16, help="flights per step (16)")
+    p.add_argument(
+        "--horizon", type=int_at_least(1), default=600, help="control steps per flight (600)"
+    )
+    p.add_argument(
+        "--window", type=int_at_least(0), default=200, help="truncated-BPTT window (200)"
+    )
+    p.add_argument("--lr", type=positive, default=0.015, help="Adam learning rate (0.015)")
+    p.add_argument(
+        "--gain-margin", type=float_in(0.0, 10.0), default=0.5,
         help="fly every other training flight with the gains (1 + this) times higher "
         "(default 0.5; 0: off)",
     )  # fmt: skip
     p.add_argument(
-        "--refine-margin", type=float, default=0.2,
+        "--refine-margin", type=non_negative, default=0.2,
         help="refinement's gain margin: each candidate also flies (1 + this) x its gains "
         "(default 0.2; 0: off)",
     )  # fmt: skip
@@ -463,10 +587,10 @@ def _add_tune(sub) -> None:
         help="keep the gradient's gains (skip the structured refinement on validation)",
     )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/tune", help="output folder (default runs/tune)")
+    p.add_argument("--seed", type=seed_type, default=0)
+    add_output_options(p, "runs/tune")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_tune)
+    p.set_defaults(func=_cmd_tune, writes="folder", inputs=("init", "references", "validation"))
 
 
 _SUBCOMMANDS.append(_add_tune)
@@ -495,8 +619,10 @@ def _cmd_fly(args) -> int:
     from p2a_jax import blender, control, io, mission, plotting, spline
     from p2a_jax.errors import InputError
     from p2a_jax.maps import DEFAULT_MAP
+    from p2a_jax.world import load_map
 
     map_path = Path(args.map) if args.map else DEFAULT_MAP
+    load_map(map_path)  # a map that cannot be read says so before problems.txt is looked at
     if (args.start is None) != (args.goal is None):
         raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
     if args.start is None:
@@ -509,8 +635,6 @@ def _cmd_fly(args) -> int:
         start, goal = problem.start, problem.goal
     else:
         start, goal = _point(args.start), _point(args.goal)
-    if args.planners < 1 or args.iterations < 1 or not args.margin >= 0:
-        raise InputError("--planners and --iterations must be >= 1 and --margin >= 0")
     gains = control.resolve_gains(args.gains)
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
@@ -531,7 +655,7 @@ def _cmd_fly(args) -> int:
         [log.times[:, None], log.pos, log.vel, log.quat, log.ref_pos, log.ref_vel], axis=1
     )
     plan = result.plan
-    with io.output_dir(args.out) as out:
+    with _run_folder(args) as out:
         io.write_json(out / "summary.json", summary)
         io.write_json(
             out / "path.json",
@@ -606,18 +730,24 @@ def _add_fly(sub) -> None:
     p.add_argument("map", nargs="?", help="map file (default: the project's forest)")
     p.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"))
     p.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument("--gains", default="tuned", help="tuned (default), report, or a gains JSON file")
     p.add_argument("--trajectory", choices=("cubic", "min-snap"), default="cubic")
-    p.add_argument("--planners", type=int, default=8, help="RRT* planners run at once")
-    p.add_argument("--iterations", type=int, default=2000, help="RRT* iterations per planner")
-    p.add_argument("--margin", type=float, default=0.15, help="planning margin beyond the robot, m")
+    p.add_argument(
+        "--planners", type=int_at_least(1), default=8, help="RRT* planners run at once"
+    )
+    p.add_argument(
+        "--iterations", type=int_at_least(1), default=2000, help="RRT* iterations per planner"
+    )
+    p.add_argument(
+        "--margin", type=non_negative, default=0.15, help="planning margin beyond the robot, m"
+    )
     p.add_argument(
         "--video", action="store_true", help="also write flight.mp4 (a GIF without ffmpeg)"
     )
     p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
-    p.add_argument("--out", default="runs/fly", help="output folder (default runs/fly)")
-    p.set_defaults(func=_cmd_fly)
+    add_output_options(p, "runs/fly")
+    p.set_defaults(func=_cmd_fly, writes="folder", inputs=("map", "gains"))
 
 
 _SUBCOMMANDS.append(_add_fly)
@@ -632,16 +762,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check-map", help="summarise a map file or report its first error")
     p.add_argument("map", help="map file (course boundary/block format)")
-    p.add_argument("--margin", type=float, default=0.0, help="extra inflation margin, m")
+    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
     p.set_defaults(func=_cmd_check_map)
 
     p = sub.add_parser("make-forest", help="write a deterministic random forest map")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument(
-        "--size", type=float, nargs=3, default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z")
+        "--size", type=float_in(0.0, MAX_COORDINATE, open_low=True), nargs=3,
+        default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z"),
+        help="boundary box from the origin, m (default 30 20 8)",
+    )  # fmt: skip
+    p.add_argument(
+        "--trees", type=int_at_least(1, MAX_TREES), default=60, help="trunks (default 60)"
     )
-    p.add_argument("--trees", type=int, default=60)
-    p.add_argument("--out", help="output file (default: standard output)")
+    p.add_argument("--out", help="output map file (default: standard output)")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing file at --out"
+    )
     p.set_defaults(func=_cmd_make_forest)
 
     for add in _SUBCOMMANDS:
@@ -649,21 +786,62 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _input_paths(args) -> list[str]:
+    """The files this command reads (its `inputs` options), so no --out may hold them."""
+    paths = []
+    for name in getattr(args, "inputs", ()):
+        value = getattr(args, name, None)
+        paths += value if isinstance(value, list) else [value]
+    return [p for p in paths if isinstance(p, str)]
+
+
+def _run_folder(args):
+    """The command's --out, written atomically under the output rules (io.output_dir)."""
+    from p2a_jax import io
+
+    return io.output_dir(args.out, args.overwrite, f"p2a {args.command}", _input_paths(args))
+
+
+def guarded(name: str, fn) -> int:
+    """Call `fn()` under the rules every command and experiment follows: an error the user caused
+    (P2AError) prints one line on stderr and gives exit status 2; Ctrl-C gives 130 and SIGTERM 143,
+    each after the open run folders were cleaned up (the exception unwinds through them). An int
+    returned by `fn` is the exit status; anything else counts as 0."""
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    try:
+        code = fn()
+        return code if isinstance(code, int) and not isinstance(code, bool) else 0
+    except P2AError as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"{name}: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     # Before JAX starts: one XLA device per core, so batched planners run on every core.
+    from p2a_jax import io
     from p2a_jax.devices import use_all_cores
 
     use_all_cores()
-    enable_compilation_cache()
-    try:
-        return args.func(args) or 0
-    except P2AError as e:
-        print(f"p2a {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"p2a {args.command}: interrupted", file=sys.stderr)
-        return 130
+
+    def run():
+        enable_compilation_cache()
+        if getattr(args, "writes", None) == "folder":
+            # Refuse an output folder before any planning or flying, not after it.
+            io.check_output_dir(args.out, args.overwrite, _input_paths(args))
+        return args.func(args)
+
+    return guarded(f"p2a {args.command}", run)
 
 
 if __name__ == "__main__":

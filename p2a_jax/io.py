@@ -8,11 +8,15 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import datetime
+import importlib.metadata
 import json
 import math
 import os
+import secrets
 import shutil
-import tempfile
+import signal
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -65,27 +69,220 @@ def read_json(path: str | Path):
 
 # ----------------------------------------------------------------------------- run folders
 
+#: The file that marks a folder as a p2a run folder: one p2a may replace on a re-run.
+RUN_MARKER = ".p2a-run.json"
+
+
+def _nearest_existing(path: Path) -> Path:
+    """The deepest existing ancestor of the absolute `path` (or `path` itself)."""
+    while not os.path.lexists(path) and path.parent != path:
+        path = path.parent
+    return path
+
+
+def _contains(folder: Path, other: Path) -> bool:
+    return other == folder or folder in other.parents
+
+
+def _probe_writable(folder: Path, label: str) -> None:
+    """Create and remove a folder in `folder`: the one honest test that we may write there
+    (permission bits say nothing for root, nor for read-only mounts)."""
+    probe = folder / f".p2a-probe-{os.getpid()}-{secrets.token_hex(4)}"
+    try:
+        os.mkdir(probe)
+    except OSError as e:
+        raise InputError(
+            f"{label}: cannot write in {folder} ({e.strerror or e}); choose a writable location"
+        ) from None
+    os.rmdir(probe)
+
+
+def check_output_dir(path, overwrite: bool = False, inputs=(), label: str = "--out") -> Path:
+    """Refuse an output folder before any work starts; returns it as an absolute Path.
+
+    The rules: a missing folder (its parents are created), an empty folder, or a folder p2a wrote
+    (it holds RUN_MARKER) is accepted and will be replaced atomically. An existing file, or a
+    non-empty folder p2a did not write, is refused unless `overwrite` (the user's consent to
+    replace it). Always refused: an empty name, the current folder or one above it, the root or
+    home folder, a folder holding one of `inputs`, a parent that is a file, an unwritable place.
+
+    Args:
+      path: the requested folder.
+      overwrite: replace an existing file or foreign folder.
+      inputs: paths the command reads (a folder holding one of them is never replaced).
+      label: what to call the option in messages.
+
+    Raises:
+      InputError: one line naming the path and what to do instead.
+    """
+    text = os.fspath(path) if path is not None else ""
+    if not text.strip():
+        raise InputError(f"{label} is empty; name an output folder, e.g. {label} runs/mine")
+    target = Path(os.path.abspath(text))
+    real = Path(os.path.realpath(target))
+    cwd = Path.cwd().resolve()
+    if _contains(real, cwd):
+        raise InputError(
+            f"{label} {text} is the current folder or one above it; name a new folder inside it"
+        )
+    if real == Path(real.anchor) or real == Path.home().resolve():
+        raise InputError(f"{label} {text} is the root or home folder; name a new folder inside it")
+    for item in inputs:
+        if item and os.path.exists(item) and _contains(real, Path(os.path.realpath(item))):
+            raise InputError(
+                f"{label} {text} holds the input {item}; choose an --out that does not contain it"
+            )
+    if os.path.lexists(target):
+        if target.is_symlink() or not target.is_dir():
+            if not overwrite:
+                raise InputError(
+                    f"{label} {text} is an existing file; choose another {label}, or pass "
+                    "--overwrite to replace it"
+                )
+        elif not (target / RUN_MARKER).is_file() and any(target.iterdir()) and not overwrite:
+            raise InputError(
+                f"{label} {text} is a folder p2a did not write (no {RUN_MARKER}) and is not empty; "
+                f"choose another {label}, or pass --overwrite to replace it and all it holds"
+            )
+    base = _nearest_existing(target.parent)
+    if not base.is_dir():
+        raise InputError(f"{label} {text}: {base} is a file, not a folder; choose another {label}")
+    _probe_writable(base, f"{label} {text}")
+    return target
+
+
+def run_marker(command: str) -> dict:
+    """The contents of RUN_MARKER: which command wrote the folder, when, with which versions."""
+    return {
+        "command": command,
+        "argv": sys.argv,
+        "written": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "p2a_jax": package_version(),
+    }
+
+
+def package_version() -> str:
+    try:
+        return importlib.metadata.version("p2a-jax")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
 
 @contextlib.contextmanager
-def output_dir(path: str | Path) -> Iterator[Path]:
-    """Write a run folder atomically: yields a fresh temporary folder beside `path`, which is
-    renamed to `path` only when the block finishes without an exception (an existing `path` is
-    replaced). On an exception the temporary folder is removed and `path` is left as it was."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM for the few renames of a commit, so an interrupt cannot fall
+    between moving the old result away and moving the new one in."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (AttributeError, ValueError):  # not POSIX, or not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+@contextlib.contextmanager
+def output_dir(
+    path, overwrite: bool = False, command: str = "p2a", inputs=(), label: str = "--out"
+) -> Iterator[Path]:
+    """Write a run folder atomically.
+
+    Checks `path` as `check_output_dir` does, then yields a fresh hidden folder beside it (created
+    with the user's umask). When the block finishes, RUN_MARKER is written into it and it is
+    renamed to `path`, replacing what was there; on any exception (KeyboardInterrupt and SIGTERM
+    included) it is removed and `path` is left exactly as it was.
+
+    Raises:
+      InputError: as check_output_dir, or when the folder cannot be created or moved in place.
+    """
+    target = check_output_dir(path, overwrite, inputs, label)
+    base = _nearest_existing(target.parent)
+    tag = f"{os.getpid()}-{secrets.token_hex(4)}"
+    tmp = base / f".{target.name}.p2a-tmp-{tag}"
+    try:
+        os.mkdir(tmp)
+    except OSError as e:
+        raise InputError(
+            f"{label} {path}: cannot create a folder in {base} ({e.strerror})"
+        ) from None
     try:
         yield tmp
+        write_json(tmp / RUN_MARKER, run_marker(command))
+        with _signals_held():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            old = None
+            if os.path.lexists(target):
+                old = target.parent / f".{target.name}.p2a-old-{tag}"
+                os.replace(target, old)
+            try:
+                os.replace(tmp, target)
+            except OSError:
+                if old is not None:
+                    os.replace(old, target)
+                raise
+            if old is not None:
+                _remove(old)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"{label} {path}: cannot write the results ({e.strerror or e})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    old = None
-    if path.exists():
-        old = path.parent / f".{path.name}.old-{os.getpid()}"
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+
+
+def check_output_file(path, overwrite: bool = False, label: str = "--out") -> Path:
+    """Refuse an output file before any work: an empty name, a folder, a missing or non-folder
+    parent, an unwritable parent, or (without `overwrite`) an existing file.
+
+    Raises:
+      InputError: one line naming the path and what to do instead.
+    """
+    text = os.fspath(path) if path is not None else ""
+    if not text.strip():
+        raise InputError(f"{label} is empty; name an output file")
+    target = Path(os.path.abspath(text))
+    if target.is_dir():
+        raise InputError(f"{label} {text} is a folder; name a file, e.g. {text}/forest.txt")
+    if not target.parent.is_dir():
+        what = "a file" if target.parent.exists() else "missing"
+        raise InputError(f"{label} {text}: the folder {target.parent} is {what}; create it first")
+    if os.path.lexists(target) and not overwrite:
+        raise InputError(
+            f"{label} {text} exists; choose another {label}, or pass --overwrite to replace it"
+        )
+    _probe_writable(target.parent, f"{label} {text}")
+    return target
+
+
+def write_text_atomic(path, text: str, overwrite: bool = False, label: str = "--out") -> Path:
+    """Write a text file atomically (a hidden temporary file renamed over `path`, created with the
+    user's umask), after `check_output_file`. On any error nothing is left behind."""
+    target = check_output_file(path, overwrite, label)
+    tmp = target.parent / f".{target.name}.p2a-tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        with _signals_held():
+            os.replace(tmp, target)
+    except OSError as e:
+        _remove(tmp)
+        raise InputError(f"{label} {path}: cannot write ({e.strerror or e})") from None
+    except BaseException:
+        _remove(tmp)
+        raise
+    return target
 
 
 # ----------------------------------------------------------------------------- course CSV

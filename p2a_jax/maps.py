@@ -19,6 +19,8 @@ PROJECT_MAPS = Path(__file__).resolve().parent.parent / "maps"
 #: The map `p2a fly` flies with no arguments, and its problem's name in problems.txt.
 DEFAULT_MAP = PROJECT_MAPS / "forest.txt"
 DEFAULT_PROBLEM = "forest"
+#: m, the least gap `make_forest` keeps between a trunk and the edge of its grid cell.
+PASSAGE = 0.6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,22 +88,39 @@ def make_forest(
       trunk_width: m, range of trunk widths.
       canopy_fraction: share of trees with a canopy.
       clear_x: m, width of the tree-free strips at both x ends.
+
+    Raises:
+      InputError: for no trees, a non-positive or non-finite size, x too short for the two clear
+        strips, or cells too small for a trunk and its passages.
     """
     rng = np.random.default_rng(seed)
-    sx, sy, sz = size
+    sx, sy, sz = (float(v) for v in size)
+    if not (num_trees >= 1 and all(np.isfinite(size)) and min(size) > 0 and sx > 2 * clear_x):
+        raise InputError(
+            f"forest: {num_trees} trees in {sx:g} x {sy:g} x {sz:g} m; give at least one tree and "
+            f"a positive size with x > {2 * clear_x:g} m (the {clear_x:g} m strips at both x ends "
+            "stay clear for the start and goal)"
+        )
     cols = max(1, round(np.sqrt(num_trees * (sx - 2 * clear_x) / sy)))
     rows = max(1, -(-num_trees // cols))
     cell_x = (sx - 2 * clear_x) / cols
     cell_y = sy / rows
+    need = trunk_width[1] + 2 * PASSAGE
+    if min(cell_x, cell_y) < need:
+        raise InputError(
+            f"forest: {num_trees} trees in {sx:g} x {sy:g} m leave each a {cell_x:.2g} x "
+            f"{cell_y:.2g} m cell; a trunk (up to {trunk_width[1]:g} m) with {PASSAGE:g} m "
+            f"passages needs {need:g} m: use fewer trees or a larger size"
+        )
     blocks, colors = [], []
     for i in range(cols):
         for j in range(rows):
             w = rng.uniform(*trunk_width)
-            # Keep the trunk inside its cell with at least 0.6 m to the cell edge on each side.
-            slack_x = max(0.0, cell_x - w - 1.2)
-            slack_y = max(0.0, cell_y - w - 1.2)
-            x0 = clear_x + i * cell_x + 0.6 + rng.uniform(0, slack_x)
-            y0 = j * cell_y + 0.6 + rng.uniform(0, slack_y)
+            # Keep the trunk inside its cell with at least PASSAGE to the cell edge on each side.
+            slack_x = max(0.0, cell_x - w - 2 * PASSAGE)
+            slack_y = max(0.0, cell_y - w - 2 * PASSAGE)
+            x0 = clear_x + i * cell_x + PASSAGE + rng.uniform(0, slack_x)
+            y0 = j * cell_y + PASSAGE + rng.uniform(0, slack_y)
             blocks.append([x0, y0, 0.0, x0 + w, y0 + w, sz])
             colors.append([110 + rng.integers(0, 40), 70 + rng.integers(0, 30), 30])
             if rng.uniform() < canopy_fraction:

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import geometry, rrt_star, spline
+from p2a_jax import budget, geometry, rrt_star, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.control import Gains
@@ -326,6 +326,10 @@ def fly(
         if not factors or f < factors[-1] * (1 - 1e-6):
             speeds.append(v)
             factors.append(f)
+    longest = float(refined.trajectory.duration) * max(factors) + config.settle_time
+    budget.check_flight(
+        math.ceil(longest / config.dt), len(factors), what=f"flying {len(factors)} candidate speeds"
+    )
     scaled, refs, steps = speed_references(
         refined.trajectory, factors, config.dt, config.settle_time
     )

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import geometry
+from p2a_jax import budget, geometry
 from p2a_jax.errors import InfeasibleProblem, PlanningFailed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate
 
@@ -840,6 +840,8 @@ def _relax_sweep(points, count, world: World, parity, steps: int):
     # Only this parity's vertices are evaluated (static slice): the other half stays fixed.
     i = jnp.arange(1 + (1 - parity), points.shape[0] - 1, 2)
     m = i.shape[0]
+    if m == 0:  # a path capacity too small to hold a vertex of this parity
+        return points
     active = i < count - 1
     a = points[i - 1]
     b = points[i + 1]
@@ -998,6 +1000,10 @@ def _fmt_point(p) -> str:
 _shared_solver = functools.lru_cache(maxsize=16)(make_solver)
 
 
+#: m, a start and goal closer than this are one point (nothing to plan or fly).
+SAME_POINT = 1e-3
+
+
 def check_endpoints(
     world: World, start, goal, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0
 ) -> None:
@@ -1010,17 +1016,31 @@ def check_endpoints(
 
     Raises:
       InfeasibleProblem: naming which point, why (too close to which boundary face, or the robot
-        overlapping which block) and how far to move it.
+        overlapping which block) and how far to move it; or when start and goal are one point
+        (closer than SAME_POINT), or the boundary leaves the robot no room at this margin.
     """
     cspace = inflate(world, half_extents, margin)
     lo, hi = np.asarray(cspace.boundary[:3]), np.asarray(cspace.boundary[3:])
     raw_lo, raw_hi = np.asarray(world.boundary[:3]), np.asarray(world.boundary[3:])
     need = np.asarray(half_extents, np.float64) + margin
     blocks = np.asarray(cspace.blocks, np.float64)
-    for name, p in (("start", start), ("goal", goal)):
-        p = np.asarray(p, np.float64).reshape(-1)
+    for k, axis in enumerate("xyz"):
+        if not lo[k] < hi[k]:
+            raise InfeasibleProblem(
+                f"the map has no room for the robot in {axis}: its boundary spans "
+                f"{raw_hi[k] - raw_lo[k]:g} m, the robot needs more than {2 * need[k]:g} m "
+                f"(its size plus twice the margin {margin:g} m); use a smaller margin or map"
+            )
+    ends = [np.asarray(p, np.float64).reshape(-1) for p in (start, goal)]
+    for name, p in zip(("start", "goal"), ends, strict=True):
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InfeasibleProblem(f"{name} {p.tolist()} must be 3 finite numbers x y z in m")
+    if np.linalg.norm(ends[1] - ends[0]) < SAME_POINT:
+        raise InfeasibleProblem(
+            f"start and goal are the same point {_fmt_point(ends[0])}; there is nothing to plan: "
+            "give a goal elsewhere"
+        )
+    for name, p in zip(("start", "goal"), ends, strict=True):
         free = bool(geometry.points_free(jnp.asarray(p, jnp.float32)[None, :], cspace)[0])
         if free:
             continue
@@ -1113,6 +1133,7 @@ def solve(
     """
     from p2a_jax.timing import compile_timed, run_timed
 
+    budget.check_planning(planners, config.num_slots - 1)
     check_endpoints(world, start, goal, half_extents, margin)
     cspace = inflate(world, half_extents, margin)
     start = jnp.asarray(start, jnp.float32)

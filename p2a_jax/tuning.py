@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from p2a_jax import control, geometry, spline
+from p2a_jax import budget, control, geometry, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
 from p2a_jax.rollout import (
@@ -909,6 +909,11 @@ def tune(
         random search's, RandomSearchResult.conditions, to minimise exactly its objective).
     """
     validation = train if validation is None else validation
+    budget.check_gradient(config.batch, config.horizon)
+    budget.check_flight(
+        validation.num_samples, len(validation) * config.val_conditions,
+        what="validating the gains",
+    )  # fmt: skip
     if conditions is not None and config.optimizer != "lbfgs":
         raise InputError("tuning: fixed conditions are for optimizer='lbfgs'")
     if train.num_samples != config.horizon:

@@ -27,6 +27,8 @@ from p2a_jax.errors import MapError
 ROBOT_HALF_EXTENTS = (0.15, 0.15, 0.25)
 #: Colour of a block written without one: (3,) 0-255.
 DEFAULT_COLOR = (128.0, 128.0, 128.0)
+#: m, the largest coordinate a map may hold: float32 still resolves 1 cm out there.
+MAX_COORDINATE = 1e5
 
 
 @jax.tree_util.register_dataclass
@@ -93,6 +95,11 @@ def _numbers(fields: list[str], source: str, lineno: int, keyword: str) -> list[
             raise MapError(
                 source, lineno, f"'{field}' in '{keyword}' is not finite; use a finite number"
             )
+        if abs(value) > MAX_COORDINATE:
+            raise MapError(
+                source, lineno, f"'{field}' in '{keyword}' is out of range; keep every number "
+                f"within +-{MAX_COORDINATE:g} (m, or 0-255 for colours)",
+            )  # fmt: skip
         values.append(value)
     return values
 
@@ -120,6 +127,7 @@ def parse_map(text: str, name: str = "<string>") -> World:
         a wrong count of numbers, a non-numeric, NaN or infinite value, min >= max on an axis,
         a colour outside 0-255, an unknown keyword or a file with no map in it.
     """
+    text = text.removeprefix("\ufeff")  # a byte-order mark some editors write
     boundary: list[float] | None = None
     boundary_line = 0
     blocks: list[list[float]] = []
@@ -196,7 +204,7 @@ def load_map(path: str | Path) -> World:
     except OSError as e:
         raise MapError(str(path), None, f"cannot read ({e.strerror})") from None
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         line = data[: e.start].count(b"\n") + 1
         raise MapError(

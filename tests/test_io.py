@@ -98,28 +98,76 @@ def test_output_dir_leaves_nothing_on_error(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_output_dir_keeps_existing_folder_on_error(tmp_path):
-    target = tmp_path / "run"
+def _previous_run(target):
+    """A folder as an earlier p2a run left it: its files and the marker."""
     target.mkdir()
     (target / "old.txt").write_text("old")
+    (target / io.RUN_MARKER).write_text("{}")
+
+
+def test_output_dir_keeps_existing_folder_on_error(tmp_path):
+    target = tmp_path / "run"
+    _previous_run(target)
     with pytest.raises(KeyboardInterrupt):
         with io.output_dir(target) as out:
             (out / "new.txt").write_text("new")
             raise KeyboardInterrupt
-    assert sorted(p.name for p in target.iterdir()) == ["old.txt"]
+    assert sorted(p.name for p in target.iterdir()) == [io.RUN_MARKER, "old.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
 
 
-def test_output_dir_replaces_existing_folder_on_success(tmp_path):
+def test_output_dir_replaces_a_previous_run_on_success(tmp_path):
     target = tmp_path / "run"
-    target.mkdir()
-    (target / "old.txt").write_text("old")
-    with io.output_dir(target) as out:
+    _previous_run(target)
+    with io.output_dir(target, command="p2a test") as out:
         assert out != target and not (out / "old.txt").exists()
         (out / "new.txt").write_text("new")
         assert (target / "old.txt").exists()  # untouched until the block succeeds
-    assert sorted(p.name for p in target.iterdir()) == ["new.txt"]
+    assert sorted(p.name for p in target.iterdir()) == [io.RUN_MARKER, "new.txt"]
+    assert json.loads((target / io.RUN_MARKER).read_text())["command"] == "p2a test"
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
+
+
+def test_check_output_dir_rules(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "a.txt").write_text("a")
+    (tmp_path / "file").write_text("f")
+    (tmp_path / "inputs").mkdir()
+    (tmp_path / "inputs" / "map.txt").write_text("m")
+    accepted = ["new", "new/deeper/run", "empty"]
+    for name in accepted:
+        assert io.check_output_dir(name) == tmp_path / name
+    assert io.check_output_dir("foreign", overwrite=True) == tmp_path / "foreign"
+    assert io.check_output_dir("file", overwrite=True) == tmp_path / "file"
+    for name, overwrite, words in [
+        ("foreign", False, "did not write"),
+        ("file", False, "existing file"),
+        ("file/run", True, "is a file"),
+        (".", True, "current folder"),
+        ("..", True, "current folder"),
+        ("", True, "empty"),
+        ("inputs", True, "holds the input"),
+    ]:
+        with pytest.raises(InputError, match=words):
+            io.check_output_dir(name, overwrite, inputs=["inputs/map.txt"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "file", "foreign", "inputs"]
+
+
+def test_write_text_atomic_rules(tmp_path):
+    path = tmp_path / "map.txt"
+    io.write_text_atomic(path, "one\n")
+    with pytest.raises(InputError, match="--overwrite"):
+        io.write_text_atomic(path, "two\n")
+    assert path.read_text() == "one\n"
+    io.write_text_atomic(path, "two\n", overwrite=True)
+    assert path.read_text() == "two\n"
+    with pytest.raises(InputError, match="is a folder"):
+        io.write_text_atomic(tmp_path, "x")
+    with pytest.raises(InputError, match="missing"):
+        io.write_text_atomic(tmp_path / "no" / "map.txt", "x")
+    assert [p.name for p in tmp_path.iterdir()] == ["map.txt"]
 
 
 def test_write_json_arrays_nan_and_dataclasses(tmp_path):

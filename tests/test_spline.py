@@ -167,7 +167,11 @@ def test_interpolates_waypoints(fits, path, key):
     traj, (wp, _) = fits[key], path
     c = np.asarray(traj.coeffs, np.float64)
     np.testing.assert_allclose(poly_derivative_at(c, 0.0, 0), wp[:-1], atol=2e-5)
-    np.testing.assert_allclose(poly_derivative_at(c, 1.0, 0), wp[1:], atol=2e-5)
+    # At s = 1 the end point is the sum of the K coefficients: float32 rounding of a K-term sum is
+    # bounded by K eps sum_j |c_j| (the septic's coefficients reach a few hundred metres).
+    bound = c.shape[-1] * np.finfo(np.float32).eps * np.abs(c).sum(axis=-1)
+    end_error = np.abs(poly_derivative_at(c, 1.0, 0) - wp[1:])
+    assert np.all(end_error <= np.maximum(2e-5, bound)), end_error.max()
 
 
 @pytest.mark.parametrize("key", ALL)

@@ -288,7 +288,9 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
         "--batch", "2", "--horizon", "60", "--window", "30", "--no-progress", "--out", str(out),
     )  # fmt: skip
     assert code == 0, stdout
-    assert sorted(p.name for p in out.iterdir()) == ["gains.json", "tuning.json", "tuning.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".p2a-run.json", "gains.json", "tuning.json", "tuning.png"
+    ]
     gains = control.load_gains(out / "gains.json")
     assert bool(jnp.all(gains.stack() > 0))
     summary = json.loads((out / "tuning.json").read_text())
@@ -326,10 +328,10 @@ def test_cli_tune_no_refine_keeps_the_gradient_gains(capsys, tmp_path):
     "argv, expect",
     [
         (["--references", "nowhere"], "unknown reference 'nowhere'"),
-        (["--steps", "0"], "steps = 0"),
+        (["--steps", "0"], "--steps: 0 must be >= 1"),
         (["--horizon", "100", "--window", "30"], "window 30 must be 0 or divide horizon 100"),
         (["--init", "missing.json"], "missing.json: no such file"),
-        (["--refine-margin", "-1"], "--refine-margin -1 must be >= 0"),
+        (["--refine-margin", "-1"], "--refine-margin: -1 must be >= 0"),
     ],
 )
 def test_cli_tune_refuses_bad_input(capsys, tmp_path, argv, expect):
