@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from p2a_jax import budget, io, mission, plotting, rrt_star
-from p2a_jax.cli import main
+from p2a_jax.cli import guarded, main
 from p2a_jax.errors import InputError
 from p2a_jax.io import RUN_MARKER
 
@@ -439,3 +439,28 @@ def test_check_map_accepts_or_refuses_garbage_in_one_line(capsys, tmp_path, data
         assert err == "" and "blocks" in out
     else:
         refused(code, out, err, "garbage.txt")
+
+
+# ----------------------------------------------------------------------------- experiments
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+
+
+@pytest.mark.parametrize("script", sorted(p.stem for p in EXPERIMENTS.glob("*.py")))
+def test_every_experiment_refuses_a_foreign_output_folder_up_front(
+    capsys, tmp_path, monkeypatch, script
+):
+    import importlib.util
+
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))  # experiments import each other by name
+    spec = importlib.util.spec_from_file_location(f"_exp_{script}", EXPERIMENTS / f"{script}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / "notes.txt").write_text("mine")
+    before = snapshot(tmp_path)
+    code = guarded(script, lambda: module.main(["--out", str(keep)]))
+    out, err = capsys.readouterr()
+    refused(code, out, err, str(keep), "--overwrite")
+    assert snapshot(tmp_path) == before and leftovers(tmp_path) == []
