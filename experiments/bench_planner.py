@@ -40,16 +40,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from p2a_jax import builtin  # noqa: E402
 from p2a_jax import rrt_star as R  # noqa: E402
 from p2a_jax.devices import make_mesh  # noqa: E402
-from p2a_jax.maps import read_problems  # noqa: E402
+from p2a_jax.io import read_problems  # noqa: E402
 from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
 from p2a_jax.world import inflate, load_map, make_world  # noqa: E402
 
 TAUT = {"map1": 21.73, "map2": 36.05, "map3": 25.42, "map4": 21.75}
 BUDGETS = (0.5, 1.0, 2.0)
 REPO = Path(__file__).resolve().parent.parent
-DEFAULT_PROBLEMS = REPO.parent / "shared" / "maps" / "problems.txt"
 
 
 def pad_blocks(world, num):
@@ -147,7 +147,13 @@ def ompl_run(cspace, start, goal, planner_name, seed, budget):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--problems", default=str(DEFAULT_PROBLEMS))
+    parser.add_argument(
+        "--problems", default=str(builtin.problems_path()),
+        help="a problems.txt (default: the built-in maps' problems)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--only", nargs="+", default=sorted(TAUT), help="problem names (default: the course's)"
+    )
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--planners", type=int, default=8, help="K of the `p2a plan` pipeline")
     parser.add_argument("--iterations", type=int, default=2000, help="per planner, p2a plan")
@@ -158,7 +164,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     io.check_output_dir(args.out, args.overwrite)
 
-    problems = read_problems(args.problems)
+    problems = [p for p in read_problems(args.problems) if p.name in args.only]
     worlds = {p.name: load_map(p.map_path) for p in problems}
     nb = max(w.num_blocks for w in worlds.values())
     seeds = range(args.seeds)

@@ -11,8 +11,8 @@ Rows: drone-steps/s of `rollout.make_evaluate` at each batch (gains perturbed pe
 sharded over every JAX device; on a CPU this script asks XLA for one device per core before JAX
 is imported), one 20 s flight (2000 steps) of `make_rollout` with its full log, and the cost of
 the gradient of the tracking RMSE with respect to the 18 gains relative to the forward pass (one
-flight and a batch of 32) three ways: reverse mode with lax.scan's own autodiff, reverse mode with
-RolloutConfig.packed_vjp, and forward mode (jax.jacfwd, 18 tangents carried with the state);
+flight and a batch of 32) two ways: reverse mode with lax.scan's own autodiff and forward mode
+(jax.jacfwd, 18 tangents carried with the state);
 grad_over_forward is the fastest for one flight (grad_mode says which). JAX times are the
 best of --repeats steady-state calls (--grad-repeats for the gradient table), reported apart from
 compile time; the numpy loop is timed the same way and checked against the JAX flight.
@@ -42,11 +42,9 @@ if "--pin-one-core" in sys.argv[1:]:
 use_all_cores()  # before JAX starts: one XLA CPU device per usable core
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -58,9 +56,6 @@ from p2a_jax import quadrotor as quad  # noqa: E402
 from p2a_jax import rollout as ro  # noqa: E402
 from p2a_jax.devices import AXIS, make_mesh  # noqa: E402
 from p2a_jax.timing import compile_timed, run_timed  # noqa: E402
-
-MP_CSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "MP.csv"
-
 
 # ----------------------------------------------------------------------------- numpy baseline
 
@@ -157,11 +152,10 @@ class NumpyQuad:
 
 
 def helix_reference(steps: int, dt: float) -> ro.Reference:
-    """MP.csv resampled when the course data is beside the checkout, else a similar helix."""
-    if MP_CSV.is_file():
-        ref = ro.reference_from_course(io.read_course_csv(MP_CSV), dt)
-        if ref.num_samples >= steps:
-            return ref
+    """The course's MP.csv resampled at dt, or a similar analytic helix when `steps` is longer."""
+    ref = ro.reference_from_course(io.course_helix(), dt)
+    if ref.num_samples >= steps:
+        return ref
     t = dt * np.arange(steps)
     w = 2 * np.pi / 10.0
     pos = np.stack([2 * np.cos(w * t) - 2, 2 * np.sin(w * t), 0.1 * t], axis=1)
@@ -235,31 +229,28 @@ def main(argv=None) -> dict:
     log = run_timed(compiled, *one)[0]
 
     # Gradient of the tracking RMSE with respect to the 18 gains, against its forward pass: one
-    # flight (the issue's figure) and a batch of 32 (the tuning workload), with lax.scan's own
-    # autodiff ("plain") and with RolloutConfig.packed_vjp (what the figure reports).
-    packed_evaluate = ro.make_evaluate(dataclasses.replace(config, packed_vjp=True))
+    # flight (the issue's figure) and a batch of 32 (the tuning workload), reverse mode with
+    # lax.scan's own autodiff.
     g1 = control.Gains.report()
     g32 = batched_gains(32, seed=1)
     grad_ms, compile_grad = {}, {}
-    for name, ev in (("plain", evaluate), ("packed", packed_evaluate)):
 
-        def loss(g, ev=ev):
-            return ev(g, ref, start, params, world, wind).pos_rmse
+    def loss(g):
+        return evaluate(g, ref, start, params, world, wind).pos_rmse
 
-        def batch_loss(g, loss=loss):
-            return jnp.sum(jax.vmap(loss)(g))
+    def batch_loss(g):
+        return jnp.sum(jax.vmap(loss)(g))
 
-        for label, fn, arg in (("1", loss, g1), ("32", batch_loss, g32)):
-            if name == "plain":  # the forward passes, once
-                compiled, c = compile_timed(fn, arg, compiler_options=xla_options)
-                compile_grad[f"loss_forward_{label}"] = c
-                grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
-            compiled, c = compile_timed(jax.grad(fn), arg, compiler_options=xla_options)
-            compile_grad[f"loss_grad_{name}_{label}"] = c
-            grad_ms[f"grad_{name}_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
-            if name == "packed" and label == "1":
-                reverse_1 = np.asarray(run_timed(compiled, arg)[0].stack()).reshape(-1)
-                grad_ok = bool(np.all(np.isfinite(reverse_1)))
+    for label, fn, arg in (("1", loss, g1), ("32", batch_loss, g32)):
+        compiled, c = compile_timed(fn, arg, compiler_options=xla_options)
+        compile_grad[f"loss_forward_{label}"] = c
+        grad_ms[f"forward_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
+        compiled, c = compile_timed(jax.grad(fn), arg, compiler_options=xla_options)
+        compile_grad[f"loss_grad_reverse_{label}"] = c
+        grad_ms[f"grad_reverse_{label}"] = best_of(compiled, (arg,), args.grad_repeats) * 1e3
+        if label == "1":
+            reverse_1 = np.asarray(run_timed(compiled, arg)[0].stack()).reshape(-1)
+            grad_ok = bool(np.all(np.isfinite(reverse_1)))
     # Forward mode: 18 tangents pushed through the flight with the state (jax.jacfwd on the flat
     # gains); one flight's gradient, and a batch's as per-flight forward-mode gradients.
     def flat_loss(v):
@@ -321,7 +312,7 @@ def main(argv=None) -> dict:
         results["speedup_4096_vs_numpy"] = rates["4096"] / numpy_rate
     print(f"  single flight (full log): {results['single_flight_20s_ms']:.1f} ms per 2000 steps")
     print(f"  grad / forward ({grad_mode[:-2]}, one flight): {t_grad * 1e3:.1f} / "
-          f"{t_fwd * 1e3:.1f} ms = {results['grad_over_forward']:.1f}x (packed reverse finite: "
+          f"{t_fwd * 1e3:.1f} ms = {results['grad_over_forward']:.1f}x (reverse finite: "
           f"{grad_ok}; forward vs reverse max |diff| {forward_mode_error:.1e})")  # fmt: skip
     for k, v in ratios.items():
         print(f"    grad {k:>10s}: {grad_ms['grad_' + k]:8.1f} ms  {v:5.1f}x its forward")

@@ -12,7 +12,7 @@ targets on that split fails by generalisation, not because the 18 gains cannot d
 The candidates are the same on every seed, so it also reports the single set that meets both
 targets on the most seeds. --around GAINS (tuned, report or a gains file) flies a 64-set
 structured grid around those gains (`structured_grid`) instead of random sets. --split validation
-flies the validation split under the draws tuning.tune validates on: where no set reaches the
+flies the validation split under the draws tuning.optimise validates on: where no set reaches the
 targets there, no selection on validation can certify them.
 """
 
@@ -58,9 +58,11 @@ def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
     config = tuning.TuneConfig()
     # Exactly the flights tune_pid scores (test) or tune's early stopping flies (validation).
     if args.split == "test":
-        split, conds = test, scoring_conditions(seed, test, 8, config)
+        split, conds = test, scoring_conditions(seed, test, 8, config.flight)
     else:
-        split, conds = val, tuning.tune_validation_draws(jax.random.key(seed), config, val)
+        split, conds = val, tuning.validation_draws(
+            jax.random.key(seed), config.flight, config.optimiser, val
+        )
     conds = jax.tree.map(lambda x: x[:, : args.conditions], conds)
     report = control.Gains.report()
     if around is not None:
@@ -73,7 +75,8 @@ def scan_seed(seed: int, args, around: control.Gains | None) -> dict:
         )
     stacks = np.concatenate([np.asarray(report.stack())[None], cands])  # row 0: the report's
     rmse = np.concatenate([
-        tuning.per_reference_rmse(stacks[i:i + args.chunk], split, conds, config)
+        tuning.per_reference_rmse(stacks[i:i + args.chunk], split, conds, config.flight,
+                                  config.objective)
         for i in range(0, len(stacks), args.chunk)
     ])  # fmt: skip
     base, rmse, stacks = rmse[0], rmse[1:], stacks[1:]
@@ -121,7 +124,7 @@ def main(argv=None) -> int:
     if args.candidates < 1 or args.chunk < 1:
         ap.error("--candidates and --chunk must be >= 1")
     try:
-        around = None if args.around is None else control.resolve_gains(args.around)
+        around = None if args.around is None else io.resolve_gains(args.around)
     except P2AError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

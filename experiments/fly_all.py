@@ -1,4 +1,4 @@
-"""Fly every problem in maps/problems.txt and ../shared/maps/problems.txt with default settings.
+"""Fly every problem of the built-in maps (the project's and the course's) with default settings.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
 
@@ -13,12 +13,10 @@ import argparse
 import time
 from pathlib import Path
 
-from p2a_jax import io, mission
+from p2a_jax import builtin, io, mission
 from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded
-from p2a_jax.control import resolve_gains
-from p2a_jax.maps import PROJECT_MAPS, read_problems
+from p2a_jax.io import read_problems, resolve_gains
 
-SHARED_PROBLEMS = PROJECT_MAPS.parent.parent / "shared" / "maps" / "problems.txt"
 COLUMNS = (
     "problem", "success", "collision_free", "path_length_m", "flight_time_s", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "speed_limit_mps", "wall_s",
@@ -31,7 +29,9 @@ def main(argv=None):
     parser.add_argument("--gains", default="tuned")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only", nargs="*", help="problem names to fly (default: all)")
-    parser.add_argument("--problems", nargs="*", help="problems.txt files (default: both)")
+    parser.add_argument(
+        "--problems", nargs="*", help="problems.txt files (default: the built-in maps' problems)"
+    )
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -39,9 +39,7 @@ def main(argv=None):
     enable_compilation_cache()
     gains = resolve_gains(args.gains)
 
-    files = args.problems or [PROJECT_MAPS / "problems.txt"] + (
-        [SHARED_PROBLEMS] if SHARED_PROBLEMS.is_file() else []
-    )
+    files = args.problems or [builtin.problems_path()]
     problems = [p for f in files for p in read_problems(f)]
     config = mission.MissionConfig(planners=args.planners, iterations=args.iterations)
     if args.only:

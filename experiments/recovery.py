@@ -15,7 +15,6 @@ Writes results/<name>/summary.json and recovery.png.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -58,12 +57,8 @@ def main(argv=None) -> int:
     add_output_options(ap, "results/recovery")
     args = ap.parse_args(argv)
     io.check_output_dir(args.out, args.overwrite)
-    try:
-        named = {text: control.resolve_gains(text) for text in args.gains}
-        runs = tune_pid_gains(Path(args.tune_pid)) if args.tune_pid else {}
-    except P2AError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    named = {text: io.resolve_gains(text) for text in args.gains}
+    runs = tune_pid_gains(Path(args.tune_pid)) if args.tune_pid else {}
 
     def fly(gains):
         return recovery.recovery(gains, RADII, duration=args.duration, tolerance=args.tolerance)

@@ -57,8 +57,8 @@ def main(argv=None) -> int:
         ).columns["mean_pos_rmse"][0]
     )
     with io.output_dir(args.out, args.overwrite, "experiments/sweep_gains.py") as out:
-        sweep.write_table(table, out, "flights")
-        sweep.write_table(agg, out, "settings")
+        io.write_table_files(table, out, "flights")
+        io.write_table_files(agg, out, "settings")
         plotting.plot_gain_heatmap(
             out / "heatmap.png",
             kp,

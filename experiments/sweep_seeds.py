@@ -18,9 +18,9 @@ import time  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from p2a_jax import io, plotting, rrt_star, sweep  # noqa: E402
+from p2a_jax import builtin, io, plotting, rrt_star, sweep  # noqa: E402
 from p2a_jax.cli import add_output_options, guarded  # noqa: E402
-from p2a_jax.maps import PROJECT_MAPS, find_problem  # noqa: E402
+from p2a_jax.maps import find_problem  # noqa: E402
 from p2a_jax.world import inflate, load_map  # noqa: E402
 
 
@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     io.check_output_dir(args.out, args.overwrite)
 
-    problem = find_problem(PROJECT_MAPS / "problems.txt", args.problem)
+    problem = find_problem(io.read_problems(builtin.problems_path()), args.problem)
     world = load_map(problem.map_path)
     cspace = inflate(world, margin=0.05)
     checkpoints = tuple(range(args.every, args.iterations + 1, args.every))

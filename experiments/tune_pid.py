@@ -1,7 +1,7 @@
 """Report gains vs random search vs gradient tuning (+ refinement), at equal and 10x budgets.
 
-The gradient runs: Adam (`p2a tune`'s first stage), Adam followed by `p2a tune`'s refinement on
-validation (refine.py), Adam with rollback, and L-BFGS on the big random search's objective.
+The gradient runs: `p2a tune`'s pipeline (tuning.tune: Adam, then the refinement on validation;
+both rows are reported), Adam with rollback, and L-BFGS on the big random search's objective.
 
 Trains on the training split of the references, stops early on the validation split, and reports
 tracking RMSE on a third, held-out test split (other speeds, shapes, waypoints and map) under
@@ -21,12 +21,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
-from p2a_jax import control, io, plotting, refine, tuning
+from p2a_jax import control, io, plotting, tuning
+from p2a_jax import rollout as ro
 from p2a_jax.cli import add_output_options, guarded
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
@@ -36,17 +37,29 @@ TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gai
 def seed_splits(seed: int):
     """One seed's (train, validation, test) ScenarioSets, all padded to the longest reference of
     the three (one flight length, so each evaluation compiles once)."""
-    sets = {
-        s: tuning.build_references(FAMILIES, s, seed) for s in ("train", "validation", "test")
-    }
+    course = io.course_helix()
+    helix = (ro.reference_from_course(course), course.duration)
+    splits = ("train", "validation", "test")
+    sets = {s: tuning.build_references(FAMILIES, s, seed, helix) for s in splits}
     length = max(sc.reference.num_samples for named in sets.values() for _, sc in named)
     return tuple(tuning.stack_scenarios(sets[s], length) for s in ("train", "validation", "test"))
 
 
-def scoring_conditions(seed: int, test, count: int, config: tuning.TuneConfig):
+def scoring_conditions(seed: int, test, count: int, flight: tuning.FlightConfig):
     """The (len(test), count) randomised conditions a seed's test split is scored under."""
     key = jax.random.fold_in(jax.random.key(seed), 99)
-    return tuning.draw_conditions(key, config, (len(test), count), test.num_samples)
+    return tuning.draw_conditions(key, flight, (len(test), count), test.num_samples)
+
+
+def _bar(label: str, total: int):
+    """A tqdm bar and the optimiser's on_step callback that advances it."""
+    bar = tqdm(total=total, desc=label, unit="step", leave=False)
+
+    def on_step(step, objective, val_rmse):
+        bar.update(1)
+        bar.set_postfix(loss=f"{objective:.3f}", val=f"{val_rmse:.4f}")
+
+    return bar, on_step
 
 
 def run_seed(seed: int, args):
@@ -59,27 +72,36 @@ def run_seed(seed: int, args):
         f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
         f"validation {val.names}, test {test.names}"
     )
-    config = tuning.TuneConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr,
-                               gain_margin=args.gain_margin)
+    config = tuning.TuneConfig(
+        objective=tuning.ObjectiveConfig(gain_margin=args.gain_margin),
+        optimiser=tuning.OptimiserConfig(steps=args.steps, batch=args.batch,
+                                         learning_rate=args.lr),
+    )  # fmt: skip
+    flight, objective, optimiser = config.flight, config.objective, config.optimiser
     key = jax.random.key(seed)
     report = control.Gains.report()
 
-    grads = {}
-    for label, rollback in (("gradient", 0.0), ("gradient (rollback)", args.rollback)):
-        cfg = dataclasses.replace(config, rollback=rollback)
-        g = grads[label] = tuning.tune(train, report, key, cfg, val, progress=True)
+    # `p2a tune`'s pipeline: Adam, then the structured refinement of its gains on the same
+    # validation flights (its flights are validation flights, counted in its row).
+    bar, on_step = _bar("gradient", optimiser.steps)
+    tuned = tuning.tune(train, val, report, seed, config, on_step=on_step)
+    bar.close()
+    grads = {"gradient": tuned.gradient}
+    refined, t_ref = tuned.refined, tuned.timings["refine"]
+    bar, on_step = _bar("gradient (rollback)", optimiser.steps)
+    grads["gradient (rollback)"] = tuning.optimise(
+        train, report, key, flight, objective,
+        dataclasses.replace(optimiser, rollback=args.rollback), val, on_step=on_step,
+    )  # fmt: skip
+    bar.close()
+    for label, g in grads.items():
         print(
             f"{label}: {g.steps_run} steps = {g.rollouts_used} flights, {g.rollbacks} rollbacks, "
             f"best step {g.best_step}, compile {g.compile_s:.1f} s, run {g.run_s:.1f} s"
         )
     grad = grads["gradient"]
-    budget = grad.steps_run * config.batch
-    # `p2a tune`'s second stage: the structured refinement of Adam's gains on the same validation
-    # flights (refine.py); its flights are validation flights, counted in its row.
-    t_ref = time.perf_counter()
-    refined = refine.refine(grad.gains, report, val, grad.val_draws, config)
-    t_ref = time.perf_counter() - t_ref
-    pick = None if refined.index < 0 else list(refine.grid_factors()[refined.index])
+    budget = grad.steps_run * optimiser.batch
+    pick = None if refined.factors is None else list(refined.factors)
     print(f"refinement: pick (kp_xy, z, kd_xy) {pick or 'none'}, {refined.flights} flights, "
           f"{t_ref:.1f} s")
 
@@ -90,7 +112,7 @@ def run_seed(seed: int, args):
     ):
         rs_config = tuning.RandomSearchConfig(budget=budget * factor, conditions=1)
         rs = tuning.random_search(
-            train, report, jax.random.fold_in(key, factor), config, rs_config, progress=True
+            train, report, jax.random.fold_in(key, factor), flight, objective, rs_config
         )
         searches[label] = rs
         print(
@@ -102,18 +124,19 @@ def run_seed(seed: int, args):
     # draws), every line-search evaluation counted; validated every step, no early stop, so the
     # whole path is scored.
     big = searches[list(searches)[-1]]
-    cfg = dataclasses.replace(config, optimizer="lbfgs", steps=args.lbfgs_steps, val_every=1,
-                              patience=0)
+    cfg = dataclasses.replace(optimiser, method="lbfgs", steps=args.lbfgs_steps, val_every=1,
+                              patience=0)  # fmt: skip
     label = "gradient (L-BFGS, search objective)"
-    g = grads[label] = tuning.tune(train, report, key, cfg, val, progress=True,
-                                   conditions=big.conditions)
+    g = grads[label] = tuning.optimise(train, report, key, flight, objective, cfg, val,
+                                       conditions=big.conditions)  # fmt: skip
     print(f"{label}: {g.steps_run} steps = {g.rollouts_used} flights, best step {g.best_step}, "
           f"compile {g.compile_s:.1f} s, run {g.run_s:.1f} s")
 
     # Validation RMSE (on the flights every tune run validated on) of each search's incumbents
     # (for the curve) and of its best.
     def val_rmse(gains):
-        return float(tuning.evaluate_gains(gains, val, grad.val_draws, config).pos_rmse.mean())
+        stats = tuning.evaluate_gains(gains, val, grad.val_draws, flight, objective)
+        return float(stats.pos_rmse.mean())
 
     curves = {}
     for label, rs in searches.items():
@@ -121,7 +144,7 @@ def run_seed(seed: int, args):
         rm = [val_rmse(control.Gains.unstack(rs.candidates[i])) for i in improved]
         curves[label] = (rs.rollouts[improved], np.asarray(rm))
 
-    test_conds = scoring_conditions(seed, test, args.test_conditions, config)
+    test_conds = scoring_conditions(seed, test, args.test_conditions, flight)
     nominal = jax.tree.map(
         lambda x: np.broadcast_to(x, (len(test), 1) + x.shape), tuning.nominal_conditions(length)
     )
@@ -136,8 +159,8 @@ def run_seed(seed: int, args):
     methods["shipped preset"] = (control.Gains.tuned(), 0, 0.0)
     rows, per_ref = [], {}
     for name, (gains, used, wall) in methods.items():
-        st = tuning.evaluate_gains(gains, test, test_conds, config)
-        nom = tuning.evaluate_gains(gains, test, nominal, config)
+        st = tuning.evaluate_gains(gains, test, test_conds, flight, objective)
+        nom = tuning.evaluate_gains(gains, test, nominal, flight, objective)
         per_ref[name] = st.pos_rmse.mean(1)
         rows.append(
             dict(
@@ -163,7 +186,7 @@ def run_seed(seed: int, args):
         np.asarray(methods[n][0].stack())[None] for n in names
     ]
     scores = np.split(
-        tuning.score_candidates(np.concatenate(stacks), train, big.conditions, config),
+        tuning.score_candidates(np.concatenate(stacks), train, big.conditions, flight, objective),
         np.cumsum([len(x) for x in stacks])[:-1],
     )
     reach_flights, reach_objective = {}, {}
@@ -281,18 +304,17 @@ def summarise(runs: dict) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--lr", type=float, default=tuning.TuneConfig.learning_rate)
-    ap.add_argument("--gain-margin", type=float, default=tuning.TuneConfig.gain_margin,
-                    help="TuneConfig.gain_margin (0: off)")
+    ap.add_argument("--lr", type=float, default=tuning.OptimiserConfig.learning_rate)
+    ap.add_argument("--gain-margin", type=float, default=tuning.ObjectiveConfig.gain_margin,
+                    help="ObjectiveConfig.gain_margin (0: off)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--search-factor", type=int, default=10, help="big search: x gradient budget")
     ap.add_argument("--lbfgs-steps", type=int, default=30)
     ap.add_argument("--rollback", type=float, default=1.1,
-                    help="TuneConfig.rollback of the second gradient run")
+                    help="OptimiserConfig.rollback of the second gradient run")
     ap.add_argument("--test-conditions", type=int, default=8)
     add_output_options(ap, "results/tune_pid")
-    ap.add_argument("--json", help="also write the summary here")
     args = ap.parse_args(argv)
     io.check_output_dir(args.out, args.overwrite)
 
@@ -303,7 +325,7 @@ def main(argv=None) -> int:
             folder = out / f"seed{seed}"
             folder.mkdir()
             io.write_json(folder / "summary.json", summary)
-            control.save_gains(folder / "gains_gradient.json", grad.gains)
+            io.save_gains(folder / "gains_gradient.json", grad.gains)
             plotting.plot_tuning(
                 folder / "tuning.png", grad.loss, grad.val_steps, grad.val_rmse,
                 best_step=grad.best_step, search_rollouts=curve[0], search_rmse=curve[1],
@@ -311,8 +333,6 @@ def main(argv=None) -> int:
                 f"seed {seed}",
             )  # fmt: skip
         io.write_json(out / "summary.json", aggregate)
-    if args.json:
-        io.write_json(Path(args.json), aggregate)
     print(f"wrote {args.out}/")
     return 0
 

@@ -3,7 +3,7 @@
 A batched planner or a long flight allocates its arrays all at once, inside one compiled call, so
 a request that is too large would otherwise climb to many gigabytes (or swap) before failing. The
 estimates here are conservative fits to peak memory measured on this project's CPU runs
-(docs/outputs.md names the commands); they only have to tell "fits" from "cannot fit".
+(experiments/bench_memory.py measures them); they only have to tell "fits" from "cannot fit".
 
 Every check raises InputError with the estimate, what this machine has, and the largest setting
 that would fit, so the user can fix the request in one step.

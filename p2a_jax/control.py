@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
+from p2a_jax import presets
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
+from p2a_jax.numerics import at_least, clamp, safe_norm
 
 #: Names of the tunable gains, in their (6, 3) stacking order.
 GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
@@ -77,16 +78,8 @@ class Gains:
 
     @classmethod
     def tuned(cls) -> Gains:
-        """The preset found by gradient-based tuning (`p2a tune`, see the README for the command),
-        shipped as p2a_jax/data/gains_tuned.json.
-
-        Raises:
-          InputError: if this installation ships no tuned preset.
-        """
-        path = Path(__file__).resolve().parent / "data" / "gains_tuned.json"
-        if not path.is_file():
-            raise InputError(f"{path}: no tuned preset in this installation; use --gains report")
-        return load_gains(path)
+        """The preset found by gradient-based tuning (`p2a tune`), shipped in presets.TUNED."""
+        return cls(**{name: _vec3(presets.TUNED[name]) for name in GAIN_NAMES})
 
     def stack(self) -> jax.Array:
         """(..., 6, 3): rows in GAIN_NAMES order (for optimisers and tables); a batch of gain
@@ -149,39 +142,6 @@ class Gains:
                     )
             values[n] = _vec3([float(x) for x in v])
         return cls(**values)
-
-
-def save_gains(path: str | Path, gains: Gains) -> None:
-    """Write `gains` as JSON {name: [x, y, z]} (via io.write_json)."""
-    from p2a_jax.io import write_json
-
-    write_json(path, gains.to_dict())
-
-
-def load_gains(path: str | Path) -> Gains:
-    """Read gains written by `save_gains`; also accepts a run summary with a "gains" entry
-    (e.g. `p2a fly`'s summary.json).
-
-    Raises:
-      InputError: for an unreadable file, bad JSON or invalid gains (see Gains.from_dict).
-    """
-    from p2a_jax.io import read_json
-
-    data = read_json(path)
-    if isinstance(data, dict) and isinstance(data.get("gains"), dict):
-        data = data["gains"]
-    return Gains.from_dict(data, source=str(path))
-
-
-def resolve_gains(text: str) -> Gains:
-    """Gains named on a command line: "report" (Gains.report), "tuned" (Gains.tuned) or the path
-    of a gains JSON file (load_gains).
-
-    Raises:
-      InputError: as Gains.tuned and load_gains do.
-    """
-    presets = {"report": Gains.report, "tuned": Gains.tuned}
-    return presets[text]() if text in presets else load_gains(text)
 
 
 @jax.tree_util.register_dataclass
@@ -302,13 +262,8 @@ def _pid(err, mem: PIDState, kp, ki, kd, limit, alpha, dt):
     integral = mem.integral + err * dt
     out = kp * err + kd * deriv + ki * integral
     saturated = jnp.any(jnp.abs(out) > limit)
-    new = PIDState(prev_err=err, deriv=deriv, integral=quad.clamp(integral, -limit, limit))
-    return quad.clamp(out, -limit, limit), new, saturated
-
-
-def _safe_norm(v: jax.Array) -> jax.Array:
-    """|v| for (3,) v, with a finite gradient at v = 0."""
-    return jnp.sqrt(quad.at_least(v[0] * v[0] + v[1] * v[1] + v[2] * v[2], 1e-12))
+    new = PIDState(prev_err=err, deriv=deriv, integral=clamp(integral, -limit, limit))
+    return clamp(out, -limit, limit), new, saturated
 
 
 def tilt_quaternion(n: jax.Array) -> jax.Array:
@@ -316,7 +271,7 @@ def tilt_quaternion(n: jax.Array) -> jax.Array:
     normalise(1 + n_z, -n_y, n_x, 0). Finite (and with finite gradients) unless n = -e_z exactly."""
     one = 1.0 + n[2]
     q = jnp.stack([one, -n[1], n[0], jnp.zeros_like(one)])
-    return q * jax.lax.rsqrt(quad.at_least(2.0 * one, 1e-12))
+    return q * jax.lax.rsqrt(at_least(2.0 * one, 1e-12))
 
 
 def mix(throttle: jax.Array, torque: jax.Array) -> jax.Array:
@@ -378,7 +333,7 @@ def step(
     # Specific thrust -> attitude set-point (tilt, then yaw) and collective throttle.
     g = inner.gravity
     f = jnp.stack([acc_sp[0], acc_sp[1], acc_sp[2] + g])
-    f_norm = _safe_norm(f)
+    f_norm = safe_norm(f)
     q_sp = quad.quat_mul(tilt_quaternion(f * (1.0 / f_norm)), quad.quat_from_yaw(ref_yaw))
     throttle = inner.hover_throttle * f_norm * (1.0 / g)
     # Quaternion attitude P -> body-rate set-point.
@@ -386,7 +341,7 @@ def step(
     sign = jnp.where(q_err[0] >= 0.0, 1.0, -1.0)
     rate_raw = (2.0 / inner.att_tau) * sign * q_err[1:] * inner.att_scale
     rate_clamped = jnp.any(jnp.abs(rate_raw) > inner.rate_limit)
-    rate_sp = quad.clamp(rate_raw, -inner.rate_limit, inner.rate_limit)
+    rate_sp = clamp(rate_raw, -inner.rate_limit, inner.rate_limit)
     # Body-rate PID -> normalised torques -> mixer.
     torque, rate_mem, torque_clamped = _pid(
         rate_sp - state.omega, ctrl.rate, inner.rate_kp, inner.rate_ki, inner.rate_kd,
@@ -394,7 +349,7 @@ def step(
     )
     raw_u = mix(throttle, torque)
     motor_clipped = jnp.any((raw_u < 0.0) | (raw_u > 1.0))
-    u = quad.clamp(raw_u, 0.0, 1.0)
+    u = clamp(raw_u, 0.0, 1.0)
     info = StepInfo(
         vel_clamped=vel_clamped,
         acc_clamped=acc_clamped,

@@ -22,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from p2a_jax import builtin
+from p2a_jax.control import Gains
 from p2a_jax.errors import InputError
+from p2a_jax.maps import Problem, parse_problems
 
 #: Sample spacing of the course's trajectory CSV (MP.csv): s.
 COURSE_CSV_DT = 0.05
@@ -285,6 +288,63 @@ def write_text_atomic(path, text: str, overwrite: bool = False, label: str = "--
     return target
 
 
+# ----------------------------------------------------------------------------- problems
+
+
+def read_problems(path: str | Path) -> list[Problem]:
+    """Read a problems.txt file (maps.parse_problems; map files relative to its folder).
+
+    Raises:
+      InputError: naming the file for a missing or unreadable file, `file:line` for a bad line.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({getattr(e, 'strerror', None) or e})") from None
+    return parse_problems(text, path, path.parent)
+
+
+def course_helix() -> CourseReference:
+    """The course's reference trajectory (MP.csv, a helix), shipped with the package."""
+    return read_course_csv(builtin.course_helix_path())
+
+
+# ----------------------------------------------------------------------------- gains files
+
+
+def save_gains(path: str | Path, gains: Gains) -> None:
+    """Write `gains` as JSON {name: [x, y, z]}."""
+    write_json(path, gains.to_dict())
+
+
+def load_gains(path: str | Path) -> Gains:
+    """Read gains written by `save_gains`; also accepts a run summary with a "gains" entry
+    (e.g. `p2a fly`'s summary.json).
+
+    Raises:
+      InputError: for an unreadable file, bad JSON or invalid gains (see Gains.from_dict).
+    """
+    data = read_json(path)
+    if isinstance(data, dict) and isinstance(data.get("gains"), dict):
+        data = data["gains"]
+    return Gains.from_dict(data, source=str(path))
+
+
+#: Gain presets by the names the command line takes.
+GAIN_PRESETS = {"report": Gains.report, "tuned": Gains.tuned}
+
+
+def resolve_gains(text: str) -> Gains:
+    """Gains named on a command line: a preset name (GAIN_PRESETS) or the path of a gains JSON
+    file (load_gains).
+
+    Raises:
+      InputError: as load_gains does.
+    """
+    return GAIN_PRESETS[text]() if text in GAIN_PRESETS else load_gains(text)
+
+
 # ----------------------------------------------------------------------------- course CSV
 
 
@@ -395,3 +455,13 @@ def write_table(path: str | Path, header: Sequence[str], columns) -> None:
         writer.writerow(header)
         for row in data:
             writer.writerow([f"{v:.7g}" for v in row])
+
+
+def write_table_files(table, folder: str | Path, name: str) -> tuple[Path, Path]:
+    """Write a sweep.Table as folder/name.csv (write_table) and folder/name.json
+    ({column: [values]})."""
+    folder = Path(folder)
+    csv_path, json_path = folder / f"{name}.csv", folder / f"{name}.json"
+    write_table(csv_path, table.header, table.matrix())
+    write_json(json_path, table.columns)
+    return csv_path, json_path

@@ -1,7 +1,8 @@
 """Map generators and planning problems (`problems.txt`).
 
 problems.txt holds one problem a line: `name map_file sx sy sz gx gy gz`, with `#` comments;
-map_file is relative to the problems file.
+map_file is relative to the problems file. `parse_problems` reads the text (io.read_problems reads
+the file).
 """
 
 from __future__ import annotations
@@ -14,11 +15,6 @@ import numpy as np
 from p2a_jax.errors import InputError
 from p2a_jax.world import World, make_world
 
-#: The project's own maps folder (in a source checkout).
-PROJECT_MAPS = Path(__file__).resolve().parent.parent / "maps"
-#: The map `p2a fly` flies with no arguments, and its problem's name in problems.txt.
-DEFAULT_MAP = PROJECT_MAPS / "forest.txt"
-DEFAULT_PROBLEM = "forest"
 #: m, the least gap `make_forest` keeps between a trunk and the edge of its grid cell.
 PASSAGE = 0.6
 
@@ -33,13 +29,12 @@ class Problem:
     goal: tuple[float, float, float]
 
 
-def read_problems(path: str | Path) -> list[Problem]:
-    """Parse a problems.txt file. Raises InputError naming `file:line` on a malformed line."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+def parse_problems(text: str, source: str | Path, folder: str | Path) -> list[Problem]:
+    """Parse problems.txt text; map files are taken relative to `folder`.
+
+    Raises:
+      InputError: naming `source:line` on a malformed line.
+    """
     problems = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.split("#", 1)[0].split()
@@ -47,24 +42,26 @@ def read_problems(path: str | Path) -> list[Problem]:
             continue
         if len(line) != 8:
             raise InputError(
-                f"{path}:{lineno}: expected 'name map_file sx sy sz gx gy gz', "
+                f"{source}:{lineno}: expected 'name map_file sx sy sz gx gy gz', "
                 f"got {len(line)} fields"
             )
         try:
             numbers = [float(v) for v in line[2:]]
         except ValueError:
-            raise InputError(f"{path}:{lineno}: start and goal must be numbers") from None
+            raise InputError(f"{source}:{lineno}: start and goal must be numbers") from None
         problems.append(
-            Problem(line[0], path.parent / line[1], tuple(numbers[:3]), tuple(numbers[3:]))
+            Problem(line[0], Path(folder) / line[1], tuple(numbers[:3]), tuple(numbers[3:]))
         )
     return problems
 
 
-def find_problem(path: str | Path, name: str) -> Problem:
-    for problem in read_problems(path):
+def find_problem(problems: list[Problem], name: str, source: str = "problems") -> Problem:
+    """The problem called `name`. Raises InputError listing the names there are."""
+    for problem in problems:
         if problem.name == name:
             return problem
-    raise InputError(f"{path}: no problem named '{name}'")
+    names = ", ".join(p.name for p in problems) or "none"
+    raise InputError(f"{source}: no problem named '{name}' (there are: {names})")
 
 
 def make_forest(

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import budget, geometry, rrt_star, spline
+from p2a_jax import budget, geometry, planning, rrt_star, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.control import Gains
@@ -98,7 +98,7 @@ class MissionResult:
       seed: planner seed.
       world: the map; cspace: its configuration space at `margin`.
       margin: m, the margin actually used.
-      plan: rrt_star.Solution (tree, raw and shortened paths, timings).
+      plan: planning.Solution (tree, raw and shortened paths, timings).
       waypoints: (W, 3) m, the refined waypoint path the trajectory passes through.
       trajectory: the flown spline (spline.Trajectory).
       trajectory_kind: "cubic" or "min_snap".
@@ -118,7 +118,7 @@ class MissionResult:
     world: World
     cspace: World
     margin: float
-    plan: rrt_star.Solution
+    plan: planning.Solution
     waypoints: np.ndarray
     trajectory: spline.Trajectory
     trajectory_kind: str
@@ -247,7 +247,7 @@ def fly(
       map_or_world: a map file or a World (not inflated).
       start, goal: (3,) m, world frame.
       seed: planner seed (same inputs and seed: same result).
-      gains: controller gains (default: Gains.tuned() when shipped, else Gains.report()).
+      gains: controller gains (default: the shipped preset, Gains.tuned()).
       config: MissionConfig.
       progress: called with one line per stage.
 
@@ -265,8 +265,8 @@ def fly(
         world, map_name = load_map(map_or_world), str(map_or_world)
     start = np.asarray(start, np.float64).reshape(-1)
     goal = np.asarray(goal, np.float64).reshape(-1)
-    rrt_star.check_endpoints(world, start, goal)
-    gains = default_gains() if gains is None else gains
+    planning.check_endpoints(world, start, goal)
+    gains = Gains.tuned() if gains is None else gains
     timings: dict[str, float] = {}
 
     # --- plan (with the widest margin that works). The planner keeps margin + path_clearance
@@ -283,7 +283,7 @@ def fly(
             f"margin {plan_margin:.3g} m ..."
         )
         try:
-            plan = rrt_star.solve(
+            plan = planning.solve(
                 world, start, goal, jax.random.key(seed), config.planners, rrt_config,
                 margin=plan_margin,
             )  # fmt: skip
@@ -409,21 +409,8 @@ def fly(
 
 def verify_flight(world: World, log: ro.FlightLog) -> bool:
     """Re-check a flown log on the host: every step-to-step segment of the robot cuboid's centre,
-    from the first checked step on, against the world inflated by the robot (exact slab test)."""
-    checking = np.asarray(log.checking)
-    if not checking.any():
-        return False
-    first = int(np.argmax(checking))
-    pos = np.asarray(log.pos, np.float32)[first:]
-    final = np.asarray(log.final.pos, np.float32)[None]
-    pos = np.concatenate([pos, final])
+    the last step to the final state included, against the world inflated by the robot (exact
+    slab test)."""
+    pos = np.concatenate([np.asarray(log.pos, np.float32), np.asarray(log.final.pos)[None]])
     cspace = inflate(world, ROBOT_HALF_EXTENTS)
     return bool(np.all(np.asarray(geometry.segments_free(pos[:-1], pos[1:], cspace))))
-
-
-def default_gains() -> Gains:
-    """The tuned preset when the installation ships one, else the report's gains."""
-    try:
-        return Gains.tuned()
-    except InputError:
-        return Gains.report()

@@ -39,6 +39,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from p2a_jax.numerics import at_least, clamp
+
 #: Course Tello constants.
 TELLO_MASS = 0.08
 TELLO_INERTIA = (0.0097, 0.0097, 0.017)
@@ -55,20 +57,6 @@ ROTOR_YAW_SIGNS = (1.0, 1.0, -1.0, -1.0)
 
 def _f32(x) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
-
-
-def clamp(x, lo, hi) -> jax.Array:
-    """jnp.clip(x, lo, hi) with a plain select as its derivative (1 inside, 0 outside).
-
-    jnp.clip / maximum / minimum split the derivative at exact ties, and their JVP rule builds
-    that with divisions; under jacfwd every such division became its own XLA CPU kernel per
-    control step (measured). The values are identical; only the derivative at a tie differs."""
-    return jnp.where(x < lo, lo, jnp.where(x > hi, hi, x))
-
-
-def at_least(x, lo) -> jax.Array:
-    """jnp.maximum(x, lo) for a floor that guards a division or root (see `clamp`)."""
-    return jnp.where(x > lo, x, lo)
 
 
 @jax.tree_util.register_dataclass

@@ -1,40 +1,45 @@
-"""Closed-loop flights: the cascade (control.step) and the vehicle (quadrotor.rk4_step) in one
-lax.scan at the control rate, with per-step collision checks and flight metrics.
+"""Closed-loop flights: the one flight step (cascade + vehicle + collision + divergence) and the one
+loop over it, with what every caller layers on top.
 
-Two factories share one scan body:
+    step:  control.step -> quadrotor.rk4_step -> divergence freeze -> swept collision test
+    loop:  lax.scan of the step over the reference, optionally in truncated-gradient windows,
+           feeding each step's `StepRecord` to an `Accumulator` (or stacking them all)
 
-  * `make_rollout(config) -> simulate(...) -> FlightLog`: every step recorded (plots, CSV, tests);
-    `metrics(log, reference, config)` reduces a log to `FlightMetrics`.
-  * `make_evaluate(config) -> evaluate(...) -> FlightMetrics`: the same flight with the metrics
-    accumulated inside the scan and nothing stored per step, for large batches, sweeps and
-    gradient-based tuning.
+Callers choose what to keep, never how to fly:
 
-Both return pure functions of arrays only (gains, reference, initial state, vehicle parameters,
-world, wind, inner-loop parameters): the caller chooses jit, vmap (over any of them; worlds of the
-same block count vmap too) and grad. Everything static (step count, dt, tolerances, whether
-collisions are checked) is `RolloutConfig`.
+  * `make_rollout(config) -> simulate(...) -> FlightLog`: every step recorded (plots, CSV, tests).
+  * `make_evaluate(config) -> evaluate(...) -> FlightMetrics`: the same flight reduced inside the
+    scan by `metrics_accumulator` (nothing stored per step), for batches, sweeps and gradients;
+    `metrics(log, ...)` applies the same accumulator to a recorded log.
+  * `run(config, ..., accumulator, extras)`: any other reduction (tuning's loss is one), with
+    per-step extras such as sample weights.
+
+Every function is pure over arrays (gains, reference, initial state, vehicle parameters, world,
+wind, inner-loop parameters): the caller chooses jit, vmap (over any of them; worlds of one block
+count vmap too) and grad. Everything static is `RolloutConfig`.
 
 Timing convention: step k (k = 0 .. steps-1) starts at t_k = k dt from state x_k, applies the
-command u_k computed from x_k and reference sample k, and ends at x_{k+1}. Log row k holds t_k,
-x_k, u_k and reference sample k, so row 0 is the initial state.
+command u_k computed from x_k and reference sample k, and ends at x_{k+1}. Record k holds t_k,
+x_k, u_k and reference sample k, so record 0 is the initial state.
 
-Collisions: the robot cuboid (world.ROBOT_HALF_EXTENTS) against the NON-inflated world and its
-boundary, open set, i.e. the centre point against `world.inflate(world)`. Checking starts at the
-first step whose state lies within `start_tolerance` of reference sample 0 (the course: "once the
-vehicle has reached the start point") and then covers every step-to-step segment x_k -> x_{k+1}
-with the exact segment test, so a collision between samples is caught too.
+Crash rule: the robot cuboid (world.ROBOT_HALF_EXTENTS) against the NON-inflated world and its
+boundary, open set, i.e. the centre point against `world.inflate(world)`, over every step-to-step
+segment x_k -> x_{k+1} with the exact segment test (a collision between samples counts), from the
+first step. (The course starts checking once the vehicle has reached the start point; every flight
+here starts at its start point or within a disturbance offset of it, so checking from the first
+step is the same for the first and the stricter for the second.)
 
-Divergence: a state that is non-finite, or runs away (farther than `runaway_distance` from the
-reference, faster than `max_speed`, spinning faster than `max_rate`) sets `diverged`; from then on
-the vehicle is frozen at its last sane state (the controller keeps running on it, finite), so no
-NaN propagates into the metrics or their gradients.
+Divergence rule: a state that is non-finite, or runs away (farther than `runaway_distance` from
+the reference, faster than `max_speed`, spinning faster than `max_rate`) sets `diverged`; from then
+on the vehicle is frozen at its last sane state (the controller keeps running on it and, clamped,
+stays finite), so no NaN reaches a metric, loss or gradient.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +48,7 @@ import numpy as np
 from p2a_jax import control
 from p2a_jax import quadrotor as quad
 from p2a_jax.geometry import clearance, segments_free
+from p2a_jax.numerics import safe_sqrt, sum_sq3
 from p2a_jax.world import World, inflate, make_world
 
 # ----------------------------------------------------------------------------- reference
@@ -162,40 +168,36 @@ class RolloutConfig:
     Attributes:
       steps: number of control steps (the reference needs at least this many samples).
       dt: s, control and integration period.
-      check_collisions: check the robot cuboid against the world every step.
+      check_collisions: run the swept collision test every step (off: `collided` is False and
+        `clearance` +inf, for flights in open space).
       goal_tolerance: m, the goal (the reference's last sample) counts as reached within this.
-      start_tolerance: m, collision checking starts once within this of reference sample 0.
       runaway_distance: m, farther than this from the reference counts as diverged.
       max_speed: m/s, faster counts as diverged.
       max_rate: rad/s, body rates above this count as diverged.
       remat: recompute each step in the backward pass instead of storing its intermediates
-        (jax.checkpoint on the scan body): memory O(steps x carry) instead of O(steps x step
-        intermediates) for gradients of large batches; slower gradients on a CPU (measured).
-      unroll: scan unroll factor (a speed knob; results are identical). Measured on one core
-        with `compiler_options()`, one 2000-step flight: forward pass 2.7 / 2.3-2.6 / 2.2 ms with
-        1 / 2 / 3, its forward-mode gradient 10.4 / 9.8 / 10.9 ms; unroll >= 4 compiles for
-        minutes under jax.grad.
-      packed_vjp: give each step a custom VJP (jax.custom_vjp around jax.vjp of the step) that
-        stores the step's residuals in one flat array per dtype instead of the ~170 separate
-        stacked arrays lax.scan's own autodiff keeps; the same gradient (to float rounding).
-        Measured 1.3x faster jax.grad on a CPU while the divergence freeze still selected the
-        controller's memory; since that went, slower (one flight on one core 39 vs 37 ms, a
-        batch of 32 230 vs 185 ms, with `compiler_options()`). Reverse mode only: jax.jvp /
-        jacfwd through the flight then raise (leave it off for forward mode). Exclusive with
-        remat.
+        (jax.checkpoint on the step): memory O(steps x carry) for gradients of long flights.
+      window: truncated backpropagation: the carried vehicle and controller state pass through
+        jax.lax.stop_gradient every `window` steps, so the gradient of a long closed-loop flight
+        does not explode (0: one window, the whole flight); must divide `steps`. The forward
+        flight is the same either way.
     """
 
     steps: int
     dt: float = 0.01
     check_collisions: bool = True
     goal_tolerance: float = 0.1
-    start_tolerance: float = 0.1
-    runaway_distance: float = 50.0
+    runaway_distance: float = 20.0
     max_speed: float = 100.0
     max_rate: float = 200.0
     remat: bool = False
-    unroll: int = 1
-    packed_vjp: bool = False
+    window: int = 0
+
+    def __post_init__(self):
+        if self.steps < 1 or self.window < 0 or (self.window and self.steps % self.window):
+            raise ValueError(
+                f"RolloutConfig: steps {self.steps} must be >= 1 and window {self.window} 0 or a "
+                "divisor of steps"
+            )
 
 
 #: XLA options for compiling flights on a CPU (see `compiler_options`).
@@ -213,24 +215,78 @@ CPU_COMPILER_OPTIONS = {
 def compiler_options() -> dict:
     """XLA compiler options for jit-compiling flights on the default backend: pass them as
     `jax.jit(fn, compiler_options=compiler_options())`. Speed only; results agree to float32
-    rounding.
+    rounding (tested).
 
-    On a CPU, `CPU_COMPILER_OPTIONS`. Measured on this project's 2-core Xeon (bench_rollout.py
-    --pin-one-core against --xla-defaults, one 2000-step flight): forward pass 3.0-3.1 -> 2.7-2.8
-    ms, its forward-mode gradient over the 18 gains 14.7-14.9 -> 10.2-10.4 ms, reverse mode
-    41-42 -> 37-38 ms. Per compilation rather than in XLA_FLAGS because there the first two make the
-    planner's loop compile 4x slower (1.7 -> 7.8 s). Elsewhere (GPU), none.
+    On a CPU, `CPU_COMPILER_OPTIONS`: a flight is a serial chain of small kernels, and these make
+    them faster (experiments/bench_rollout.py --xla-defaults is the baseline). They are passed per
+    compilation, not in XLA_FLAGS, because there the first two slow the planner's compile several
+    times over. Elsewhere (GPU), none.
     """
     return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
-# ----------------------------------------------------------------------------- results
+# ----------------------------------------------------------------------------- records
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FlightState:
+    """What the loop carries from step to step.
+
+    Attributes:
+      vehicle: quadrotor.QuadState x_k.
+      controller: control.ControllerState, the PIDs' memory.
+      diverged: () bool, the flight has diverged (the vehicle is frozen).
+    """
+
+    vehicle: quad.QuadState
+    controller: control.ControllerState
+    diverged: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepRecord:
+    """What step k produced (see the module's timing convention).
+
+    Attributes:
+      state: quadrotor.QuadState x_k at t_k.
+      u: (4,) normalised motor commands applied during step k.
+      ref_pos: (3,) m, reference sample k.
+      ref_vel: (3,) m/s.
+      collided: () bool, the robot swept through a block or the boundary from x_k to x_{k+1}.
+      clearance: () m, the robot cuboid's signed clearance at x_k (+inf when unchecked).
+      diverged: () bool, the flight had diverged by the end of step k.
+      info: control.StepInfo: what the cascade clamped, its throttle and torques.
+    """
+
+    state: quad.QuadState
+    u: jax.Array
+    ref_pos: jax.Array
+    ref_vel: jax.Array
+    collided: jax.Array
+    clearance: jax.Array
+    diverged: jax.Array
+    info: control.StepInfo
+
+
+class Accumulator(NamedTuple):
+    """A reduction over a flight's steps, applied inside the scan (nothing stored per step).
+
+    Attributes:
+      init: () -> the initial accumulator pytree.
+      update: (acc, record: StepRecord, extra) -> acc; `extra` is step k's slice of `run`'s
+        `extras` (None when there are none).
+    """
+
+    init: Callable[[], Any]
+    update: Callable[[Any, StepRecord, Any], Any]
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class FlightLog:
-    """Every step of one flight (T = config.steps rows; row k is the state at t_k, see module doc).
+    """Every step of one flight (T = config.steps rows; row k is step k's record).
 
     Attributes:
       times: (T,) s.
@@ -241,7 +297,6 @@ class FlightLog:
       u: (T, 4) normalised motor commands applied during step k.
       ref_pos: (T, 3) m, reference sample k.
       ref_vel: (T, 3) m/s.
-      checking: (T,) bool, collision checking active at step k.
       collided: (T,) bool, the robot swept through an obstacle or the boundary from x_k to x_{k+1}.
       clearance: (T,) m, the robot cuboid's clearance at x_k (+inf when collisions are not checked).
       diverged: (T,) bool, the flight had diverged by the end of step k.
@@ -257,12 +312,20 @@ class FlightLog:
     u: jax.Array
     ref_pos: jax.Array
     ref_vel: jax.Array
-    checking: jax.Array
     collided: jax.Array
     clearance: jax.Array
     diverged: jax.Array
     info: control.StepInfo
     final: quad.QuadState
+
+    def records(self) -> StepRecord:
+        """The log as stacked StepRecords (a leading (T,) axis), motors taken from the commands."""
+        state = quad.QuadState(self.pos, self.vel, self.quat, self.omega, self.u)
+        return StepRecord(
+            state=state, u=self.u, ref_pos=self.ref_pos, ref_vel=self.ref_vel,
+            collided=self.collided, clearance=self.clearance, diverged=self.diverged,
+            info=self.info,
+        )  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -275,8 +338,8 @@ class FlightMetrics:
       vel_rmse: m/s, the same for velocity.
       max_pos_error: m, max_k |x_k - r_k|.
       final_pos_error: m, |x_T - r_{T-1}| after the last step.
-      min_clearance: m, least robot-cuboid clearance while checking (+inf when unchecked).
-      collided: bool, any checked step collided.
+      min_clearance: m, least robot-cuboid clearance (+inf when unchecked).
+      collided: bool, some step collided.
       collision_time: s, the first colliding step's t_k (+inf if none).
       reached_goal: bool, some x_k came within goal_tolerance of the reference's last sample.
       goal_time: s, the first such t_k (+inf if never).
@@ -298,154 +361,81 @@ class FlightMetrics:
     diverged: jax.Array
 
 
-# ----------------------------------------------------------------------------- the scan body
-
-
-def _sq(v: jax.Array) -> jax.Array:
-    return v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-
-
-def _safe_sqrt(x: jax.Array) -> jax.Array:
-    """sqrt with a finite gradient at 0 (errors are exactly zero at the start of a flight)."""
-    return jnp.sqrt(jnp.maximum(x, 1e-18))
+# ----------------------------------------------------------------------------- the step
 
 
 def _sane(state: quad.QuadState, ref_pos: jax.Array, config: RolloutConfig) -> jax.Array:
-    """() bool: finite and not running away."""
-    finite = functools.reduce(
-        jnp.logical_and, [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(state)]
-    )
+    """() bool: finite and not running away (the divergence rule)."""
+    finite = jnp.all(jnp.isfinite(state.pos))
+    for leaf in (state.vel, state.quat, state.omega, state.motor):
+        finite = finite & jnp.all(jnp.isfinite(leaf))
     return (
         finite
-        & (_sq(state.pos - ref_pos) < config.runaway_distance**2)
-        & (_sq(state.vel) < config.max_speed**2)
-        & (_sq(state.omega) < config.max_rate**2)
+        & (sum_sq3(state.pos - ref_pos) < config.runaway_distance**2)
+        & (sum_sq3(state.vel) < config.max_speed**2)
+        & (sum_sq3(state.omega) < config.max_rate**2)
     )
 
 
-def _packed_vjp(step):
-    """`step(consts, carry, xs) -> (carry, record)` with a custom VJP whose residuals are one flat
-    array per dtype (see RolloutConfig.packed_vjp). Under lax.scan each residual leaf becomes its
-    own stacked (T, ...) buffer and, on XLA's CPU backend, its own kernel per step; packing them
-    keeps one buffer per dtype. The structure of the residuals is recorded while the forward rule
-    is traced (always before the backward rule) and is static."""
-    layout = {}
+class _Sample(NamedTuple):
+    """Step k's inputs: reference sample k and the wind over the step."""
 
-    @jax.custom_vjp
-    def packed(consts, carry, xs):
-        return step(consts, carry, xs)
-
-    def fwd(consts, carry, xs):
-        out, vjp_fn = jax.vjp(step, consts, carry, xs)
-        leaves, treedef = jax.tree_util.tree_flatten(vjp_fn)
-        layout["treedef"] = treedef
-        layout["leaves"] = [(jnp.shape(x), jnp.result_type(x)) for x in leaves]
-        groups = {}
-        for x in leaves:
-            groups.setdefault(str(jnp.result_type(x)), []).append(jnp.ravel(x))
-        return out, {k: jnp.concatenate(v) for k, v in groups.items()}
-
-    def bwd(res, ct):
-        offsets, leaves = dict.fromkeys(res, 0), []
-        for shape, dtype in layout["leaves"]:
-            key, size = str(dtype), math.prod(shape)
-            leaves.append(res[key][offsets[key] : offsets[key] + size].reshape(shape))
-            offsets[key] += size
-        return jax.tree_util.tree_unflatten(layout["treedef"], leaves)(ct)
-
-    packed.defvjp(fwd, bwd)
-    return packed
+    pos: jax.Array
+    vel: jax.Array
+    acc: jax.Array
+    yaw: jax.Array
+    wind: jax.Array
 
 
-def _make_body(config: RolloutConfig, gains, params, inner, cspace: World, start: jax.Array):
-    """The per-step transition of one vehicle: (carry, xs_k) -> (carry, step record)."""
-    if config.remat and config.packed_vjp:
-        raise ValueError("RolloutConfig: remat and packed_vjp are exclusive; choose one")
-    step = _make_step(config)
-    consts = (gains, params, inner, cspace, start)
-    if config.packed_vjp:
-        packed = _packed_vjp(step)
-        return lambda carry, xs: packed(consts, carry, xs)
-
-    def body(carry, xs):
-        return step(consts, carry, xs)
-
-    return jax.checkpoint(body) if config.remat else body
-
-
-def _make_step(config: RolloutConfig):
-    """The transition with its loop-invariant inputs explicit (custom_vjp needs them as
-    arguments): (consts, carry, xs_k) -> (carry, step record)."""
+def _make_step(config: RolloutConfig, gains, params, inner, cspace: World):
+    """The flight step of one vehicle: (FlightState, _Sample) -> (FlightState, StepRecord)."""
     dt = config.dt
 
-    def body(consts, carry, xs):
-        gains, params, inner, cspace, start = consts
-        state, ctrl, started, diverged = carry
-        ref_pos, ref_vel, ref_acc, ref_yaw, wind = xs
-        u, new_ctrl, info = control.step(
-            gains, inner, ctrl, state, ref_pos, ref_vel, ref_acc, ref_yaw, dt
+    def step(carry: FlightState, x: _Sample):
+        state = carry.vehicle
+        u, ctrl, info = control.step(
+            gains, inner, carry.controller, state, x.pos, x.vel, x.acc, x.yaw, dt
         )
-        new_state = quad.rk4_step(state, u, params, wind, dt)
-        now_diverged = diverged | ~_sane(new_state, ref_pos, config)
+        new_state = quad.rk4_step(state, u, params, x.wind, dt)
+        diverged = carry.diverged | ~_sane(new_state, x.pos, config)
         # Freeze a diverged flight at its last sane state. The controller's memory needs no
         # freeze: from a finite state every PID term stays finite (clamped outputs and integrals),
-        # and one select per memory leaf (and per tangent in forward mode) cost 25% of the
-        # forward-mode gradient's time (measured: 20.1 -> 14.9 ms per flight on one core).
-        keep = lambda a, b: jnp.where(now_diverged, a, b)  # noqa: E731
-        new_state = jax.tree_util.tree_map(keep, state, new_state)
-        checking = started | (_sq(state.pos - start) <= config.start_tolerance**2)
+        # and a select per memory leaf (and per tangent in forward mode) would cost a kernel each.
+        new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), state, new_state)
         if config.check_collisions:
-            free = segments_free(state.pos[None], new_state.pos[None], cspace)[0]
-            collided = checking & ~free
+            collided = ~segments_free(state.pos[None], new_state.pos[None], cspace)[0]
             clear = clearance(state.pos[None], cspace)[0].astype(state.pos.dtype)
-            clear = jnp.where(checking, clear, jnp.inf)
         else:
             collided = jnp.zeros((), bool)
             clear = jnp.full((), jnp.inf, state.pos.dtype)
-        record = dict(
-            state=state,
-            u=u,
-            ref_pos=ref_pos,
-            ref_vel=ref_vel,
-            checking=checking,
-            collided=collided,
-            clearance=clear,
-            diverged=now_diverged,
-            info=info,
-        )
-        return (new_state, new_ctrl, checking, now_diverged), record
+        record = StepRecord(
+            state=state, u=u, ref_pos=x.pos, ref_vel=x.vel, collided=collided, clearance=clear,
+            diverged=diverged, info=info,
+        )  # fmt: skip
+        return FlightState(new_state, ctrl, diverged), record
 
-    return body
+    return step
 
 
-def _prepare(config, gains, reference, init_state, params, world, wind, inner):
-    if reference.pos.shape[0] < config.steps:
-        raise ValueError(
-            f"the reference has {reference.pos.shape[0]} samples; config.steps = {config.steps} "
-            "needs at least that many"
-        )
-    inner = control.InnerLoopParams.course() if inner is None else inner
-    wind = jnp.asarray(wind, init_state.pos.dtype)
-    if wind.ndim == 1:
-        wind = jnp.broadcast_to(wind, (config.steps, 3))
-    elif wind.shape != (config.steps, 3):
-        raise ValueError(f"wind must be (3,) or ({config.steps}, 3), got {wind.shape}")
-    n = config.steps
-    xs = (reference.pos[:n], reference.vel[:n], reference.acc[:n], reference.yaw[:n], wind)
-    cspace = inflate(world)
-    body = _make_body(config, gains, params, inner, cspace, reference.pos[0])
-    carry = (init_state, control.ControllerState.zeros(), jnp.zeros((), bool), jnp.zeros((), bool))
-    carry = jax.tree_util.tree_map(
-        lambda x: x.astype(init_state.pos.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-        carry,
-    )
-    return body, carry, xs
+# ----------------------------------------------------------------------------- the loop
 
 
-def make_rollout(config: RolloutConfig):
-    """Build `simulate(gains, reference, init_state, params, world, wind, inner=None) -> FlightLog`.
+def run(
+    config: RolloutConfig,
+    gains,
+    reference: Reference,
+    init_state: quad.QuadState,
+    params: quad.QuadParams,
+    world: World,
+    wind,
+    inner=None,
+    accumulator: Accumulator | None = None,
+    extras=None,
+):
+    """Fly one vehicle: the only loop over the flight step.
 
-    simulate's arguments (all arrays; vmap over any of them):
+    Args:
+      config: RolloutConfig (steps, dt, the rules, remat and the gradient window).
       gains: control.Gains.
       reference: Reference with at least config.steps samples at config.dt.
       init_state: quadrotor.QuadState at t = 0.
@@ -453,108 +443,186 @@ def make_rollout(config: RolloutConfig):
       world: the NON-inflated World (blocks and boundary), used when config.check_collisions.
       wind: (3,) N constant or (steps, 3) N per step, world frame.
       inner: control.InnerLoopParams, default the course's.
+      accumulator: the reduction to apply inside the scan; None stacks every StepRecord.
+      extras: pytree of (steps, ...) arrays handed to the accumulator step by step (e.g. times,
+        sample weights), or None.
+
+    Returns:
+      (final FlightState, the accumulator's value) or, without an accumulator, (final
+      FlightState, StepRecord with a leading (steps,) axis).
     """
+    n = config.steps
+    if reference.pos.shape[0] < n:
+        raise ValueError(
+            f"the reference has {reference.pos.shape[0]} samples; config.steps = {n} needs at "
+            "least that many"
+        )
+    inner = control.InnerLoopParams.course() if inner is None else inner
+    dtype = init_state.pos.dtype
+    wind = jnp.asarray(wind, dtype)
+    if wind.ndim == 1:
+        wind = jnp.broadcast_to(wind, (n, 3))
+    elif wind.shape != (n, 3):
+        raise ValueError(f"wind must be (3,) or ({n}, 3), got {wind.shape}")
+    xs = _Sample(reference.pos[:n], reference.vel[:n], reference.acc[:n], reference.yaw[:n], wind)
+    step = _make_step(config, gains, params, inner, inflate(world))
+    carry = FlightState(
+        vehicle=init_state,
+        controller=jax.tree_util.tree_map(
+            lambda x: x.astype(dtype), control.ControllerState.zeros()
+        ),
+        diverged=jnp.zeros((), bool),
+    )
+
+    if accumulator is None:
+
+        def body(c, x):
+            return step(c, x[0])
+
+        c0 = carry
+    else:
+
+        def body(c, x):
+            flight, acc = c
+            flight, record = step(flight, x[0])
+            return (flight, accumulator.update(acc, record, x[1])), None
+
+        c0 = (carry, accumulator.init())
+    if config.remat:
+        body = jax.checkpoint(body)
+    inputs = (xs, extras)
+    window = config.window or n
+    if window == n:
+        out, ys = jax.lax.scan(body, c0, inputs)
+    else:
+        shaped = jax.tree_util.tree_map(lambda a: a.reshape((n // window, window) + a.shape[1:]),
+                                        inputs)  # fmt: skip
+
+        def run_window(c, x):
+            # Truncation: no gradient flows into an earlier window through the closed loop.
+            flight = c if accumulator is None else c[0]
+            flight = dataclasses.replace(
+                flight,
+                vehicle=jax.lax.stop_gradient(flight.vehicle),
+                controller=jax.lax.stop_gradient(flight.controller),
+            )
+            c = flight if accumulator is None else (flight, c[1])
+            return jax.lax.scan(body, c, x)
+
+        out, ys = jax.lax.scan(run_window, c0, shaped)
+        if ys is not None:
+            ys = jax.tree_util.tree_map(lambda a: a.reshape((n,) + a.shape[2:]), ys)
+    return out if accumulator is not None else (out, ys)
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _MetricSums:
+    pos_sq: jax.Array
+    vel_sq: jax.Array
+    max_sq: jax.Array
+    min_clear: jax.Array
+    collision_time: jax.Array
+    goal_time: jax.Array
+    saturated: jax.Array
+
+
+def metrics_accumulator(goal, goal_tolerance: float, dtype=jnp.float32) -> Accumulator:
+    """The FlightMetrics reduction; its extras are the step times t_k (s).
+
+    Args:
+      goal: (3,) m, the point that counts as the goal (the reference's last sample).
+      goal_tolerance: m.
+    """
+    goal = jnp.asarray(goal, dtype)
+
+    def init():
+        zero, inf = jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype)
+        return _MetricSums(zero, zero, zero, inf, inf, inf, zero)
+
+    def update(acc: _MetricSums, rec: StepRecord, t):
+        pos_sq = sum_sq3(rec.state.pos - rec.ref_pos)
+        in_goal = sum_sq3(rec.state.pos - goal) <= goal_tolerance**2
+        return _MetricSums(
+            pos_sq=acc.pos_sq + pos_sq,
+            vel_sq=acc.vel_sq + sum_sq3(rec.state.vel - rec.ref_vel),
+            max_sq=jnp.maximum(acc.max_sq, pos_sq),
+            min_clear=jnp.minimum(acc.min_clear, rec.clearance),
+            collision_time=jnp.minimum(acc.collision_time, jnp.where(rec.collided, t, jnp.inf)),
+            goal_time=jnp.minimum(acc.goal_time, jnp.where(in_goal, t, jnp.inf)),
+            saturated=acc.saturated + rec.info.motor_clipped.astype(dtype),
+        )
+
+    return Accumulator(init, update)
+
+
+def _finish_metrics(acc: _MetricSums, final_pos, last_ref, diverged, steps: int) -> FlightMetrics:
+    """FlightMetrics from the sums, the position after the last step and reference sample
+    steps - 1."""
+    return FlightMetrics(
+        pos_rmse=safe_sqrt(acc.pos_sq / steps),
+        vel_rmse=safe_sqrt(acc.vel_sq / steps),
+        max_pos_error=safe_sqrt(acc.max_sq),
+        final_pos_error=safe_sqrt(sum_sq3(final_pos - last_ref)),
+        min_clearance=acc.min_clear,
+        collided=jnp.isfinite(acc.collision_time),
+        collision_time=acc.collision_time,
+        reached_goal=jnp.isfinite(acc.goal_time),
+        goal_time=acc.goal_time,
+        saturated_fraction=acc.saturated / steps,
+        diverged=diverged,
+    )
+
+
+def _times(config: RolloutConfig, dtype) -> jax.Array:
+    return config.dt * jnp.arange(config.steps, dtype=dtype)
+
+
+def make_evaluate(config: RolloutConfig):
+    """Build `evaluate(gains, reference, init_state, params, world, wind, inner=None)
+    -> FlightMetrics`: the flight of `make_rollout` reduced inside the scan (no per-step arrays
+    are kept), equal to `metrics(simulate(...), reference, config)`. Same arguments as `run`;
+    differentiate a loss of its metrics with jax.grad / jax.jacfwd."""
+
+    def evaluate(gains, reference, init_state, params, world, wind, inner=None) -> FlightMetrics:
+        dtype = init_state.pos.dtype
+        acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype)
+        final, sums = run(config, gains, reference, init_state, params, world, wind, inner,
+                          acc, _times(config, dtype))  # fmt: skip
+        last = reference.pos[config.steps - 1].astype(dtype)
+        return _finish_metrics(sums, final.vehicle.pos, last, final.diverged, config.steps)
+
+    return evaluate
+
+
+def make_rollout(config: RolloutConfig):
+    """Build `simulate(gains, reference, init_state, params, world, wind, inner=None) -> FlightLog`:
+    the flight with every step recorded. Same arguments as `run`."""
 
     def simulate(gains, reference, init_state, params, world, wind, inner=None) -> FlightLog:
-        body, carry, xs = _prepare(
-            config, gains, reference, init_state, params, world, wind, inner
-        )
-        (final, _, _, _), rec = jax.lax.scan(body, carry, xs, unroll=config.unroll)
-        s = rec["state"]
-        times = config.dt * jnp.arange(config.steps, dtype=s.pos.dtype)
+        final, rec = run(config, gains, reference, init_state, params, world, wind, inner)
+        s = rec.state
         return FlightLog(
-            times=times, pos=s.pos, vel=s.vel, quat=s.quat, omega=s.omega, u=rec["u"],
-            ref_pos=rec["ref_pos"], ref_vel=rec["ref_vel"], checking=rec["checking"],
-            collided=rec["collided"], clearance=rec["clearance"], diverged=rec["diverged"],
-            info=rec["info"], final=final,
+            times=_times(config, s.pos.dtype), pos=s.pos, vel=s.vel, quat=s.quat, omega=s.omega,
+            u=rec.u, ref_pos=rec.ref_pos, ref_vel=rec.ref_vel, collided=rec.collided,
+            clearance=rec.clearance, diverged=rec.diverged, info=rec.info, final=final.vehicle,
         )  # fmt: skip
 
     return simulate
 
 
-def _first_time(flags: jax.Array, times: jax.Array) -> jax.Array:
-    """() the first t_k where flags (T,) holds, +inf if never."""
-    return jnp.min(jnp.where(flags, times, jnp.inf))
-
-
 def metrics(log: FlightLog, reference: Reference, config: RolloutConfig) -> FlightMetrics:
-    """Reduce a FlightLog to FlightMetrics (the goal is reference.pos[-1]). Works under jit/vmap."""
+    """Reduce a FlightLog to FlightMetrics with the accumulator `make_evaluate` uses inside its
+    scan (the goal is the reference's last sample). Works under jit/vmap."""
     dtype = log.pos.dtype
-    pos_sq = jnp.sum(jnp.square(log.pos - log.ref_pos), axis=-1)
-    vel_sq = jnp.sum(jnp.square(log.vel - log.ref_vel), axis=-1)
-    goal = reference.pos[-1].astype(dtype)
-    in_goal = jnp.sum(jnp.square(log.pos - goal[None]), axis=-1) <= config.goal_tolerance**2
-    return FlightMetrics(
-        pos_rmse=_safe_sqrt(jnp.mean(pos_sq)),
-        vel_rmse=_safe_sqrt(jnp.mean(vel_sq)),
-        max_pos_error=_safe_sqrt(jnp.max(pos_sq)),
-        final_pos_error=_safe_sqrt(_sq(log.final.pos - log.ref_pos[-1])),
-        min_clearance=jnp.min(log.clearance),
-        collided=jnp.any(log.collided),
-        collision_time=_first_time(log.collided, log.times),
-        reached_goal=jnp.any(in_goal),
-        goal_time=_first_time(in_goal, log.times),
-        saturated_fraction=jnp.mean(log.info.motor_clipped.astype(dtype)),
-        diverged=log.diverged[-1],
-    )
+    acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype)
 
+    def body(sums, x):
+        return acc.update(sums, *x), None
 
-def make_evaluate(config: RolloutConfig):
-    """Build `evaluate(gains, reference, init_state, params, world, wind, inner=None)
-    -> FlightMetrics`: the flight of `make_rollout` with the metrics accumulated inside the scan
-    (no per-step arrays are kept), equal to `metrics(simulate(...), reference, config)`.
-    Same arguments as simulate; differentiate a loss of its metrics with jax.grad."""
-
-    def evaluate(gains, reference, init_state, params, world, wind, inner=None) -> FlightMetrics:
-        body, carry, xs = _prepare(
-            config, gains, reference, init_state, params, world, wind, inner
-        )
-        dtype = init_state.pos.dtype
-        goal = reference.pos[-1].astype(dtype)
-        times = config.dt * jnp.arange(config.steps, dtype=dtype)
-        inf = jnp.full((), jnp.inf, dtype)
-        zero = jnp.zeros((), dtype)
-        acc0 = dict(
-            pos_sq=zero, vel_sq=zero, max_sq=zero, min_clear=inf, collision_time=inf,
-            goal_time=inf, saturated=zero,
-        )  # fmt: skip
-
-        def outer(c, xs_t):
-            inner_carry, acc = c
-            xs_k, t = xs_t
-            inner_carry, rec = body(inner_carry, xs_k)
-            s = rec["state"]
-            pos_sq = _sq(s.pos - rec["ref_pos"])
-            in_goal = _sq(s.pos - goal) <= config.goal_tolerance**2
-            acc = dict(
-                pos_sq=acc["pos_sq"] + pos_sq,
-                vel_sq=acc["vel_sq"] + _sq(s.vel - rec["ref_vel"]),
-                max_sq=jnp.maximum(acc["max_sq"], pos_sq),
-                min_clear=jnp.minimum(acc["min_clear"], rec["clearance"]),
-                collision_time=jnp.minimum(
-                    acc["collision_time"], jnp.where(rec["collided"], t, jnp.inf)
-                ),
-                goal_time=jnp.minimum(acc["goal_time"], jnp.where(in_goal, t, jnp.inf)),
-                saturated=acc["saturated"] + rec["info"].motor_clipped.astype(dtype),
-            )
-            return (inner_carry, acc), None
-
-        ((final, _, _, diverged), acc), _ = jax.lax.scan(
-            outer, (carry, acc0), (xs, times), unroll=config.unroll
-        )
-        n = config.steps
-        return FlightMetrics(
-            pos_rmse=_safe_sqrt(acc["pos_sq"] / n),
-            vel_rmse=_safe_sqrt(acc["vel_sq"] / n),
-            max_pos_error=_safe_sqrt(acc["max_sq"]),
-            final_pos_error=_safe_sqrt(_sq(final.pos - xs[0][-1])),
-            min_clearance=acc["min_clear"],
-            collided=jnp.isfinite(acc["collision_time"]),
-            collision_time=acc["collision_time"],
-            reached_goal=jnp.isfinite(acc["goal_time"]),
-            goal_time=acc["goal_time"],
-            saturated_fraction=acc["saturated"] / n,
-            diverged=diverged,
-        )
-
-    return evaluate
+    sums, _ = jax.lax.scan(body, acc.init(), (log.records(), log.times))
+    steps = log.pos.shape[-2]
+    return _finish_metrics(sums, log.final.pos, log.ref_pos[-1], log.diverged[-1], steps)

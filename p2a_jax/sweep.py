@@ -9,23 +9,23 @@ are replicated constants.
 
 `sweep_gains` flies the product of G gain settings, R scenarios and S seeds (conditions drawn from
 each seed, the same for every gain setting: common random numbers) and returns a `Table` of one
-row per flight, written as CSV and JSON by `write_table`.
+row per flight (io.write_table_files writes it as CSV and JSON).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from p2a_jax import control
+from p2a_jax import control, rollout, tuning
 from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.errors import InputError
+from p2a_jax.tuning.config import FlightConfig, ObjectiveConfig
 
 
 def sharded_map(
@@ -105,17 +105,6 @@ class Table:
         return np.stack([np.asarray(v, np.float64) for v in self.columns.values()], axis=1)
 
 
-def write_table(table: Table, folder: str | Path, name: str) -> tuple[Path, Path]:
-    """Write folder/name.csv (io.write_table) and folder/name.json ({column: [values]})."""
-    from p2a_jax import io
-
-    folder = Path(folder)
-    csv_path, json_path = folder / f"{name}.csv", folder / f"{name}.json"
-    io.write_table(csv_path, table.header, table.matrix())
-    io.write_json(json_path, table.columns)
-    return csv_path, json_path
-
-
 # ----------------------------------------------------------------------------- gains
 
 
@@ -157,9 +146,10 @@ def gain_grid(base: control.Gains, axes: dict) -> tuple[control.Gains, np.ndarra
 
 def sweep_gains(
     gains: control.Gains,
-    scenarios,
+    scenarios: tuning.ScenarioSet,
     seeds,
-    config=None,
+    flight: FlightConfig = FlightConfig(),
+    objective: ObjectiveConfig = ObjectiveConfig(),
     chunk: int = 1024,
     mesh: Mesh | None = None,
     inner=None,
@@ -173,33 +163,29 @@ def sweep_gains(
       gains: Gains with a leading (G,) axis (`gain_grid`, `stack_gains`).
       scenarios: tuning.ScenarioSet (R scenarios).
       seeds: (S,) ints.
-      config: tuning.TuneConfig (conditions' ranges, loss weights; default TuneConfig()).
+      flight: the conditions' ranges and the flight's settings.
+      objective: the loss weights.
       chunk: flights per compiled call.
       mesh: default all devices.
 
     Returns:
       Table with one row per flight, G x R x S rows, gain slowest: columns gain, scenario, seed,
-      loss, pos_rmse, vel_rmse, max_pos_error, min_clearance, saturated_fraction, diverged,
-      crashed.
+      and every tuning.FlightStats field (loss, pos_rmse, ..., diverged, collided, crashed).
     """
-    from p2a_jax import tuning
-    from p2a_jax.rollout import compiler_options
-
-    config = tuning.TuneConfig() if config is None else config
     seeds = np.asarray(seeds, np.int64).reshape(-1)
     g_count = int(jax.tree.leaves(gains)[0].shape[0])
     r_count, s_count = len(scenarios), len(seeds)
     steps = scenarios.num_samples
-    flight = tuning.make_flight(config, steps, 0)
+    fly = tuning.make_flight(flight, objective, steps, 0)
     table_gains, table_scen = gains, scenarios.scenarios
 
     def one(item):
         g, r, seed = item
         pick = lambda x: x[g]  # noqa: E731
         key = jax.random.fold_in(jax.random.key(seed), r)
-        cond = tuning.sample_conditions(key, config, steps)
+        cond = tuning.sample_conditions(key, flight, steps)
         scen = jax.tree.map(lambda x: x[r], table_scen)
-        return flight(jax.tree.map(pick, table_gains), scen, cond, inner)
+        return fly(jax.tree.map(pick, table_gains), scen, cond, inner)
 
     gi, ri, si = np.meshgrid(
         np.arange(g_count), np.arange(r_count), np.arange(s_count), indexing="ij"
@@ -209,7 +195,8 @@ def sweep_gains(
         ri.reshape(-1).astype(np.int32),
         seeds[si.reshape(-1)].astype(np.uint32),
     )
-    stats = sharded_map(one, items, chunk=chunk, mesh=mesh, compiler_options=compiler_options())
+    options = rollout.compiler_options()
+    stats = sharded_map(one, items, chunk=chunk, mesh=mesh, compiler_options=options)
     columns = {"gain": items[0], "scenario": items[1], "seed": items[2]}
     for f in dataclasses.fields(stats):
         columns[f.name] = np.asarray(getattr(stats, f.name)).astype(np.float64)

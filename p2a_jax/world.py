@@ -285,9 +285,3 @@ def pad_blocks(world: World, num: int) -> World:
         blocks=jnp.concatenate([world.blocks, box.astype(world.blocks.dtype)]),
         colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
     )
-
-
-def volume(world: World) -> float:
-    """Volume of the boundary box, m^3."""
-    size = world.boundary[3:] - world.boundary[:3]
-    return jnp.prod(jnp.maximum(size, 0.0))

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from p2a_jax import budget, io, mission, plotting, rrt_star
+from p2a_jax import budget, io, mission, planning, plotting
 from p2a_jax.cli import guarded, main
 from p2a_jax.errors import InputError
 from p2a_jax.io import RUN_MARKER
@@ -68,7 +68,7 @@ def no_planning(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("work started before the input was refused")
 
-    monkeypatch.setattr(rrt_star, "solve", boom)
+    monkeypatch.setattr(planning, "solve", boom)
     monkeypatch.setattr(mission, "fly", boom)
 
 

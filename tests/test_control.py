@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import jax
@@ -12,7 +11,6 @@ import pytest
 
 from p2a_jax import control
 from p2a_jax import quadrotor as quad
-from p2a_jax.errors import InputError
 
 INNER = control.InnerLoopParams.course()
 PARAMS = quad.QuadParams.tello()
@@ -174,60 +172,3 @@ def test_gradient_is_finite_at_zero_error():
 
     grads = jax.jit(jax.grad(f))(control.Gains.report())
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))
-
-
-# ----------------------------------------------------------------------------- gains files
-
-
-def test_gains_round_trip_through_json(tmp_path):
-    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
-    path = tmp_path / "gains.json"
-    control.save_gains(path, g)
-    back = control.load_gains(path)
-    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(back), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-7)
-    # A run summary with a "gains" entry loads too.
-    summary = tmp_path / "summary.json"
-    summary.write_text(json.dumps({"tracking_rmse_m": 0.1, "gains": g.to_dict()}))
-    np.testing.assert_allclose(control.load_gains(summary).vel_kd, g.vel_kd, rtol=1e-7)
-
-
-@pytest.mark.parametrize(
-    "edit, message",
-    [
-        (lambda d: d.pop("vel_kp"), "missing gain"),
-        (lambda d: d.__setitem__("pos_kp", [1.0, 1.0]), "list of 3"),
-        (lambda d: d.__setitem__("pos_ki", [0.0, -0.1, 0.0]), ">= 0"),
-        (lambda d: d.__setitem__("vel_kd", [0.0, float("nan"), 0.0]), "finite"),
-        (lambda d: d.__setitem__("vel_kd", [0.0, "a", 0.0]), "not a number"),
-        (lambda d: d.__setitem__("pos_kq", [0.0, 0.0, 0.0]), "unknown key"),
-    ],
-)
-def test_bad_gains_files_are_refused_with_a_clear_message(tmp_path, edit, message):
-    data = control.Gains.report().to_dict()
-    edit(data)
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(data))
-    with pytest.raises(InputError, match=message) as err:
-        control.load_gains(path)
-    assert str(path) in str(err.value)
-
-
-def test_non_object_gains_file_is_refused(tmp_path):
-    path = tmp_path / "list.json"
-    path.write_text("[1, 2, 3]")
-    with pytest.raises(InputError, match="expected an object"):
-        control.load_gains(path)
-    with pytest.raises(InputError, match="no such file"):
-        control.load_gains(tmp_path / "missing.json")
-
-
-def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
-    for name, preset in (("report", control.Gains.report()), ("tuned", control.Gains.tuned())):
-        np.testing.assert_array_equal(control.resolve_gains(name).stack(), preset.stack())
-    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
-    path = tmp_path / "mine.json"
-    control.save_gains(path, g)
-    np.testing.assert_allclose(control.resolve_gains(str(path)).stack(), g.stack(), rtol=1e-7)
-    with pytest.raises(InputError, match="no such file"):
-        control.resolve_gains("tunde")  # a typo of a preset name is taken as a path

@@ -271,8 +271,8 @@ def test_free_volume_fraction_and_sample_free():
     assert float(jnp.mean(pts[:, 0] < 1)) < 0.5  # the blocked corner is avoided
 
 
-def test_course_start_inside_inflated_block_is_detected(shared_maps):
-    world = inflate(load_map(shared_maps / "map1.txt"))
+def test_course_start_inside_inflated_block_is_detected(builtin_maps):
+    world = inflate(load_map(builtin_maps / "map1.txt"))
     # map1: a wall at y 2..2.5 (inflated 1.85..2.65), so (5, 2.6, 1) is inside the c-space obstacle
     pts = jnp.asarray([(5, 17.5, 2), (5, -3, 3.5), (5, 2.6, 1.0)] + [(5, 17.5, 2)] * (N - 3))
     np.testing.assert_array_equal(

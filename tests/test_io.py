@@ -1,14 +1,17 @@
-"""io.py: the course CSV (round trip, MP.csv, refusals), atomic run folders, JSON of arrays."""
+"""io.py: the course CSV (round trip, MP.csv, refusals), atomic run folders, JSON of arrays, gains
+files and the problems file."""
 
 from __future__ import annotations
 
 import json
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax import io
+from p2a_jax import control, io, presets
 from p2a_jax.errors import InputError
 
 
@@ -41,8 +44,8 @@ def test_course_csv_rows_are_px_py_pz_vx_vy_vz_ax_ay_az(tmp_path):
     np.testing.assert_array_equal(ref.acc[:, 2], [80, 81, 82, 83])  # az
 
 
-def test_mp_csv_loads(shared_reference):
-    ref = io.read_course_csv(shared_reference / "MP.csv")
+def test_mp_csv_loads(course_helix_csv):
+    ref = io.read_course_csv(course_helix_csv)
     assert ref.pos.shape == ref.vel.shape == ref.acc.shape == (401, 3)
     assert ref.duration == pytest.approx(20.0)
     # the course's helix: x from 0 to -4, z from 0 up to about 2.49 m
@@ -200,3 +203,66 @@ def test_read_json_refusals(tmp_path):
     (tmp_path / "bad.json").write_text('{"a":\n 1,,}')
     with pytest.raises(InputError, match=r"bad.json:2"):
         io.read_json(tmp_path / "bad.json")
+
+
+# ----------------------------------------------------------------------------- gains files
+
+
+def test_gains_round_trip_through_json(tmp_path):
+    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
+    path = tmp_path / "gains.json"
+    io.save_gains(path, g)
+    back = io.load_gains(path)
+    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(back), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-7)
+    # A run summary with a "gains" entry loads too.
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"tracking_rmse_m": 0.1, "gains": g.to_dict()}))
+    np.testing.assert_allclose(io.load_gains(summary).vel_kd, g.vel_kd, rtol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.pop("vel_kp"), "missing gain"),
+        (lambda d: d.__setitem__("pos_kp", [1.0, 1.0]), "list of 3"),
+        (lambda d: d.__setitem__("pos_ki", [0.0, -0.1, 0.0]), ">= 0"),
+        (lambda d: d.__setitem__("vel_kd", [0.0, float("nan"), 0.0]), "finite"),
+        (lambda d: d.__setitem__("vel_kd", [0.0, "a", 0.0]), "not a number"),
+        (lambda d: d.__setitem__("pos_kq", [0.0, 0.0, 0.0]), "unknown key"),
+    ],
+)
+def test_bad_gains_files_are_refused_with_a_clear_message(tmp_path, edit, message):
+    data = control.Gains.report().to_dict()
+    edit(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=message) as err:
+        io.load_gains(path)
+    assert str(path) in str(err.value)
+
+
+def test_non_object_gains_file_is_refused(tmp_path):
+    path = tmp_path / "list.json"
+    path.write_text("[1, 2, 3]")
+    with pytest.raises(InputError, match="expected an object"):
+        io.load_gains(path)
+    with pytest.raises(InputError, match="no such file"):
+        io.load_gains(tmp_path / "missing.json")
+
+
+def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
+    for name, preset in (("report", control.Gains.report()), ("tuned", control.Gains.tuned())):
+        np.testing.assert_array_equal(io.resolve_gains(name).stack(), preset.stack())
+    g = control.Gains(*(jnp.asarray([0.1 * i, 0.2 * i, 0.3 * i]) for i in range(1, 7)))
+    path = tmp_path / "mine.json"
+    io.save_gains(path, g)
+    np.testing.assert_allclose(io.resolve_gains(str(path)).stack(), g.stack(), rtol=1e-7)
+    with pytest.raises(InputError, match="no such file"):
+        io.resolve_gains("tunde")  # a typo of a preset name is taken as a path
+
+
+
+def test_the_tuned_preset_is_the_shipped_table():
+    tuned = control.Gains.tuned().to_dict()
+    assert tuned == {k: [float(np.float32(v)) for v in vals] for k, vals in presets.TUNED.items()}

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from p2a_jax import builtin
 from p2a_jax.errors import InputError
-from p2a_jax.maps import DEFAULT_MAP, DEFAULT_PROBLEM, find_problem, make_forest, read_problems
+from p2a_jax.io import read_problems
+from p2a_jax.maps import find_problem, make_forest
 from p2a_jax.world import ROBOT_HALF_EXTENTS, dump_map, load_map
 
 
@@ -64,16 +66,15 @@ def test_project_problems_are_solvable(project_maps):
         assert voxel_connected(load_map(p.map_path), p.start, p.goal), p.name
 
 
-def test_course_problems_are_solvable(shared_maps):
-    problems = read_problems(shared_maps / "problems.txt")
-    assert len(problems) == 4
-    for p in problems:
+def test_course_problems_are_solvable(course_problems):
+    assert len(course_problems) == 4
+    for p in course_problems:
         assert voxel_connected(load_map(p.map_path), p.start, p.goal), p.name
 
 
 def test_window_is_the_only_way_through(project_maps):
     world = load_map(project_maps / "window.txt")
-    p = find_problem(project_maps / "problems.txt", "window")
+    p = find_problem(read_problems(project_maps / "problems.txt"), "window")
     blocks = np.asarray(world.blocks)
     closed = blocks.copy()
     closed[2, 5] = closed[3, 2]  # lift the sill to the lintel: the window shut
@@ -84,10 +85,10 @@ def test_window_is_the_only_way_through(project_maps):
 
 
 def test_default_forest_is_reproducible_from_its_seed():
-    assert DEFAULT_MAP.read_text().splitlines()[1:] == dump_map(make_forest(0)).splitlines()
-    assert (
-        find_problem(DEFAULT_MAP.parent / "problems.txt", DEFAULT_PROBLEM).map_path == DEFAULT_MAP
-    )
+    default = builtin.map_path(builtin.DEFAULT_MAP)
+    assert default.read_text().splitlines()[1:] == dump_map(make_forest(0)).splitlines()
+    problems = read_problems(builtin.problems_path())
+    assert find_problem(problems, builtin.DEFAULT_MAP).map_path == default
     a, b = make_forest(seed=3), make_forest(seed=3)
     np.testing.assert_array_equal(a.blocks, b.blocks)
     assert not np.array_equal(make_forest(seed=4).blocks, a.blocks)
@@ -114,4 +115,17 @@ def test_read_problems_refuses_malformed_lines(tmp_path):
     with pytest.raises(InputError, match=r"problems\.txt:1: start and goal must be numbers"):
         read_problems(path)
     with pytest.raises(InputError, match="no problem named 'nope'"):
-        find_problem(DEFAULT_MAP.parent / "problems.txt", "nope")
+        find_problem(read_problems(builtin.problems_path()), "nope")
+
+
+def test_the_package_ships_the_project_maps_unchanged(project_maps, builtin_maps):
+    """maps/ (the source tree's) and the package's copies are the same files; the package's
+    problems.txt holds the project's problems and the course's four."""
+    for path in sorted(project_maps.glob("*.txt")):
+        if path.name != "problems.txt":
+            assert (builtin_maps / path.name).read_bytes() == path.read_bytes(), path.name
+    shipped = {p.name: p for p in read_problems(builtin.problems_path())}
+    for p in read_problems(project_maps / "problems.txt"):
+        assert (shipped[p.name].start, shipped[p.name].goal) == (p.start, p.goal)
+    assert {"map1", "map2", "map3", "map4"} <= set(shipped)
+    assert set(builtin.map_names()) == set(shipped)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,10 +142,8 @@ def test_fly_needs_both_ends_or_a_problem(tmp_path, capsys):
 def test_fly_all_experiment_at_small_size(room, tmp_path):
     import importlib.util
 
-    from p2a_jax.maps import PROJECT_MAPS
-
     spec = importlib.util.spec_from_file_location(
-        "fly_all", PROJECT_MAPS.parent / "experiments" / "fly_all.py"
+        "fly_all", Path(__file__).resolve().parent.parent / "experiments" / "fly_all.py"
     )
     fly_all = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fly_all)

@@ -158,16 +158,6 @@ def test_quaternion_rate_is_half_q_times_pure_omega():
         np.testing.assert_allclose(got, expect, rtol=1e-5, atol=1e-6)
 
 
-def test_clamp_equals_clip_with_a_select_derivative():
-    x = jnp.asarray([-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0], jnp.float32)
-    np.testing.assert_array_equal(quad.clamp(x, -1.0, 1.0), jnp.clip(x, -1.0, 1.0))
-    np.testing.assert_array_equal(quad.at_least(x, 0.0), jnp.maximum(x, 0.0))
-    slope = jax.vmap(jax.grad(lambda v: quad.clamp(v, -1.0, 1.0)))(x)
-    np.testing.assert_array_equal(slope, [0, 1, 1, 1, 1, 1, 0])  # ties count as inside
-    floor = jax.vmap(jax.grad(lambda v: quad.at_least(v, 0.0)))(x)
-    np.testing.assert_array_equal(floor, [0, 0, 0, 0, 1, 1, 1])
-
-
 def test_motor_lag_is_first_order():
     tau = 0.05
     params = quad.QuadParams.tello(motor_tau=tau)

@@ -149,36 +149,44 @@ def test_gradient_matches_central_differences_in_float64():
         assert float(jnp.max(jnp.abs(g_flat))) > 1e-3  # the loss does depend on the gains
 
 
-def test_packed_vjp_gives_the_plain_gradient():
-    """RolloutConfig.packed_vjp only changes how residuals are stored: the same gradients, for
-    a vmapped batch of flights, with the collision/clearance path in the loss."""
-    steps = 60
+def test_window_truncates_the_gradient_and_keeps_the_flight():
+    """RolloutConfig.window passes the carried state through stop_gradient every `window` steps:
+    the flight is the same; a loss on the first window has the untruncated gradient (nothing
+    earlier to cut), a loss on the second window loses the path through the first; remat changes
+    nothing."""
+    steps, window = 60, 20
     ref = _line_reference(steps=steps, length=0.3)
     start = quad.rest_state(np.asarray(ref.pos[0]) + [0.04, -0.03, 0.02])
-    wall = make_world(BIG.boundary, [[0.6, -1.0, 0.0, 1.0, 1.0, 2.0]])
+    k = np.arange(steps)
+    first, second = (np.asarray((k >= a) & (k < b), np.float32) for a, b in ((0, 20), (20, 40)))
+    errors = ro.Accumulator(
+        init=lambda: jnp.zeros((), jnp.float32),
+        update=lambda acc, rec, w: acc + w * jnp.sum(jnp.square(rec.state.pos - rec.ref_pos)),
+    )
 
-    def make_loss(packed):
-        evaluate = ro.make_evaluate(ro.RolloutConfig(steps=steps, packed_vjp=packed))
+    def compiled(config):
+        """(weights (2, steps)) -> the loss and its gradient for both weightings, one compile."""
 
-        def loss(gains):
-            m = evaluate(gains, ref, start, PARAMS, wall, NO_WIND)
-            return m.pos_rmse + 0.5 * m.vel_rmse - 0.1 * m.min_clearance
+        def f(gains, w):
+            return ro.run(config, gains, ref, start, PARAMS, BIG, NO_WIND, None, errors, w)[1]
 
-        return loss
+        grad = jax.value_and_grad(f)
+        return jax.jit(jax.vmap(grad, in_axes=(None, 0)))
 
-    gains = _gains(pos_ki=[0.1, 0.2, 0.1], vel_kd=[0.05] * 3)
-    batch = jax.tree_util.tree_map(lambda g: g[None] * jnp.asarray([[0.9], [1.2]]), gains)
-    plain, packed = (
-        jax.jit(jax.vmap(jax.grad(make_loss(p))))(batch) for p in (False, True)
-    )  # fmt: skip
-    for a, b in zip(jax.tree_util.tree_leaves(packed), jax.tree_util.tree_leaves(plain),
-                    strict=True):  # fmt: skip
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-    assert float(jnp.max(jnp.abs(ravel_pytree(plain)[0]))) > 1e-3
-    with pytest.raises(ValueError, match="exclusive"):
-        ro.make_evaluate(ro.RolloutConfig(steps=steps, remat=True, packed_vjp=True))(
-            gains, ref, start, PARAMS, wall, NO_WIND
-        )
+    gains = _gains(pos_ki=[0.1, 0.2, 0.1])
+    weights = jnp.stack([first, second])
+    full = compiled(ro.RolloutConfig(steps=steps))(gains, weights)
+    cut = compiled(ro.RolloutConfig(steps=steps, window=window))(gains, weights)
+    remat = compiled(ro.RolloutConfig(steps=steps, window=window, remat=True))(gains, weights)
+    np.testing.assert_allclose(cut[0], full[0], rtol=1e-6)  # the same flight
+    flat = lambda g, i: ravel_pytree(jax.tree_util.tree_map(lambda x: x[i], g))[0]  # noqa: E731
+    np.testing.assert_allclose(flat(cut[1], 0), flat(full[1], 0), rtol=1e-4)
+    g_full, g_cut = flat(full[1], 1), flat(cut[1], 1)
+    assert float(jnp.max(jnp.abs(g_full - g_cut))) > 1e-3 * float(jnp.max(jnp.abs(g_full)))
+    scale = float(jnp.max(jnp.abs(g_cut)))
+    np.testing.assert_allclose(flat(remat[1], 1), g_cut, rtol=1e-5, atol=1e-5 * scale)
+    with pytest.raises(ValueError, match="divisor"):
+        ro.RolloutConfig(steps=steps, window=7)
 
 
 def test_compiler_options_change_speed_not_results():
@@ -251,20 +259,19 @@ def test_segment_check_catches_a_wall_between_samples(simulate):
     np.testing.assert_allclose(m.collision_time, 0.05, atol=1e-6)
 
 
-def test_collision_checking_starts_once_the_start_is_reached(simulate):
+def test_collisions_count_from_the_first_step(simulate):
+    """The crash rule checks every step from the first: a robot that starts overlapping a block
+    (a start offset into it) has collided at t = 0, even though it leaves the block at once."""
     point = np.asarray([0.0, 0.0, 1.0], np.float32)
     ref = _hover_reference(point)
-    # The robot starts 0.3 m from the start point, overlapping a block; it only counts once it
-    # has come within 0.1 m of the start, by which time it has left the block.
     start = quad.rest_state(point + np.asarray([0.3, 0.0, 0.0], np.float32))
     block = make_world(BIG.boundary, [[0.35, -0.1, 0.9, 0.6, 0.1, 1.1]])
     log = simulate(_gains(pos_kp=[3.0, 3.0, 3.0]), ref, start, PARAMS, block, NO_WIND)
-    checking = np.asarray(log.checking)
-    assert not checking[0] and checking[-1]
-    first = int(np.argmax(checking))
-    assert abs(float(log.pos[first, 0])) <= 0.1 + 1e-6 < float(log.pos[first - 1, 0])
-    assert not bool(jnp.any(log.collided))
-    assert np.all(np.isinf(np.asarray(log.clearance)[:first]))
+    collided = np.asarray(log.collided)
+    assert collided[0] and not collided[-1]
+    assert float(log.clearance[0]) < 0 < float(log.clearance[-1])
+    m = ro.metrics(log, ref, CONFIG)
+    assert bool(m.collided) and float(m.collision_time) == 0.0
 
 
 # ----------------------------------------------------------------------------- divergence, wind
@@ -314,8 +321,8 @@ def test_gust_wind_has_the_requested_statistics():
 # ----------------------------------------------------------------------------- the course helix
 
 
-def test_report_gains_track_the_course_helix(shared_reference):
-    course = io.read_course_csv(shared_reference / "MP.csv")
+def test_report_gains_track_the_course_helix(course_helix_csv):
+    course = io.read_course_csv(course_helix_csv)
     ref = ro.reference_from_course(course)
     config = ro.RolloutConfig(steps=ref.num_samples)
     m = jax.jit(ro.make_evaluate(config))(

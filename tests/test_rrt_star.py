@@ -1,5 +1,6 @@
-"""RRT* and path shortening against independent references: a float64 Liang-Barsky segment test,
-Python walks of the parent chain, closed-form taut paths, and the course problems."""
+"""RRT* against independent references: a float64 Liang-Barsky segment test, Python walks of the
+parent chain, closed forms, and the course problems (planning + shortening, `make_solver`).
+Shortening on its own is tested in test_shorten.py."""
 
 from __future__ import annotations
 
@@ -15,8 +16,7 @@ import numpy as np
 import pytest
 
 from p2a_jax import rrt_star as R
-from p2a_jax.errors import InfeasibleProblem, PlanningFailed
-from p2a_jax.maps import read_problems
+from p2a_jax.shorten import ShortenConfig
 from p2a_jax.world import inflate, load_map, make_world
 
 # Taut optima of the course problems (robot cuboid inflation, margin 0), from the issue.
@@ -232,7 +232,7 @@ def test_cost_propagation_matches_walk_after_rewiring():
     cost, best = jax.jit(R._propagate_costs, static_argnums=6)(
         jnp.asarray(costs), jnp.asarray(edges), jnp.asarray(parents), jnp.asarray(goal_edge),
         best0, need, 2,
-    )
+    )  # fmt: skip
     truths = np.asarray(truths)
     np.testing.assert_allclose(np.asarray(cost), truths, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(best), np.min(truths + goal_edge, axis=1), rtol=1e-5)
@@ -249,8 +249,9 @@ def test_growth_stages_do_not_change_the_result(many):
         np.testing.assert_array_equal(
             getattr(many.results.tree, name), getattr(ref.results.tree, name), err_msg=name
         )
-    np.testing.assert_array_equal(many.results.first_solution_iteration,
-                                  ref.results.first_solution_iteration)
+    np.testing.assert_array_equal(
+        many.results.first_solution_iteration, ref.results.first_solution_iteration
+    )
 
 
 SHARDED_SCRIPT = """
@@ -274,8 +275,9 @@ print("OK")
 
 def test_planners_sharded_over_two_devices_equal_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out.stderr[-2000:]
 
 
@@ -307,50 +309,6 @@ def test_informed_samples_lie_in_the_spheroid_and_fill_it():
     assert inner.mean() == pytest.approx(1 / 8, abs=0.01)
 
 
-# ----------------------------------------------------------------------------- shortening
-
-SHORTEN = R.ShortenConfig()
-
-
-def test_tighten_reaches_closed_form_taut_path():
-    # A tall wall x in [4, 6], y in [-10, 1], full height: the shortest path from (0, 0) to
-    # (10, 0) at z = 2 wraps its two vertical edges at y = 1 (+ clearance).
-    world = make_world([-1, -12, 0, 11, 12, 4], [[4, -10, 0, 6, 1, 4]])
-    clear = R.clearance_world(world, SHORTEN.clearance)
-    c = SHORTEN.clearance
-    e1, e2 = np.array([4 - c, 1 + c]), np.array([6 + c, 1 + c])
-    optimum = np.linalg.norm(e1 - [0, 0]) + np.linalg.norm(e2 - e1) + np.linalg.norm([10, 0] - e2)
-    zig = np.array(
-        [[0, 0, 2], [1, 5, 2.5], [4, 8, 1.5], [7, 3, 2], [8, 6, 3], [10, 0, 2]], np.float32
-    )
-    m = SHORTEN.capacity
-    path = R.Path(jnp.asarray(np.concatenate([zig, np.repeat(zig[-1:], m - len(zig), 0)])), 6)
-    out = jax.jit(lambda p: R.shorten(p, clear, SHORTEN))(path)
-    pts = used(out)
-    np.testing.assert_array_equal(pts[0], zig[0])
-    np.testing.assert_array_equal(pts[-1], zig[-1])
-    assert all(ref_segment_free(p, q, clear) for p, q in zip(pts[:-1], pts[1:], strict=True))
-    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    assert float(R.path_length(out)) == pytest.approx(length, rel=1e-6)
-    assert optimum <= length <= optimum * (1 + 2e-4)
-
-
-def test_shortcut_never_lengthens_and_stays_free(many):
-    clear = R.clearance_world(CSPACE, SHORTEN.clearance)
-    paths = many.results.path
-    cut = jax.jit(jax.vmap(R.shortcut, in_axes=(0, None)))(paths, clear)
-    for k in range(K):
-        raw = used(jax.tree_util.tree_map(lambda x, k=k: x[k], paths))
-        new = used(jax.tree_util.tree_map(lambda x, k=k: x[k], cut))
-        assert len(new) <= len(raw)
-        np.testing.assert_array_equal(new[0], raw[0])
-        np.testing.assert_array_equal(new[-1], raw[-1])
-        # Every kept point is a point of the raw path, and every new segment is free.
-        assert all(any(np.array_equal(p, q) for q in raw) for p in new)
-        assert all(ref_segment_free(p, q, CSPACE) for p, q in zip(new[:-1], new[1:], strict=True))
-        assert np.linalg.norm(np.diff(new, axis=0), axis=1).sum() <= float(many.results.cost[k])
-
-
 # ----------------------------------------------------------------------------- problems and errors
 
 
@@ -370,50 +328,15 @@ def _pad_blocks(world, num):
     return make_world(world.boundary, np.concatenate([np.asarray(world.blocks), pad]))
 
 
-def test_enclosed_goal_raises_planning_failed():
-    # The goal sits in a sealed box of walls inside the room.
-    walls = [
-        [7, 1, 0, 11, 5, 0.2], [7, 1, 3.8, 11, 5, 4], [7, 1, 0, 7.2, 5, 4],
-        [10.8, 1, 0, 11, 5, 4], [7, 1, 0, 11, 1.2, 4], [7, 4.8, 0, 11, 5, 4],
-    ]
-    world = _pad_blocks(make_world([0, 0, 0, 12, 6, 4], walls), PROBLEM_BLOCKS)
-    with pytest.raises(PlanningFailed, match="more iterations"):
-        R.solve(
-            world, [1, 3, 2], [9, 3, 2], jax.random.key(0), PROBLEM_PLANNERS, PROBLEM_CONFIG
-        )
-
-
-@pytest.mark.parametrize(
-    "start, match",
-    [
-        ((0.1, 3.0, 2.0), r"start \(0.1, 3, 2\) is 0.1 m from the boundary's xmin face.*0.15 m"),
-        ((1.0, 3.0, 3.9), r"start .* is 0.1 m from the boundary's zmax face.*0.25 m in z"),
-        ((13.0, 3.0, 2.0), r"start .* is outside the boundary in x"),
-        ((3.0, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.15 m in -x"),
-        ((3.6, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.05 m in \+x"),
-    ],
-)
-def test_infeasible_start_names_why(start, match):
-    with pytest.raises(InfeasibleProblem, match=match):
-        R.check_endpoints(WORLD, start, GOAL)
-
-
-def test_infeasible_goal_and_feasible_pair():
-    with pytest.raises(InfeasibleProblem, match=r"^goal .* into block 1"):
-        R.check_endpoints(WORLD, START, (7.2, 4.0, 2.0))
-    R.check_endpoints(WORLD, START, GOAL)  # both free: no exception
-
-
-def test_course_problems_solved_near_the_taut_optimum(shared_maps):
-    problems = read_problems(shared_maps / "problems.txt")
+def test_course_problems_solved_near_the_taut_optimum(course_problems):
+    problems = course_problems
     assert {p.name for p in problems} == set(TAUT)
-    solver = jax.jit(R.make_solver(PROBLEM_CONFIG, SHORTEN))
+    solver = jax.jit(R.make_solver(PROBLEM_CONFIG, ShortenConfig()))
     worlds = {p.name: load_map(p.map_path) for p in problems}
     assert max(w.num_blocks for w in worlds.values()) <= PROBLEM_BLOCKS
     for p in problems:
         cspace = inflate(_pad_blocks(worlds[p.name], PROBLEM_BLOCKS))
         start, goal = jnp.asarray(p.start, jnp.float32), jnp.asarray(p.goal, jnp.float32)
-        R.check_endpoints(worlds[p.name], p.start, p.goal)
         out = solver(cspace, start, goal, jax.random.split(jax.random.key(0), PROBLEM_PLANNERS))
         best = int(out.best)
         path = used(jax.tree_util.tree_map(lambda x, best=best: x[best], out.paths))

@@ -14,7 +14,7 @@ from scipy.interpolate import CubicSpline
 
 from p2a_jax import geometry, spline
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.maps import read_problems
+from p2a_jax.io import read_problems
 from p2a_jax.world import ROBOT_HALF_EXTENTS, inflate, load_map
 
 M = 6  # segments of the shared test path
@@ -508,9 +508,8 @@ def grid_path(world, start, goal, res, margin):
     return np.asarray(out)
 
 
-def _problems(shared_maps, project_maps):
-    shared = read_problems(shared_maps / "problems.txt")
-    return shared + read_problems(project_maps / "problems.txt")
+def _problems(course_problems, project_maps):
+    return course_problems + read_problems(project_maps / "problems.txt")
 
 
 # Grid resolution and planning margin per problem: the window is 0.8 m wide, map2's goal sits
@@ -519,9 +518,9 @@ PLAN = {"window": (0.25, 0.1), "map2": (0.5, 0.03)}
 
 
 @pytest.fixture(scope="module")
-def refined(shared_maps, project_maps):
+def refined(course_problems, project_maps):
     out = {}
-    for prob in _problems(shared_maps, project_maps):
+    for prob in _problems(course_problems, project_maps):
         world = load_map(prob.map_path)
         res, margin = PLAN.get(prob.name, (0.5, 0.1))
         waypoints = grid_path(world, prob.start, prob.goal, res, margin)

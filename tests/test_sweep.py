@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax import control, sweep, tuning
+from p2a_jax import control, io, sweep, tuning
 from p2a_jax.errors import InputError
 
 SCRIPT = textwrap.dedent(
@@ -64,13 +64,14 @@ def test_table_rows_are_the_flights_they_name():
     assert coords.tolist() == [[0.5, 3.0], [2.0, 3.0]]
     np.testing.assert_allclose(gains.pos_kp[1], [2.0, 2.0, 2.0])
     np.testing.assert_allclose(gains.vel_kp[0], [2.0, 2.0, 3.0])
-    config = tuning.TuneConfig()
-    table = sweep.sweep_gains(gains, scen, [7, 9], config=config, chunk=3)  # 8 rows, 3 chunks
+    flight_config = tuning.FlightConfig()
+    table = sweep.sweep_gains(gains, scen, [7, 9], flight_config, chunk=3)  # 8 rows, 3 chunks
     assert len(table) == 8
-    flight = jax.jit(tuning.make_flight(config, 40, 0))
+    flight = jax.jit(tuning.make_flight(flight_config, tuning.ObjectiveConfig(), 40, 0))
     for row in (0, 3, 5, 7):
         g, r, s = (int(table.columns[c][row]) for c in ("gain", "scenario", "seed"))
-        cond = tuning.sample_conditions(jax.random.fold_in(jax.random.key(s), r), config, 40)
+        key = jax.random.fold_in(jax.random.key(s), r)
+        cond = tuning.sample_conditions(key, flight_config, 40)
         stats = flight(
             jax.tree.map(lambda x, g=g: x[g], gains),
             jax.tree.map(lambda x, r=r: x[r], scen.scenarios),
@@ -89,7 +90,7 @@ def test_sharded_map_chunks_and_pads(tmp_path):
     out = sweep.sharded_map(lambda v: v * v + 1.0, x, chunk=4)
     np.testing.assert_allclose(out, np.arange(11) ** 2 + 1.0)
     table = sweep.Table({"a": np.arange(3), "b": np.array([0.5, 1.5, 2.5])})
-    csv_path, json_path = sweep.write_table(table, tmp_path, "t")
+    csv_path, json_path = io.write_table_files(table, tmp_path, "t")
     assert csv_path.read_text().splitlines()[0] == "a,b"
     assert json.loads(json_path.read_text())["b"] == [0.5, 1.5, 2.5]
     with pytest.raises(InputError, match="unknown gain"):

@@ -86,8 +86,8 @@ def test_load_map_names_the_file(tmp_path):
         load_map(path)
 
 
-def test_every_course_map_parses(shared_maps):
-    files = sorted(shared_maps.glob("map*.txt"))
+def test_every_course_map_parses(builtin_maps):
+    files = sorted(builtin_maps.glob("map*.txt"))
     assert len(files) >= 4
     expected_blocks = {"map1.txt": 8, "map2.txt": 2, "map3.txt": 7, "map4.txt": 2}
     for path in files:
@@ -95,7 +95,7 @@ def test_every_course_map_parses(shared_maps):
         if path.name in expected_blocks:
             assert w.num_blocks == expected_blocks[path.name], path.name
     np.testing.assert_array_equal(
-        load_map(shared_maps / "map1.txt").boundary, [0, -5, 0, 10, 20, 6]
+        load_map(builtin_maps / "map1.txt").boundary, [0, -5, 0, 10, 20, 6]
     )
 
 

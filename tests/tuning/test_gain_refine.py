@@ -1,5 +1,5 @@
-"""refine.py: the grid against hand-worked factors, the pick against a brute-force scoring of every
-candidate with tuning.evaluate_gains, the no-candidate fallback, and bad arguments."""
+"""tuning/gain_refine.py: the grid against hand-worked factors, the pick against a brute-force
+scoring of every candidate with evaluate_gains, the no-candidate fallback, and bad arguments."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax import control, refine, tuning
+from p2a_jax import control, tuning
 from p2a_jax.errors import InputError
 
-CONFIG = tuning.TuneConfig(val_conditions=2)
+FLIGHT, OBJECTIVE = tuning.FlightConfig(), tuning.ObjectiveConfig()
 ROW = control.GAIN_NAMES.index
 
 
@@ -22,14 +22,14 @@ def validation():
         ("line", tuning.make_scenario(tuning.line((0, 0, 1), (0.5, 0, 1), 0.8)[0])),
     ]
     val = tuning.stack_scenarios(named, 80)
-    return val, tuning.validation_conditions(jax.random.key(3), CONFIG, val)
+    return val, tuning.validation_conditions(jax.random.key(3), FLIGHT, 2, val)
 
 
 def test_grid_scales_exactly_the_named_gains_in_product_order():
     g = control.Gains.tuned()
     base = np.asarray(g.stack())
-    grid = refine.refine_grid(g)
-    factors = refine.grid_factors()
+    grid = tuning.refine_grid(g)
+    factors = tuning.grid_factors()
     assert grid.shape == (27, 6, 3) and len(factors) == 27
     np.testing.assert_array_equal(grid[factors.index((1.0, 1.0, 1.0))], base)
     i = factors.index((0.7, 1.5, 2.0))
@@ -43,13 +43,15 @@ def test_grid_scales_exactly_the_named_gains_in_product_order():
 def test_pick_is_the_best_qualified_score_of_a_brute_force_loop(validation):
     val, conds = validation
     report = control.Gains.report()
-    grid = refine.refine_grid(report, horizontal_kp=(0.5, 1.0), z_scale=(1.0, 2.0),
-                              horizontal_kd=(1.0,))  # fmt: skip
-    r = refine.refine(report, report, val, conds, CONFIG, margin=0.3, grid=grid)
+    config = tuning.RefineConfig(
+        margin=0.3, horizontal_kp=(0.5, 1.0), z_scale=(1.0, 2.0), horizontal_kd=(1.0,)
+    )
+    grid = tuning.refine_grid(report, config)
+    r = tuning.refine(report, report, val, conds, FLIGHT, OBJECTIVE, config)
 
     def per_ref(stack):
         g = control.Gains.unstack(jnp.asarray(stack))
-        return tuning.evaluate_gains(g, val, conds, CONFIG).pos_rmse.mean(1)
+        return tuning.evaluate_gains(g, val, conds, FLIGHT, OBJECTIVE).pos_rmse.mean(1)
 
     base = per_ref(np.asarray(report.stack()))
     scores = []
@@ -58,6 +60,7 @@ def test_pick_is_the_best_qualified_score_of_a_brute_force_loop(validation):
         ok = np.all(nominal <= base + 1e-6)
         scores.append(np.log(nominal).mean() + np.log(high).mean() if ok else np.inf)
     assert r.index == int(np.argmin(scores))
+    assert r.factors == tuning.grid_factors(config)[r.index]
     np.testing.assert_allclose(r.score, scores, rtol=1e-4)
     np.testing.assert_array_equal(np.asarray(r.gains.stack()), grid[r.index])
     assert r.flights == (1 + 2 * len(grid)) * 2 * 2  # sets x references x conditions
@@ -67,17 +70,15 @@ def test_no_qualified_candidate_keeps_the_input_gains(validation):
     val, conds = validation
     tuned = control.Gains.tuned()
     zero = np.zeros((1, 6, 3), np.float32)  # no feedback: the start offset never closes
-    r = refine.refine(tuned, control.Gains.report(), val, conds, CONFIG, grid=zero)
-    assert r.index == -1 and np.isinf(r.score).all()
+    r = tuning.refine(tuned, control.Gains.report(), val, conds, FLIGHT, OBJECTIVE, grid=zero)
+    assert r.index == -1 and r.factors is None and np.isinf(r.score).all()
     np.testing.assert_array_equal(np.asarray(r.gains.stack()), np.asarray(tuned.stack()))
 
 
-@pytest.mark.parametrize(
-    "kwargs, match",
-    [(dict(margin=-0.1), "margin"), (dict(grid=np.zeros((2, 5, 3))), r"\(K, 6, 3\)")],
-)
-def test_bad_arguments_name_what_to_fix(validation, kwargs, match):
+def test_bad_arguments_name_what_to_fix(validation):
     val, conds = validation
     g = control.Gains.report()
-    with pytest.raises(InputError, match=match):
-        refine.refine(g, g, val, conds, CONFIG, **kwargs)
+    with pytest.raises(InputError, match="margin"):
+        tuning.RefineConfig(margin=-0.1)
+    with pytest.raises(InputError, match=r"\(K, 6, 3\)"):
+        tuning.refine(g, g, val, conds, grid=np.zeros((2, 5, 3)))

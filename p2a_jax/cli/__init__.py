@@ -1,0 +1,48 @@
+"""The `p2a` command: a thin layer over the library. Errors users cause print one line, exit 2.
+
+p2a fly [MAP]        plan, smooth, fly and verify (the main job)
+p2a plan MAP         batched RRT* + shortening
+p2a track REF        fly a course-format reference CSV
+p2a tune             tune the 18 PID gains (Adam + refinement)
+p2a check-map FILE   summarise a map or report its first error
+p2a make-forest      write a random forest map
+p2a maps             list the built-in maps
+"""
+
+from __future__ import annotations
+
+from p2a_jax.cli import fly, maps, plan, track, tune
+from p2a_jax.cli.common import (
+    Parser,
+    add_output_options,
+    enable_compilation_cache,
+    guarded,
+    input_paths,
+)
+from p2a_jax.devices import use_all_cores
+from p2a_jax.io import check_output_dir
+
+__all__ = ["add_output_options", "build_parser", "enable_compilation_cache", "guarded", "main"]
+
+
+def build_parser() -> Parser:
+    parser = Parser(prog="p2a", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    for command in (fly, plan, track, tune, maps):
+        command.add(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
+    use_all_cores()
+
+    def run():
+        enable_compilation_cache()
+        if getattr(args, "writes", None) == "folder":
+            # Refuse an output folder before any planning or flying, not after it.
+            check_output_dir(args.out, args.overwrite, input_paths(args))
+        return args.func(args)
+
+    return guarded(f"p2a {args.command}", run)

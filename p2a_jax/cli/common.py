@@ -1,0 +1,264 @@
+"""What every command shares: the one-line usage errors, option types that refuse bad numbers
+before any work, the output options and their rules, the compilation cache, and `guarded`, which
+runs a command (or an experiment) under the rules for user errors and signals."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import jax
+
+from p2a_jax import builtin, io
+from p2a_jax.errors import InputError, P2AError
+
+EXIT_USAGE = 2
+#: The largest seed: jax.random.key takes a 32-bit unsigned integer.
+MAX_SEED = 2**32 - 1
+#: s, the longest control period: the PIDs' derivative low-pass (tau 0.04 s, forward Euler) is
+#: unstable beyond it.
+MAX_DT = 0.04
+#: Column names of flight.csv (`p2a track`, `p2a fly`).
+FLIGHT_CSV_HEADER = (
+    "t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz",
+    "x_ref", "y_ref", "z_ref", "vx_ref", "vy_ref", "vz_ref",
+)  # fmt: skip
+#: The name `p2a track` takes for the course's reference trajectory (MP.csv).
+COURSE_HELIX = "course-helix"
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that reports a usage mistake on one line (and exit status 2)."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt, so every open run folder is
+    cleaned up on the way out."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
+def enable_compilation_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
+    of the same command does not compile again. P2A_CACHE_DIR overrides the folder.
+
+    A location that cannot be used (not a folder, read-only, no home) turns the cache off with a
+    one-line warning on stderr; the command still runs. Returns the folder, or None when off.
+    """
+    folder = None
+    try:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        folder = Path(os.environ.get("P2A_CACHE_DIR") or Path(base) / "p2a_jax" / "jax")
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".p2a-probe-{os.getpid()}"
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        probe.unlink()
+    except (OSError, RuntimeError) as e:
+        reason = getattr(e, "strerror", None) or str(e)
+        print(
+            f"p2a: warning: compilation cache off ({folder or 'no home folder'}: {reason}); "
+            "set P2A_CACHE_DIR to a writable folder to keep compiled code between runs",
+            file=sys.stderr,
+        )
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder
+
+
+# ----------------------------------------------------------------------------- option types
+# argparse calls these on the text of an option; an ArgumentTypeError becomes the parser's
+# one-line usage error (exit 2), before any work.
+
+
+def seed_type(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seed {text} must be in 0 ... {MAX_SEED}")
+    return value
+
+
+def int_at_least(low: int, high: int | None = None):
+    """An integer >= low (and <= high)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in {low} ... {high}"
+            raise argparse.ArgumentTypeError(f"{text} must be {span}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def float_in(low: float | None = None, high: float | None = None, open_low: bool = False):
+    """A finite float with low <= x (low < x when open_low) and x <= high."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text} must be a finite number")
+        if low is not None and (value <= low if open_low else value < low):
+            raise argparse.ArgumentTypeError(f"{text} must be {'>' if open_low else '>='} {low:g}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{text} must be <= {high:g}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+finite_float = float_in()
+non_negative = float_in(0.0)
+positive = float_in(0.0, open_low=True)
+
+
+def point(values) -> tuple[float, float, float]:
+    return tuple(float(v) for v in values)
+
+
+def fmt_point(p) -> str:
+    return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def resolve_map(text: str | None) -> Path:
+    """A map named on the command line: a file, or the name of a built-in map (`p2a maps`);
+    None is the default map."""
+    if text is None:
+        return builtin.map_path(builtin.DEFAULT_MAP)
+    path = Path(text)
+    if not path.exists() and builtin.map_path(text) is not None:
+        return builtin.map_path(text)
+    return path
+
+
+def resolve_reference(text: str) -> Path:
+    """A reference CSV named on the command line: a file, or COURSE_HELIX (the course's MP.csv)."""
+    if text == COURSE_HELIX and not Path(text).exists():
+        return builtin.course_helix_path()
+    return Path(text)
+
+
+def problem_for(map_path: Path):
+    """The first problem in problems.txt beside the map that flies it, or None."""
+    problems = map_path.parent / "problems.txt"
+    if not problems.is_file():
+        return None
+    for problem in io.read_problems(problems):
+        if problem.map_path.resolve() == map_path.resolve():
+            return problem
+    return None
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def add_output_options(p, default: str, what: str = "folder") -> None:
+    """--out and --overwrite, with the rules every output follows."""
+    p.add_argument(
+        "--out", default=default,
+        help=f"output {what} (default {default}); an existing {what} p2a did not write is refused "
+        "unless --overwrite",
+    )  # fmt: skip
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help=f"replace an existing {what} at --out even if p2a did not write it",
+    )  # fmt: skip
+
+
+def input_paths(args) -> list[str]:
+    """The files this command reads (its `inputs` options), so no --out may hold them."""
+    paths = []
+    for name in getattr(args, "inputs", ()):
+        value = getattr(args, name, None)
+        paths += value if isinstance(value, list) else [value]
+    return [p for p in paths if isinstance(p, str)]
+
+
+def run_folder(args):
+    """The command's --out, written atomically under the output rules (io.output_dir)."""
+    return io.output_dir(args.out, args.overwrite, f"p2a {args.command}", input_paths(args))
+
+
+def say(line: str) -> None:
+    print(line, flush=True)
+
+
+def guarded(name: str, fn) -> int:
+    """Call `fn()` under the rules every command and experiment follows: an error the user caused
+    (P2AError) prints one line on stderr and gives exit status 2; Ctrl-C gives 130 and SIGTERM 143,
+    each after the open run folders were cleaned up (the exception unwinds through them). An int
+    returned by `fn` is the exit status; anything else counts as 0."""
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    try:
+        code = fn()
+        return code if isinstance(code, int) and not isinstance(code, bool) else 0
+    except P2AError as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"{name}: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def start_and_goal(args, map_path: Path):
+    """--start / --goal, or the map's problem in problems.txt beside it when neither is given.
+
+    Raises:
+      InputError: for one of the two without the other, or neither and no problem for the map.
+    """
+    if (args.start is None) != (args.goal is None):
+        raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
+    if args.start is not None:
+        return point(args.start), point(args.goal)
+    problem = problem_for(map_path)
+    if problem is None:
+        raise InputError(
+            f"{map_path}: no problem for this map in problems.txt beside it; "
+            "give --start X Y Z --goal X Y Z"
+        )
+    return problem.start, problem.goal
+
+
+def add_problem_options(p) -> None:
+    """--start, --goal and --seed of the planning commands."""
+    for name, what in (("--start", "start"), ("--goal", "goal")):
+        p.add_argument(
+            name, type=float, nargs=3, metavar=("X", "Y", "Z"),
+            help=f"{what} position, m, world frame (default: the map's problem in problems.txt "
+            "beside it)",
+        )  # fmt: skip
+    p.add_argument(
+        "--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1 (default 0)"
+    )

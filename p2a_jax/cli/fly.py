@@ -1,0 +1,131 @@
+"""`p2a fly`: the main job (mission.fly) and its files and figures."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from p2a_jax import blender, io, mission, plotting, spline
+from p2a_jax.cli.common import (
+    FLIGHT_CSV_HEADER,
+    add_output_options,
+    add_problem_options,
+    fmt_point,
+    int_at_least,
+    non_negative,
+    resolve_map,
+    run_folder,
+    say,
+    start_and_goal,
+)
+from p2a_jax.world import load_map
+
+
+def _tree_edges(tree) -> np.ndarray:
+    """(E, 2, 3) m: the tree's parent -> child segments."""
+    parent = np.asarray(tree.parent)
+    child = np.flatnonzero(np.asarray(tree.valid) & (parent >= 0))
+    pos = np.asarray(tree.positions)
+    return np.stack([pos[parent[child]], pos[child]], axis=1)
+
+
+def run(args) -> int:
+    map_path = resolve_map(args.map)
+    load_map(map_path)  # a map that cannot be read says so before problems.txt is looked at
+    start, goal = start_and_goal(args, map_path)
+    gains = io.resolve_gains(args.gains)
+    config = mission.MissionConfig(
+        planners=args.planners, iterations=args.iterations, margin=args.margin,
+        trajectory=args.trajectory,
+    )  # fmt: skip
+    say(
+        f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
+        f"seed {args.seed}"
+    )
+    result = mission.fly(map_path, start, goal, args.seed, gains, config, progress=say)
+    summary = result.summary()
+    log = result.log
+    traj = result.trajectory
+    course_t = np.arange(0.0, float(traj.duration) + 1e-9, io.COURSE_CSV_DT)
+    ref = jax.device_get(spline.evaluate(traj, course_t))
+    table = np.concatenate(
+        [log.times[:, None], log.pos, log.vel, log.quat, log.ref_pos, log.ref_vel], axis=1
+    )
+    plan = result.plan
+    with run_folder(args) as out:
+        io.write_json(out / "summary.json", summary)
+        io.write_json(
+            out / "path.json",
+            {
+                "path": np.round(plan.path, 6), "cost": plan.cost, "raw_path":
+                np.round(plan.raw_path, 6), "raw_cost": plan.raw_cost,
+                "waypoints": np.round(result.waypoints, 6),
+                "planning_time_s": plan.planning_time_s, "compile_time_s": plan.compile_time_s,
+                "planner": plan.planner, "solved_planners": plan.solved_planners,
+                "margin_m": result.margin,
+            },
+        )  # fmt: skip
+        io.write_course_csv(out / "trajectory.csv", ref[0], ref[1], ref[2])
+        io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
+        say("figures    tree.png, flight_3d.png, tracking.png ...")
+        name = map_path.name
+        plotting.plot_tree(
+            result.world, result.cspace, plan.tree.positions, plan.tree.parent, plan.tree.valid,
+            plan.path, out / "tree.png", raw_path=plan.raw_path,
+            title=f"{name}: RRT* tree and path ({plan.cost:.2f} m)",
+        )  # fmt: skip
+        plotting.plot_flight_3d(
+            log.ref_pos, log.pos, out / "flight_3d.png", world=result.world,
+            title=f"{name}: smoothed ({result.trajectory_kind}) vs flown",
+        )  # fmt: skip
+        plotting.plot_tracking(
+            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, out / "tracking.png",
+            title=name,
+        )  # fmt: skip
+        if args.video:
+            say("video      rendering (oblique + top view) ...")
+            written = plotting.animate_flight(
+                result.world, log.ref_pos, log.pos, log.times, out / "flight.mp4",
+                inflated=result.cspace, title=name,
+            )  # fmt: skip
+            say(f"           {written.name}")
+        if args.blender:
+            stride = max(1, round(1 / (25 * (float(log.times[1] - log.times[0])))))
+            script = blender.scene_script(
+                result.world, result.cspace, plan.path, _tree_edges(plan.tree),
+                log.pos[::stride], log.quat[::stride], fps=25,
+            )  # fmt: skip
+            (out / "scene_blender.py").write_text(script)
+    verdict = "SUCCESS" if result.success else "FAILED"
+    flight = f"{summary['flight_time_s']:.2f} s" if result.reached_goal else "goal not reached"
+    say(
+        f"{verdict:10s} {flight}, path {summary['path_length_m']:.2f} m, RMSE "
+        f"{summary['tracking_rmse_m']:.3f} m, min clearance {summary['min_clearance_m']:.3f} m, "
+        f"{'collision-free' if result.collision_free else 'COLLIDED'}; wrote {args.out}/"
+    )
+    return 0 if result.success else 1
+
+
+def add(sub) -> None:
+    p = sub.add_parser(
+        "fly", help="plan, smooth, fly and verify (the main job); no arguments: the default map"
+    )
+    p.add_argument(
+        "map", nargs="?", help="map file or built-in map name (default: the project's forest)"
+    )
+    add_problem_options(p)
+    p.add_argument("--gains", default="tuned", help="tuned (default), report, or a gains JSON file")
+    p.add_argument("--trajectory", choices=("cubic", "min-snap"), default="cubic")
+    p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
+    p.add_argument(
+        "--iterations", type=int_at_least(1), default=2000, help="RRT* iterations per planner"
+    )
+    p.add_argument(
+        "--margin", type=non_negative, default=0.15, help="planning margin beyond the robot, m"
+    )
+    p.add_argument(
+        "--video", action="store_true", help="also write flight.mp4 (a GIF without ffmpeg)"
+    )
+    p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
+    add_output_options(p, "runs/fly")
+    p.set_defaults(func=run, writes="folder", inputs=("map", "gains"))

@@ -1,0 +1,93 @@
+"""`p2a check-map`, `p2a make-forest` and `p2a maps`: map files in and out."""
+
+from __future__ import annotations
+
+import sys
+
+import jax
+import numpy as np
+
+from p2a_jax import builtin, io
+from p2a_jax.cli.common import float_in, int_at_least, non_negative, resolve_map, seed_type
+from p2a_jax.geometry import free_volume_fraction
+from p2a_jax.maps import make_forest
+from p2a_jax.world import MAX_COORDINATE, dump_map, inflate, load_map
+
+#: The most trunks `make-forest` places.
+MAX_TREES = 100_000
+
+
+def check_map(args) -> int:
+    world = load_map(resolve_map(args.map))
+    cspace = inflate(world, margin=args.margin)
+    lo, hi = np.asarray(world.lower), np.asarray(world.upper)
+    size = hi - lo
+    raw_free = float(free_volume_fraction(world, jax.random.key(0)))
+    free = float(free_volume_fraction(cspace, jax.random.key(0)))
+    print(f"map        {args.map}")
+    spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
+    print(f"boundary   {spans} m")
+    print(f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3")
+    print(f"blocks     {world.num_blocks}")
+    print(f"free       {100 * raw_free:.1f}% of the boundary box (point robot)")
+    room = np.asarray(cspace.upper) - np.asarray(cspace.lower)
+    if np.any(room <= 0):
+        axis = "xyz"[int(np.argmin(room))]
+        print(f"c-space    no room for the 0.3 x 0.3 x 0.5 m robot in {axis} at margin "
+              f"{args.margin:g} m")  # fmt: skip
+    else:
+        print(
+            f"c-space    {100 * free:.1f}% free for the 0.3 x 0.3 x 0.5 m robot"
+            f" (margin {args.margin:g} m, Monte Carlo +-0.1%)"
+        )
+    return 0
+
+
+def forest(args) -> int:
+    if args.out is not None:
+        io.check_output_file(args.out, args.overwrite)
+    world = make_forest(seed=args.seed, size=tuple(args.size), num_trees=args.trees)
+    text = dump_map(world, comment=f"forest made by `p2a make-forest --seed {args.seed}`")
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        io.write_text_atomic(args.out, text, args.overwrite)
+        print(f"wrote {args.out}: {world.num_blocks} blocks")
+    return 0
+
+
+def list_maps(args) -> int:
+    problems = {p.map_path.stem: p for p in io.read_problems(builtin.problems_path())}
+    for name in builtin.map_names():
+        world = load_map(builtin.map_path(name))
+        size = np.asarray(world.upper) - np.asarray(world.lower)
+        p = problems.get(name)
+        problem = "" if p is None else f"  problem {tuple(p.start)} -> {tuple(p.goal)}"
+        print(f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, {world.num_blocks:3d} "
+              f"blocks{problem}")  # fmt: skip
+    print(f"(files in {builtin.maps_folder()}; use a name wherever a map file is asked for)")
+    return 0
+
+
+def add(sub) -> None:
+    p = sub.add_parser("check-map", help="summarise a map file or report its first error")
+    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
+    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
+    p.set_defaults(func=check_map)
+
+    p = sub.add_parser("make-forest", help="write a deterministic random forest map")
+    p.add_argument("--seed", type=seed_type, default=0)
+    p.add_argument(
+        "--size", type=float_in(0.0, MAX_COORDINATE, open_low=True), nargs=3,
+        default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z"),
+        help="boundary box from the origin, m (default 30 20 8)",
+    )  # fmt: skip
+    p.add_argument(
+        "--trees", type=int_at_least(1, MAX_TREES), default=60, help="trunks (default 60)"
+    )
+    p.add_argument("--out", help="output map file (default: standard output)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file at --out")
+    p.set_defaults(func=forest)
+
+    p = sub.add_parser("maps", help="list the built-in maps and their problems")
+    p.set_defaults(func=list_maps)

@@ -1,0 +1,84 @@
+"""`p2a plan`: batched RRT* + shortening on a map, the tree and path drawn."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from p2a_jax import io, plotting
+from p2a_jax.cli.common import (
+    add_output_options,
+    add_problem_options,
+    int_at_least,
+    non_negative,
+    resolve_map,
+    run_folder,
+    say,
+    start_and_goal,
+)
+from p2a_jax.planning import solve
+from p2a_jax.rrt_star import RRTStarConfig
+from p2a_jax.world import inflate, load_map
+
+
+def run(args) -> int:
+    map_path = resolve_map(args.map)
+    world = load_map(map_path)
+    start, goal = start_and_goal(args, map_path)
+    config = RRTStarConfig(iterations=args.iterations)
+    say(
+        f"planning {args.map}: {args.planners} RRT* planners x {args.iterations} iterations "
+        f"(seed {args.seed}, margin {args.margin:g} m) ..."
+    )
+    sol = solve(
+        world, start, goal, jax.random.key(args.seed), args.planners, config, margin=args.margin
+    )
+    say(f"compiled in {sol.compile_time_s:.2f} s (once; cached for later runs)")
+    say(
+        f"planned in {sol.planning_time_s:.3f} s: {sol.solved_planners}/{args.planners} planners "
+        f"solved; RRT* {sol.raw_cost:.3f} m ({len(sol.raw_path)} points) -> shortened "
+        f"{sol.cost:.3f} m ({len(sol.path)} points)"
+    )
+    summary = {
+        "map": str(args.map),
+        "start": list(start),
+        "goal": list(goal),
+        "seed": args.seed,
+        "planners": args.planners,
+        "iterations": args.iterations,
+        "margin": args.margin,
+        "path": np.round(sol.path, 6),
+        "cost": sol.cost,
+        "raw_cost": sol.raw_cost,
+        "raw_path": np.round(sol.raw_path, 6),
+        "planning_time_s": sol.planning_time_s,
+        "compile_time_s": sol.compile_time_s,
+        "planner": sol.planner,
+        "solved_planners": sol.solved_planners,
+        "first_solution_iteration": sol.first_solution_iteration,
+        "tree_nodes": int(np.sum(sol.tree.valid)),
+    }
+    with run_folder(args) as out:
+        io.write_json(out / "path.json", summary)
+        plotting.plot_tree(
+            world, inflate(world, margin=args.margin), sol.tree.positions, sol.tree.parent,
+            sol.tree.valid, sol.path, out / "tree.png", raw_path=sol.raw_path,
+            title=f"{map_path.name}: {sol.cost:.2f} m (RRT* {sol.raw_cost:.2f} m)",
+        )  # fmt: skip
+    say(f"wrote {args.out}/path.json and tree.png")
+    return 0
+
+
+def add(sub) -> None:
+    p = sub.add_parser("plan", help="plan a collision-free path with batched RRT* + shortening")
+    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
+    add_problem_options(p)
+    p.add_argument(
+        "--planners", type=int_at_least(1), default=8, help="RRT* planners run at once (best kept)"
+    )
+    p.add_argument(
+        "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
+    )
+    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
+    add_output_options(p, "runs/plan")
+    p.set_defaults(func=run, writes="folder", inputs=("map",))

@@ -1,0 +1,205 @@
+"""Planning for the robot cuboid, host side: validate the problem, run K RRT* planners and the
+shortening in one compiled call (rrt_star.make_solver, the pure core), keep the shortest path.
+
+`solve` checks the start and goal (`check_endpoints`: the reason and the fix in one line), the
+request's size against the machine (budget.check_planning), splits the planners over every device
+when there are several, times compilation apart from planning, and raises PlanningFailed when no
+planner found a path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from p2a_jax import budget, geometry
+from p2a_jax.devices import make_mesh
+from p2a_jax.errors import InfeasibleProblem, PlanningFailed
+from p2a_jax.rrt_star import RRTStarConfig, Solved, Tree, make_solver
+from p2a_jax.shorten import ShortenConfig
+from p2a_jax.timing import compile_timed, run_timed
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate
+
+
+def _planner_mesh(planners: int):
+    """All devices when there are several and more than one planner, else None (one device)."""
+    return make_mesh() if planners > 1 and len(jax.devices()) > 1 else None
+
+
+def _fmt_point(p) -> str:
+    return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
+
+
+#: One solver function per configuration, so repeated `solve` calls (several problems, margin
+#: retries) reuse its compiled executable instead of tracing a fresh closure each time.
+_shared_solver = functools.lru_cache(maxsize=16)(make_solver)
+
+
+#: m, a start and goal closer than this are one point (nothing to plan or fly).
+SAME_POINT = 1e-3
+
+
+def check_endpoints(
+    world: World, start, goal, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0
+) -> None:
+    """Refuse a start or goal where the robot cuboid is not in free space. Host side (raises).
+
+    Args:
+      world: the obstacle world (not inflated).
+      start, goal: (3,) m, world frame.
+      half_extents: (3,) m, the robot's half size; margin: m, extra clearance (as in `inflate`).
+
+    Raises:
+      InfeasibleProblem: naming which point, why (too close to which boundary face, or the robot
+        overlapping which block) and how far to move it; or when start and goal are one point
+        (closer than SAME_POINT), or the boundary leaves the robot no room at this margin.
+    """
+    cspace = inflate(world, half_extents, margin)
+    lo, hi = np.asarray(cspace.boundary[:3]), np.asarray(cspace.boundary[3:])
+    raw_lo, raw_hi = np.asarray(world.boundary[:3]), np.asarray(world.boundary[3:])
+    need = np.asarray(half_extents, np.float64) + margin
+    blocks = np.asarray(cspace.blocks, np.float64)
+    for k, axis in enumerate("xyz"):
+        if not lo[k] < hi[k]:
+            raise InfeasibleProblem(
+                f"the map has no room for the robot in {axis}: its boundary spans "
+                f"{raw_hi[k] - raw_lo[k]:g} m, the robot needs more than {2 * need[k]:g} m "
+                f"(its size plus twice the margin {margin:g} m); use a smaller margin or map"
+            )
+    ends = [np.asarray(p, np.float64).reshape(-1) for p in (start, goal)]
+    for name, p in zip(("start", "goal"), ends, strict=True):
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise InfeasibleProblem(f"{name} {p.tolist()} must be 3 finite numbers x y z in m")
+    if np.linalg.norm(ends[1] - ends[0]) < SAME_POINT:
+        raise InfeasibleProblem(
+            f"start and goal are the same point {_fmt_point(ends[0])}; there is nothing to plan: "
+            "give a goal elsewhere"
+        )
+    for name, p in zip(("start", "goal"), ends, strict=True):
+        free = bool(geometry.points_free(jnp.asarray(p, jnp.float32)[None, :], cspace)[0])
+        if free:
+            continue
+        where = f"{name} {_fmt_point(p)}"
+        for k, axis in enumerate("xyz"):
+            for side, gap in (("min", p[k] - raw_lo[k]), ("max", raw_hi[k] - p[k])):
+                if gap <= need[k]:
+                    detail = (
+                        f"is outside the boundary in {axis}"
+                        if gap < 0
+                        else f"is {gap:.3g} m from the boundary's {axis}{side} face"
+                    )
+                    raise InfeasibleProblem(
+                        f"{where} {detail}; the robot needs more than {need[k]:g} m in {axis}: "
+                        f"keep {axis} in ({lo[k]:g}, {hi[k]:g})"
+                    )
+        inside = np.all((p[None, :] >= blocks[:, :3]) & (p[None, :] <= blocks[:, 3:]), axis=1)
+        for b in np.flatnonzero(inside):
+            raw = np.asarray(world.blocks[b])
+            # The shortest move out of the grown block, along one axis.
+            exits = np.concatenate([p - blocks[b, :3], blocks[b, 3:] - p])
+            j = int(np.argmin(exits))
+            sign = "-" if j < 3 else "+"
+            raise InfeasibleProblem(
+                f"{where} puts the robot ({2 * need[0]:g} x {2 * need[1]:g} x {2 * need[2]:g} m) "
+                f"into block {b} [{', '.join(f'{v:g}' for v in raw)}]; move it more than "
+                f"{exits[j]:.3g} m in {sign}{'xyz'[j % 3]}"
+            )
+        raise InfeasibleProblem(f"{where} is not in free space for the robot; move it")
+
+
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """What `solve` returns: host-side numpy arrays and timings.
+
+    Attributes:
+      path: (P, 3) m, the shortened path, start first, goal last.
+      cost: m, its length.
+      raw_path: (R, 3) m, the best planner's RRT* path before shortening.
+      raw_cost: m, its length.
+      planner: index of the planner whose path was kept.
+      planning_time_s: s, all planners plus shortening, excluding compilation.
+      compile_time_s: s, one-time compilation (near 0 with a warm persistent cache).
+      solved_planners: how many of the K planners found a path.
+      first_solution_iteration: iterations the kept planner needed for its first solution.
+      tree: the kept planner's Tree (numpy arrays).
+      output: the raw device output (Solved), for further analysis.
+    """
+
+    path: np.ndarray
+    cost: float
+    raw_path: np.ndarray
+    raw_cost: float
+    planner: int
+    planning_time_s: float
+    compile_time_s: float
+    solved_planners: int
+    first_solution_iteration: int
+    tree: Tree
+    output: Solved
+
+
+def _used(path_points, count) -> np.ndarray:
+    return np.asarray(path_points)[: int(count)].astype(np.float64)
+
+
+def solve(
+    world: World,
+    start,
+    goal,
+    key,
+    planners: int = 8,
+    config: RRTStarConfig = RRTStarConfig(),
+    shorten_config: ShortenConfig = ShortenConfig(),
+    half_extents=ROBOT_HALF_EXTENTS,
+    margin: float = 0.0,
+) -> Solution:
+    """Plan for the robot cuboid: validate, run `planners` RRT* planners, shorten, keep the best.
+
+    Host side, not jit-able: it validates the input and raises, and times compilation apart from
+    planning (`make_solver` is the pure, jit-able core).
+
+    Args:
+      world: the obstacle world (inflated here by half_extents + margin).
+      start, goal: (3,) m, world frame.
+      key: PRNG key; planner k uses split(key, planners)[k].
+
+    Raises:
+      InfeasibleProblem: start or goal not in free space.
+      PlanningFailed: no planner found a path.
+    """
+    budget.check_planning(planners, config.num_slots - 1)
+    check_endpoints(world, start, goal, half_extents, margin)
+    cspace = inflate(world, half_extents, margin)
+    start = jnp.asarray(start, jnp.float32)
+    goal = jnp.asarray(goal, jnp.float32)
+    keys = jax.random.split(key, planners)
+    solver = _shared_solver(config, shorten_config, _planner_mesh(planners))
+    compiled, compile_s = compile_timed(solver, cspace, start, goal, keys)
+    out, run_s = run_timed(compiled, cspace, start, goal, keys)
+    results = out.many.results
+    solved = np.asarray(results.solved)
+    if not solved.any():
+        raise PlanningFailed(
+            f"no path from {_fmt_point(start)} to {_fmt_point(goal)} within {planners} planners x "
+            f"{config.iterations} iterations; give more iterations or planners, or a smaller "
+            "margin (or check that the goal is not enclosed)"
+        )
+    best = int(out.best)
+    pick = jax.tree_util.tree_map(lambda x: np.asarray(x[best]), results)
+    return Solution(
+        path=_used(out.paths.points[best], out.paths.count[best]),
+        cost=float(out.costs[best]),
+        raw_path=_used(pick.path.points, pick.path.count),
+        raw_cost=float(pick.cost),
+        planner=best,
+        planning_time_s=run_s,
+        compile_time_s=compile_s,
+        solved_planners=int(solved.sum()),
+        first_solution_iteration=int(pick.first_solution_iteration),
+        tree=pick.tree,
+        output=out,
+    )

@@ -1,0 +1,87 @@
+"""Gradient-based tuning of the 18 PID gains with optax, the random-search baseline and the
+structured refinement, all flying through rollout's one flight step.
+
+    config      FlightConfig, ObjectiveConfig, OptimiserConfig, RefineConfig, TuneConfig
+    references  the reference library (train / validation / test splits) and scenarios
+    flight      tuning flights and their scores, conditions, the batch objective, evaluation
+    optimise    Adam and L-BFGS as (init, step) pairs, and the driver with early stopping
+    search      the random search at a fixed flight budget
+    gain_refine the structured refinement picked on validation
+    pipeline    `tune`: the whole `p2a tune` job
+"""
+
+from p2a_jax.tuning.config import (
+    FlightConfig,
+    ObjectiveConfig,
+    OptimiserConfig,
+    RefineConfig,
+    TuneConfig,
+)
+from p2a_jax.tuning.flight import (
+    Conditions,
+    FlightStats,
+    draw_conditions,
+    evaluate_gains,
+    flat_flights,
+    gains_from_params,
+    make_batch_loss,
+    make_evaluator,
+    make_flight,
+    make_gains_loss,
+    nominal_conditions,
+    objective_value,
+    params_from_gains,
+    per_reference_rmse,
+    sample_conditions,
+    validation_conditions,
+)
+from p2a_jax.tuning.gain_refine import RefineResult, grid_factors, refine, refine_grid
+from p2a_jax.tuning.optimise import (
+    Method,
+    OptimiseResult,
+    StepInfo,
+    adam,
+    lbfgs,
+    optimise,
+    validation_draws,
+)
+from p2a_jax.tuning.pipeline import TuneResult, tune
+from p2a_jax.tuning.references import (
+    DEFAULT_REFERENCES,
+    FAMILIES,
+    LADDER,
+    Scenario,
+    ScenarioSet,
+    build_references,
+    constant_acceleration,
+    cut_to,
+    helix,
+    hover,
+    line,
+    make_scenario,
+    random_map_path,
+    random_spline,
+    reference_sets,
+    stack_scenarios,
+)
+from p2a_jax.tuning.search import (
+    RandomSearchConfig,
+    RandomSearchResult,
+    random_search,
+    sample_candidates,
+    score_candidates,
+)
+
+__all__ = [
+    "DEFAULT_REFERENCES", "FAMILIES", "LADDER", "Conditions", "FlightConfig", "FlightStats",
+    "Method", "ObjectiveConfig", "OptimiseResult", "OptimiserConfig", "RandomSearchConfig",
+    "RandomSearchResult", "RefineConfig", "RefineResult", "Scenario", "ScenarioSet", "StepInfo",
+    "TuneConfig", "TuneResult", "adam", "build_references", "constant_acceleration", "cut_to",
+    "draw_conditions", "evaluate_gains", "flat_flights", "gains_from_params", "grid_factors",
+    "helix", "hover", "lbfgs", "line", "make_batch_loss", "make_evaluator", "make_flight",
+    "make_gains_loss", "make_scenario", "nominal_conditions", "objective_value", "optimise",
+    "params_from_gains", "per_reference_rmse", "random_map_path", "random_search",
+    "random_spline", "reference_sets", "refine", "refine_grid", "sample_candidates",
+    "sample_conditions", "score_candidates", "stack_scenarios", "tune", "validation_conditions",
+    "validation_draws",
+]  # fmt: skip

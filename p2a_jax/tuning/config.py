@@ -1,0 +1,186 @@
+"""Settings of tuning, one small frozen dataclass per concern (hashable: a change recompiles).
+
+* FlightConfig: what one tuning flight is (control period, divergence limit) and the randomised
+  conditions it flies under (start offset, mass and thrust, gusts).
+* ObjectiveConfig: how flights are scored (horizon, gradient window, loss weights, gain margin).
+* OptimiserConfig: the search (method, steps, step size, batch, validation and early stopping).
+* RefineConfig: the structured refinement after the gradient (gain_refine.py).
+* TuneConfig: the four together, what `tuning.tune` (the `p2a tune` pipeline) takes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from p2a_jax.errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightConfig:
+    """One tuning flight and its randomised conditions (`flight.sample_conditions`).
+
+    Attributes:
+      dt: s, control period.
+      runaway_distance: m, farther than this from the reference counts as diverged (the flight
+        freezes; rollout's divergence rule).
+      offset: m, radius of the initial position offset (uniform in the ball).
+      mass_range: relative half-range of the true mass (0.1: +-10%).
+      thrust_range: relative half-range of the rotors' thrust scale.
+      wind_mean: N, half-range of the wind's mean force per axis.
+      wind_sigma: N, the gusts' standard deviation per axis.
+      wind_tau: s, the gusts' correlation time.
+    """
+
+    dt: float = 0.01
+    runaway_distance: float = 20.0
+    offset: float = 0.2
+    mass_range: float = 0.1
+    thrust_range: float = 0.1
+    wind_mean: float = 0.02
+    wind_sigma: float = 0.02
+    wind_tau: float = 1.0
+
+    def __post_init__(self):
+        if not (self.dt > 0 and self.runaway_distance > 0 and self.wind_tau > 0):
+            raise InputError("tuning: dt, runaway_distance and wind_tau must be positive")
+        ranges = (self.offset, self.mass_range, self.thrust_range, self.wind_mean, self.wind_sigma)
+        if not all(r >= 0 for r in ranges) or not (self.mass_range < 1 and self.thrust_range < 1):
+            raise InputError(
+                "tuning: offset, wind and ranges must be >= 0, mass and thrust ranges below 1"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveConfig:
+    """How a batch of flights is scored (`flight.make_gains_loss`).
+
+    The loss of one flight is
+
+        J = sum_k m_k (|x_k - r_k|^2 + w_v |v_k - r'_k|^2) / sum_k m_k      tracking, m^2
+          + w_sat mean_k sum_i (relu(u_i - 1)^2 + relu(-u_i)^2)               saturation
+          + w_clear sum_k m_k relu(c_min - c_k)^2 / sum_k m_k                 lost clearance
+
+    with m_k the reference's sample weights, u the mixer's commands before clipping and c_k the
+    robot cuboid's signed clearance; the batch objective is the mean of log J ("log": scale free,
+    so a well-tracked reference counts as much as a hard one) or of J ("mean").
+
+    Attributes:
+      horizon: control steps per training flight (references are cut or padded to it).
+      window: truncated-backpropagation window in control steps (0: the whole flight); must
+        divide horizon.
+      loss: "log" or "mean".
+      vel_weight: w_v, s^2.
+      sat_weight: w_sat, m^2.
+      clear_weight: w_clear.
+      clear_margin: m, c_min, clearance below which the penalty starts.
+      gain_margin: every other training flight flies all 18 gains (1 + gain_margin) times higher
+        (0: off), so the objective prices gains whose stability edge lies close above them, like
+        a classical gain margin.
+    """
+
+    horizon: int = 600
+    window: int = 200
+    loss: str = "log"
+    vel_weight: float = 0.05
+    sat_weight: float = 0.1
+    clear_weight: float = 100.0
+    clear_margin: float = 0.05
+    gain_margin: float = 0.5
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise InputError(f"tuning: horizon = {self.horizon}; it must be >= 1")
+        if self.window < 0 or (self.window and self.horizon % self.window):
+            raise InputError(
+                f"tuning: window {self.window} must be 0 or divide horizon {self.horizon}"
+            )
+        if self.loss not in ("log", "mean"):
+            raise InputError(f"tuning: loss {self.loss!r}; use 'log' or 'mean'")
+        if not 0.0 <= self.gain_margin <= 10.0:
+            raise InputError(f"tuning: gain_margin {self.gain_margin}; use 0 (off) to 10")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimiserConfig:
+    """The gradient search (`optimise.optimise`) and its validation.
+
+    Attributes:
+      method: "adam" (stochastic: `batch` flights a step under fresh conditions) or "lbfgs"
+        (L-BFGS with a zoom line search on a deterministic objective: the training scenarios under
+        fixed conditions; every line-search evaluation's flights are counted).
+      steps: optimiser steps (at most; early stopping may end sooner).
+      learning_rate: Adam's initial step in log-gain units, cosine-decayed to 10% of it.
+      batch: flights per Adam step (references cycled, conditions drawn afresh each step); for
+        L-BFGS, max(1, batch // N) fixed conditions per training scenario.
+      clip_norm: Adam: global-norm clip of the gradient.
+      rollback: Adam: when a validation RMSE exceeds `rollback` times the best so far, return to
+        the best-validated gains and optimiser state and halve the step (0: off).
+      zero_gain: the value a gain that is exactly 0 starts from (gains are exp(theta)).
+      val_every: validate every this many steps (and before the first).
+      patience: stop after this many validations without improvement (0: never stop early).
+      val_conditions: randomised conditions per validation reference (fixed for the run).
+    """
+
+    method: str = "adam"
+    steps: int = 100
+    learning_rate: float = 0.015
+    batch: int = 16
+    clip_norm: float = 1.0
+    rollback: float = 0.0
+    zero_gain: float = 0.05
+    val_every: int = 5
+    patience: int = 6
+    val_conditions: int = 8
+
+    def __post_init__(self):
+        for name in ("steps", "batch", "val_every", "val_conditions"):
+            if getattr(self, name) < 1:
+                raise InputError(f"tuning: {name} = {getattr(self, name)}; it must be >= 1")
+        if self.method not in ("adam", "lbfgs"):
+            raise InputError(f"tuning: method {self.method!r}; use 'adam' or 'lbfgs'")
+        if not (self.learning_rate > 0 and self.clip_norm > 0):
+            raise InputError("tuning: learning_rate and clip_norm must be positive")
+        if not 0 < self.zero_gain < 1:
+            raise InputError(f"tuning: zero_gain {self.zero_gain}; use a small positive value")
+        if self.rollback and (self.method == "lbfgs" or self.rollback <= 1.0):
+            raise InputError(
+                f"tuning: rollback {self.rollback}; use 0 (off) or, with Adam, a factor > 1"
+            )
+        if self.patience < 0:
+            raise InputError(f"tuning: patience {self.patience}; use >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """The structured refinement after the gradient (`gain_refine.refine`).
+
+    Attributes:
+      enabled: run it (`p2a tune --no-refine` turns it off).
+      margin: each candidate is also flown with all gains (1 + margin) times higher (0: off).
+      horizontal_kp: factors on the x / y position kp.
+      z_scale: factors on the z position and velocity kp.
+      horizontal_kd: factors on the x / y position kd.
+    """
+
+    enabled: bool = True
+    margin: float = 0.2
+    horizontal_kp: tuple[float, ...] = (0.7, 0.85, 1.0)
+    z_scale: tuple[float, ...] = (1.0, 1.25, 1.5)
+    horizontal_kd: tuple[float, ...] = (1.0, 1.5, 2.0)
+
+    def __post_init__(self):
+        if not self.margin >= 0:
+            raise InputError(f"refine: margin {self.margin}; use >= 0")
+        factors = self.horizontal_kp + self.z_scale + self.horizontal_kd
+        if not factors or not all(f > 0 for f in factors):
+            raise InputError("refine: every grid factor must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """Everything `tuning.tune` (the `p2a tune` pipeline) needs besides its references."""
+
+    flight: FlightConfig = FlightConfig()
+    objective: ObjectiveConfig = ObjectiveConfig()
+    optimiser: OptimiserConfig = OptimiserConfig()
+    refine: RefineConfig = RefineConfig()

@@ -1,0 +1,351 @@
+"""Tuning flights and their scores, layered on rollout's one flight step and loop.
+
+`make_flight` flies one scenario under one set of randomised conditions with `rollout.run`:
+the same step, divergence rule and swept collision test as every other flight of the package,
+with tuning's reduction (`ObjectiveConfig`'s weighted tracking error, saturation and clearance
+penalties) as the accumulator, the scenario's sample weights as the per-step extras, and
+truncated backpropagation as rollout's gradient window. The batch objective, the evaluator and
+the gain parametrisation build on it.
+
+Gains are parameterised as gains = exp(theta): always positive, scale free (Adam then changes every
+gain by about the same factor per step), and able to approach zero. A gain that starts at exactly 0
+(the report's ki and kd) starts at OptimiserConfig.zero_gain instead, as log(0) is -inf.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from p2a_jax import control, rollout
+from p2a_jax import quadrotor as quad
+from p2a_jax.errors import InputError
+from p2a_jax.numerics import safe_sqrt, sum_sq3
+from p2a_jax.tuning.config import FlightConfig, ObjectiveConfig
+from p2a_jax.tuning.references import Scenario, ScenarioSet
+
+# ----------------------------------------------------------------------------- pytrees
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Conditions:
+    """Randomised conditions of one flight.
+
+    Attributes:
+      offset: (3,) m, world frame, initial position minus reference sample 0.
+      mass: () kg, true mass (the controller keeps its nominal model).
+      thrust_scale: () multiplier on every rotor's thrust.
+      wind: (H, 3) N, world frame, one force per control step.
+    """
+
+    offset: jax.Array
+    mass: jax.Array
+    thrust_scale: jax.Array
+    wind: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FlightStats:
+    """What one flight scored; every field a () array.
+
+    Attributes:
+      loss: J of ObjectiveConfig (before the log).
+      pos_rmse: m, weighted position tracking RMSE.
+      vel_rmse: m/s, weighted velocity tracking RMSE.
+      max_pos_error: m, largest position error at a weighted sample.
+      min_clearance: m, least robot-cuboid clearance over the flight.
+      saturation: mean per step of the squared command excess beyond [0, 1].
+      saturated_fraction: fraction of steps with a motor command clipped.
+      diverged: bool, the flight froze (rollout's divergence rule).
+      collided: bool, the robot swept through a block or the boundary (rollout's crash rule).
+      crashed: bool, diverged or collided.
+    """
+
+    loss: jax.Array
+    pos_rmse: jax.Array
+    vel_rmse: jax.Array
+    max_pos_error: jax.Array
+    min_clearance: jax.Array
+    saturation: jax.Array
+    saturated_fraction: jax.Array
+    diverged: jax.Array
+    collided: jax.Array
+    crashed: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _LossSums:
+    """Tuning's running sums over a flight (weights m_k from the scenario's mask)."""
+
+    pos: jax.Array  # sum m_k |x_k - r_k|^2
+    vel: jax.Array  # sum m_k |v_k - r'_k|^2
+    weight: jax.Array  # sum m_k
+    max_sq: jax.Array  # max over weighted samples of |x_k - r_k|^2
+    clear: jax.Array  # min_k c_k
+    clear_pen: jax.Array  # sum m_k relu(c_min - c_k)^2
+    sat: jax.Array  # sum_k of the squared command excess
+    clipped: jax.Array  # steps with a clipped motor command
+    collided: jax.Array  # any step collided
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def params_from_gains(gains: control.Gains, zero_gain: float = 0.05) -> jax.Array:
+    """(6, 3) unconstrained theta = log(max(gains, zero_gain) where 0) in GAIN_NAMES order."""
+    g = gains.stack()
+    return jnp.log(jnp.where(g > 0, g, zero_gain))
+
+
+def gains_from_params(theta: jax.Array) -> control.Gains:
+    """Gains = exp(theta) for theta (6, 3): every gain strictly positive."""
+    return control.Gains.unstack(jnp.exp(theta))
+
+
+# ----------------------------------------------------------------------------- conditions
+
+
+def sample_conditions(key, config: FlightConfig, steps: int) -> Conditions:
+    """Draw one flight's conditions (write-for-one; vmap over keys). steps: static H."""
+    k_dir, k_rad, k_mass, k_thrust, k_mean, k_gust = jax.random.split(key, 6)
+    direction = jax.random.normal(k_dir, (3,))
+    direction = direction / safe_sqrt(sum_sq3(direction), 1e-12)
+    radius = config.offset * jax.random.uniform(k_rad) ** (1.0 / 3.0)  # uniform in the ball
+    mass = quad.TELLO_MASS * (
+        1.0 + config.mass_range * jax.random.uniform(k_mass, minval=-1.0, maxval=1.0)
+    )
+    thrust = 1.0 + config.thrust_range * jax.random.uniform(k_thrust, minval=-1.0, maxval=1.0)
+    mean = config.wind_mean * jax.random.uniform(k_mean, (3,), minval=-1.0, maxval=1.0)
+    wind = rollout.gust_wind(k_gust, steps, config.dt, mean, config.wind_sigma, config.wind_tau)
+    return Conditions(offset=radius * direction, mass=mass, thrust_scale=thrust, wind=wind)
+
+
+def nominal_conditions(steps: int) -> Conditions:
+    """No offset, nominal mass and thrust, no wind."""
+    return Conditions(
+        offset=jnp.zeros(3, jnp.float32),
+        mass=jnp.float32(quad.TELLO_MASS),
+        thrust_scale=jnp.float32(1.0),
+        wind=jnp.zeros((steps, 3), jnp.float32),
+    )
+
+
+def draw_conditions(key, config: FlightConfig, shape: tuple[int, ...], steps: int) -> Conditions:
+    """Conditions with leading axes `shape` (e.g. (N, C)), one independent draw per entry."""
+    keys = jax.random.split(key, math.prod(shape))
+    conds = jax.vmap(lambda k: sample_conditions(k, config, steps))(keys)
+    return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), conds)
+
+
+# ----------------------------------------------------------------------------- the flight
+
+
+def _loss_accumulator(objective: ObjectiveConfig) -> rollout.Accumulator:
+    def init():
+        zero = jnp.zeros((), jnp.float32)
+        inf = jnp.full((), jnp.inf, jnp.float32)
+        return _LossSums(zero, zero, zero, zero, inf, zero, zero, zero, jnp.zeros((), bool))
+
+    def update(acc: _LossSums, rec: rollout.StepRecord, m):
+        e_pos = sum_sq3(rec.state.pos - rec.ref_pos)
+        raw = control.mix(rec.info.throttle, rec.info.torque)  # the commands before clipping
+        excess = jnp.sum(jnp.square(jax.nn.relu(raw - 1.0)) + jnp.square(jax.nn.relu(-raw)))
+        return _LossSums(
+            pos=acc.pos + m * e_pos,
+            vel=acc.vel + m * sum_sq3(rec.state.vel - rec.ref_vel),
+            weight=acc.weight + m,
+            max_sq=jnp.maximum(acc.max_sq, jnp.where(m > 0, e_pos, 0.0)),
+            clear=jnp.minimum(acc.clear, rec.clearance),
+            clear_pen=acc.clear_pen
+            + m * jnp.square(jax.nn.relu(objective.clear_margin - rec.clearance)),
+            sat=acc.sat + excess,
+            clipped=acc.clipped + rec.info.motor_clipped.astype(jnp.float32),
+            collided=acc.collided | rec.collided,
+        )
+
+    return rollout.Accumulator(init, update)
+
+
+def flight_rollout_config(config: FlightConfig, steps: int, window: int = 0):
+    """The RolloutConfig of a tuning flight of `steps` steps (window: truncated-backpropagation
+    window, 0 for none)."""
+    window = 0 if window >= steps else window
+    if window and steps % window:
+        raise InputError(f"tuning: window {window} must divide the flight's {steps} steps")
+    return rollout.RolloutConfig(
+        steps=steps, dt=config.dt, runaway_distance=config.runaway_distance, remat=True,
+        window=window,
+    )  # fmt: skip
+
+
+def make_flight(
+    config: FlightConfig, objective: ObjectiveConfig, steps: int, window: int | None = None
+):
+    """Build `flight(gains, scenario, conditions, inner=None) -> FlightStats` for one flight of
+    `steps` control steps (the scenario needs >= steps samples, the conditions' wind >= steps rows).
+
+    window: truncated-backpropagation window (None: objective.window; 0: none); must divide steps.
+    Pure, for one flight: vmap over gains, scenarios and conditions outside.
+    """
+    window = objective.window if window is None else window
+    rconfig = flight_rollout_config(config, steps, window)
+    accumulator = _loss_accumulator(objective)
+
+    def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:
+        ref = scenario.reference
+        params = quad.QuadParams.tello(mass=cond.mass, thrust_scale=cond.thrust_scale)
+        start = quad.rest_state(ref.pos[0] + cond.offset)
+        final, acc = rollout.run(
+            rconfig, gains, ref, start, params, scenario.world, cond.wind[:steps], inner,
+            accumulator, scenario.mask[:steps],
+        )  # fmt: skip
+        w = jnp.maximum(acc.weight, 1e-9)
+        sat = acc.sat / steps
+        loss = (
+            (acc.pos + objective.vel_weight * acc.vel) / w
+            + objective.sat_weight * sat
+            + objective.clear_weight * acc.clear_pen / w
+        )
+        return FlightStats(
+            loss=loss,
+            pos_rmse=safe_sqrt(acc.pos / w),
+            vel_rmse=safe_sqrt(acc.vel / w),
+            max_pos_error=safe_sqrt(acc.max_sq),
+            min_clearance=acc.clear,
+            saturation=sat,
+            saturated_fraction=acc.clipped / steps,
+            diverged=final.diverged,
+            collided=acc.collided,
+            crashed=final.diverged | acc.collided,
+        )
+
+    return flight
+
+
+def objective_value(losses: jax.Array, objective: ObjectiveConfig) -> jax.Array:
+    """() the batch objective from per-flight losses J (any shape): mean log J or mean J."""
+    if objective.loss == "log":
+        return jnp.mean(jnp.log(losses + 1e-8))
+    return jnp.mean(losses)
+
+
+def make_gains_loss(
+    config: FlightConfig, objective: ObjectiveConfig, steps: int | None = None,
+    window: int | None = None,
+):  # fmt: skip
+    """Build `loss(gains, scenarios, conditions, inner=None) -> (objective, FlightStats)`.
+
+    gains: control.Gains; scenarios: Scenario with leading (B,); conditions: leading (B,).
+    steps: flight length (default objective.horizon). Pure. With objective.gain_margin, flights
+    1, 3, 5, ... of the batch fly the gains times (1 + gain_margin).
+    """
+    steps = objective.horizon if steps is None else steps
+    flight = make_flight(config, objective, steps, window)
+
+    def loss(gains, scenarios, conditions, inner=None):
+        if objective.gain_margin:
+            batch = jax.tree_util.tree_leaves(conditions)[0].shape[0]
+            scale = jnp.where(jnp.arange(batch) % 2 == 1, 1.0 + objective.gain_margin, 1.0)
+            gains = jax.tree_util.tree_map(lambda g: scale[:, None] * g[None], gains)
+            fly = jax.vmap(flight, in_axes=(0, 0, 0, None))
+        else:
+            fly = jax.vmap(flight, in_axes=(None, 0, 0, None))
+        stats = fly(gains, scenarios, conditions, inner)
+        return objective_value(stats.loss, objective), stats
+
+    return loss
+
+
+def make_batch_loss(
+    config: FlightConfig, objective: ObjectiveConfig, steps: int | None = None,
+    window: int | None = None,
+):  # fmt: skip
+    """`make_gains_loss` of theta (6, 3) log-gains (gains_from_params): what the optimisers
+    differentiate."""
+    gains_loss = make_gains_loss(config, objective, steps, window)
+
+    def loss(theta, scenarios, conditions, inner=None):
+        return gains_loss(gains_from_params(theta), scenarios, conditions, inner)
+
+    return loss
+
+
+def flat_flights(scenarios: Scenario, conditions: Conditions) -> tuple[Scenario, Conditions]:
+    """Scenarios (N,) under conditions (N, C) as N x C flights in one batch axis, scenario-major
+    (flight n * C + c is scenario n under its condition c): the batch a deterministic objective
+    (L-BFGS's, a random search's) flies, so both put the gain margin on the same flights."""
+    per = jax.tree_util.tree_leaves(conditions)[0].shape[1]
+    flat_conds = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), conditions)
+    flat_scen = jax.tree_util.tree_map(lambda x: jnp.repeat(x, per, axis=0), scenarios)
+    return flat_scen, flat_conds
+
+
+def make_evaluator(config: FlightConfig, objective: ObjectiveConfig, steps: int):
+    """Build `evaluate(gains, scenarios, conditions, inner=None) -> FlightStats (N, C)`: every
+    scenario (N,) under each of its conditions (N, C), forward only (no truncation). Pure."""
+    flight = make_flight(config, objective, steps, 0)
+    per_cond = jax.vmap(flight, in_axes=(None, None, 0, None))
+    batched = jax.vmap(per_cond, in_axes=(None, 0, 0, None))
+
+    def evaluate(gains, scenarios, conditions, inner=None) -> FlightStats:
+        return batched(gains, scenarios, conditions, inner)
+
+    return evaluate
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_evaluator(config: FlightConfig, objective: ObjectiveConfig, steps: int):
+    fn = make_evaluator(config, objective, steps)
+    return jax.jit(fn, compiler_options=rollout.compiler_options())
+
+
+def evaluate_gains(
+    gains: control.Gains,
+    scenarios: ScenarioSet,
+    conditions: Conditions,
+    config: FlightConfig = FlightConfig(),
+    objective: ObjectiveConfig = ObjectiveConfig(),
+    inner=None,
+) -> FlightStats:
+    """Fly every scenario (N,) under its conditions (N, C) over its whole length; host-level
+    convenience (compiles once per shape). Returns FlightStats of numpy arrays (N, C)."""
+    stats = _jitted_evaluator(config, objective, scenarios.num_samples)(
+        gains, scenarios.scenarios, conditions, inner
+    )
+    return jax.tree_util.tree_map(np.asarray, stats)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_per_reference(config: FlightConfig, objective: ObjectiveConfig, steps: int):
+    evaluate = make_evaluator(config, objective, steps)
+
+    def per_reference(stacks, scenarios, conditions):
+        def rmse(s):
+            return evaluate(control.Gains.unstack(s), scenarios, conditions).pos_rmse
+
+        return jax.vmap(rmse)(stacks).mean(axis=-1)
+
+    return jax.jit(per_reference, compiler_options=rollout.compiler_options())
+
+
+def per_reference_rmse(
+    stacks, scenarios: ScenarioSet, conditions: Conditions,
+    config: FlightConfig = FlightConfig(), objective: ObjectiveConfig = ObjectiveConfig(),
+) -> np.ndarray:  # fmt: skip
+    """(K, N) m: the position RMSE of each of K gain sets (stacks (K, 6, 3), Gains.stack layout)
+    on each scenario (N,), averaged over its conditions (N, C); one compiled call per shape."""
+    fn = _jitted_per_reference(config, objective, scenarios.num_samples)
+    return np.asarray(fn(jnp.asarray(stacks), scenarios.scenarios, conditions))
+
+
+def validation_conditions(key, config: FlightConfig, count: int, validation: ScenarioSet):
+    """The fixed (N, count) conditions a validation set is flown under."""
+    return draw_conditions(key, config, (len(validation), count), validation.num_samples)

@@ -1,0 +1,330 @@
+"""Gradient search over the 18 gains: one optax-style (init, step) pair per method, one driver.
+
+A `Method` is a pair of pure functions over the log-gains theta (6, 3) (flight.gains_from_params):
+`init(theta) -> state` and `step(theta, state, key, data) -> (theta, state, StepInfo)`, like
+optax's (init, update), with the training flights it needs as `data` (an argument of the compiled
+step, not a constant baked into it). `adam` draws a fresh batch of flights each step; `lbfgs`
+minimises a deterministic objective (fixed flights) with a zoom line search. `optimise` drives
+either: it compiles the step, validates every few steps on held-out scenarios under fixed
+conditions, keeps the best-validated gains, stops early and (Adam) rolls back from a cliff. The
+driver is host-level (early stopping is Python control flow); every step it runs is one compiled
+call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from p2a_jax import budget, control, rollout
+from p2a_jax.errors import InputError
+from p2a_jax.tuning.config import FlightConfig, ObjectiveConfig, OptimiserConfig
+from p2a_jax.tuning.flight import (
+    Conditions,
+    draw_conditions,
+    flat_flights,
+    gains_from_params,
+    make_batch_loss,
+    make_evaluator,
+    params_from_gains,
+    validation_conditions,
+)
+from p2a_jax.tuning.references import ScenarioSet, cut_to
+
+
+class StepInfo(NamedTuple):
+    """What one optimiser step reports: () arrays.
+
+    Attributes:
+      objective: the batch objective at the step's starting point.
+      grad_norm: the global norm of its gradient (before clipping).
+      evaluations: objective-and-gradient evaluations the step made (L-BFGS's line search).
+    """
+
+    objective: jax.Array
+    grad_norm: jax.Array
+    evaluations: jax.Array
+
+
+class Method(NamedTuple):
+    """An optimiser of the tuning objective, optax style.
+
+    Attributes:
+      init: theta (6, 3) -> state.
+      step: (theta, state, key, data) -> (theta, state, StepInfo). Pure; `optimise` compiles it.
+      data: the pytree of arrays `step` flies (scenarios, conditions).
+      flights_per_evaluation: flights one evaluation of the objective flies.
+      initial_evaluations: evaluations made before the first step (L-BFGS: the start point).
+      rescale: (state, factor) -> state with the step size multiplied by `factor`, or None when
+        the method has no step size to change (rollback is then unavailable).
+    """
+
+    init: Callable[[jax.Array], Any]
+    step: Callable[[jax.Array, Any, Any, Any], tuple[jax.Array, Any, StepInfo]]
+    data: Any
+    flights_per_evaluation: int
+    initial_evaluations: int = 0
+    rescale: Callable[[Any, float], Any] | None = None
+
+
+def adam(
+    train: ScenarioSet, flight: FlightConfig, objective: ObjectiveConfig, config: OptimiserConfig,
+    inner=None,
+) -> Method:  # fmt: skip
+    """Adam on `config.batch` flights a step: the N training scenarios cycled from a random
+    offset, each under freshly drawn conditions. The gradient is clipped by its global norm, the
+    step cosine-decays to 10% over config.steps, and a non-finite update is skipped."""
+    loss_fn = make_batch_loss(flight, objective)
+    schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.1)
+    parts = [optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)]
+    if config.rollback:
+        parts.append(optax.inject_hyperparams(optax.scale)(step_size=1.0))
+    opt = optax.apply_if_finite(optax.chain(*parts), max_consecutive_errors=10)
+    n = len(train)
+
+    def step(theta, state, key, scenarios):
+        k_idx, k_cond = jax.random.split(key)
+        start = jax.random.randint(k_idx, (), 0, n)
+        idx = (start + jnp.arange(config.batch)) % n
+        batch = jax.tree_util.tree_map(lambda x: x[idx], scenarios)
+        conds = draw_conditions(k_cond, flight, (config.batch,), objective.horizon)
+        (value, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(theta, batch, conds, inner)
+        updates, state = opt.update(grads, state, theta)
+        info = StepInfo(value, optax.tree.norm(grads), jnp.ones((), jnp.int32))
+        return optax.apply_updates(theta, updates), state, info
+
+    def rescale(state, factor):
+        return optax.tree_utils.tree_set(state, step_size=jnp.asarray(factor, jnp.float32))
+
+    return Method(
+        opt.init, step, train.scenarios, config.batch, 0, rescale if config.rollback else None
+    )
+
+
+def lbfgs(
+    train: ScenarioSet, conditions: Conditions, flight: FlightConfig, objective: ObjectiveConfig,
+    inner=None,
+) -> Method:  # fmt: skip
+    """L-BFGS (optax's, zoom line search) on the deterministic objective of the N training
+    scenarios flown under `conditions` (N, C) (e.g. a random search's draws, to minimise exactly
+    its objective); `evaluations` counts every line-search evaluation."""
+    if jax.tree_util.tree_leaves(conditions)[0].shape[0] != len(train):
+        raise InputError(f"tuning: conditions must have a leading axis of {len(train)} scenarios")
+    loss_fn = make_batch_loss(flight, objective)
+    opt = optax.lbfgs()
+    flat_scen, flat_conds = flat_flights(train.scenarios, conditions)
+
+    def step(theta, state, _key, data):
+        def value_fn(th):
+            return loss_fn(th, *data, inner)[0]
+
+        value, grads = optax.value_and_grad_from_state(value_fn)(theta, state=state)
+        updates, state = opt.update(grads, state, theta, value=value, grad=grads, value_fn=value_fn)
+        evaluations = optax.tree_utils.tree_get(state, "num_linesearch_steps")
+        info = StepInfo(value, optax.tree.norm(grads), evaluations)
+        return optax.apply_updates(theta, updates), state, info
+
+    flights = int(jax.tree_util.tree_leaves(flat_conds)[0].shape[0])
+    return Method(opt.init, step, (flat_scen, flat_conds), flights, 1)
+
+
+# ----------------------------------------------------------------------------- the driver
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimiseResult:
+    """What `optimise` returns (host-side numbers).
+
+    Attributes:
+      gains: the best-validation gains (the initial ones if nothing beat them).
+      final_gains: the gains after the last step run.
+      init_gains: the gains the search started from.
+      best_step: optimiser step of `gains` (0: the initial gains).
+      best_val_rmse: m, mean validation position RMSE of `gains`.
+      loss: (S,) training objective per step run.
+      grad_norm: (S,) gradient global norm per step (before clipping).
+      val_steps: (V,) steps at which validation ran (0 = before the first).
+      val_rmse: (V,) m, mean validation position RMSE there.
+      val_rollouts: (V,) training flights used by then.
+      val_gains: (V, 6, 3) the gains validated there (Gains.stack layout).
+      val_draws: the fixed (N, C) condition draws validation flew under (a later stage that
+        selects on the same flights, e.g. gain_refine.refine, reuses them).
+      rollouts_used: training flights simulated.
+      rollbacks: how many times the search returned to the best gains.
+      val_rollouts_used: validation flights simulated.
+      steps_run: optimiser steps run.
+      stopped_early: patience ran out.
+      compile_s: s, compile time of the step and the validation.
+      run_s: s, wall time of the loop after compilation.
+    """
+
+    gains: control.Gains
+    final_gains: control.Gains
+    init_gains: control.Gains
+    best_step: int
+    best_val_rmse: float
+    loss: np.ndarray
+    grad_norm: np.ndarray
+    val_steps: np.ndarray
+    val_rmse: np.ndarray
+    val_rollouts: np.ndarray
+    val_gains: np.ndarray
+    val_draws: Conditions
+    rollouts_used: int
+    rollbacks: int
+    val_rollouts_used: int
+    steps_run: int
+    stopped_early: bool
+    compile_s: float
+    run_s: float
+
+
+def validation_draws(key, flight: FlightConfig, config: OptimiserConfig, validation: ScenarioSet):
+    """The (N, C) validation conditions `optimise(..., key, ...)` flies (OptimiseResult.val_draws),
+    for scoring other gains on exactly those flights without optimising."""
+    return validation_conditions(
+        jax.random.split(key)[0], flight, config.val_conditions, validation
+    )
+
+
+def training_key(key):
+    """The key `optimise` draws its training flights from (Adam's per-step keys, L-BFGS's
+    default conditions)."""
+    return jax.random.split(key)[1]
+
+
+def default_lbfgs_conditions(key, train: ScenarioSet, flight, objective, config):
+    """L-BFGS's fixed conditions when none are given: max(1, batch // N) per training scenario."""
+    n = len(train)
+    shape = (n, max(1, config.batch // n))
+    return draw_conditions(training_key(key), flight, shape, objective.horizon)
+
+
+def optimise(
+    train: ScenarioSet,
+    init_gains: control.Gains,
+    key,
+    flight: FlightConfig = FlightConfig(),
+    objective: ObjectiveConfig = ObjectiveConfig(),
+    config: OptimiserConfig = OptimiserConfig(),
+    validation: ScenarioSet | None = None,
+    inner=None,
+    conditions: Conditions | None = None,
+    on_step: Callable[[int, float, float], None] | None = None,
+) -> OptimiseResult:
+    """Search the 18 gains with config.method, keeping the best-validation gains.
+
+    Validation flies every validation scenario under config.val_conditions fixed conditions, over
+    its whole length, every config.val_every steps and before the first; `patience` validations
+    without a lower mean position RMSE end the run.
+
+    Args:
+      train: training scenarios (cut or padded to objective.horizon here).
+      init_gains: where to start (e.g. control.Gains.report()).
+      key: PRNG key (training flights, validation conditions).
+      flight, objective, config: the settings.
+      validation: held-out scenarios (default: the training ones, over their whole length).
+      inner: control.InnerLoopParams (default the course's).
+      conditions: L-BFGS only: (N, C) fixed conditions for the N training scenarios (default
+        `default_lbfgs_conditions`).
+      on_step: called after every step with (steps run, objective, latest validation RMSE), for
+        a progress display.
+    """
+    validation = train if validation is None else validation
+    budget.check_gradient(config.batch, objective.horizon)
+    budget.check_flight(
+        validation.num_samples, len(validation) * config.val_conditions,
+        what="validating the gains",
+    )  # fmt: skip
+    if conditions is not None and config.method != "lbfgs":
+        raise InputError("tuning: fixed conditions are for method 'lbfgs'")
+    train = cut_to(train, objective.horizon)
+    if config.method == "lbfgs":
+        if conditions is None:
+            conditions = default_lbfgs_conditions(key, train, flight, objective, config)
+        method = lbfgs(train, conditions, flight, objective, inner)
+    else:
+        method = adam(train, flight, objective, config, inner)
+    val_conds = validation_draws(key, flight, config, validation)
+    evaluate = make_evaluator(flight, objective, validation.num_samples)
+
+    def val_rmse_fn(theta, scenarios, conds):
+        return jnp.mean(evaluate(gains_from_params(theta), scenarios, conds, inner).pos_rmse)
+
+    theta = params_from_gains(init_gains, config.zero_gain)
+    state = method.init(theta)
+    keys = jax.random.split(training_key(key), config.steps)
+    t0 = time.perf_counter()
+    options = rollout.compiler_options()
+    step_c = (
+        jax.jit(method.step, compiler_options=options)
+        .lower(theta, state, keys[0], method.data)
+        .compile()
+    )
+    val_c = (
+        jax.jit(val_rmse_fn, compiler_options=options)
+        .lower(theta, validation.scenarios, val_conds)
+        .compile()
+    )
+    compile_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    best_theta, best_val = theta, float(val_c(theta, validation.scenarios, val_conds))
+    best_state, step_size, rollbacks = state, 1.0, 0
+    flights = method.initial_evaluations * method.flights_per_evaluation
+    best_step, bad, stopped = 0, 0, False
+    losses, norms, val_steps, val_rmse, val_flights = [], [], [0], [best_val], [0]
+    val_gains = [np.asarray(gains_from_params(theta).stack())]
+    for i in range(config.steps):
+        theta, state, info = step_c(theta, state, keys[i], method.data)
+        flights += int(info.evaluations) * method.flights_per_evaluation
+        losses.append(float(info.objective))
+        norms.append(float(info.grad_norm))
+        step = i + 1
+        if step % config.val_every == 0 or step == config.steps:
+            rmse = float(val_c(theta, validation.scenarios, val_conds))
+            val_steps.append(step)
+            val_flights.append(flights)
+            val_rmse.append(rmse)
+            val_gains.append(np.asarray(gains_from_params(theta).stack()))
+            if rmse < best_val:
+                best_theta, best_val, best_step, bad, best_state = theta, rmse, step, 0, state
+            else:
+                bad += 1
+                if method.rescale is not None and rmse > config.rollback * best_val:
+                    step_size, rollbacks = 0.5 * step_size, rollbacks + 1
+                    theta, state = best_theta, method.rescale(best_state, step_size)
+            stopped = bool(config.patience) and bad >= config.patience
+        if on_step is not None:
+            on_step(step, losses[-1], val_rmse[-1])
+        if stopped:
+            break
+    run_s = time.perf_counter() - t0
+    return OptimiseResult(
+        gains=gains_from_params(best_theta),
+        final_gains=gains_from_params(theta),
+        init_gains=init_gains,
+        best_step=best_step,
+        best_val_rmse=best_val,
+        loss=np.asarray(losses),
+        grad_norm=np.asarray(norms),
+        val_steps=np.asarray(val_steps),
+        val_rmse=np.asarray(val_rmse),
+        val_rollouts=np.asarray(val_flights),
+        val_gains=np.stack(val_gains),
+        val_draws=val_conds,
+        rollouts_used=flights,
+        rollbacks=rollbacks,
+        val_rollouts_used=len(val_steps) * len(validation) * config.val_conditions,
+        steps_run=len(losses),
+        stopped_early=stopped,
+        compile_s=compile_s,
+        run_s=run_s,
+    )

@@ -1,0 +1,223 @@
+"""The whole `p2a tune` job as one library function: gradient search, structured refinement on
+validation, a before / after evaluation on both sets and the hover-recovery check.
+
+    optimise (Adam, early stopping on validation) -> gain_refine (on the same validation flights)
+      -> before / gradient / after RMSE per reference on both sets, under fixed conditions
+      -> hover recovery radius before and after (tracking RMSE cannot see a shrunken region of
+         attraction)
+
+`tune` is host-level, like mission.fly: every stage is a compiled pure function of the modules it
+calls; progress goes to callbacks, nothing is printed or written (the CLI writes gains.json,
+tuning.json from `TuneResult.summary()` and the plot).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+
+from p2a_jax import control, recovery
+from p2a_jax.tuning.config import TuneConfig
+from p2a_jax.tuning.flight import evaluate_gains, validation_conditions
+from p2a_jax.tuning.gain_refine import RefineResult, refine
+from p2a_jax.tuning.optimise import OptimiseResult, optimise
+from p2a_jax.tuning.references import ScenarioSet
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """What `tune` produced (host-side numbers; RMSE in m, times in s).
+
+    Attributes:
+      gains: the tuned gains (the refinement's pick, or the gradient's when it kept them or was
+        off).
+      init_gains: where the search started; the baseline no validation reference may be worse
+        than after refinement.
+      gradient: the optimiser's result (its gains, curves, validation draws).
+      refined: the refinement's result, or None when it was off.
+      seed: the PRNG seed.
+      config: the settings.
+      train_names, validation_names: the references of both sets.
+      rmse: {"train" | "validation": {reference | "mean": {"rmse_before_m", "rmse_gradient_m",
+        "rmse_after_m"[, "crashed_before", "crashed_after"]}}}, each the mean over that set's fixed
+        evaluation conditions.
+      recovery: {"before" | "after": recovery.RecoveryResult} of init_gains and gains.
+      timings: stage -> s.
+    """
+
+    gains: control.Gains
+    init_gains: control.Gains
+    gradient: OptimiseResult
+    refined: RefineResult | None
+    seed: int
+    config: TuneConfig
+    train_names: tuple[str, ...]
+    validation_names: tuple[str, ...]
+    rmse: dict
+    recovery: dict
+    timings: dict
+
+    def summary(self) -> dict:
+        """tuning.json: the settings, the search's curves, the refinement's pick, the before /
+        after table, the recovery radii and the gains."""
+        g, r = self.gradient, self.refined
+        refine_info = None
+        if r is not None:
+            refine_info = {
+                "margin": self.config.refine.margin,
+                "candidates": len(r.grid),
+                "index": r.index,
+                "factors_kp_xy_z_kd_xy": r.factors,
+                "rollouts_used": r.flights,
+                "validation_rmse_baseline_m": r.baseline_rmse,
+                "validation_rmse_m": None if r.index < 0 else r.val_rmse[r.index],
+                "gradient_gains": g.gains.to_dict(),
+            }
+        return {
+            "references": list(self.train_names),
+            "validation_references": list(self.validation_names),
+            "seed": self.seed,
+            "config": self.config,
+            "best_step": g.best_step,
+            "steps_run": g.steps_run,
+            "stopped_early": g.stopped_early,
+            "rollouts_used": g.rollouts_used,
+            "validation_rollouts_used": g.val_rollouts_used,
+            "loss_history": g.loss,
+            "grad_norm_history": g.grad_norm,
+            "validation_steps": g.val_steps,
+            "validation_rmse_m": g.val_rmse,
+            "refine": refine_info,
+            "rmse": self.rmse,
+            "recovery": {
+                "radii_m": list(recovery.DEFAULT_RADII),
+                **{f"least_radius_{k}_m": v.min_radius for k, v in self.recovery.items()},
+                **{f"radius_{k}_m": v.radius for k, v in self.recovery.items()},
+            },
+            "gains": self.gains.to_dict(),
+            "init_gains": self.init_gains.to_dict(),
+            "compile_s": g.compile_s,
+            "run_s": g.run_s,
+            "timings_s": self.timings,
+        }
+
+
+def _compare(init, gradient, after, sets, key, config: TuneConfig) -> dict:
+    """Before / gradient / after RMSE per reference on each set, under fixed conditions of its
+    own (per reference, the mean over them)."""
+    report = {}
+    for label, scen in sets:
+        conds = validation_conditions(
+            jax.random.fold_in(key, 7), config.flight, config.optimiser.val_conditions, scen
+        )
+        args = (scen, conds, config.flight, config.objective)
+        before = evaluate_gains(init, *args)
+        grad = evaluate_gains(gradient, *args)
+        # The refinement may keep the gradient's gains (or be off): nothing new to fly then.
+        final = grad if after is gradient else evaluate_gains(after, *args)
+        report[label] = {
+            name: {
+                "rmse_before_m": float(before.pos_rmse[i].mean()),
+                "rmse_gradient_m": float(grad.pos_rmse[i].mean()),
+                "rmse_after_m": float(final.pos_rmse[i].mean()),
+                "crashed_before": int(before.crashed[i].sum()),
+                "crashed_after": int(final.crashed[i].sum()),
+            }
+            for i, name in enumerate(scen.names)
+        }
+        report[label]["mean"] = {
+            "rmse_before_m": float(before.pos_rmse.mean()),
+            "rmse_gradient_m": float(grad.pos_rmse.mean()),
+            "rmse_after_m": float(final.pos_rmse.mean()),
+        }
+    return report
+
+
+def tune(
+    train: ScenarioSet,
+    validation: ScenarioSet,
+    init_gains: control.Gains | None = None,
+    seed: int = 0,
+    config: TuneConfig = TuneConfig(),
+    inner=None,
+    progress: Callable[[str], None] = _quiet,
+    on_step: Callable[[int, float, float], None] | None = None,
+) -> TuneResult:
+    """Tune the 18 gains as `p2a tune` does.
+
+    Args:
+      train: training scenarios (e.g. `references.reference_sets(...)[0]`).
+      validation: held-out scenarios for early stopping and the refinement's pick.
+      init_gains: the start and the baseline (default the report's gains).
+      seed: PRNG seed (training flights, validation and evaluation conditions).
+      config: TuneConfig.
+      inner: control.InnerLoopParams (default the course's).
+      progress: called with one line per stage.
+      on_step: called after every optimiser step with (step, objective, validation RMSE).
+
+    Raises:
+      InputError: for settings or references that cannot be flown.
+    """
+    init = control.Gains.report() if init_gains is None else init_gains
+    key = jax.random.key(seed)
+    opt = config.optimiser
+    timings = {}
+    progress(
+        f"tune       {opt.steps} steps x {opt.batch} flights of {config.objective.horizon} steps "
+        f"(window {config.objective.window or config.objective.horizon}), {opt.method} lr "
+        f"{opt.learning_rate:g}, seed {seed}"
+    )
+    grad = optimise(
+        train, init, key, config.flight, config.objective, opt, validation, inner,
+        on_step=on_step,
+    )  # fmt: skip
+    timings["optimise_compile"], timings["optimise"] = grad.compile_s, grad.run_s
+    progress(
+        f"           {grad.steps_run} steps, {grad.rollouts_used} training flights, best step "
+        f"{grad.best_step} (compile {grad.compile_s:.1f} s, run {grad.run_s:.1f} s)"
+    )
+    gains, refined = grad.gains, None
+    if config.refine.enabled:
+        t0 = time.perf_counter()
+        refined = refine(
+            grad.gains, init, validation, grad.val_draws, config.flight, config.objective,
+            config.refine,
+        )  # fmt: skip
+        gains = refined.gains
+        timings["refine"] = time.perf_counter() - t0
+        pick = (
+            "kept the gradient's gains (no candidate beat them with no reference worse)"
+            if refined.factors is None
+            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}".format(*refined.factors)
+        )
+        progress(
+            f"refine     {len(refined.grid)} candidates on validation (also at "
+            f"x{1 + config.refine.margin:g} gains): {pick}; {refined.flights} flights, "
+            f"{timings['refine']:.1f} s"
+        )
+    t0 = time.perf_counter()
+    rmse = _compare(init, grad.gains, gains, (("train", train), ("validation", validation)),
+                    key, config)  # fmt: skip
+    timings["evaluate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    settle = {
+        label: recovery.recovery(g, recovery.DEFAULT_RADII)
+        for label, g in (("before", init), ("after", gains))
+    }
+    timings["recovery"] = time.perf_counter() - t0
+    progress(
+        f"recovery   hover settles from rest at offsets up to {settle['after'].min_radius:.2f} m "
+        f"in every direction ({settle['before'].min_radius:.2f} m before tuning)"
+    )
+    return TuneResult(
+        gains=gains, init_gains=init, gradient=grad, refined=refined, seed=seed, config=config,
+        train_names=train.names, validation_names=validation.names, rmse=rmse,
+        recovery=settle, timings=timings,
+    )  # fmt: skip

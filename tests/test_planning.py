@@ -1,0 +1,71 @@
+"""planning.py: the host side of planning. Infeasible starts and goals are refused naming why and
+how far to move them; an enclosed goal ends in PlanningFailed; `solve` keeps the shortest of its
+planners' shortened paths."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import planning
+from p2a_jax import rrt_star as R
+from p2a_jax.errors import InfeasibleProblem, PlanningFailed
+from p2a_jax.world import make_world
+
+# A 12 x 6 x 4 m room with two walls.
+WORLD = make_world(
+    [0, 0, 0, 12, 6, 4],
+    [
+        [3.0, 0.0, 0.0, 3.5, 4.0, 4.0],
+        [7.0, 2.0, 0.0, 7.5, 6.0, 4.0],
+        [5.0, 2.5, 0.0, 5.4, 3.5, 1.6],
+    ],
+)
+START = jnp.array([1.0, 1.0, 2.0], jnp.float32)
+GOAL = jnp.array([11.0, 5.0, 2.0], jnp.float32)
+SMALL = R.RRTStarConfig(iterations=600)
+
+
+def test_enclosed_goal_raises_planning_failed():
+    # The goal sits in a sealed box of walls inside the room.
+    walls = [
+        [7, 1, 0, 11, 5, 0.2], [7, 1, 3.8, 11, 5, 4], [7, 1, 0, 7.2, 5, 4],
+        [10.8, 1, 0, 11, 5, 4], [7, 1, 0, 11, 1.2, 4], [7, 4.8, 0, 11, 5, 4],
+    ]  # fmt: skip
+    world = make_world([0, 0, 0, 12, 6, 4], walls)
+    with pytest.raises(PlanningFailed, match="more iterations"):
+        planning.solve(world, [1, 3, 2], [9, 3, 2], jax.random.key(0), 2, SMALL)
+
+
+@pytest.mark.parametrize(
+    "start, match",
+    [
+        ((0.1, 3.0, 2.0), r"start \(0.1, 3, 2\) is 0.1 m from the boundary's xmin face.*0.15 m"),
+        ((1.0, 3.0, 3.9), r"start .* is 0.1 m from the boundary's zmax face.*0.25 m in z"),
+        ((13.0, 3.0, 2.0), r"start .* is outside the boundary in x"),
+        ((3.0, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.15 m in -x"),
+        ((3.6, 2.0, 2.0), r"start .* into block 0 .*move it more than 0.05 m in \+x"),
+    ],
+)
+def test_infeasible_start_names_why(start, match):
+    with pytest.raises(InfeasibleProblem, match=match):
+        planning.check_endpoints(WORLD, start, GOAL)
+
+
+def test_infeasible_goal_and_feasible_pair():
+    with pytest.raises(InfeasibleProblem, match=r"^goal .* into block 1"):
+        planning.check_endpoints(WORLD, START, (7.2, 4.0, 2.0))
+    planning.check_endpoints(WORLD, START, GOAL)  # both free: no exception
+
+
+def test_solve_keeps_the_shortest_shortened_path():
+    sol = planning.solve(WORLD, START, GOAL, jax.random.key(1), 3, SMALL)
+    costs = np.asarray(sol.output.costs)
+    assert sol.planner == int(np.argmin(costs)) and sol.cost == pytest.approx(costs.min())
+    np.testing.assert_allclose(sol.path[0], START)
+    np.testing.assert_allclose(sol.path[-1], GOAL)
+    length = float(np.linalg.norm(np.diff(sol.path, axis=0), axis=1).sum())
+    assert length == pytest.approx(sol.cost, rel=1e-5)
+    assert sol.raw_cost >= sol.cost - 1e-4 and sol.solved_planners >= 1

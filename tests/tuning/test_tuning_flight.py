@@ -1,0 +1,111 @@
+"""tuning/flight.py: the flight against rollout.make_evaluate, gradients against central
+differences, the gain margin against flights flown alone, and the gain parametrisation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from tuning_setup import FLIGHT, OBJECTIVE, STEPS, offset_conditions
+
+from p2a_jax import control, tuning
+from p2a_jax import quadrotor as quad
+from p2a_jax import rollout as ro
+from p2a_jax.errors import InputError
+
+
+def test_flight_matches_rollout_evaluate(scenarios):
+    """One flight step for both: with every weight 1 the RMSEs and flags equal make_evaluate's."""
+    scen = jax.tree.map(lambda x: x[1], scenarios.scenarios)
+    cond = offset_conditions(STEPS)
+    gains = control.Gains.report()
+    mine = jax.jit(tuning.make_flight(FLIGHT, OBJECTIVE, STEPS, 0))(gains, scen, cond)
+    rc = ro.RolloutConfig(steps=STEPS, runaway_distance=FLIGHT.runaway_distance)
+    params = quad.QuadParams.tello(mass=0.088, thrust_scale=0.95)
+    init = quad.rest_state(scen.reference.pos[0] + cond.offset)
+    theirs = jax.jit(ro.make_evaluate(rc))(
+        gains, scen.reference, init, params, scen.world, cond.wind
+    )
+    np.testing.assert_allclose(mine.pos_rmse, theirs.pos_rmse, rtol=1e-5)
+    np.testing.assert_allclose(mine.vel_rmse, theirs.vel_rmse, rtol=1e-5)
+    np.testing.assert_allclose(mine.max_pos_error, theirs.max_pos_error, rtol=1e-5)
+    np.testing.assert_allclose(mine.min_clearance, theirs.min_clearance, rtol=1e-6)
+    assert bool(mine.diverged) == bool(theirs.diverged) is False
+    assert bool(mine.collided) == bool(theirs.collided) is False
+
+
+def test_gradient_matches_central_differences(scenarios):
+    """d objective / d theta (whole flight, no truncation) against central differences."""
+    loss = tuning.make_batch_loss(FLIGHT, OBJECTIVE, steps=STEPS, window=0)
+    # A small offset keeps every clamp (velocity, acceleration, rate, torque, motors) unsaturated,
+    # where the flight is smooth in the gains and central differences are accurate.
+    conds = jax.tree.map(
+        lambda x: jnp.stack([x, x]), offset_conditions(STEPS, (0.03, -0.02, 0.01))
+    )
+    theta = tuning.params_from_gains(control.Gains.report(), 0.1)
+    f = jax.jit(lambda t: loss(t, scenarios.scenarios, conds)[0])
+    grad = np.asarray(jax.jit(jax.grad(f))(theta))
+    h = 1e-2
+    for idx in [(0, 0), (0, 2), (2, 1), (3, 0), (3, 2), (4, 2)]:
+        e = np.zeros((6, 3), np.float32)
+        e[idx] = h
+        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
+        tol = 1e-3 * float(np.abs(grad).max())
+        assert fd == pytest.approx(float(grad[idx]), rel=3e-2, abs=tol), idx
+    assert np.abs(grad).max() > 0
+
+
+def test_gain_margin_flies_every_other_flight_with_higher_gains(scenarios):
+    """gain_margin m: the batch objective is the mean of flight 0 at the gains and flight 1 at
+    (1 + m) times the gains, each flown alone by make_flight; m = 0 is the plain loss; bad m is
+    refused."""
+    conds = jax.tree.map(
+        lambda x: jnp.stack([x, x]), offset_conditions(STEPS, (0.05, -0.02, 0.01))
+    )
+    theta = tuning.params_from_gains(control.Gains.report(), 0.1)
+    margin = dataclasses.replace(OBJECTIVE, gain_margin=0.5)
+    value, stats = jax.jit(tuning.make_batch_loss(FLIGHT, margin, steps=STEPS, window=0))(
+        theta, scenarios.scenarios, conds
+    )
+    flight = jax.jit(tuning.make_flight(FLIGHT, OBJECTIVE, STEPS, 0))
+    pick = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    gains = tuning.gains_from_params(theta)
+    higher = jax.tree.map(lambda g: 1.5 * g, gains)
+    j0 = flight(gains, pick(scenarios.scenarios, 0), pick(conds, 0)).loss
+    j1 = flight(higher, pick(scenarios.scenarios, 1), pick(conds, 1)).loss
+    np.testing.assert_allclose(stats.loss, [j0, j1], rtol=1e-5)
+    np.testing.assert_allclose(value, 0.5 * (j0 + j1), rtol=1e-5)  # objective.loss == "mean"
+    plain = tuning.make_batch_loss(FLIGHT, OBJECTIVE, steps=STEPS, window=0)(
+        theta, scenarios.scenarios, conds
+    )
+    j1_plain = flight(gains, pick(scenarios.scenarios, 1), pick(conds, 1)).loss
+    np.testing.assert_allclose(plain[1].loss, [j0, j1_plain], rtol=1e-5)
+    assert abs(float(j1) - float(j1_plain)) > 1e-6 * abs(float(j1_plain))
+    with pytest.raises(InputError, match="gain_margin"):
+        tuning.ObjectiveConfig(gain_margin=-0.1)
+
+
+def test_gains_stay_positive_and_round_trip():
+    theta = jnp.asarray(np.linspace(-30.0, 10.0, 18).reshape(6, 3), jnp.float32)
+    gains = tuning.gains_from_params(theta).stack()
+    assert bool(jnp.all(gains > 0)) and bool(jnp.all(jnp.isfinite(gains)))
+    report = control.Gains.report()
+    back = tuning.gains_from_params(tuning.params_from_gains(report, 0.05)).stack()
+    expect = np.where(np.asarray(report.stack()) > 0, report.stack(), 0.05)
+    np.testing.assert_allclose(back, expect, rtol=1e-6)
+
+
+def test_config_refuses_bad_settings():
+    with pytest.raises(InputError, match="window"):
+        tuning.ObjectiveConfig(horizon=100, window=30)
+    with pytest.raises(InputError, match="steps"):
+        tuning.OptimiserConfig(steps=0)
+    with pytest.raises(InputError, match="method"):
+        tuning.OptimiserConfig(method="sgd")
+    with pytest.raises(InputError, match="ranges"):
+        tuning.FlightConfig(mass_range=1.5)
+    with pytest.raises(InputError, match="margin"):
+        tuning.RefineConfig(margin=-1.0)

@@ -1,0 +1,35 @@
+"""Tiny tuning settings shared by the tuning tests (flights of 80 steps, two scenarios), so the
+whole folder compiles a few shapes."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from p2a_jax import tuning
+
+STEPS = 80
+FLIGHT = tuning.FlightConfig()
+OBJECTIVE = tuning.ObjectiveConfig(horizon=STEPS, window=40, loss="mean", gain_margin=0.0)
+OPTIMISER = tuning.OptimiserConfig(
+    steps=6, batch=2, val_every=2, patience=0, val_conditions=1, learning_rate=0.1
+)
+
+
+def open_scenario(reference, duration):
+    return tuning.make_scenario(reference, None, duration)
+
+
+def two_scenarios():
+    named = [
+        ("hover", open_scenario(*tuning.hover((0.0, 0.0, 1.0), 0.8))),
+        ("line", open_scenario(*tuning.line((0, 0, 1), (0.3, 0.15, 1.1), 0.8))),
+    ]
+    return tuning.stack_scenarios(named, STEPS)
+
+
+def offset_conditions(steps, offset=(0.15, -0.1, 0.05)):
+    cond = tuning.nominal_conditions(steps)
+    return tuning.Conditions(
+        offset=jnp.asarray(offset, jnp.float32), mass=jnp.float32(0.088),
+        thrust_scale=jnp.float32(0.95), wind=cond.wind + jnp.asarray([[0.01, 0.0, -0.005]]),
+    )  # fmt: skip
