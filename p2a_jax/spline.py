@@ -30,6 +30,9 @@ Batches: each fit and `evaluate` is written for one path; vmap over paths with e
 counts. Paths of different lengths are padded to one static segment count with `pad_path`
 (repeat the last waypoint) and fitted with a `mask`: padded segments get zero duration and hold
 the last point, and the spline on the valid prefix is exactly the unpadded one.
+
+Size: about 800 lines for one concept, the curve (its fits, evaluation, time scaling and the
+certified refinement), whose parts share the banded solvers and the evaluation kernels.
 """
 
 from __future__ import annotations
