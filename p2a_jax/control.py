@@ -24,15 +24,17 @@ clamps give zero gradient while saturated).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from p2a_jax import presets
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
-from p2a_jax.numerics import at_least, clamp, safe_norm
+from p2a_jax.numerics import at_least, clamp, safe_norm, safe_sqrt, sum_sq3
 
 #: Names of the tunable gains, in their (6, 3) stacking order.
 GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
@@ -142,6 +144,164 @@ class Gains:
                     )
             values[n] = _vec3([float(x) for x in v])
         return cls(**values)
+
+
+#: What a GainSchedule may be indexed by (see GainSchedule.variable).
+SCHEDULE_VARIABLES = ("error", "tracking", "speed")
+#: s, the weight of the velocity error in the "tracking" variable (a metre of position error
+#: counts as much as 1 / TRACKING_TAU m/s of velocity error).
+TRACKING_TAU = 0.5
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass, data_fields=["rows", "knots"], meta_fields=["variable"]
+)
+@dataclasses.dataclass(frozen=True)
+class GainSchedule:
+    """R sets of the 18 gains blended by a scheduling variable, inside the jitted step: soft gains
+    far from the reference (where stiff ones saturate the attitude loop), stiff ones close to it.
+
+    Row r applies where the variable equals knots[r]; between two knots the gains blend with a
+    smoothstep of the variable (C1 in it, so the closed loop has no kinks), and beyond the first
+    or last knot the end row holds. One row is plain gains (`at` returns them exactly).
+
+    Attributes:
+      rows: Gains with (R, 3) leaves, row r's gains.
+      knots: (R,) ascending values of the variable where each row applies.
+      variable: "error" (|r - x|, m, the position error's magnitude), "tracking"
+        (sqrt(|r - x|^2 + (TRACKING_TAU |r' - v|)^2), m: position and velocity error together) or
+        "speed" (|r'|, m/s, the reference's speed). Static.
+    """
+
+    rows: Gains
+    knots: jax.Array
+    variable: str = "error"
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.knots.shape[-1])
+
+    @classmethod
+    def single(cls, gains: Gains, variable: str = "error") -> GainSchedule:
+        """The one-row table of `gains` (flies exactly as `gains`)."""
+        rows = jax.tree_util.tree_map(lambda g: jnp.asarray(g)[None], gains)
+        return cls(rows=rows, knots=jnp.zeros(1, jnp.float32), variable=variable)
+
+    @classmethod
+    def of(cls, gains_rows, knots, variable: str = "error") -> GainSchedule:
+        """A table from a sequence of Gains and their knots (host side).
+
+        Raises:
+          InputError: for a knot count that does not match, knots that are not strictly
+            ascending and finite, or an unknown variable.
+        """
+        knots = [float(k) for k in knots]
+        if len(knots) != len(gains_rows) or not knots:
+            raise InputError(f"schedule: {len(gains_rows)} rows but {len(knots)} knots")
+        if not all(math.isfinite(k) for k in knots) or any(
+            b <= a for a, b in zip(knots, knots[1:], strict=False)
+        ):
+            raise InputError(f"schedule: knots {knots} must be finite and strictly ascending")
+        if variable not in SCHEDULE_VARIABLES:
+            raise InputError(
+                f"schedule: variable {variable!r}; use one of {', '.join(SCHEDULE_VARIABLES)}"
+            )
+        rows = jax.tree_util.tree_map(lambda *g: jnp.stack(g), *gains_rows)
+        return cls(rows=rows, knots=jnp.asarray(knots, jnp.float32), variable=variable)
+
+    def weights(self, value) -> jax.Array:
+        """(R,) blend weights of the rows at `value` () of the variable (they sum to 1)."""
+        k = self.knots
+        if k.shape[-1] == 1:
+            return jnp.ones_like(k)
+        # t_r: progress through the interval [k_r, k_{r+1}], smoothstepped; row weights are the
+        # differences of the cumulative progress.
+        t = clamp((value - k[:-1]) / (k[1:] - k[:-1]), 0.0, 1.0)
+        s = t * t * (3.0 - 2.0 * t)
+        ones = jnp.ones_like(k[:1])
+        upto = jnp.concatenate([ones, s])  # reached row r (row 0 always)
+        beyond = jnp.concatenate([s, jnp.zeros_like(ones)])  # went past row r
+        return upto - beyond
+
+    def at(self, value) -> Gains:
+        """The blended Gains at `value` () of the variable."""
+        if self.knots.shape[-1] == 1:
+            return jax.tree_util.tree_map(lambda g: g[0], self.rows)
+        w = self.weights(value)
+        return jax.tree_util.tree_map(lambda g: jnp.tensordot(w, g, axes=1), self.rows)
+
+    def stack(self) -> jax.Array:
+        """(R, 6, 3): the rows in Gains.stack layout."""
+        return self.rows.stack()
+
+    def to_dict(self) -> dict:
+        """{"variable", "knots", "rows": [{name: [x, y, z]}, ...]} of plain floats (host side)."""
+        rows = np.asarray(self.rows.stack(), np.float64)
+        return {
+            "variable": self.variable,
+            "knots": [float(k) for k in np.asarray(self.knots)],
+            "rows": [Gains.unstack(jnp.asarray(r, jnp.float32)).to_dict() for r in rows],
+        }
+
+    @classmethod
+    def from_dict(cls, data, source: str = "gains") -> GainSchedule:
+        """Validate and build a schedule from `to_dict`'s layout (host side).
+
+        Raises:
+          InputError: naming `source` and what is wrong.
+        """
+        if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
+            raise InputError(f"{source}: a schedule needs 'rows': [gains, ...] and 'knots'")
+        knots = data.get("knots")
+        if not isinstance(knots, list) or not all(
+            isinstance(k, (int, float)) and not isinstance(k, bool) for k in knots
+        ):
+            raise InputError(f"{source}: 'knots' must be a list of numbers")
+        unknown = sorted(set(data) - {"rows", "knots", "variable"})
+        if unknown:
+            raise InputError(f"{source}: unknown key(s) {', '.join(unknown)} in the schedule")
+        rows = [
+            Gains.from_dict(r, source=f"{source} row {i}") for i, r in enumerate(data["rows"])
+        ]
+        try:
+            return cls.of(rows, knots, data.get("variable", "error"))
+        except InputError as e:
+            raise InputError(f"{source}: {e}") from None
+
+
+def schedule_value(variable: str, state: quad.QuadState, ref_pos, ref_vel) -> jax.Array:
+    """() the value of a GainSchedule's variable at this step (see GainSchedule.variable)."""
+    if variable == "error":
+        return safe_norm(ref_pos - state.pos)
+    if variable == "tracking":
+        e, ev = ref_pos - state.pos, TRACKING_TAU * (ref_vel - state.vel)
+        return safe_sqrt(sum_sq3(e) + sum_sq3(ev), 1e-12)
+    return safe_norm(ref_vel)
+
+
+def gains_at(gains, state: quad.QuadState, ref_pos, ref_vel) -> Gains:
+    """The Gains to fly this step: `gains` itself, or a GainSchedule evaluated at its variable."""
+    if isinstance(gains, Gains):
+        return gains
+    return gains.at(schedule_value(gains.variable, state, ref_pos, ref_vel))
+
+
+def scale_gains(gains, factor):
+    """Every gain times `factor` (() or a leading batch axis of factors on a batch of gains); a
+    schedule's rows scale, its knots stay."""
+    if isinstance(gains, GainSchedule):
+        return dataclasses.replace(gains, rows=scale_gains(gains.rows, factor))
+    factor = jnp.asarray(factor)
+    return jax.tree_util.tree_map(
+        lambda g: factor.reshape(factor.shape + (1,) * (g.ndim - factor.ndim)) * g, gains
+    )
+
+
+def gains_from_dict(data, source: str = "gains"):
+    """Gains or a GainSchedule from their dict layouts (a dict with 'rows' is a schedule)."""
+    if isinstance(data, dict) and "rows" in data:
+        return GainSchedule.from_dict(data, source)
+    return Gains.from_dict(data, source)
 
 
 @jax.tree_util.register_dataclass
@@ -302,7 +462,7 @@ def step(
     """One control step of the cascade for one vehicle.
 
     Args:
-      gains: the 18 tunable gains.
+      gains: the 18 tunable gains, or a GainSchedule of them (blended at this step's variable).
       inner: the fixed inner-loop parameters.
       ctrl: the controller's memory.
       state: the measured vehicle state (full state feedback).
@@ -317,6 +477,7 @@ def step(
       ctrl: the new controller memory.
       info: StepInfo with the saturation flags.
     """
+    gains = gains_at(gains, state, ref_pos, ref_vel)
     alpha = dt / inner.filter_tau
     # Position loop -> velocity set-point.
     dv, pos_mem, vel_clamped = _pid(

@@ -176,7 +176,11 @@ def clearance(points: jax.Array, world: World) -> jax.Array:
             q = jnp.abs(p[:, k : k + 1] - centre) - half  # (N, B)
             outside_sq = outside_sq + jnp.square(jnp.maximum(q, 0.0))
             deepest = jnp.maximum(deepest, q)
-        sdf = jnp.sqrt(outside_sq) + jnp.minimum(deepest, 0.0)
+        # sqrt's derivative is infinite at 0 (every point inside a block): take the root only
+        # where it is positive, so the gradient there is 0 rather than 0 * inf = NaN.
+        outside = outside_sq > 0.0
+        dist = jnp.where(outside, jnp.sqrt(jnp.where(outside, outside_sq, 1.0)), 0.0)
+        sdf = dist + jnp.minimum(deepest, 0.0)
         return jnp.min(sdf, axis=1, initial=jnp.inf)
 
     to_blocks = _chunked(kernel, points.shape[0], world.num_blocks, points)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from p2a_jax import builtin
-from p2a_jax.control import Gains
+from p2a_jax.control import Gains, gains_from_dict
 from p2a_jax.errors import InputError
 from p2a_jax.maps import Problem, parse_problems
 
@@ -313,29 +313,30 @@ def course_helix() -> CourseReference:
 # ----------------------------------------------------------------------------- gains files
 
 
-def save_gains(path: str | Path, gains: Gains) -> None:
-    """Write `gains` as JSON {name: [x, y, z]}."""
+def save_gains(path: str | Path, gains) -> None:
+    """Write Gains as JSON {name: [x, y, z]}, a GainSchedule as {"variable", "knots", "rows"}."""
     write_json(path, gains.to_dict())
 
 
-def load_gains(path: str | Path) -> Gains:
-    """Read gains written by `save_gains`; also accepts a run summary with a "gains" entry
-    (e.g. `p2a fly`'s summary.json).
+def load_gains(path: str | Path):
+    """Read gains written by `save_gains` (Gains or a GainSchedule); also accepts a run summary
+    with a "gains" entry (e.g. `p2a fly`'s summary.json).
 
     Raises:
-      InputError: for an unreadable file, bad JSON or invalid gains (see Gains.from_dict).
+      InputError: for an unreadable file, bad JSON or invalid gains (see Gains.from_dict,
+        GainSchedule.from_dict).
     """
     data = read_json(path)
     if isinstance(data, dict) and isinstance(data.get("gains"), dict):
         data = data["gains"]
-    return Gains.from_dict(data, source=str(path))
+    return gains_from_dict(data, source=str(path))
 
 
 #: Gain presets by the names the command line takes.
 GAIN_PRESETS = {"report": Gains.report, "tuned": Gains.tuned}
 
 
-def resolve_gains(text: str) -> Gains:
+def resolve_gains(text: str):
     """Gains named on a command line: a preset name (GAIN_PRESETS) or the path of a gains JSON
     file (load_gains).
 

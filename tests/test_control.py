@@ -172,3 +172,64 @@ def test_gradient_is_finite_at_zero_error():
 
     grads = jax.jit(jax.grad(f))(control.Gains.report())
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))
+
+
+# ----------------------------------------------------------------------------- gain schedules
+
+
+def _scaled(g: control.Gains, factor: float) -> control.Gains:
+    return jax.tree_util.tree_map(lambda x: factor * x, g)
+
+
+def test_the_one_row_schedule_is_the_plain_gains():
+    """A one-row table flies exactly as its gains (every step, bit for bit)."""
+    from p2a_jax import rollout as ro
+
+    gains = _scaled(control.Gains.tuned(), 1.1)
+    steps = 80
+    t = 0.01 * np.arange(steps)
+    ref = ro.make_reference(np.stack([0.3 * t, 0 * t, 1 + 0 * t], 1))
+    start = quad.rest_state(np.float32([0.1, -0.05, 1.0]))
+    simulate = jax.jit(ro.make_rollout(ro.RolloutConfig(steps=steps)))
+    args = (ref, start, quad.QuadParams.tello(), ro.open_world(ref.pos), jnp.zeros(3))
+    plain = simulate(gains, *args)
+    for variable in control.SCHEDULE_VARIABLES:
+        table = simulate(control.GainSchedule.single(gains, variable), *args)
+        np.testing.assert_array_equal(table.pos, plain.pos)
+        np.testing.assert_array_equal(table.u, plain.u)
+
+
+def test_schedule_weights_blend_neighbouring_rows_smoothly():
+    rows = [_scaled(control.Gains.report(), f) for f in (1.0, 2.0, 4.0)]
+    table = control.GainSchedule.of(rows, [0.0, 1.0, 3.0], "error")
+    for value, expect in [(-1.0, [1, 0, 0]), (0.0, [1, 0, 0]), (0.5, [0.5, 0.5, 0]),
+                          (1.0, [0, 1, 0]), (2.0, [0, 0.5, 0.5]), (5.0, [0, 0, 1])]:  # fmt: skip
+        np.testing.assert_allclose(table.weights(jnp.float32(value)), expect, atol=1e-6)
+    # Smoothstep between knots: the blend is C1 in the variable (zero slope at the knots).
+    w = jax.vmap(table.weights)(jnp.linspace(0.0, 3.0, 301))
+    assert np.all(np.abs(w.sum(axis=1) - 1) < 1e-6) and np.all(w >= 0)
+    slope = jax.vmap(jax.jacfwd(table.weights))(jnp.float32([0.0, 1.0, 3.0]))
+    np.testing.assert_allclose(slope, 0.0, atol=1e-6)
+    np.testing.assert_allclose(table.at(jnp.float32(0.5)).pos_kp, [1.5, 1.5, 2.25], rtol=1e-6)
+    # The "tracking" variable counts velocity error too; "speed" reads the reference.
+    state = quad.rest_state(np.float32([0.0, 0.0, 1.0]))
+    ref_pos, ref_vel = jnp.float32([0.3, 0.0, 1.0]), jnp.float32([0.0, 0.8, 0.0])
+    tracking = control.schedule_value("tracking", state, ref_pos, ref_vel)
+    np.testing.assert_allclose(tracking, np.hypot(0.3, control.TRACKING_TAU * 0.8), rtol=1e-6)
+    np.testing.assert_allclose(control.schedule_value("error", state, ref_pos, ref_vel), 0.3)
+    np.testing.assert_allclose(control.schedule_value("speed", state, ref_pos, ref_vel), 0.8)
+
+
+def test_schedules_scale_their_rows_and_refuse_bad_tables():
+    rows = [control.Gains.report(), control.Gains.tuned()]
+    table = control.GainSchedule.of(rows, [0.0, 0.6], "tracking")
+    scaled = control.scale_gains(table, 1.5)
+    np.testing.assert_allclose(scaled.stack(), 1.5 * np.asarray(table.stack()), rtol=1e-6)
+    np.testing.assert_array_equal(scaled.knots, table.knots)
+    from p2a_jax.errors import InputError
+
+    for knots, variable, words in [([0.0], "error", "2 rows but 1 knots"),
+                                   ([0.5, 0.5], "error", "ascending"),
+                                   ([0.0, 1.0], "yaw", "variable")]:  # fmt: skip
+        with pytest.raises(InputError, match=words):
+            control.GainSchedule.of(rows, knots, variable)

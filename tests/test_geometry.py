@@ -278,3 +278,15 @@ def test_course_start_inside_inflated_block_is_detected(builtin_maps):
     np.testing.assert_array_equal(
         np.asarray(_points_free(pts.astype(jnp.float32), world))[:3], [True, True, False]
     )
+
+
+def test_clearance_has_a_finite_gradient_inside_and_outside_a_block():
+    """Inside a block the clearance is minus the depth to the nearest face, so its gradient is
+    the outward face normal (no 0 * inf = NaN from the distance's square root); outside it is
+    the unit vector away from the nearest point."""
+    world = make_world([-5, -5, -5, 5, 5, 5], [[0.0, 0.0, 0.0, 1.0, 2.0, 2.0]])
+    grad = jax.grad(lambda p: geometry.clearance(p[None], world)[0])
+    inside = grad(jnp.float32([0.2, 1.0, 1.0]))  # 0.2 m from the x = 0 face, deeper elsewhere
+    np.testing.assert_allclose(inside, [-1.0, 0.0, 0.0], atol=1e-6)
+    outside = grad(jnp.float32([1.3, 2.4, 1.0]))  # beyond the x = 1, y = 2 edge
+    np.testing.assert_allclose(outside, np.array([0.3, 0.4, 0.0]) / 0.5, rtol=1e-5)

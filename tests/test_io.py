@@ -266,3 +266,19 @@ def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
 def test_the_tuned_preset_is_the_shipped_table():
     tuned = control.Gains.tuned().to_dict()
     assert tuned == {k: [float(np.float32(v)) for v in vals] for k, vals in presets.TUNED.items()}
+
+
+def test_a_gain_schedule_round_trips_through_json(tmp_path):
+    rows = [control.Gains.report(), control.Gains.tuned()]
+    table = control.GainSchedule.of(rows, [0.0, 0.6], "tracking")
+    path = tmp_path / "schedule.json"
+    io.save_gains(path, table)
+    back = io.resolve_gains(str(path))
+    assert isinstance(back, control.GainSchedule) and back.variable == "tracking"
+    np.testing.assert_array_equal(back.stack(), table.stack())
+    np.testing.assert_array_equal(back.knots, table.knots)
+    data = json.loads(path.read_text())
+    data["knots"] = [0.6, 0.0]
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match="schedule.json.*ascending"):
+        io.load_gains(path)

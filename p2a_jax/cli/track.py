@@ -15,12 +15,16 @@ from p2a_jax.cli.common import (
     FLIGHT_CSV_HEADER,
     MAX_DT,
     add_output_options,
+    finite_float,
     float_in,
+    fmt_point,
     resolve_reference,
     run_folder,
     say,
+    seed_type,
 )
 from p2a_jax.timing import compile_timed, run_timed
+from p2a_jax.tuning.config import FlightConfig
 
 
 def run(args) -> int:
@@ -32,14 +36,24 @@ def run(args) -> int:
     gains = io.resolve_gains(args.gains)
     reference = ro.reference_from_course(course, dt=args.dt)
     config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
-    init = quad.rest_state(reference.pos[0])
-    params = quad.QuadParams.tello()
-    world = ro.open_world(reference.pos)
-    wind = np.zeros(3, np.float32)
+    offset = np.asarray(args.start_offset, np.float32)
+    init = quad.rest_state(np.asarray(reference.pos[0]) + offset)
+    params = quad.QuadParams.tello(mass=args.mass_scale * quad.TELLO_MASS)
+    world = ro.open_world(np.concatenate([np.asarray(reference.pos), np.asarray(init.pos)[None]]))
+    gusts = FlightConfig()
+    wind = ro.gust_wind(
+        jax.random.key(args.seed), config.steps, args.dt, np.asarray(args.gust, np.float32),
+        gusts.wind_sigma if any(args.gust) else 0.0, gusts.wind_tau,
+    )  # fmt: skip
     say(
         f"track      {args.ref}: {course.duration:g} s, {config.steps} steps at {args.dt:g} s, "
         f"gains {args.gains}"
     )
+    if any(offset) or args.mass_scale != 1.0 or any(args.gust):
+        say(
+            f"           start offset {fmt_point(offset)} m, mass x{args.mass_scale:g}, gusts "
+            f"around {fmt_point(args.gust)} N"
+        )
     flight_args = (gains, reference, init, params, world, wind)
     compiled, compile_s = compile_timed(
         ro.make_rollout(config), *flight_args, compiler_options=ro.compiler_options()
@@ -61,6 +75,10 @@ def run(args) -> int:
         "saturated_fraction": float(m.saturated_fraction),
         "diverged": bool(m.diverged),
         "collided": bool(m.collided),
+        "start_offset_m": offset.tolist(),
+        "mass_scale": args.mass_scale,
+        "gust_mean_n": list(args.gust),
+        "seed": args.seed,
         "gains": gains.to_dict(),
         "gains_source": args.gains,
         "compile_s": compile_s,
@@ -104,5 +122,21 @@ def add(sub) -> None:
         "--dt", type=float_in(0.0, MAX_DT, open_low=True), default=0.01,
         help=f"control period, s (default 0.01; at most {MAX_DT:g}, the PIDs' derivative filter)",
     )  # fmt: skip
+    p.add_argument(
+        "--start-offset", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0),
+        metavar=("DX", "DY", "DZ"), help="start this far from the reference's first point, m",
+    )  # fmt: skip
+    p.add_argument(
+        "--mass-scale", type=float_in(0.5, 2.0), default=1.0,
+        help="the vehicle's true mass over the controller's model (default 1; tuning uses "
+        "0.9-1.1)",
+    )  # fmt: skip
+    p.add_argument(
+        "--gust", type=float_in(-1.0, 1.0), nargs=3, default=(0.0, 0.0, 0.0),
+        metavar=("FX", "FY", "FZ"),
+        help="mean wind force, N, world frame, with tuning's gusts on top (0.02 N, 1 s); "
+        "default none",
+    )  # fmt: skip
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts (default 0)")
     add_output_options(p, "runs/track")
     p.set_defaults(func=run, writes="folder", inputs=("ref", "gains"))

@@ -20,6 +20,7 @@ from p2a_jax.tuning.config import (
 from p2a_jax.tuning.flight import (
     Conditions,
     FlightStats,
+    constraint_excess,
     draw_conditions,
     evaluate_gains,
     flat_flights,
@@ -74,14 +75,14 @@ from p2a_jax.tuning.search import (
 
 __all__ = [
     "DEFAULT_REFERENCES", "FAMILIES", "LADDER", "Conditions", "FlightConfig", "FlightStats",
-    "Method", "ObjectiveConfig", "OptimiseResult", "OptimiserConfig", "RandomSearchConfig",
+    "Method", "ObjectiveConfig", "OptimiserConfig", "OptimiseResult", "RandomSearchConfig",
     "RandomSearchResult", "RefineConfig", "RefineResult", "Scenario", "ScenarioSet", "StepInfo",
-    "TuneConfig", "TuneResult", "adam", "build_references", "constant_acceleration", "cut_to",
-    "draw_conditions", "evaluate_gains", "flat_flights", "gains_from_params", "grid_factors",
-    "helix", "hover", "lbfgs", "line", "make_batch_loss", "make_evaluator", "make_flight",
-    "make_gains_loss", "make_scenario", "nominal_conditions", "objective_value", "optimise",
-    "params_from_gains", "per_reference_rmse", "random_map_path", "random_search",
-    "random_spline", "reference_sets", "refine", "refine_grid", "sample_candidates",
-    "sample_conditions", "score_candidates", "stack_scenarios", "tune", "validation_conditions",
-    "validation_draws",
+    "TuneConfig", "TuneResult", "adam", "build_references", "constant_acceleration",
+    "constraint_excess", "cut_to", "draw_conditions", "evaluate_gains", "flat_flights",
+    "gains_from_params", "grid_factors", "helix", "hover", "lbfgs", "line", "make_batch_loss",
+    "make_evaluator", "make_flight", "make_gains_loss", "make_scenario", "nominal_conditions",
+    "objective_value", "optimise", "params_from_gains", "per_reference_rmse", "random_map_path",
+    "random_search", "random_spline", "reference_sets", "refine", "refine_grid",
+    "sample_candidates", "sample_conditions", "score_candidates", "stack_scenarios", "tune",
+    "validation_conditions", "validation_draws",
 ]  # fmt: skip

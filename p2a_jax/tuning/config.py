@@ -76,6 +76,10 @@ class ObjectiveConfig:
       gain_margin: every other training flight flies all 18 gains (1 + gain_margin) times higher
         (0: off), so the objective prices gains whose stability edge lies close above them, like
         a classical gain margin.
+      baseline_weight: weight of the constraint that every training flight be at least
+        (1 + baseline_margin) times better than with the baseline gains (the report's) on the
+        same flight (flight.objective_value; 0: off).
+      baseline_margin: how much better than the baseline each flight is asked to be.
     """
 
     horizon: int = 600
@@ -86,8 +90,12 @@ class ObjectiveConfig:
     clear_weight: float = 100.0
     clear_margin: float = 0.05
     gain_margin: float = 0.5
+    baseline_weight: float = 0.0
+    baseline_margin: float = 0.25
 
     def __post_init__(self):
+        if not (self.baseline_weight >= 0 and self.baseline_margin >= 0):
+            raise InputError("tuning: baseline_weight and baseline_margin must be >= 0")
         if self.horizon < 1:
             raise InputError(f"tuning: horizon = {self.horizon}; it must be >= 1")
         if self.window < 0 or (self.window and self.horizon % self.window):
@@ -119,6 +127,9 @@ class OptimiserConfig:
       val_every: validate every this many steps (and before the first).
       patience: stop after this many validations without improvement (0: never stop early).
       val_conditions: randomised conditions per validation reference (fixed for the run).
+      select: what validation keeps: "rmse" (the lowest mean position RMSE) or "ratio" (the
+        lowest mean log of each reference's RMSE over the baseline gains', plus one for every
+        reference worse than the baseline's or with a diverged flight: the envelope's targets).
     """
 
     method: str = "adam"
@@ -131,8 +142,11 @@ class OptimiserConfig:
     val_every: int = 5
     patience: int = 6
     val_conditions: int = 8
+    select: str = "rmse"
 
     def __post_init__(self):
+        if self.select not in ("rmse", "ratio"):
+            raise InputError(f"tuning: select {self.select!r}; use 'rmse' or 'ratio'")
         for name in ("steps", "batch", "val_every", "val_conditions"):
             if getattr(self, name) < 1:
                 raise InputError(f"tuning: {name} = {getattr(self, name)}; it must be >= 1")

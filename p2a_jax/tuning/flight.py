@@ -99,15 +99,20 @@ class _LossSums:
 # ----------------------------------------------------------------------------- parameters
 
 
-def params_from_gains(gains: control.Gains, zero_gain: float = 0.05) -> jax.Array:
-    """(6, 3) unconstrained theta = log(max(gains, zero_gain) where 0) in GAIN_NAMES order."""
+def params_from_gains(gains, zero_gain: float = 0.05) -> jax.Array:
+    """Unconstrained theta = log(gains, with an exact 0 replaced by zero_gain) in Gains.stack
+    layout: (6, 3) for Gains, (R, 6, 3) for a GainSchedule's rows."""
     g = gains.stack()
     return jnp.log(jnp.where(g > 0, g, zero_gain))
 
 
-def gains_from_params(theta: jax.Array) -> control.Gains:
-    """Gains = exp(theta) for theta (6, 3): every gain strictly positive."""
-    return control.Gains.unstack(jnp.exp(theta))
+def gains_from_params(theta: jax.Array, like=None):
+    """exp(theta) as gains, every gain strictly positive: Gains for theta (6, 3), or, given a
+    GainSchedule `like`, that schedule with these (R, 6, 3) rows (its knots and variable kept)."""
+    rows = control.Gains.unstack(jnp.exp(theta))
+    if isinstance(like, control.GainSchedule):
+        return dataclasses.replace(like, rows=rows)
+    return rows
 
 
 # ----------------------------------------------------------------------------- conditions
@@ -202,7 +207,7 @@ def make_flight(
     def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:
         ref = scenario.reference
         params = quad.QuadParams.tello(mass=cond.mass, thrust_scale=cond.thrust_scale)
-        start = quad.rest_state(ref.pos[0] + cond.offset)
+        start = quad.rest_state(ref.pos[0] + scenario.start_offset + cond.offset)
         final, acc = rollout.run(
             rconfig, gains, ref, start, params, scenario.world, cond.wind[:steps], inner,
             accumulator, scenario.mask[:steps],
@@ -230,50 +235,73 @@ def make_flight(
     return flight
 
 
-def objective_value(losses: jax.Array, objective: ObjectiveConfig) -> jax.Array:
-    """() the batch objective from per-flight losses J (any shape): mean log J or mean J."""
-    if objective.loss == "log":
-        return jnp.mean(jnp.log(losses + 1e-8))
-    return jnp.mean(losses)
+def objective_value(losses: jax.Array, objective: ObjectiveConfig, baseline=None) -> jax.Array:
+    """() the batch objective from per-flight losses J (any shape): mean log J or mean J, plus,
+    given the baseline gains' losses J_b on the same flights, the constraint term
+
+        baseline_weight * mean relu(log J - log J_b + log(1 + baseline_margin))
+
+    that is zero exactly when every flight is at least (1 + baseline_margin) times better than
+    with the baseline gains (a hinge on the per-flight log ratio: scale free, like log J)."""
+    value = jnp.mean(jnp.log(losses + 1e-8)) if objective.loss == "log" else jnp.mean(losses)
+    if baseline is None or not objective.baseline_weight:
+        return value
+    return value + objective.baseline_weight * jnp.mean(constraint_excess(losses, baseline,
+                                                                           objective))  # fmt: skip
+
+
+def constraint_excess(losses, baseline, objective: ObjectiveConfig) -> jax.Array:
+    """relu(log J - log J_b + log(1 + baseline_margin)) per flight: how far each flight misses
+    being (1 + baseline_margin) times better than the baseline's, in log units (0 when it is)."""
+    ratio = jnp.log(losses + 1e-8) - jnp.log(baseline + 1e-8)
+    return jax.nn.relu(ratio + jnp.log1p(objective.baseline_margin))
 
 
 def make_gains_loss(
     config: FlightConfig, objective: ObjectiveConfig, steps: int | None = None,
-    window: int | None = None,
+    window: int | None = None, baseline=None,
 ):  # fmt: skip
     """Build `loss(gains, scenarios, conditions, inner=None) -> (objective, FlightStats)`.
 
-    gains: control.Gains; scenarios: Scenario with leading (B,); conditions: leading (B,).
-    steps: flight length (default objective.horizon). Pure. With objective.gain_margin, flights
-    1, 3, 5, ... of the batch fly the gains times (1 + gain_margin).
+    gains: control.Gains or GainSchedule; scenarios: Scenario with leading (B,); conditions:
+    leading (B,). steps: flight length (default objective.horizon). Pure. With
+    objective.gain_margin, flights 1, 3, 5, ... of the batch fly the gains times
+    (1 + gain_margin). With `baseline` gains (e.g. the report's) and objective.baseline_weight,
+    the baseline flies the same batch (no gradient) and the objective adds the constraint term of
+    `objective_value`.
     """
     steps = objective.horizon if steps is None else steps
     flight = make_flight(config, objective, steps, window)
+    use_baseline = baseline is not None and objective.baseline_weight > 0
 
     def loss(gains, scenarios, conditions, inner=None):
+        reference = None
+        if use_baseline:
+            fly_b = jax.vmap(flight, in_axes=(None, 0, 0, None))
+            reference = jax.lax.stop_gradient(fly_b(baseline, scenarios, conditions, inner).loss)
         if objective.gain_margin:
             batch = jax.tree_util.tree_leaves(conditions)[0].shape[0]
             scale = jnp.where(jnp.arange(batch) % 2 == 1, 1.0 + objective.gain_margin, 1.0)
-            gains = jax.tree_util.tree_map(lambda g: scale[:, None] * g[None], gains)
+            gains = jax.vmap(lambda s: control.scale_gains(gains, s))(scale)
             fly = jax.vmap(flight, in_axes=(0, 0, 0, None))
         else:
             fly = jax.vmap(flight, in_axes=(None, 0, 0, None))
         stats = fly(gains, scenarios, conditions, inner)
-        return objective_value(stats.loss, objective), stats
+        return objective_value(stats.loss, objective, reference), stats
 
     return loss
 
 
 def make_batch_loss(
     config: FlightConfig, objective: ObjectiveConfig, steps: int | None = None,
-    window: int | None = None,
+    window: int | None = None, like=None, baseline=None,
 ):  # fmt: skip
-    """`make_gains_loss` of theta (6, 3) log-gains (gains_from_params): what the optimisers
-    differentiate."""
-    gains_loss = make_gains_loss(config, objective, steps, window)
+    """`make_gains_loss` of theta log-gains (gains_from_params(theta, like): (6, 3) for Gains,
+    (R, 6, 3) for the rows of a GainSchedule `like`): what the optimisers differentiate."""
+    gains_loss = make_gains_loss(config, objective, steps, window, baseline)
 
     def loss(theta, scenarios, conditions, inner=None):
-        return gains_loss(gains_from_params(theta), scenarios, conditions, inner)
+        return gains_loss(gains_from_params(theta, like), scenarios, conditions, inner)
 
     return loss
 

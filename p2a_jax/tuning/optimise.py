@@ -76,12 +76,14 @@ class Method(NamedTuple):
 
 def adam(
     train: ScenarioSet, flight: FlightConfig, objective: ObjectiveConfig, config: OptimiserConfig,
-    inner=None,
+    inner=None, like=None, baseline=None,
 ) -> Method:  # fmt: skip
     """Adam on `config.batch` flights a step: the N training scenarios cycled from a random
     offset, each under freshly drawn conditions. The gradient is clipped by its global norm, the
-    step cosine-decays to 10% over config.steps, and a non-finite update is skipped."""
-    loss_fn = make_batch_loss(flight, objective)
+    step cosine-decays to 10% over config.steps, and a non-finite update is skipped. `like`: the
+    GainSchedule theta parametrises, if any (see flight.gains_from_params); `baseline`: the gains
+    the objective's constraint compares every flight with (objective.baseline_weight)."""
+    loss_fn = make_batch_loss(flight, objective, like=like, baseline=baseline)
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.1)
     parts = [optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)]
     if config.rollback:
@@ -110,14 +112,14 @@ def adam(
 
 def lbfgs(
     train: ScenarioSet, conditions: Conditions, flight: FlightConfig, objective: ObjectiveConfig,
-    inner=None,
+    inner=None, like=None, baseline=None,
 ) -> Method:  # fmt: skip
     """L-BFGS (optax's, zoom line search) on the deterministic objective of the N training
     scenarios flown under `conditions` (N, C) (e.g. a random search's draws, to minimise exactly
     its objective); `evaluations` counts every line-search evaluation."""
     if jax.tree_util.tree_leaves(conditions)[0].shape[0] != len(train):
         raise InputError(f"tuning: conditions must have a leading axis of {len(train)} scenarios")
-    loss_fn = make_batch_loss(flight, objective)
+    loss_fn = make_batch_loss(flight, objective, like=like, baseline=baseline)
     opt = optax.lbfgs()
     flat_scen, flat_conds = flat_flights(train.scenarios, conditions)
 
@@ -147,13 +149,14 @@ class OptimiseResult:
       final_gains: the gains after the last step run.
       init_gains: the gains the search started from.
       best_step: optimiser step of `gains` (0: the initial gains).
-      best_val_rmse: m, mean validation position RMSE of `gains`.
+      best_val_rmse: the validation score of `gains`: the mean position RMSE (m), or the "ratio"
+        score (OptimiserConfig.select, `selection_score`).
       loss: (S,) training objective per step run.
       grad_norm: (S,) gradient global norm per step (before clipping).
       val_steps: (V,) steps at which validation ran (0 = before the first).
-      val_rmse: (V,) m, mean validation position RMSE there.
+      val_rmse: (V,) the validation score there.
       val_rollouts: (V,) training flights used by then.
-      val_gains: (V, 6, 3) the gains validated there (Gains.stack layout).
+      val_gains: (V, 6, 3) or (V, R, 6, 3) the gains validated there (Gains.stack layout).
       val_draws: the fixed (N, C) condition draws validation flew under (a later stage that
         selects on the same flights, e.g. gain_refine.refine, reuses them).
       rollouts_used: training flights simulated.
@@ -184,6 +187,15 @@ class OptimiseResult:
     stopped_early: bool
     compile_s: float
     run_s: float
+
+
+def selection_score(stats, base_rmse) -> jax.Array:
+    """() the "ratio" selection score of FlightStats (N, C) against the baseline's per-reference
+    RMSE (N,): mean over references of log(RMSE / baseline RMSE), plus one per reference that is
+    worse than the baseline's or has a diverged flight."""
+    rmse = jnp.mean(stats.pos_rmse, axis=1)
+    violations = (rmse > base_rmse) | jnp.any(stats.diverged, axis=1)
+    return jnp.mean(jnp.log(rmse / base_rmse)) + jnp.sum(violations.astype(rmse.dtype))
 
 
 def validation_draws(key, flight: FlightConfig, config: OptimiserConfig, validation: ScenarioSet):
@@ -218,6 +230,7 @@ def optimise(
     inner=None,
     conditions: Conditions | None = None,
     on_step: Callable[[int, float, float], None] | None = None,
+    baseline=None,
 ) -> OptimiseResult:
     """Search the 18 gains with config.method, keeping the best-validation gains.
 
@@ -234,8 +247,10 @@ def optimise(
       inner: control.InnerLoopParams (default the course's).
       conditions: L-BFGS only: (N, C) fixed conditions for the N training scenarios (default
         `default_lbfgs_conditions`).
-      on_step: called after every step with (steps run, objective, latest validation RMSE), for
+      on_step: called after every step with (steps run, objective, latest validation score), for
         a progress display.
+      baseline: the gains the constraint and the "ratio" selection compare with (default the
+        report's gains).
     """
     validation = train if validation is None else validation
     budget.check_gradient(config.batch, objective.horizon)
@@ -245,18 +260,27 @@ def optimise(
     )  # fmt: skip
     if conditions is not None and config.method != "lbfgs":
         raise InputError("tuning: fixed conditions are for method 'lbfgs'")
+    baseline = control.Gains.report() if baseline is None else baseline
     train = cut_to(train, objective.horizon)
     if config.method == "lbfgs":
         if conditions is None:
             conditions = default_lbfgs_conditions(key, train, flight, objective, config)
-        method = lbfgs(train, conditions, flight, objective, inner)
+        method = lbfgs(train, conditions, flight, objective, inner, init_gains, baseline)
     else:
-        method = adam(train, flight, objective, config, inner)
+        method = adam(train, flight, objective, config, inner, init_gains, baseline)
     val_conds = validation_draws(key, flight, config, validation)
     evaluate = make_evaluator(flight, objective, validation.num_samples)
+    base_rmse = None
+    if config.select == "ratio":
+        fly = jax.jit(evaluate, compiler_options=rollout.compiler_options())
+        base_rmse = jnp.mean(fly(baseline, validation.scenarios, val_conds, inner).pos_rmse, 1)
 
     def val_rmse_fn(theta, scenarios, conds):
-        return jnp.mean(evaluate(gains_from_params(theta), scenarios, conds, inner).pos_rmse)
+        gains = gains_from_params(theta, init_gains)
+        stats = evaluate(gains, scenarios, conds, inner)
+        if base_rmse is None:
+            return jnp.mean(stats.pos_rmse)
+        return selection_score(stats, base_rmse)
 
     theta = params_from_gains(init_gains, config.zero_gain)
     state = method.init(theta)
@@ -281,7 +305,7 @@ def optimise(
     flights = method.initial_evaluations * method.flights_per_evaluation
     best_step, bad, stopped = 0, 0, False
     losses, norms, val_steps, val_rmse, val_flights = [], [], [0], [best_val], [0]
-    val_gains = [np.asarray(gains_from_params(theta).stack())]
+    val_gains = [np.asarray(gains_from_params(theta, init_gains).stack())]
     for i in range(config.steps):
         theta, state, info = step_c(theta, state, keys[i], method.data)
         flights += int(info.evaluations) * method.flights_per_evaluation
@@ -293,7 +317,7 @@ def optimise(
             val_steps.append(step)
             val_flights.append(flights)
             val_rmse.append(rmse)
-            val_gains.append(np.asarray(gains_from_params(theta).stack()))
+            val_gains.append(np.asarray(gains_from_params(theta, init_gains).stack()))
             if rmse < best_val:
                 best_theta, best_val, best_step, bad, best_state = theta, rmse, step, 0, state
             else:
@@ -308,8 +332,8 @@ def optimise(
             break
     run_s = time.perf_counter() - t0
     return OptimiseResult(
-        gains=gains_from_params(best_theta),
-        final_gains=gains_from_params(theta),
+        gains=gains_from_params(best_theta, init_gains),
+        final_gains=gains_from_params(theta, init_gains),
         init_gains=init_gains,
         best_step=best_step,
         best_val_rmse=best_val,

@@ -38,6 +38,8 @@ MAP_FAMILY_MAPS = ("window", "slalom", "forest")
 SETTLE_S = 1.0
 #: s, the control period every built-in reference is sampled at.
 DT = 0.01
+#: s, the end stretch of a scenario's weighted samples that `make_scenario`'s tail_weight scores.
+TAIL_S = 2.0
 
 
 @jax.tree_util.register_dataclass
@@ -50,11 +52,14 @@ class Scenario:
       mask: (T,) weight of each sample in the tracking error (0 on padding).
       world: the obstacle world (NOT inflated; rollout inflates it by the robot), blocks padded
         to a common count so scenarios stack.
+      start_offset: (3,) m, where the flight starts relative to reference sample 0 (a hover
+        reference with an offset is a recovery; the flight's random offset comes on top).
     """
 
     reference: Reference
     mask: jax.Array
     world: World
+    start_offset: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,20 +69,26 @@ class ScenarioSet:
     Attributes:
       scenarios: Scenario with a leading (N,) axis on every leaf.
       names: (N,) a name per scenario.
+      speeds: (N,) m/s, each reference's peak speed when known (the envelope's bands), or None.
     """
 
     scenarios: Scenario
     names: tuple[str, ...]
+    speeds: tuple[float, ...] | None = None
 
     def __len__(self) -> int:
         return len(self.names)
+
+    def with_speeds(self, speeds) -> ScenarioSet:
+        return dataclasses.replace(self, speeds=tuple(float(s) for s in speeds))
 
     @property
     def num_samples(self) -> int:
         return int(self.scenarios.mask.shape[-1])
 
 
-def make_scenario(reference: Reference, world: World | None = None, duration=None):
+def make_scenario(reference: Reference, world: World | None = None, duration=None,
+                  start_offset=None, tail_weight: float = 1.0):  # fmt: skip
     """One unpadded scenario (host side).
 
     Args:
@@ -86,6 +97,9 @@ def make_scenario(reference: Reference, world: World | None = None, duration=Non
       duration: s, how long the reference moves: the reference is extended (holding its last
         position) to duration + SETTLE_S, and samples up to then weigh 1, later ones 0; None: the
         whole reference weighs 1.
+      start_offset: (3,) m, the flight's start relative to reference sample 0 (default 0).
+      tail_weight: the weight of the last TAIL_S of the weighted samples (1: as the rest): how
+        much settling on the end point counts against the motion before it.
     """
     if world is None:
         pts = np.asarray(reference.pos)
@@ -97,8 +111,11 @@ def make_scenario(reference: Reference, world: World | None = None, duration=Non
             reference = _fit_reference(reference, need)
     n = reference.num_samples
     t = np.arange(n) * DT
-    mask = np.ones(n, np.float32) if duration is None else (t <= duration + SETTLE_S + 1e-9)
-    return Scenario(reference, jnp.asarray(mask, jnp.float32), world)
+    end = t[-1] if duration is None else duration + SETTLE_S
+    mask = (t <= end + 1e-9) * np.where(t > end - TAIL_S + 1e-9, tail_weight, 1.0)
+    offset = jnp.zeros(3, jnp.float32) if start_offset is None else start_offset
+    return Scenario(reference, jnp.asarray(mask, jnp.float32), world,
+                    jnp.asarray(offset, jnp.float32))  # fmt: skip
 
 
 def _fit_length(x: jax.Array, steps: int, hold: bool) -> jax.Array:
@@ -130,6 +147,7 @@ def stack_scenarios(named: list[tuple[str, Scenario]], steps: int) -> ScenarioSe
             _fit_reference(s.reference, steps),
             _fit_length(s.mask, steps, False),
             pad_blocks(s.world, num_blocks),
+            s.start_offset,
         )
         for _, s in named
     ]
@@ -150,7 +168,9 @@ def cut_to(scenarios: ScenarioSet, steps: int) -> ScenarioSet:
         pos=fit(s.reference.pos, True), vel=fit(s.reference.vel, False),
         acc=fit(s.reference.acc, False), yaw=fit(s.reference.yaw, True),
     )  # fmt: skip
-    return ScenarioSet(Scenario(ref, fit(s.mask, False), s.world), scenarios.names)
+    return dataclasses.replace(
+        scenarios, scenarios=Scenario(ref, fit(s.mask, False), s.world, s.start_offset)
+    )
 
 
 def _times(duration: float, dt: float = DT) -> np.ndarray:
@@ -160,6 +180,25 @@ def _times(duration: float, dt: float = DT) -> np.ndarray:
 #: Segment capacity and sample-count floor of the compiled spline sampler (few shapes compile).
 _SPLINE_SEGMENTS = 8
 _SPLINE_SAMPLES = 1024
+
+
+@jax.jit
+def _evaluate(traj, times):
+    return spline.evaluate(traj, times)[:3]
+
+
+def sample_trajectory(traj: spline.Trajectory) -> tuple[Reference, float]:
+    """A trajectory sampled at DT from 0 to its end as a Reference (one compiled sampler per
+    segment count and power-of-two sample count, not an op-by-op evaluation). Returns
+    (Reference, duration s)."""
+    total = float(traj.duration)
+    t = _times(total)
+    size = max(_SPLINE_SAMPLES, 1 << (len(t) - 1).bit_length())
+    tt = np.full(size, total, np.float32)
+    tt[: len(t)] = t
+    pos, vel, acc = _evaluate(traj, jnp.asarray(tt))
+    k = len(t)
+    return make_reference(pos[:k], vel[:k], acc[:k]), total
 
 
 @jax.jit
@@ -285,9 +324,7 @@ def random_map_path(key, world: World, num_waypoints=4, v_max=1.2, a_max=1.0, ma
     refined = spline.refine(
         np.stack(path), world, spline.RefineConfig(v_max=v_max, a_max=a_max, margin=margin / 2)
     )
-    total = float(refined.trajectory.duration)
-    pos, vel, acc, _ = spline.evaluate(refined.trajectory, jnp.asarray(_times(total), jnp.float32))
-    return make_reference(pos, vel, acc), total
+    return sample_trajectory(refined.trajectory)
 
 
 def _map_world(split_index: int) -> tuple[str, World]:

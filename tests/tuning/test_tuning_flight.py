@@ -109,3 +109,41 @@ def test_config_refuses_bad_settings():
         tuning.FlightConfig(mass_range=1.5)
     with pytest.raises(InputError, match="margin"):
         tuning.RefineConfig(margin=-1.0)
+
+
+def test_the_constraint_term_is_zero_exactly_when_every_flight_beats_the_baseline():
+    """objective_value's constraint: zero iff every J <= J_b / (1 + margin); positive, and equal
+    to the weighted mean log excess, otherwise."""
+    objective = tuning.ObjectiveConfig(baseline_weight=2.0, baseline_margin=0.25)
+    base = jnp.asarray([1.0, 0.5, 0.2, 0.1])
+    plain = tuning.objective_value(0.5 * base, objective)  # without a baseline
+    assert float(tuning.objective_value(0.8 * base, objective, base)) == pytest.approx(
+        float(tuning.objective_value(0.8 * base, objective)), abs=1e-6
+    )  # 0.8 = 1 / 1.25: exactly on the boundary
+    np.testing.assert_allclose(tuning.objective_value(0.5 * base, objective, base), plain)
+    worse = (0.5 * base).at[2].set(0.3)  # one flight worse than its baseline, the rest better
+    value = tuning.objective_value(worse, objective, base)
+    excess = np.log(0.3 / 0.2) + np.log(1.25)
+    np.testing.assert_allclose(
+        value - tuning.objective_value(worse, objective), 2.0 * excess / 4, rtol=1e-5
+    )
+    margin0 = tuning.ObjectiveConfig(baseline_weight=1.0, baseline_margin=0.0)
+    equal = tuning.constraint_excess(base, base, margin0)
+    np.testing.assert_allclose(equal, 0.0, atol=1e-6)  # as good as the baseline: no penalty
+
+
+def test_the_loss_flies_the_baseline_on_the_same_flights(scenarios):
+    """With a baseline, the constraint compares each flight with the baseline gains flown on the
+    same scenario and conditions (computed independently here)."""
+    objective = dataclasses.replace(OBJECTIVE, baseline_weight=1.0, baseline_margin=0.0)
+    conds = jax.tree.map(lambda x: jnp.stack([x, x]), offset_conditions(STEPS))
+    report = control.Gains.report()
+    stiff = jax.tree.map(lambda g: 1.6 * g, report)
+    loss = jax.jit(tuning.make_gains_loss(FLIGHT, objective, STEPS, 0, baseline=report))
+    value, stats = loss(stiff, scenarios.scenarios, conds)
+    flight = jax.jit(tuning.make_flight(FLIGHT, OBJECTIVE, STEPS, 0))
+    pick = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    j_b = jnp.stack([flight(report, pick(scenarios.scenarios, i), pick(conds, i)).loss
+                     for i in range(2)])  # fmt: skip
+    expect = tuning.objective_value(stats.loss, objective, j_b)
+    np.testing.assert_allclose(value, expect, rtol=1e-5)
