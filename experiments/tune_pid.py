@@ -32,6 +32,17 @@ from p2a_jax.cli import add_output_options, guarded
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gains, none worse
+#: The settings this benchmark measures: plain gains scored on mean log RMSE over these gentle
+#: families, as issue 6 set them (the envelope's schedule and constraint: experiments/envelope.py).
+ISSUE6_CONFIG = tuning.TuneConfig(
+    objective=tuning.ObjectiveConfig(horizon=600, window=200, gain_margin=0.5,
+                                     baseline_weight=0.0),
+    optimiser=tuning.OptimiserConfig(val_conditions=8, select="rmse"),
+    refine=tuning.RefineConfig(horizontal_kp=(0.7, 0.85, 1.0), z_scale=(1.0, 1.25, 1.5),
+                               horizontal_kd=(1.0, 1.5, 2.0), integral=(1.0,),
+                               recovery_radius=0.0),
+    schedule=tuning.ScheduleConfig(variable=None),
+)  # fmt: skip
 
 
 def seed_splits(seed: int):
@@ -55,9 +66,9 @@ def _bar(label: str, total: int):
     """A tqdm bar and the optimiser's on_step callback that advances it."""
     bar = tqdm(total=total, desc=label, unit="step", leave=False)
 
-    def on_step(step, objective, val_rmse):
+    def on_step(step, objective, val_score):
         bar.update(1)
-        bar.set_postfix(loss=f"{objective:.3f}", val=f"{val_rmse:.4f}")
+        bar.set_postfix(loss=f"{objective:.3f}", val=f"{val_score:.4f}")
 
     return bar, on_step
 
@@ -72,10 +83,12 @@ def run_seed(seed: int, args):
         f"references built in {time.perf_counter() - t0:.1f} s: train {train.names}, "
         f"validation {val.names}, test {test.names}"
     )
-    config = tuning.TuneConfig(
-        objective=tuning.ObjectiveConfig(gain_margin=args.gain_margin),
-        optimiser=tuning.OptimiserConfig(steps=args.steps, batch=args.batch,
-                                         learning_rate=args.lr),
+    config = ISSUE6_CONFIG
+    config = dataclasses.replace(
+        config,
+        objective=dataclasses.replace(config.objective, gain_margin=args.gain_margin),
+        optimiser=dataclasses.replace(config.optimiser, steps=args.steps, batch=args.batch,
+                                      learning_rate=args.lr),
     )  # fmt: skip
     flight, objective, optimiser = config.flight, config.objective, config.optimiser
     key = jax.random.key(seed)
@@ -102,7 +115,7 @@ def run_seed(seed: int, args):
     grad = grads["gradient"]
     budget = grad.steps_run * optimiser.batch
     pick = None if refined.factors is None else list(refined.factors)
-    print(f"refinement: pick (kp_xy, z, kd_xy) {pick or 'none'}, {refined.flights} flights, "
+    print(f"refinement: pick (kp_xy, z, kd_xy, ki) {pick or 'none'}, {refined.flights} flights, "
           f"{t_ref:.1f} s")
 
     searches = {}
@@ -155,8 +168,8 @@ def run_seed(seed: int, args):
     methods["gradient + refinement"] = (refined.gains, used + refined.flights, wall + t_ref)
     for label, rs in searches.items():
         methods[label] = (rs.gains, rs.rollouts_used, rs.compile_s + rs.run_s)
-    # The shipped preset (Gains.tuned(), made by `p2a tune` with its defaults), on the same test.
-    methods["shipped preset"] = (control.Gains.tuned(), 0, 0.0)
+    # The shipped preset's stiff row alone (plain gains: Gains.tuned().row(0)), on the same test.
+    methods["shipped preset, row 0"] = (control.Gains.tuned().row(0), 0, 0.0)
     rows, per_ref = [], {}
     for name, (gains, used, wall) in methods.items():
         st = tuning.evaluate_gains(gains, test, test_conds, flight, objective)
@@ -191,7 +204,7 @@ def run_seed(seed: int, args):
     )
     reach_flights, reach_objective = {}, {}
     for (label, g), obj in zip(grads.items(), scores, strict=False):
-        reach = np.flatnonzero(g.val_rmse <= big_best)
+        reach = np.flatnonzero(g.val_score <= big_best)
         reach_flights[label] = int(g.val_rollouts[reach[0]]) if reach.size else None
         hit = np.flatnonzero(obj <= big_obj)
         reach_objective[label] = (int(g.val_rollouts[hit[0]]) if hit.size else None, obj)
@@ -236,7 +249,7 @@ def run_seed(seed: int, args):
         per_reference={k: v for k, v in per_ref.items()},
         test_names=test.names,
         gradient_val_flights={k: g.val_rollouts for k, g in grads.items()},
-        gradient_val_rmse={k: g.val_rmse for k, g in grads.items()},
+        gradient_val_rmse={k: g.val_score for k, g in grads.items()},
         gradient_loss={k: g.loss for k, g in grads.items()},
         search_best_val_rmse=big_best,
         search_best_objective=big_obj,
@@ -305,7 +318,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--lr", type=float, default=tuning.OptimiserConfig.learning_rate)
-    ap.add_argument("--gain-margin", type=float, default=tuning.ObjectiveConfig.gain_margin,
+    ap.add_argument("--gain-margin", type=float, default=ISSUE6_CONFIG.objective.gain_margin,
                     help="ObjectiveConfig.gain_margin (0: off)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -327,7 +340,7 @@ def main(argv=None) -> int:
             io.write_json(folder / "summary.json", summary)
             io.save_gains(folder / "gains_gradient.json", grad.gains)
             plotting.plot_tuning(
-                folder / "tuning.png", grad.loss, grad.val_steps, grad.val_rmse,
+                folder / "tuning.png", grad.loss, grad.val_steps, grad.val_score,
                 best_step=grad.best_step, search_rollouts=curve[0], search_rmse=curve[1],
                 batch=args.batch, title=f"gradient (Adam) vs random search: validation RMSE, "
                 f"seed {seed}",

@@ -79,9 +79,13 @@ class Gains:
         )
 
     @classmethod
-    def tuned(cls) -> Gains:
-        """The preset found by gradient-based tuning (`p2a tune`), shipped in presets.TUNED."""
-        return cls(**{name: _vec3(presets.TUNED[name]) for name in GAIN_NAMES})
+    def tuned(cls) -> GainSchedule:
+        """The shipped preset (`p2a fly`'s default), presets.TUNED: the two-row GainSchedule that
+        `p2a tune` finds with its default settings (stiff gains close to the reference, soft ones
+        far from it)."""
+        data = presets.TUNED
+        rows = [cls(**{n: _vec3(row[n]) for n in GAIN_NAMES}) for row in data["rows"]]
+        return GainSchedule.of(rows, data["knots"], data["variable"])
 
     def stack(self) -> jax.Array:
         """(..., 6, 3): rows in GAIN_NAMES order (for optimisers and tables); a batch of gain
@@ -229,6 +233,10 @@ class GainSchedule:
             return jax.tree_util.tree_map(lambda g: g[0], self.rows)
         w = self.weights(value)
         return jax.tree_util.tree_map(lambda g: jnp.tensordot(w, g, axes=1), self.rows)
+
+    def row(self, r: int) -> Gains:
+        """Row r's Gains (what the schedule flies at knots[r])."""
+        return jax.tree_util.tree_map(lambda g: g[r], self.rows)
 
     def stack(self) -> jax.Array:
         """(R, 6, 3): the rows in Gains.stack layout."""

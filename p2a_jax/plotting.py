@@ -207,25 +207,29 @@ def plot_tuning(
     path: str | Path,
     loss,
     val_steps,
-    val_rmse,
+    val_score,
     best_step: int | None = None,
     search_rollouts=None,
     search_rmse=None,
     batch: int | None = None,
     title: str = "",
-    refined_rmse: float | None = None,
+    refined_score: float | None = None,
+    select: str = "rmse",
 ) -> None:
-    """Tuning curves: the training objective per step (left) and the validation RMSE (right),
+    """Tuning curves: the training objective per step (left) and the validation score (right),
     against optimiser steps or, given `batch`, flights used; optionally a random search's
     best-so-far RMSE against its flights used on the right panel.
 
     Args:
       loss: (S,) training objective per step.
-      val_steps: (V,) steps at which validation ran; val_rmse: (V,) m.
+      val_steps: (V,) steps at which validation ran; val_score: (V,) the validation score.
       best_step: the step whose gains were kept (marked).
       search_rollouts, search_rmse: (K,) flights used and RMSE (m) of a random search, or None.
       batch: flights per step (x axis in flights when given).
-      refined_rmse: m, the validation RMSE after refinement (refine.py; a dashed line), or None.
+      refined_score: the validation score after refinement (gain_refine.py; a dashed line), or
+        None.
+      select: what the score is (OptimiserConfig.select): "rmse" (m, a log axis) or "ratio" (the
+        mean log of RMSE over the report's plus one per violation, a linear axis).
     """
     loss = np.asarray(loss)
     scale = 1 if batch is None else batch
@@ -235,18 +239,21 @@ def plot_tuning(
     ax0.set_xlabel(unit)
     ax0.set_ylabel("training objective")
     ax0.set_title("training")
-    ax1.plot(scale * np.asarray(val_steps), val_rmse, "o-", ms=3, label="gradient (validation)")
+    ax1.plot(scale * np.asarray(val_steps), val_score, "o-", ms=3, label="gradient (validation)")
     if best_step is not None:
         i = int(np.flatnonzero(np.asarray(val_steps) == best_step)[0])
-        ax1.plot(scale * best_step, np.asarray(val_rmse)[i], "r*", ms=12, label="kept")
-    if refined_rmse is not None:
-        ax1.axhline(refined_rmse, color="g", ls="--", lw=1, label="after refinement")
+        ax1.plot(scale * best_step, np.asarray(val_score)[i], "r*", ms=12, label="kept")
+    if refined_score is not None:
+        ax1.axhline(refined_score, color="g", ls="--", lw=1, label="after refinement")
     if search_rollouts is not None:
         ax1.step(search_rollouts, search_rmse, where="post", label="random search (best so far)")
         ax1.set_xscale("log")
-    ax1.set_yscale("log")
+    if select == "rmse":
+        ax1.set_yscale("log")
+        ax1.set_ylabel("position RMSE [m]")
+    else:
+        ax1.set_ylabel("mean log(RMSE / report's) + violations")
     ax1.set_xlabel(unit)
-    ax1.set_ylabel("position RMSE [m]")
     ax1.set_title("held-out validation")
     ax1.legend()
     ax1.grid(True, which="both", alpha=0.3)
@@ -362,6 +369,45 @@ def plot_recovery(path: str | Path, radii, fractions: dict, tradeoff=None, title
         ax.legend()
         ax.set_title("accuracy vs region of attraction")
     fig.suptitle(title)
+    save(fig, path)
+
+
+def plot_pareto(path: str | Path, points: list[dict], title: str = "") -> None:
+    """Accuracy against region of attraction: one point per gain set (x: least hover-recovery
+    radius over directions, m; y: median test RMSE improvement over the report's gains), the
+    non-dominated ones joined (the Pareto front, dominated ones grey), the shipped point marked.
+
+    Args:
+      points: [{"label", "recovery_m", "median_ratio", "shipped": bool}, ...].
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    rec = np.asarray([p["recovery_m"] for p in points], np.float64)
+    acc = np.asarray([p["median_ratio"] for p in points], np.float64)
+    front = [i for i in range(len(points))
+             if not np.any((rec >= rec[i]) & (acc >= acc[i]) & ((rec > rec[i]) | (acc > acc[i])))]
+    front.sort(key=lambda i: rec[i])
+    ax.plot(rec[front], acc[front], "-", color="0.6", lw=1, label="Pareto front", zorder=1)
+    stacked: dict[tuple, int] = {}  # labels of crowded points go one under the other
+    for i in np.argsort(-acc):
+        p, on_front = points[i], i in front
+        if p["shipped"]:
+            style = dict(marker="*", s=160, color="tab:red", zorder=3)
+        else:
+            style = dict(marker="o", s=30, zorder=2,
+                         color="tab:blue" if on_front else "0.65")  # fmt: skip
+        ax.scatter(p["recovery_m"], p["median_ratio"], **style)
+        near = (round(float(rec[i]), 2), round(float(acc[i]), 1))  # points that crowd a label
+        row = stacked.get(near, 0)
+        stacked[near] = row + 1
+        ax.annotate(p["label"], (p["recovery_m"], p["median_ratio"]), fontsize=7,
+                    color="black" if on_front else "0.45", xytext=(-4, 5 - 10 * row),
+                    textcoords="offset points", ha="right")  # fmt: skip
+    ax.margins(x=0.2)
+    ax.set_xlabel("least hover-recovery radius over 14 directions [m]")
+    ax.set_ylabel("median x lower test RMSE than the report's")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower left")
+    ax.set_title(title or "accuracy vs region of attraction (shipped: star)")
     save(fig, path)
 
 

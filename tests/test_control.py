@@ -185,7 +185,7 @@ def test_the_one_row_schedule_is_the_plain_gains():
     """A one-row table flies exactly as its gains (every step, bit for bit)."""
     from p2a_jax import rollout as ro
 
-    gains = _scaled(control.Gains.tuned(), 1.1)
+    gains = _scaled(control.Gains.tuned().row(0), 1.1)
     steps = 80
     t = 0.01 * np.arange(steps)
     ref = ro.make_reference(np.stack([0.3 * t, 0 * t, 1 + 0 * t], 1))
@@ -221,7 +221,7 @@ def test_schedule_weights_blend_neighbouring_rows_smoothly():
 
 
 def test_schedules_scale_their_rows_and_refuse_bad_tables():
-    rows = [control.Gains.report(), control.Gains.tuned()]
+    rows = [control.Gains.report(), control.Gains.tuned().row(0)]
     table = control.GainSchedule.of(rows, [0.0, 0.6], "tracking")
     scaled = control.scale_gains(table, 1.5)
     np.testing.assert_allclose(scaled.stack(), 1.5 * np.asarray(table.stack()), rtol=1e-6)

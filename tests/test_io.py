@@ -263,13 +263,18 @@ def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
 
 
 
-def test_the_tuned_preset_is_the_shipped_table():
+def test_the_tuned_presets_are_the_shipped_tables():
+    def as_float32(table):
+        return {k: [float(np.float32(v)) for v in vals] for k, vals in table.items()}
+
     tuned = control.Gains.tuned().to_dict()
-    assert tuned == {k: [float(np.float32(v)) for v in vals] for k, vals in presets.TUNED.items()}
+    assert tuned["variable"] == presets.TUNED["variable"]
+    assert tuned["knots"] == [float(np.float32(k)) for k in presets.TUNED["knots"]]
+    assert tuned["rows"] == [as_float32(row) for row in presets.TUNED["rows"]]
 
 
 def test_a_gain_schedule_round_trips_through_json(tmp_path):
-    rows = [control.Gains.report(), control.Gains.tuned()]
+    rows = [control.Gains.report(), control.Gains.tuned().row(0)]
     table = control.GainSchedule.of(rows, [0.0, 0.6], "tracking")
     path = tmp_path / "schedule.json"
     io.save_gains(path, table)

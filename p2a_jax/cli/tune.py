@@ -21,6 +21,8 @@ from p2a_jax.cli.common import (
     say,
     seed_type,
 )
+from p2a_jax.errors import InputError
+from p2a_jax.tuning import envelope
 
 
 def reference_items(names):
@@ -42,20 +44,67 @@ def course_helix():
     return ro.reference_from_course(course), course.duration
 
 
+#: The --references value for the whole flight envelope (tuning.envelope's splits).
+ENVELOPE = "envelope"
+
+
+def _knots(texts) -> list[float]:
+    try:
+        return [float(t) for t in texts]
+    except ValueError:
+        raise InputError(f"--schedule knots {' '.join(texts)} must be numbers") from None
+
+
+def gain_lines(gains) -> list[str]:
+    """The gains as printable lines: one "name  x y z" line per gain, under a "row r at knot k"
+    heading per row for a schedule."""
+    if isinstance(gains, control.GainSchedule):
+        rows = list(np.asarray(gains.stack()))
+        heads = [f"  row {r} at {gains.variable} = {k:g}" for r, k in
+                 enumerate(np.asarray(gains.knots))]  # fmt: skip
+    else:
+        rows, heads = [np.asarray(gains.stack())], [None]
+    lines = []
+    for head, row in zip(heads, rows, strict=True):
+        if head is not None:
+            lines.append(head)
+        for name, values in zip(control.GAIN_NAMES, row, strict=True):
+            lines.append(f"  {name:7s} " + " ".join(f"{v:7.3f}" for v in values))
+    return lines
+
+
 def run(args) -> int:
     start = time.perf_counter()
+    variable, *knots = args.schedule
     config = tuning.TuneConfig(
         objective=tuning.ObjectiveConfig(
-            horizon=args.horizon, window=args.window, gain_margin=args.gain_margin
+            horizon=args.horizon, window=args.window, gain_margin=args.gain_margin,
+            baseline_weight=args.baseline_weight,
         ),
-        optimiser=tuning.OptimiserConfig(steps=args.steps, batch=args.batch, learning_rate=args.lr),
-        refine=tuning.RefineConfig(enabled=not args.no_refine, margin=args.refine_margin),
-    )
+        optimiser=tuning.OptimiserConfig(
+            steps=args.steps, batch=args.batch, learning_rate=args.lr
+        ),
+        refine=tuning.RefineConfig(
+            enabled=not args.no_refine, margin=args.refine_margin,
+            recovery_radius=args.recovery_radius,
+        ),
+        schedule=tuning.ScheduleConfig(
+            variable=None if variable == "none" else variable,
+            knots=tuple(_knots(knots)) if variable != "none" else (),
+        ),
+    )  # fmt: skip
     init = io.resolve_gains(args.init)
-    validation = None if args.validation is None else reference_items(args.validation)
-    train, held = tuning.reference_sets(
-        reference_items(args.references), validation, args.seed, course_helix()
-    )
+    if args.references == [ENVELOPE]:
+        if args.validation is not None:
+            raise InputError("--validation goes with named --references, not the envelope")
+        train, held = envelope.envelope_sets(args.seed, args.horizon, ("train", "validation"))
+    elif ENVELOPE in args.references:
+        raise InputError(f"--references {ENVELOPE} stands alone (it is a whole reference set)")
+    else:
+        validation = None if args.validation is None else reference_items(args.validation)
+        train, held = tuning.reference_sets(
+            reference_items(args.references), validation, args.seed, course_helix()
+        )
     say(
         f"tune       {len(train)} training references ({', '.join(train.names)}), {len(held)} "
         f"held-out ({', '.join(held.names)}); references built in "
@@ -64,10 +113,10 @@ def run(args) -> int:
     bar = None if args.no_progress else tqdm(total=args.steps, desc="tune", unit="step",
                                              leave=False)  # fmt: skip
 
-    def on_step(step, objective, val_rmse):
+    def on_step(step, objective, val_score):
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{objective:.3f}", val=f"{val_rmse:.4f}")
+            bar.set_postfix(loss=f"{objective:.3f}", val=f"{val_score:.4f}")
 
     try:
         result = tuning.tune(train, held, init, args.seed, config, progress=say, on_step=on_step)
@@ -75,17 +124,16 @@ def run(args) -> int:
         if bar is not None:
             bar.close()
     summary = {"init": args.init, **result.summary(), "total_s": time.perf_counter() - start}
-    grad = result.gradient
+    grad, select = result.gradient, config.optimiser.select
     with run_folder(args) as out:
         io.save_gains(out / "gains.json", result.gains)
         io.write_json(out / "tuning.json", summary)
         refined = result.refined
         plotting.plot_tuning(
-            out / "tuning.png", grad.loss, grad.val_steps, grad.val_rmse,
+            out / "tuning.png", grad.loss, grad.val_steps, grad.val_score,
             best_step=grad.best_step, batch=config.optimiser.batch,
-            refined_rmse=None if refined is None or refined.index < 0
-            else float(refined.val_rmse[refined.index].mean()),
-            title=f"p2a tune: {', '.join(train.names)}",
+            refined_score=None if refined is None else refined.selection_score(select),
+            title=f"p2a tune: {', '.join(train.names)}", select=select,
         )  # fmt: skip
     say(
         f"{'reference':14s} {'set':10s} {'before [m]':>10s} {'gradient':>10s} {'after [m]':>10s} "
@@ -95,8 +143,8 @@ def run(args) -> int:
         for name, row in result.rmse[label].items():
             b, g, a = row["rmse_before_m"], row["rmse_gradient_m"], row["rmse_after_m"]
             say(f"{name:14s} {label:10s} {b:10.4f} {g:10.4f} {a:10.4f} {b / max(a, 1e-12):6.2f}")
-    for name, row in zip(control.GAIN_NAMES, np.asarray(result.gains.stack()), strict=True):
-        say(f"  {name:7s} " + " ".join(f"{v:7.3f}" for v in row))
+    for line in gain_lines(result.gains):
+        say(line)
     say(
         f"done       best step {grad.best_step}; wrote {args.out}/ (gains.json, tuning.json, "
         f"tuning.png) in {time.perf_counter() - start:.1f} s"
@@ -109,9 +157,18 @@ def add(sub) -> None:
         "tune", help="tune the 18 PID gains by gradient descent through the simulator (optax)"
     )
     p.add_argument(
-        "--references", nargs="+", default=list(tuning.DEFAULT_REFERENCES), metavar="REF",
-        help=f"training references: built-in families ({' '.join(tuning.FAMILIES)}) or course "
-        f"CSV files (default: {' '.join(tuning.DEFAULT_REFERENCES)})",
+        "--references", nargs="+", default=[ENVELOPE], metavar="REF",
+        help=f"training references: {ENVELOPE} (the default: the flight envelope's training and "
+        f"validation splits), or built-in families ({' '.join(tuning.FAMILIES)}) and course "
+        "CSV files",
+    )  # fmt: skip
+    p.add_argument(
+        "--schedule", nargs="+", metavar="VAR", default=[
+            tuning.ScheduleConfig.variable, *map(str, tuning.ScheduleConfig.knots)],
+        help="the gain schedule tuned: a variable "
+        f"({', '.join(control.SCHEDULE_VARIABLES)}) and its knots, or none for plain gains "
+        f"(default {tuning.ScheduleConfig.variable} "
+        f"{' '.join(map(str, tuning.ScheduleConfig.knots))})",
     )  # fmt: skip
     p.add_argument(
         "--validation", nargs="+", metavar="REF",
@@ -122,16 +179,28 @@ def add(sub) -> None:
     )
     p.add_argument("--batch", type=int_at_least(1), default=16, help="flights per step (16)")
     p.add_argument(
-        "--horizon", type=int_at_least(1), default=600, help="control steps per flight (600)"
-    )
+        "--horizon", type=int_at_least(1), default=tuning.ObjectiveConfig.horizon,
+        help=f"control steps per flight ({tuning.ObjectiveConfig.horizon})",
+    )  # fmt: skip
     p.add_argument(
-        "--window", type=int_at_least(0), default=200, help="truncated-BPTT window (200)"
-    )
+        "--window", type=int_at_least(0), default=tuning.ObjectiveConfig.window,
+        help=f"truncated-BPTT window ({tuning.ObjectiveConfig.window})",
+    )  # fmt: skip
     p.add_argument("--lr", type=positive, default=0.015, help="Adam learning rate (0.015)")
     p.add_argument(
-        "--gain-margin", type=float_in(0.0, 10.0), default=0.5,
+        "--gain-margin", type=float_in(0.0, 10.0), default=tuning.ObjectiveConfig.gain_margin,
         help="fly every other training flight with the gains (1 + this) times higher "
-        "(default 0.5; 0: off)",
+        f"(default {tuning.ObjectiveConfig.gain_margin:g}; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--baseline-weight", type=non_negative, default=tuning.ObjectiveConfig.baseline_weight,
+        help="weight of the constraint that every training flight beat the --init gains "
+        f"(default {tuning.ObjectiveConfig.baseline_weight:g}; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--recovery-radius", type=non_negative, default=tuning.RefineConfig.recovery_radius,
+        help="the refinement keeps only gains that recover hover from this offset, m "
+        f"(default {tuning.RefineConfig.recovery_radius:g}; 0: not checked)",
     )  # fmt: skip
     p.add_argument(
         "--refine-margin", type=non_negative, default=0.2,

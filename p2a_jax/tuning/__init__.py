@@ -7,6 +7,7 @@ structured refinement, all flying through rollout's one flight step.
     optimise    Adam and L-BFGS as (init, step) pairs, and the driver with early stopping
     search      the random search at a fixed flight budget
     gain_refine the structured refinement picked on validation
+    envelope    the flight envelope: references from hovers to 3 m/s corners, three splits
     pipeline    `tune`: the whole `p2a tune` job
 """
 
@@ -15,8 +16,10 @@ from p2a_jax.tuning.config import (
     ObjectiveConfig,
     OptimiserConfig,
     RefineConfig,
+    ScheduleConfig,
     TuneConfig,
 )
+from p2a_jax.tuning.envelope import build_envelope, envelope_sets
 from p2a_jax.tuning.flight import (
     Conditions,
     FlightStats,
@@ -25,6 +28,7 @@ from p2a_jax.tuning.flight import (
     evaluate_gains,
     flat_flights,
     gains_from_params,
+    gains_from_stack,
     make_batch_loss,
     make_evaluator,
     make_flight,
@@ -76,13 +80,14 @@ from p2a_jax.tuning.search import (
 __all__ = [
     "DEFAULT_REFERENCES", "FAMILIES", "LADDER", "Conditions", "FlightConfig", "FlightStats",
     "Method", "ObjectiveConfig", "OptimiserConfig", "OptimiseResult", "RandomSearchConfig",
-    "RandomSearchResult", "RefineConfig", "RefineResult", "Scenario", "ScenarioSet", "StepInfo",
-    "TuneConfig", "TuneResult", "adam", "build_references", "constant_acceleration",
-    "constraint_excess", "cut_to", "draw_conditions", "evaluate_gains", "flat_flights",
-    "gains_from_params", "grid_factors", "helix", "hover", "lbfgs", "line", "make_batch_loss",
-    "make_evaluator", "make_flight", "make_gains_loss", "make_scenario", "nominal_conditions",
-    "objective_value", "optimise", "params_from_gains", "per_reference_rmse", "random_map_path",
-    "random_search", "random_spline", "reference_sets", "refine", "refine_grid",
-    "sample_candidates", "sample_conditions", "score_candidates", "stack_scenarios", "tune",
-    "validation_conditions", "validation_draws",
+    "RandomSearchResult", "RefineConfig", "RefineResult", "Scenario", "ScenarioSet",
+    "ScheduleConfig", "StepInfo", "TuneConfig", "TuneResult", "adam", "build_envelope",
+    "build_references", "constant_acceleration", "constraint_excess", "cut_to", "draw_conditions",
+    "envelope_sets", "evaluate_gains", "flat_flights", "gains_from_params", "gains_from_stack",
+    "grid_factors", "helix", "hover", "lbfgs", "line", "make_batch_loss", "make_evaluator",
+    "make_flight", "make_gains_loss", "make_scenario", "nominal_conditions", "objective_value",
+    "optimise", "params_from_gains", "per_reference_rmse", "random_map_path", "random_search",
+    "random_spline", "reference_sets", "refine", "refine_grid", "sample_candidates",
+    "sample_conditions", "score_candidates", "stack_scenarios", "tune", "validation_conditions",
+    "validation_draws",
 ]  # fmt: skip

@@ -5,13 +5,18 @@
 * ObjectiveConfig: how flights are scored (horizon, gradient window, loss weights, gain margin).
 * OptimiserConfig: the search (method, steps, step size, batch, validation and early stopping).
 * RefineConfig: the structured refinement after the gradient (gain_refine.py).
-* TuneConfig: the four together, what `tuning.tune` (the `p2a tune` pipeline) takes.
+* ScheduleConfig: the gain schedule tuned (control.GainSchedule), or plain gains.
+* TuneConfig: all of them together, what `tuning.tune` (the `p2a tune` pipeline) takes.
+
+The defaults tune a two-row schedule over the flight envelope (tuning.envelope) against the
+report's gains; the figures behind each default are in docs/tuning.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+from p2a_jax import control
 from p2a_jax.errors import InputError
 
 
@@ -82,15 +87,15 @@ class ObjectiveConfig:
       baseline_margin: how much better than the baseline each flight is asked to be.
     """
 
-    horizon: int = 600
-    window: int = 200
+    horizon: int = 900
+    window: int = 300
     loss: str = "log"
     vel_weight: float = 0.05
     sat_weight: float = 0.1
     clear_weight: float = 100.0
     clear_margin: float = 0.05
-    gain_margin: float = 0.5
-    baseline_weight: float = 0.0
+    gain_margin: float = 0.25
+    baseline_weight: float = 1.0
     baseline_margin: float = 0.25
 
     def __post_init__(self):
@@ -121,8 +126,9 @@ class OptimiserConfig:
       batch: flights per Adam step (references cycled, conditions drawn afresh each step); for
         L-BFGS, max(1, batch // N) fixed conditions per training scenario.
       clip_norm: Adam: global-norm clip of the gradient.
-      rollback: Adam: when a validation RMSE exceeds `rollback` times the best so far, return to
-        the best-validated gains and optimiser state and halve the step (0: off).
+      rollback: Adam: when a validation RMSE exceeds `rollback` times the best so far (for
+        "ratio", when the mean log ratio exceeds the best by log(rollback)), return to the
+        best-validated gains and optimiser state and halve the step (0: off).
       zero_gain: the value a gain that is exactly 0 starts from (gains are exp(theta)).
       val_every: validate every this many steps (and before the first).
       patience: stop after this many validations without improvement (0: never stop early).
@@ -141,8 +147,8 @@ class OptimiserConfig:
     zero_gain: float = 0.05
     val_every: int = 5
     patience: int = 6
-    val_conditions: int = 8
-    select: str = "rmse"
+    val_conditions: int = 4
+    select: str = "ratio"
 
     def __post_init__(self):
         if self.select not in ("rmse", "ratio"):
@@ -174,20 +180,59 @@ class RefineConfig:
       horizontal_kp: factors on the x / y position kp.
       z_scale: factors on the z position and velocity kp.
       horizontal_kd: factors on the x / y position kd.
+      integral: factors on both loops' integral gains (ki).
+      recovery_radius: m, a candidate qualifies only if hover recovers from offsets up to this in
+        every direction (recovery.recovery; 0: not checked).
     """
 
     enabled: bool = True
     margin: float = 0.2
     horizontal_kp: tuple[float, ...] = (0.7, 0.85, 1.0)
-    z_scale: tuple[float, ...] = (1.0, 1.25, 1.5)
-    horizontal_kd: tuple[float, ...] = (1.0, 1.5, 2.0)
+    z_scale: tuple[float, ...] = (1.0, 1.25)
+    horizontal_kd: tuple[float, ...] = (1.0, 1.5)
+    integral: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)
+    recovery_radius: float = 2.0
 
     def __post_init__(self):
         if not self.margin >= 0:
             raise InputError(f"refine: margin {self.margin}; use >= 0")
+        if not self.recovery_radius >= 0:
+            raise InputError(f"refine: recovery_radius {self.recovery_radius}; use >= 0")
         factors = self.horizontal_kp + self.z_scale + self.horizontal_kd
+        if not all(f >= 0 for f in self.integral) or not self.integral:
+            raise InputError("refine: the integral factors must be >= 0")
         if not factors or not all(f > 0 for f in factors):
             raise InputError("refine: every grid factor must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    """The gain schedule `tuning.tune` searches (control.GainSchedule), every row starting at the
+    initial gains.
+
+    Attributes:
+      variable: the scheduling variable (control.SCHEDULE_VARIABLES), or None for plain gains.
+      knots: its values where each row applies (the first row at the first knot).
+    """
+
+    variable: str | None = "tracking"
+    knots: tuple[float, ...] = (0.0, 0.6)
+
+    def __post_init__(self):
+        if self.variable is None:
+            return
+        if self.variable not in control.SCHEDULE_VARIABLES:
+            raise InputError(f"tuning: schedule variable {self.variable!r}; use one of "
+                             f"{', '.join(control.SCHEDULE_VARIABLES)} or none")  # fmt: skip
+        k = self.knots
+        if len(k) < 2 or any(k[i + 1] <= k[i] for i in range(len(k) - 1)):
+            raise InputError(f"tuning: schedule knots {k} must be 2 or more, ascending")
+
+    def start(self, gains):
+        """The schedule to start from: every row `gains` (plain gains when variable is None)."""
+        if self.variable is None:
+            return gains
+        return control.GainSchedule.of([gains] * len(self.knots), self.knots, self.variable)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,3 +243,4 @@ class TuneConfig:
     objective: ObjectiveConfig = ObjectiveConfig()
     optimiser: OptimiserConfig = OptimiserConfig()
     refine: RefineConfig = RefineConfig()
+    schedule: ScheduleConfig = ScheduleConfig()

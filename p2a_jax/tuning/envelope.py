@@ -219,30 +219,35 @@ def _open_waypoints(rng: np.random.Generator, speed: float, count: int) -> np.nd
 
 def _map_waypoints(key, world: World, speed: float, count: int, margin: float) -> np.ndarray:
     """Free waypoints of `world` at `margin`, each within about _hop(speed) m of the previous one
-    with a free straight segment between them (the first of 64 candidates that qualify)."""
+    with a free straight segment between them (the first of 64 candidates that qualify). A start
+    in a pocket with no free hop is drawn again (up to 16 times, from keys folded from `key`)."""
     cspace = inflate(world, margin=margin)
-    keys = jax.random.split(key, count)
-    pts, ok = geometry.sample_free(cspace, keys[0], 1)
-    if not bool(ok[0]):
-        raise InputError("tuning: found no free point in the map for an envelope reference")
-    path = [np.asarray(pts[0])]
     hop = _hop(speed)
-    for k in keys[1:]:
-        k_dir, k_len = jax.random.split(k)
-        d = np.asarray(jax.random.normal(k_dir, (64, 3))) * np.array([1.0, 1.0, 0.35])
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        d *= hop * np.asarray(jax.random.uniform(k_len, (64, 1), minval=0.6, maxval=1.3))
-        cand = jnp.asarray(path[-1][None] + d, jnp.float32)
-        prev = jnp.broadcast_to(jnp.asarray(path[-1], jnp.float32), cand.shape)
-        free = np.asarray(geometry.points_free(cand, cspace)) & np.asarray(
-            geometry.segments_free(prev, cand, cspace)
-        )
-        good = np.flatnonzero(free)
-        if good.size:
-            path.append(np.asarray(cand[good[0]]))
-    if len(path) < 2:
-        raise InputError("tuning: no free hop from an envelope reference's start; other seed")
-    return np.stack(path)
+    for attempt in range(16):
+        keys = jax.random.split(key if attempt == 0 else jax.random.fold_in(key, attempt), count)
+        pts, ok = geometry.sample_free(cspace, keys[0], 1)
+        if not bool(ok[0]):
+            continue
+        path = [np.asarray(pts[0])]
+        for k in keys[1:]:
+            k_dir, k_len = jax.random.split(k)
+            d = np.asarray(jax.random.normal(k_dir, (64, 3))) * np.array([1.0, 1.0, 0.35])
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            d *= hop * np.asarray(jax.random.uniform(k_len, (64, 1), minval=0.6, maxval=1.3))
+            cand = jnp.asarray(path[-1][None] + d, jnp.float32)
+            prev = jnp.broadcast_to(jnp.asarray(path[-1], jnp.float32), cand.shape)
+            free = np.asarray(geometry.points_free(cand, cspace)) & np.asarray(
+                geometry.segments_free(prev, cand, cspace)
+            )
+            good = np.flatnonzero(free)
+            if good.size:
+                path.append(np.asarray(cand[good[0]]))
+        if len(path) >= 2:
+            return np.stack(path)
+    raise InputError(
+        f"tuning: found no free start with a free {hop:.1f} m hop in the map for an envelope "
+        f"reference in 16 draws (is the map nearly full at a {margin:g} m margin?)"
+    )
 
 
 def _refined_reference(waypoints, world: World, method: str, v_max: float, a_max: float):
@@ -367,11 +372,13 @@ def build_envelope(split: str = "train", seed: int = 0, tail_weight: float | Non
     return out
 
 
-def envelope_sets(seed: int = 0, steps: int = ENVELOPE_HORIZON) -> tuple[ScenarioSet, ...]:
-    """(train, validation, test) ScenarioSets of the envelope, each padded to `steps` samples,
-    with each scenario's peak speed in ScenarioSet.speeds."""
+def envelope_sets(
+    seed: int = 0, steps: int = ENVELOPE_HORIZON, splits=SPLITS
+) -> tuple[ScenarioSet, ...]:
+    """The envelope's ScenarioSets, one per split in `splits` (default train, validation, test),
+    each padded to `steps` samples, with each scenario's peak speed in ScenarioSet.speeds."""
     sets = []
-    for split in SPLITS:
+    for split in splits:
         items = build_envelope(split, seed)
         stacked = stack_scenarios([(name, scen) for name, _, scen in items], steps)
         sets.append(stacked.with_speeds([speed for _, speed, _ in items]))

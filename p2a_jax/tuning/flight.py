@@ -351,27 +351,37 @@ def evaluate_gains(
     return jax.tree_util.tree_map(np.asarray, stats)
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted_per_reference(config: FlightConfig, objective: ObjectiveConfig, steps: int):
+def gains_from_stack(stack, like=None):
+    """Gains from a (6, 3) stack, or a GainSchedule like `like` from its (R, 6, 3) rows."""
+    rows = control.Gains.unstack(stack)
+    return rows if like is None else dataclasses.replace(like, rows=rows)
+
+
+def _per_reference(config: FlightConfig, objective: ObjectiveConfig, steps: int):
     evaluate = make_evaluator(config, objective, steps)
 
-    def per_reference(stacks, scenarios, conditions):
+    def per_reference(stacks, scenarios, conditions, like):
         def rmse(s):
-            return evaluate(control.Gains.unstack(s), scenarios, conditions).pos_rmse
+            return evaluate(gains_from_stack(s, like), scenarios, conditions).pos_rmse
 
         return jax.vmap(rmse)(stacks).mean(axis=-1)
 
     return jax.jit(per_reference, compiler_options=rollout.compiler_options())
 
 
+_jitted_per_reference = functools.lru_cache(maxsize=8)(_per_reference)
+
+
 def per_reference_rmse(
     stacks, scenarios: ScenarioSet, conditions: Conditions,
     config: FlightConfig = FlightConfig(), objective: ObjectiveConfig = ObjectiveConfig(),
+    like=None,
 ) -> np.ndarray:  # fmt: skip
-    """(K, N) m: the position RMSE of each of K gain sets (stacks (K, 6, 3), Gains.stack layout)
-    on each scenario (N,), averaged over its conditions (N, C); one compiled call per shape."""
+    """(K, N) m: the position RMSE of each of K gain sets on each scenario (N,), averaged over its
+    conditions (N, C); one compiled call per shape. stacks: (K, 6, 3) Gains.stack layout, or
+    (K, R, 6, 3) rows of GainSchedules with the knots and variable of `like`."""
     fn = _jitted_per_reference(config, objective, scenarios.num_samples)
-    return np.asarray(fn(jnp.asarray(stacks), scenarios.scenarios, conditions))
+    return np.asarray(fn(jnp.asarray(stacks), scenarios.scenarios, conditions, like))
 
 
 def validation_conditions(key, config: FlightConfig, count: int, validation: ScenarioSet):

@@ -149,12 +149,12 @@ class OptimiseResult:
       final_gains: the gains after the last step run.
       init_gains: the gains the search started from.
       best_step: optimiser step of `gains` (0: the initial gains).
-      best_val_rmse: the validation score of `gains`: the mean position RMSE (m), or the "ratio"
+      best_val_score: the validation score of `gains`: the mean position RMSE (m), or the "ratio"
         score (OptimiserConfig.select, `selection_score`).
       loss: (S,) training objective per step run.
       grad_norm: (S,) gradient global norm per step (before clipping).
       val_steps: (V,) steps at which validation ran (0 = before the first).
-      val_rmse: (V,) the validation score there.
+      val_score: (V,) the validation score there.
       val_rollouts: (V,) training flights used by then.
       val_gains: (V, 6, 3) or (V, R, 6, 3) the gains validated there (Gains.stack layout).
       val_draws: the fixed (N, C) condition draws validation flew under (a later stage that
@@ -172,11 +172,11 @@ class OptimiseResult:
     final_gains: control.Gains
     init_gains: control.Gains
     best_step: int
-    best_val_rmse: float
+    best_val_score: float
     loss: np.ndarray
     grad_norm: np.ndarray
     val_steps: np.ndarray
-    val_rmse: np.ndarray
+    val_score: np.ndarray
     val_rollouts: np.ndarray
     val_gains: np.ndarray
     val_draws: Conditions
@@ -196,6 +196,15 @@ def selection_score(stats, base_rmse) -> jax.Array:
     rmse = jnp.mean(stats.pos_rmse, axis=1)
     violations = (rmse > base_rmse) | jnp.any(stats.diverged, axis=1)
     return jnp.mean(jnp.log(rmse / base_rmse)) + jnp.sum(violations.astype(rmse.dtype))
+
+
+def _regressed(score: float, best: float, config: OptimiserConfig) -> bool:
+    """Whether a validation score is worse than the best by more than the rollback factor: an
+    RMSE above rollback x the best, or a "ratio" score (a mean log ratio) above the best plus
+    log(rollback)."""
+    if config.select == "ratio":
+        return score > best + float(np.log(config.rollback))
+    return score > config.rollback * best
 
 
 def validation_draws(key, flight: FlightConfig, config: OptimiserConfig, validation: ScenarioSet):
@@ -236,7 +245,7 @@ def optimise(
 
     Validation flies every validation scenario under config.val_conditions fixed conditions, over
     its whole length, every config.val_every steps and before the first; `patience` validations
-    without a lower mean position RMSE end the run.
+    without a lower score (config.select) end the run.
 
     Args:
       train: training scenarios (cut or padded to objective.horizon here).
@@ -275,7 +284,7 @@ def optimise(
         fly = jax.jit(evaluate, compiler_options=rollout.compiler_options())
         base_rmse = jnp.mean(fly(baseline, validation.scenarios, val_conds, inner).pos_rmse, 1)
 
-    def val_rmse_fn(theta, scenarios, conds):
+    def val_score_fn(theta, scenarios, conds):
         gains = gains_from_params(theta, init_gains)
         stats = evaluate(gains, scenarios, conds, inner)
         if base_rmse is None:
@@ -293,7 +302,7 @@ def optimise(
         .compile()
     )
     val_c = (
-        jax.jit(val_rmse_fn, compiler_options=options)
+        jax.jit(val_score_fn, compiler_options=options)
         .lower(theta, validation.scenarios, val_conds)
         .compile()
     )
@@ -304,7 +313,7 @@ def optimise(
     best_state, step_size, rollbacks = state, 1.0, 0
     flights = method.initial_evaluations * method.flights_per_evaluation
     best_step, bad, stopped = 0, 0, False
-    losses, norms, val_steps, val_rmse, val_flights = [], [], [0], [best_val], [0]
+    losses, norms, val_steps, val_score, val_flights = [], [], [0], [best_val], [0]
     val_gains = [np.asarray(gains_from_params(theta, init_gains).stack())]
     for i in range(config.steps):
         theta, state, info = step_c(theta, state, keys[i], method.data)
@@ -313,21 +322,21 @@ def optimise(
         norms.append(float(info.grad_norm))
         step = i + 1
         if step % config.val_every == 0 or step == config.steps:
-            rmse = float(val_c(theta, validation.scenarios, val_conds))
+            score = float(val_c(theta, validation.scenarios, val_conds))
             val_steps.append(step)
             val_flights.append(flights)
-            val_rmse.append(rmse)
+            val_score.append(score)
             val_gains.append(np.asarray(gains_from_params(theta, init_gains).stack()))
-            if rmse < best_val:
-                best_theta, best_val, best_step, bad, best_state = theta, rmse, step, 0, state
+            if score < best_val:
+                best_theta, best_val, best_step, bad, best_state = theta, score, step, 0, state
             else:
                 bad += 1
-                if method.rescale is not None and rmse > config.rollback * best_val:
+                if method.rescale is not None and _regressed(score, best_val, config):
                     step_size, rollbacks = 0.5 * step_size, rollbacks + 1
                     theta, state = best_theta, method.rescale(best_state, step_size)
             stopped = bool(config.patience) and bad >= config.patience
         if on_step is not None:
-            on_step(step, losses[-1], val_rmse[-1])
+            on_step(step, losses[-1], val_score[-1])
         if stopped:
             break
     run_s = time.perf_counter() - t0
@@ -336,11 +345,11 @@ def optimise(
         final_gains=gains_from_params(theta, init_gains),
         init_gains=init_gains,
         best_step=best_step,
-        best_val_rmse=best_val,
+        best_val_score=best_val,
         loss=np.asarray(losses),
         grad_norm=np.asarray(norms),
         val_steps=np.asarray(val_steps),
-        val_rmse=np.asarray(val_rmse),
+        val_score=np.asarray(val_score),
         val_rollouts=np.asarray(val_flights),
         val_gains=np.stack(val_gains),
         val_draws=val_conds,

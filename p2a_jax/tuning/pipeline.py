@@ -38,8 +38,7 @@ class TuneResult:
     Attributes:
       gains: the tuned gains (the refinement's pick, or the gradient's when it kept them or was
         off).
-      init_gains: where the search started; the baseline no validation reference may be worse
-        than after refinement.
+      init_gains: the baseline (plain gains) the search started from and compared with.
       gradient: the optimiser's result (its gains, curves, validation draws).
       refined: the refinement's result, or None when it was off.
       seed: the PRNG seed.
@@ -74,7 +73,8 @@ class TuneResult:
                 "margin": self.config.refine.margin,
                 "candidates": len(r.grid),
                 "index": r.index,
-                "factors_kp_xy_z_kd_xy": r.factors,
+                "factors_kp_xy_z_kd_xy_ki": r.factors,
+                "recovery_radius_m": self.config.refine.recovery_radius,
                 "rollouts_used": r.flights,
                 "validation_rmse_baseline_m": r.baseline_rmse,
                 "validation_rmse_m": None if r.index < 0 else r.val_rmse[r.index],
@@ -93,7 +93,8 @@ class TuneResult:
             "loss_history": g.loss,
             "grad_norm_history": g.grad_norm,
             "validation_steps": g.val_steps,
-            "validation_rmse_m": g.val_rmse,
+            "validation_select": self.config.optimiser.select,
+            "validation_score": g.val_score,
             "refine": refine_info,
             "rmse": self.rmse,
             "recovery": {
@@ -155,7 +156,9 @@ def tune(
     Args:
       train: training scenarios (e.g. `references.reference_sets(...)[0]`).
       validation: held-out scenarios for early stopping and the refinement's pick.
-      init_gains: the start and the baseline (default the report's gains).
+      init_gains: the start (every row of config.schedule's table) and the baseline that no
+        reference may be worse than (default the report's gains); a GainSchedule starts the search
+        as it is, against the report's gains.
       seed: PRNG seed (training flights, validation and evaluation conditions).
       config: TuneConfig.
       inner: control.InnerLoopParams (default the course's).
@@ -166,6 +169,8 @@ def tune(
       InputError: for settings or references that cannot be flown.
     """
     init = control.Gains.report() if init_gains is None else init_gains
+    start = config.schedule.start(init) if isinstance(init, control.Gains) else init
+    baseline = init if isinstance(init, control.Gains) else control.Gains.report()
     key = jax.random.key(seed)
     opt = config.optimiser
     timings = {}
@@ -175,8 +180,8 @@ def tune(
         f"{opt.learning_rate:g}, seed {seed}"
     )
     grad = optimise(
-        train, init, key, config.flight, config.objective, opt, validation, inner,
-        on_step=on_step,
+        train, start, key, config.flight, config.objective, opt, validation, inner,
+        on_step=on_step, baseline=baseline,
     )  # fmt: skip
     timings["optimise_compile"], timings["optimise"] = grad.compile_s, grad.run_s
     progress(
@@ -187,7 +192,7 @@ def tune(
     if config.refine.enabled:
         t0 = time.perf_counter()
         refined = refine(
-            grad.gains, init, validation, grad.val_draws, config.flight, config.objective,
+            grad.gains, baseline, validation, grad.val_draws, config.flight, config.objective,
             config.refine,
         )  # fmt: skip
         gains = refined.gains
@@ -195,7 +200,9 @@ def tune(
         pick = (
             "kept the gradient's gains (no candidate beat them with no reference worse)"
             if refined.factors is None
-            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}".format(*refined.factors)
+            else "x/y pos kp x{:g}, z kp x{:g}, x/y pos kd x{:g}, ki x{:g}".format(
+                *refined.factors
+            )
         )
         progress(
             f"refine     {len(refined.grid)} candidates on validation (also at "
@@ -203,13 +210,13 @@ def tune(
             f"{timings['refine']:.1f} s"
         )
     t0 = time.perf_counter()
-    rmse = _compare(init, grad.gains, gains, (("train", train), ("validation", validation)),
+    rmse = _compare(baseline, grad.gains, gains, (("train", train), ("validation", validation)),
                     key, config)  # fmt: skip
     timings["evaluate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     settle = {
         label: recovery.recovery(g, recovery.DEFAULT_RADII)
-        for label, g in (("before", init), ("after", gains))
+        for label, g in (("before", baseline), ("after", gains))
     }
     timings["recovery"] = time.perf_counter() - t0
     progress(
@@ -217,7 +224,7 @@ def tune(
         f"in every direction ({settle['before'].min_radius:.2f} m before tuning)"
     )
     return TuneResult(
-        gains=gains, init_gains=init, gradient=grad, refined=refined, seed=seed, config=config,
+        gains=gains, init_gains=baseline, gradient=grad, refined=refined, seed=seed, config=config,
         train_names=train.names, validation_names=validation.names, rmse=rmse,
         recovery=settle, timings=timings,
     )  # fmt: skip

@@ -15,7 +15,13 @@ import numpy as np
 from p2a_jax import control, rollout
 from p2a_jax.errors import InputError
 from p2a_jax.tuning.config import FlightConfig, ObjectiveConfig
-from p2a_jax.tuning.flight import Conditions, draw_conditions, flat_flights, make_gains_loss
+from p2a_jax.tuning.flight import (
+    Conditions,
+    draw_conditions,
+    flat_flights,
+    gains_from_stack,
+    make_gains_loss,
+)
 from p2a_jax.tuning.references import ScenarioSet, cut_to
 
 
@@ -56,7 +62,7 @@ class RandomSearchResult:
     Attributes:
       gains: the candidate with the lowest objective.
       best_objective: its objective.
-      candidates: (K, 6, 3) every candidate's gains, in evaluation order.
+      candidates: (K, 6, 3) or (K, R, 6, 3) every candidate's gains, in evaluation order.
       objectives: (K,) each candidate's objective.
       best_so_far: (K,) the lowest objective among candidates 0..k.
       rollouts: (K,) flights used after candidate k.
@@ -78,9 +84,10 @@ class RandomSearchResult:
     run_s: float
 
 
-def sample_candidates(key, init_gains: control.Gains, num: int, config: RandomSearchConfig):
-    """(num, 6, 3) gains drawn log-uniformly around `init_gains` (see RandomSearchConfig); row 0
-    is `init_gains` when config.include_init. Pure (num static)."""
+def sample_candidates(key, init_gains, num: int, config: RandomSearchConfig):
+    """(num, 6, 3) gains ((num, R, 6, 3) rows for a GainSchedule) drawn log-uniformly around
+    `init_gains` (see RandomSearchConfig); row 0 is `init_gains` when config.include_init. Pure
+    (num static)."""
     g = init_gains.stack()
     lo = jnp.where(g > 0, g / config.spread, config.zero_range[0])
     hi = jnp.where(g > 0, g * config.spread, config.zero_range[1])
@@ -92,17 +99,17 @@ def sample_candidates(key, init_gains: control.Gains, num: int, config: RandomSe
 
 
 def _make_scorer(train: ScenarioSet, conditions: Conditions, flight: FlightConfig,
-                 objective: ObjectiveConfig, inner=None):  # fmt: skip
-    """(M, 6, 3) gain stacks -> (M,) objective over every training scenario (N,) under the
+                 objective: ObjectiveConfig, inner=None, like=None, baseline=None):  # fmt: skip
+    """(M, ...) gain stacks -> (M,) objective over every training scenario (N,) under the
     given (N, C) conditions, horizon objective.horizon: the batch objective of `flat_flights` (the
-    gain margin included), which L-BFGS on these conditions minimises. Pure (vmapped over
-    candidates)."""
-    loss = make_gains_loss(flight, objective, objective.horizon, window=0)
+    gain margin and the baseline constraint included), which L-BFGS on these conditions
+    minimises. Pure (vmapped over candidates)."""
+    loss = make_gains_loss(flight, objective, objective.horizon, 0, baseline)
     flat_scen, flat_conds = flat_flights(train.scenarios, conditions)
 
     def score(stack):
         def one(g):
-            return loss(control.Gains.unstack(g), flat_scen, flat_conds, inner)[0]
+            return loss(gains_from_stack(g, like), flat_scen, flat_conds, inner)[0]
 
         return jax.vmap(one)(stack)
 
@@ -111,13 +118,15 @@ def _make_scorer(train: ScenarioSet, conditions: Conditions, flight: FlightConfi
 
 def score_candidates(
     candidates, train: ScenarioSet, conditions: Conditions, flight: FlightConfig = FlightConfig(),
-    objective: ObjectiveConfig = ObjectiveConfig(), inner=None,
+    objective: ObjectiveConfig = ObjectiveConfig(), inner=None, like=None, baseline=None,
 ) -> np.ndarray:  # fmt: skip
-    """(M,) the random-search objective of (M, 6, 3) gain stacks: every training scenario flown
-    under `conditions` (e.g. RandomSearchResult.conditions), so gains found any other way can be
-    compared with the search's on its own terms. Host-level (one compiled call)."""
+    """(M,) the random-search objective of (M, 6, 3) gain stacks ((M, R, 6, 3) schedule rows with
+    `like`'s knots): every training scenario flown under `conditions` (e.g.
+    RandomSearchResult.conditions), so gains found any other way can be compared with the
+    search's on its own terms. Host-level (one compiled call)."""
     train = cut_to(train, objective.horizon)
-    scorer = _make_scorer(train, conditions, flight, objective, inner)
+    baseline = control.Gains.report() if baseline is None else baseline
+    scorer = _make_scorer(train, conditions, flight, objective, inner, like, baseline)
     values = jax.jit(scorer, compiler_options=rollout.compiler_options())(jnp.asarray(candidates))
     return np.where(np.isfinite(values), np.asarray(values), np.inf)
 
@@ -131,6 +140,7 @@ def random_search(
     config: RandomSearchConfig = RandomSearchConfig(),
     inner=None,
     on_chunk: Callable[[int, int], None] | None = None,
+    baseline=None,
 ) -> RandomSearchResult:
     """Random search over the 18 gains at a fixed flight budget: K = budget // (N x conditions)
     candidates, each flown over every training scenario (N) under the same `conditions` draws per
@@ -149,7 +159,9 @@ def random_search(
     cand = sample_candidates(k_cand, init_gains, num, config)
     shape = (len(train), config.conditions)
     conds = draw_conditions(k_cond, flight, shape, objective.horizon)
-    score = _make_scorer(train, conds, flight, objective, inner)
+    like = init_gains if isinstance(init_gains, control.GainSchedule) else None
+    baseline = control.Gains.report() if baseline is None else baseline
+    score = _make_scorer(train, conds, flight, objective, inner, like, baseline)
 
     chunk = min(config.chunk, num)
     padded = -(-num // chunk) * chunk
@@ -170,7 +182,7 @@ def random_search(
     values = np.where(np.isfinite(values), values, np.inf)
     best = int(np.argmin(values))
     return RandomSearchResult(
-        gains=control.Gains.unstack(cand[best]),
+        gains=gains_from_stack(cand[best], like),
         best_objective=float(values[best]),
         candidates=np.asarray(cand),
         objectives=values,

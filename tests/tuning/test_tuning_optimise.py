@@ -5,14 +5,17 @@ search's own objective, counting every evaluation."""
 from __future__ import annotations
 
 import dataclasses
+import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from tuning_setup import FLIGHT, OBJECTIVE, OPTIMISER
 
 from p2a_jax import control, tuning
 from p2a_jax.errors import InputError
+from p2a_jax.tuning.optimise import selection_score
 
 REPORT = control.Gains.report()
 
@@ -35,36 +38,36 @@ def tuned(scenarios, steps_seen):
 
 def test_adam_lowers_the_validation_rmse(tuned):
     assert tuned.steps_run == 6 and tuned.rollouts_used == 12
-    assert tuned.val_rmse[0] > 0
+    assert tuned.val_score[0] > 0
     # Short flights are dominated by the initial transient, which the inner loops bound, so the
     # gain is small here; it must still be a real decrease of both objectives.
-    assert tuned.best_val_rmse < 0.995 * tuned.val_rmse[0]
+    assert tuned.best_val_score < 0.995 * tuned.val_score[0]
     assert tuned.loss[-1] < tuned.loss[0]
     assert np.all(np.isfinite(tuned.loss))
 
 
 def test_early_stopping_keeps_the_best_validation_gains(scenarios, tuned):
     """The returned gains are the ones validated best, re-measured independently."""
-    i = int(np.argmin(tuned.val_rmse))
+    i = int(np.argmin(tuned.val_score))
     assert tuned.best_step == tuned.val_steps[i]
-    assert tuned.best_val_rmse == pytest.approx(float(tuned.val_rmse[i]))
+    assert tuned.best_val_score == pytest.approx(float(tuned.val_score[i]))
     k_val, _ = jax.random.split(jax.random.key(0))
     conds = tuning.validation_conditions(k_val, FLIGHT, OPTIMISER.val_conditions, scenarios)
     # The result hands later stages (refine) exactly these validation draws.
     for got, want in zip(jax.tree.leaves(tuned.val_draws), jax.tree.leaves(conds), strict=True):
         np.testing.assert_array_equal(got, want)
     stats = tuning.evaluate_gains(tuned.gains, scenarios, conds, FLIGHT, OBJECTIVE)
-    assert float(stats.pos_rmse.mean()) == pytest.approx(tuned.best_val_rmse, rel=1e-5)
+    assert float(stats.pos_rmse.mean()) == pytest.approx(tuned.best_val_score, rel=1e-5)
     # With patience 1 and a learning rate that overshoots, the run stops one validation after
     # its best and still returns the best gains, not the last.
     wild = dataclasses.replace(OPTIMISER, patience=1, learning_rate=1.5)
     res = _optimise(scenarios, wild)
-    j = int(np.argmin(res.val_rmse))
+    j = int(np.argmin(res.val_score))
     assert res.best_step == res.val_steps[j]
     if res.stopped_early:
         assert res.steps_run == res.val_steps[-1] and len(res.val_steps) == j + 2
     stats = tuning.evaluate_gains(res.gains, scenarios, conds, FLIGHT, OBJECTIVE)
-    assert float(stats.pos_rmse.mean()) == pytest.approx(res.best_val_rmse, rel=1e-5)
+    assert float(stats.pos_rmse.mean()) == pytest.approx(res.best_val_score, rel=1e-5)
 
 
 def test_rollback_returns_to_the_best_gains_with_a_smaller_step(scenarios, tuned):
@@ -72,8 +75,8 @@ def test_rollback_returns_to_the_best_gains_with_a_smaller_step(scenarios, tuned
     # so far must have triggered one rollback (the rule re-derived from the recorded history).
     cfg = dataclasses.replace(OPTIMISER, learning_rate=1.5, rollback=1.02, patience=0)
     res = _optimise(scenarios, cfg)
-    best, expected = res.val_rmse[0], 0
-    for r in res.val_rmse[1:]:
+    best, expected = res.val_score[0], 0
+    for r in res.val_score[1:]:
         if r < best:
             best = r
         elif r > 1.02 * best:
@@ -81,9 +84,9 @@ def test_rollback_returns_to_the_best_gains_with_a_smaller_step(scenarios, tuned
     assert res.rollbacks == expected >= 1
     # A rollback returns to the best gains: the next validated gains are one (halved) step from
     # them, so closer to them than the regressed gains were.
-    i = 1 + int(np.flatnonzero([r > 1.02 * np.min(res.val_rmse[: j + 1])
-                                for j, r in enumerate(res.val_rmse[1:])])[0])  # fmt: skip
-    best_i = int(np.argmin(res.val_rmse[:i]))
+    i = 1 + int(np.flatnonzero([r > 1.02 * np.min(res.val_score[: j + 1])
+                                for j, r in enumerate(res.val_score[1:])])[0])  # fmt: skip
+    best_i = int(np.argmin(res.val_score[:i]))
     far = np.abs(np.log(res.val_gains[i] / res.val_gains[best_i])).max()
     if i + 1 < len(res.val_gains):
         near = np.abs(np.log(res.val_gains[i + 1] / res.val_gains[best_i])).max()
@@ -120,6 +123,30 @@ def test_lbfgs_descends_the_search_objective_and_counts_every_evaluation(scenari
 def test_on_step_reports_every_step(tuned, steps_seen):
     assert [s[0] for s in steps_seen] == list(range(1, tuned.steps_run + 1))
     np.testing.assert_allclose([s[1] for s in steps_seen], tuned.loss)
-    validated = dict(zip(tuned.val_steps.tolist(), tuned.val_rmse.tolist(), strict=True))
+    validated = dict(zip(tuned.val_steps.tolist(), tuned.val_score.tolist(), strict=True))
     for step, _, val in steps_seen:  # the latest validation RMSE at each step
         assert val == pytest.approx(validated[max(k for k in validated if k <= step)])
+
+
+def test_ratio_selection_scores_log_ratios_plus_violations(scenarios):
+    """select="ratio": the kept score is the mean over references of log(RMSE / the baseline's)
+    plus one per reference worse than the baseline's, recomputed here from independent flights."""
+    cfg = dataclasses.replace(OPTIMISER, select="ratio", steps=2)
+    res = _optimise(scenarios, cfg)
+    k_val, _ = jax.random.split(jax.random.key(0))
+    conds = tuning.validation_conditions(k_val, FLIGHT, cfg.val_conditions, scenarios)
+
+    def per_reference(gains):
+        stats = tuning.evaluate_gains(gains, scenarios, conds, FLIGHT, OBJECTIVE)
+        return np.asarray(stats.pos_rmse).mean(axis=1), np.asarray(stats.diverged).any(axis=1)
+
+    base, _ = per_reference(REPORT)
+    rmse, diverged = per_reference(res.gains)
+    expected = np.log(rmse / base).mean() + np.sum((rmse > base) | diverged)
+    assert res.best_val_score == pytest.approx(expected, abs=1e-5)
+    # Hand-worked: one reference at twice the baseline's RMSE is log 2 / 2 plus one violation.
+    stand_in = types.SimpleNamespace(
+        pos_rmse=jnp.asarray([[2.0 * base[0]], [base[1]]]), diverged=jnp.zeros((2, 1), bool)
+    )
+    score = float(selection_score(stand_in, jnp.asarray(base)))
+    assert score == pytest.approx(np.log(2.0) / 2 + 1.0, rel=1e-5)

@@ -42,8 +42,13 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
     assert len(summary["recovery"]["radius_after_m"]) == 14
     # Refinement ran on the validation flights, and gains.json holds its pick.
     refined = summary["refine"]
-    assert refined["candidates"] == 27 and refined["rollouts_used"] == 55 * 8
-    grad = control.Gains.from_dict(refined["gradient_gains"])
+    # 48 candidates and their x1.2 twins and the baseline, 1 reference x 4 conditions each;
+    # then 14 directions x 4 offsets of hover per candidate checked for the 2 m recovery.
+    assert refined["candidates"] == 48
+    extra = refined["rollouts_used"] - 97 * 4
+    assert extra >= 0 and extra % 56 == 0
+    grad = control.gains_from_dict(refined["gradient_gains"])
+    assert isinstance(grad, control.GainSchedule) and grad.variable == "tracking"
     pick = refined["index"]
     expected = grad.stack() if pick < 0 else tuning.refine_grid(grad)[pick]
     np.testing.assert_allclose(gains.stack(), expected, rtol=1e-6)

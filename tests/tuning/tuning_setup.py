@@ -9,9 +9,13 @@ from p2a_jax import tuning
 
 STEPS = 80
 FLIGHT = tuning.FlightConfig()
-OBJECTIVE = tuning.ObjectiveConfig(horizon=STEPS, window=40, loss="mean", gain_margin=0.0)
+# Plain mean-RMSE tuning (no baseline constraint, selection on RMSE), the constraint and the
+# "ratio" selection are switched on where a test is about them.
+OBJECTIVE = tuning.ObjectiveConfig(
+    horizon=STEPS, window=40, loss="mean", gain_margin=0.0, baseline_weight=0.0
+)
 OPTIMISER = tuning.OptimiserConfig(
-    steps=6, batch=2, val_every=2, patience=0, val_conditions=1, learning_rate=0.1
+    steps=6, batch=2, val_every=2, patience=0, val_conditions=1, learning_rate=0.1, select="rmse"
 )
 
 

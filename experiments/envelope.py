@@ -1,0 +1,166 @@
+"""Gains over the whole flight envelope: the report's gains, the shipped preset, `p2a tune`
+(gradient + refinement) and the random search at equal flights, on each seed's held-out test
+split of the envelope (tuning.envelope: 24 references from hover recoveries to 3 m/s corners).
+
+    .venv/bin/python experiments/envelope.py [--seeds 0 1 2 3 4] [--out results/envelope]
+
+Per seed: the envelope's train / validation / test splits are drawn from the seed; `p2a tune`'s
+pipeline (tuning.tune with TuneConfig()'s defaults) tunes on train and selects on validation; the
+random search gets the gradient's training flights. Every gain set is flown on the test split
+under --conditions randomised conditions per reference. Reported per method: the median over test
+references of (report's RMSE / the method's RMSE), on the whole split, its gentle half (peak
+speed <= 1.5 m/s, the hovers included) and its fast half; references worse than the report's;
+diverged and crashed flights; and the hover-recovery radius (14 directions). The Pareto front of
+accuracy against recovery radius comes from seed 0's refinement candidates (their integral gains
+scaled), the shipped preset marked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+from p2a_jax import control, io, plotting, recovery, tuning
+from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.tuning import envelope
+
+METHODS = ("report", "shipped preset", "gradient", "gradient + refinement", "random search")
+PARETO_TITLE = "the shipped preset with its integral gains scaled (seed 0's test split)"
+
+
+def _score(gains, test, conds, base_rmse, config) -> dict:
+    """The targets' figures of one gain set on one test split."""
+    stats = tuning.evaluate_gains(gains, test, conds, config.flight, config.objective)
+    rmse = stats.pos_rmse.mean(axis=1)
+    ratio = base_rmse / rmse
+    speeds = np.asarray(test.speeds)
+    gentle = speeds <= envelope.GENTLE_SPEED
+    rec = recovery.recovery(gains, recovery.DEFAULT_RADII)
+    return {
+        "median_ratio": float(np.median(ratio)),
+        "gentle_median_ratio": float(np.median(ratio[gentle])),
+        "fast_median_ratio": float(np.median(ratio[~gentle])),
+        "least_ratio": float(ratio.min()),
+        "references_worse": int(np.sum(rmse > base_rmse)),
+        "diverged_flights": int(stats.diverged.sum()),
+        "crashed_flights": int(stats.crashed.sum()),
+        "recovery_m": rec.min_radius,
+        "ratio": ratio.tolist(),
+        "rmse_m": rmse.tolist(),
+    }
+
+
+def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
+    t0 = time.perf_counter()
+    train, val, test = envelope.envelope_sets(seed)
+    print(f"seed {seed}: envelope built in {time.perf_counter() - t0:.0f} s", flush=True)
+    conds = tuning.draw_conditions(
+        jax.random.fold_in(jax.random.key(seed), 99), config.flight,
+        (len(test), args.conditions), test.num_samples,
+    )  # fmt: skip
+    report = control.Gains.report()
+    base = tuning.evaluate_gains(report, test, conds, config.flight, config.objective)
+    base_rmse = base.pos_rmse.mean(axis=1)
+    init = config.schedule.start(report)
+    t0 = time.perf_counter()
+    tuned = tuning.tune(train, val, report, seed, config)
+    tune_s = time.perf_counter() - t0
+    flights = tuned.gradient.rollouts_used
+    search = tuning.random_search(
+        train, init, jax.random.fold_in(jax.random.key(seed), 7), config.flight,
+        config.objective, tuning.RandomSearchConfig(budget=flights, conditions=1),
+    )  # fmt: skip
+    gains = {
+        "report": report, "shipped preset": control.Gains.tuned(),
+        "gradient": tuned.gradient.gains, "gradient + refinement": tuned.gains,
+        "random search": search.gains,
+    }  # fmt: skip
+    rows = {name: _score(g, test, conds, base_rmse, config) for name, g in gains.items()}
+    rows["gradient"]["flights"] = flights
+    rows["gradient + refinement"]["flights"] = flights + tuned.refined.flights
+    rows["random search"]["flights"] = search.rollouts_used
+    for name, r in rows.items():
+        print(f"  {name:22s} median {r['median_ratio']:.2f}x (gentle {r['gentle_median_ratio']:.2f}"
+              f", fast {r['fast_median_ratio']:.2f}), least {r['least_ratio']:.2f}, worse "
+              f"{r['references_worse']}, diverged {r['diverged_flights']}, crashed "
+              f"{r['crashed_flights']}, recovery {r['recovery_m']:.2f} m", flush=True)  # fmt: skip
+    return {
+        "seed": seed, "test_names": list(test.names), "test_speeds": list(test.speeds),
+        "rows": rows, "tune_s": tune_s, "tuned_gains": tuned.gains.to_dict(),
+        "refine_factors": tuned.refined.factors,
+    }  # fmt: skip
+
+
+def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
+    """(median ratio, recovery radius) of the shipped preset's integral gains scaled, with the
+    report's and the shipped point, on seed 0's test split: the accuracy / recovery trade-off."""
+    _, _, test = envelope.envelope_sets(seed_result["seed"])
+    conds = tuning.draw_conditions(
+        jax.random.fold_in(jax.random.key(seed_result["seed"]), 99), config.flight,
+        (len(test), args.conditions), test.num_samples,
+    )  # fmt: skip
+    base = tuning.evaluate_gains(control.Gains.report(), test, conds).pos_rmse.mean(axis=1)
+    shipped = control.Gains.tuned()
+    points = []
+    for ki in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0):
+        refine = tuning.RefineConfig(horizontal_kp=(1.0,), z_scale=(1.0,), horizontal_kd=(1.0,),
+                                     integral=(ki,))  # fmt: skip
+        stack = tuning.refine_grid(shipped, refine)[0]
+        like = shipped if isinstance(shipped, control.GainSchedule) else None
+        g = tuning.gains_from_stack(stack, like)
+        r = _score(g, test, conds, base, config)
+        points.append({"label": f"ki x{ki:g}", "ki_factor": ki,
+                       "median_ratio": r["median_ratio"], "recovery_m": r["recovery_m"],
+                       "shipped": ki == 1.0})  # fmt: skip
+    r = _score(control.Gains.report(), test, conds, base, config)
+    points.append({"label": "report", "ki_factor": None, "median_ratio": 1.0,
+                   "recovery_m": r["recovery_m"], "shipped": False})  # fmt: skip
+    return points
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--conditions", type=int, default=8, help="test conditions per reference")
+    ap.add_argument("--steps", type=int, default=tuning.OptimiserConfig.steps)
+    add_output_options(ap, "results/envelope")
+    args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
+    config = tuning.TuneConfig(optimiser=tuning.OptimiserConfig(steps=args.steps))
+    t0 = time.perf_counter()
+    seeds = [run_seed(seed, args, config) for seed in args.seeds]
+    table = []
+    for name in METHODS:
+        rows = [s["rows"][name] for s in seeds]
+        table.append({
+            "method": name,
+            **{k: [r[k] for r in rows] for k in ("median_ratio", "gentle_median_ratio",
+                                                 "fast_median_ratio", "references_worse",
+                                                 "diverged_flights", "crashed_flights",
+                                                 "recovery_m")},
+            "flights": [r.get("flights", 0) for r in rows],
+        })  # fmt: skip
+    print(f"\n{'method':22s} {'median x':>18s} {'gentle x':>18s} {'fast x':>18s} {'worse':>6s} "
+          f"{'div':>5s} {'crash':>6s} {'rec m':>10s}")  # fmt: skip
+    for t in table:
+        fmt = lambda v: f"{min(v):.2f}-{max(v):.2f}"  # noqa: E731
+        print(f"{t['method']:22s} {fmt(t['median_ratio']):>18s} "
+              f"{fmt(t['gentle_median_ratio']):>18s} {fmt(t['fast_median_ratio']):>18s} "
+              f"{sum(t['references_worse']):6d} "
+              f"{sum(t['diverged_flights']):5d} {sum(t['crashed_flights']):6d} "
+              f"{fmt(t['recovery_m']):>10s}")  # fmt: skip
+    front = pareto(seeds[0], args, config)
+    summary = {"seeds": seeds, "table": table, "pareto": front,
+               "wall_s": time.perf_counter() - t0, "config": config}  # fmt: skip
+    with io.output_dir(args.out, args.overwrite, "experiments/envelope.py") as out:
+        io.write_json(out / "summary.json", summary)
+        plotting.plot_pareto(out / "pareto.png", front, PARETO_TITLE)
+    print(f"wrote {args.out}/ in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(guarded("experiments/envelope.py", main))
