@@ -1,15 +1,22 @@
-"""Fly every problem of the built-in maps (the project's and the course's) with default settings.
+"""Fly every problem of the built-in maps (the project's and the course's) with default settings,
+once per timing (optimal and the report's), side by side in one run.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
+        [--timings optimal report]
 
-Writes OUT/table.csv and OUT/summary.json (one row per problem: success, collision-free, path
-length, flight time, tracking RMSE, largest error, least clearance, chosen speed, wall time) and
-prints the table. The persistent compilation cache is on, as in the CLI.
+Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
+collision-free, path length, flight time, its ratio to the point-mass reference time, the
+speed-up over the report's timing, tracking RMSE, largest error, least clearance, the robust
+re-flights' safe fraction, the chosen speed limit, path and gains, wall time) and prints the
+table. The persistent compilation cache is on, as in the CLI (wall_s includes whatever compiling
+the cache does not cover).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import statistics
 import time
 from pathlib import Path
 
@@ -18,8 +25,10 @@ from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded
 from p2a_jax.io import read_problems, resolve_gains
 
 COLUMNS = (
-    "problem", "success", "collision_free", "path_length_m", "flight_time_s", "tracking_rmse_m",
-    "max_tracking_error_m", "min_clearance_m", "speed_limit_mps", "wall_s",
+    "problem", "timing", "success", "collision_free", "path_length_m", "reference_time_s",
+    "flight_time_s", "time_ratio", "speedup_over_report", "tracking_rmse_m",
+    "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "speed_limit_mps",
+    "candidate_path", "gains_flown", "wall_s",
 )  # fmt: skip
 
 
@@ -32,6 +41,8 @@ def main(argv=None):
     parser.add_argument(
         "--problems", nargs="*", help="problems.txt files (default: the built-in maps' problems)"
     )
+    parser.add_argument("--timings", nargs="+", choices=mission.TIMINGS,
+                        default=list(mission.TIMINGS))  # fmt: skip
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -41,33 +52,52 @@ def main(argv=None):
 
     files = args.problems or [builtin.problems_path()]
     problems = [p for f in files for p in read_problems(f)]
-    config = mission.MissionConfig(planners=args.planners, iterations=args.iterations)
     if args.only:
         problems = [p for p in problems if p.name in args.only]
     rows = []
     for p in problems:
-        t0 = time.perf_counter()
-        result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)
-        s = result.summary()
-        row = {"problem": p.name, **{k: s[k] for k in COLUMNS[1:-1]}}
-        row["wall_s"] = time.perf_counter() - t0
-        rows.append(row)
-        print(
-            f"{p.name:8s} success {s['success']!s:5s} path {s['path_length_m']:6.2f} m  flight "
-            f"{s['flight_time_s'] or float('nan'):6.2f} s  RMSE {s['tracking_rmse_m']:.3f} m  "
-            f"max {s['max_tracking_error_m']:.3f} m  clearance {s['min_clearance_m']:.3f} m  "
-            f"v {s['speed_limit_mps']:g} m/s  ({row['wall_s']:.0f} s)",
-            flush=True,
-        )
+        times = {}
+        for timing in args.timings:
+            config = mission.MissionConfig(planners=args.planners, iterations=args.iterations,
+                                           timing=timing)  # fmt: skip
+            t0 = time.perf_counter()
+            result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)
+            s = result.summary()
+            row = {"problem": p.name, **{k: s.get(k) for k in COLUMNS[1:]}}
+            flight = s["flight_time_s"]
+            row["time_ratio"] = None if flight is None else flight / s["reference_time_s"]
+            times[timing] = flight
+            row["wall_s"] = time.perf_counter() - t0
+            rows.append(row)
+        base = times.get("report")
+        for row in rows[-len(args.timings):]:
+            ok = base and row["flight_time_s"]
+            row["speedup_over_report"] = base / row["flight_time_s"] if ok else None
+            print(
+                f"{p.name:8s} {row['timing']:8s} success {row['success']!s:5s} path "
+                f"{row['path_length_m']:6.2f} m  flight {row['flight_time_s'] or float('nan'):6.2f}"
+                f" s = {row['time_ratio'] or float('nan'):4.2f}x ref  speed-up "
+                f"{row['speedup_over_report'] or float('nan'):4.2f}  max err "
+                f"{row['max_tracking_error_m']:.3f} m  clearance {row['min_clearance_m']:.3f} m  "
+                f"robust {row['robust_safe_fraction']:.2f}  v {row['speed_limit_mps']:g} m/s "
+                f"path {row['candidate_path']} {row['gains_flown']} ({row['wall_s']:.0f} s)",
+                flush=True,
+            )  # fmt: skip
+    for timing in args.timings:
+        ratios = [r["time_ratio"] for r in rows if r["timing"] == timing and r["time_ratio"]]
+        if ratios:
+            print(f"{timing}: median {statistics.median(ratios):.2f}x the reference time, "
+                  f"max {max(ratios):.2f}x, over {len(ratios)} problems")  # fmt: skip
     out = Path(args.out)
     with io.output_dir(out, args.overwrite, "experiments/fly_all.py") as tmp:
-        io.write_json(tmp / "summary.json", {"gains": args.gains, "seed": args.seed, "rows": rows})
-        with open(tmp / "table.csv", "w") as f:
-            f.write(",".join(COLUMNS) + "\n")
-            for r in rows:
-                f.write(",".join(str(r[c]) for c in COLUMNS) + "\n")
+        io.write_json(tmp / "summary.json", {
+            "gains": args.gains, "seed": args.seed, "rows": rows,
+            "config": dataclasses.asdict(mission.MissionConfig(planners=args.planners,
+                                                               iterations=args.iterations)),
+        })  # fmt: skip
+        io.write_records(tmp / "table.csv", COLUMNS, rows)
     print(f"wrote {out}/table.csv")
-    return rows
+    return 0
 
 
 if __name__ == "__main__":

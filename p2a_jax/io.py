@@ -458,6 +458,15 @@ def write_table(path: str | Path, header: Sequence[str], columns) -> None:
             writer.writerow([f"{v:.7g}" for v in row])
 
 
+def write_records(path: str | Path, header: Sequence[str], records) -> None:
+    """Write dicts as a CSV with a header row, one row each (values as str; None empty)."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        for r in records:
+            writer.writerow(["" if r.get(c) is None else r[c] for c in header])
+
+
 def write_table_files(table, folder: str | Path, name: str) -> tuple[Path, Path]:
     """Write a sweep.Table as folder/name.csv (write_table) and folder/name.json
     ({column: [values]})."""

@@ -1,9 +1,15 @@
-"""The main job: plan, smooth, choose the fastest safe speed, fly and verify.
+"""The main job: plan, time the candidates, choose the fastest safe and robust flight, fly and
+verify.
 
-    load -> inflate (robot cuboid + margin) -> K RRT* planners + shortening -> spline + refine
-         -> time-scale to candidate speeds, fly them all at once (vmap) -> keep the fastest flight
-            that reaches the goal collision-free with the safety clearance -> fly it (full log)
-         -> verify the flown robot cuboid with the exact segment test
+    load -> inflate (robot cuboid + margin) -> K RRT* planners + shortening
+         -> candidates: the shortest distinct paths, each refined (certified collision-free) and
+            timed for several speed limits by optimisation (time_allocation; timing "optimal"),
+            or the shortest path at the report's proportional timing stretched to each speed
+            ("report")
+         -> fly every candidate with every gain set at once (vmap) -> the fastest that reaches
+            the goal collision-free with the safety clearance and a bounded tracking error
+         -> re-fly it under randomised conditions (robust.py); keep the first that is safe in all
+         -> fly it (full log) -> verify the flown robot cuboid with the exact segment test
 
 `fly` is host-level (it validates, raises, times compilation apart from running and retries with a
 smaller margin when a narrow passage needs it); every stage inside is a jit-compiled pure function
@@ -23,15 +29,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import budget, geometry, planning, rrt_star, spline
+from p2a_jax import budget, geometry, planning, robust, rrt_star, spline, time_allocation
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
-from p2a_jax.control import Gains
+from p2a_jax.control import Gains, GainSchedule
 from p2a_jax.errors import InputError, PlanningFailed
 from p2a_jax.timing import compile_timed, run_timed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, load_map
 
 TRAJECTORIES = {"cubic": "cubic", "min-snap": "min_snap", "min_snap": "min_snap"}
+TIMINGS = ("optimal", "report")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,9 +54,28 @@ class MissionConfig:
         smooth spline may bulge into at the corners of the taut path (the planner's margin is
         margin + path_clearance, the spline's is margin; both shrink together near an end point).
       trajectory: "cubic" (the report's) or "min-snap".
-      speeds: m/s, candidate speed limits, flown together; the fastest safe one is kept.
-      a_max: m/s^2, acceleration limit; candidate v gets min(a_max, 1.5 v / s) so faster
-        candidates may also brake and turn harder (the velocity loop clamps at 5 m/s^2).
+      timing: "optimal" (per-segment durations optimised within the envelope, several paths and
+        gain sets; time_allocation) or "report" (the report's proportional timing, one path,
+        stretched uniformly to each of `speeds`).
+      speeds: m/s, the report timing's candidate speed limits, flown together.
+      timing_speeds: m/s, the optimal timing's speed limits.
+      timing_accelerations: m/s^2, the optimal timing's per-axis acceleration limits: one
+        candidate per path, speed and acceleration limit (gentle corners let the straights be
+        flown fast: the tracking error grows with the acceleration and jerk asked for, not with
+        the speed).
+      candidate_paths: optimal timing: how many of the shortest distinct shortened paths are
+        candidates (a wider, longer path can be faster than the taut shortest one).
+      report_gains: optimal timing: fly the report's gains as candidates too.
+      a_max: m/s^2, the report timing's acceleration limit (of the norm); candidate v gets
+        min(a_max, 1.5 v / s) so faster candidates may also brake and turn harder (the velocity
+        loop clamps at 5 m/s^2).
+      jerk_per_acceleration: 1/s, an optimal-timing candidate's jerk limit per m/s^2 of its
+        acceleration limit (time_allocation.Envelope.j_max), capped at jerk_limit.
+      jerk_limit: m/s^3, the largest jerk asked for (the attitude loop's reach).
+      robust: the randomised re-flights a kept flight must pass (robust.RobustConfig; trials 0
+        turns the check off).
+      robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
+        until one passes every trial).
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
       max_tracking_error: m, largest position error a flight may have to be chosen (clearance is
         what keeps a flight safe; this keeps it close to the plan it was verified on).
@@ -63,8 +89,17 @@ class MissionConfig:
     margin: float = 0.15
     path_clearance: float = 0.03
     trajectory: str = "cubic"
+    timing: str = "optimal"
     speeds: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0)
+    timing_speeds: tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    timing_accelerations: tuple[float, ...] = (1.5, 2.0, 3.0, 4.0)
+    candidate_paths: int = 4
+    report_gains: bool = True
     a_max: float = 4.0
+    jerk_per_acceleration: float = 1.0
+    jerk_limit: float = 6.0
+    robust: robust.RobustConfig = robust.RobustConfig()
+    robust_candidates: int = 8
     safety_clearance: float = 0.03
     max_tracking_error: float = 0.5
     settle_time: float = 3.0
@@ -73,8 +108,33 @@ class MissionConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One timed trajectory to fly (host side).
+
+    Attributes:
+      trajectory: spline.Trajectory, certified collision-free at the mission's margin.
+      waypoints: (W, 3) m, the refined path it passes through.
+      path: index of its path among the candidate paths (0: the shortest).
+      path_length_m: m, that path's length.
+      v_max: m/s, the speed limit it was timed for.
+      a_max: m/s^2, the acceleration limit it was timed for.
+      blend: optimal timing: 1 as optimised, lower where it was blended toward the report's
+        timing to pass the collision certificate, 0 for the report's timing.
+    """
+
+    trajectory: spline.Trajectory
+    waypoints: np.ndarray
+    path: int
+    path_length_m: float
+    v_max: float
+    a_max: float
+    blend: float
+
+
+@dataclasses.dataclass(frozen=True)
 class SpeedTrial:
-    """One candidate speed, flown in the batch. Times in s, distances in m."""
+    """One candidate flown with one gain set in the batch. Times in s, distances in m; candidate
+    indexes MissionResult.candidates, gains is "given" (fly's gains) or "report"."""
 
     v_max: float
     duration_s: float
@@ -86,6 +146,10 @@ class SpeedTrial:
     max_tracking_error_m: float
     goal_time_s: float
     safe: bool
+    candidate: int = 0
+    gains: str = "given"
+    path: int = 0
+    a_max: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,13 +166,17 @@ class MissionResult:
       waypoints: (W, 3) m, the refined waypoint path the trajectory passes through.
       trajectory: the flown spline (spline.Trajectory).
       trajectory_kind: "cubic" or "min_snap".
-      trials: the candidate speeds flown.
+      trials: every candidate x gain set flown (SpeedTrial).
       chosen: index into trials of the flight kept.
       log: rollout.FlightLog of the kept flight (numpy).
       metrics: rollout.FlightMetrics of the kept flight (numpy).
       verified_collision_free: the host re-check of the flown cuboid (exact segment test).
-      gains: the controller gains flown.
+      gains: the controller gains flown (fly's, or the report's when they flew faster).
       timings: stage -> seconds (compile and run apart).
+      config: the MissionConfig.
+      candidates: the timed trajectories (Candidate).
+      robust_fractions: {trial index: the share of its randomised re-flights that were safe},
+        for every trial re-flown (empty when the check is off).
     """
 
     map: str
@@ -127,8 +195,16 @@ class MissionResult:
     log: ro.FlightLog
     metrics: ro.FlightMetrics
     verified_collision_free: bool
-    gains: Gains
+    gains: Gains | GainSchedule
     timings: dict[str, float]
+    config: MissionConfig
+    candidates: list[Candidate]
+    robust_fractions: dict[int, float]
+
+    @property
+    def robust_safe_fraction(self) -> float | None:
+        """The kept flight's share of safe randomised re-flights (None when not checked)."""
+        return self.robust_fractions.get(self.chosen)
 
     @property
     def collision_free(self) -> bool:
@@ -154,7 +230,14 @@ class MissionResult:
             "success": self.success,
             "collision_free": self.collision_free,
             "reached_goal": self.reached_goal,
-            "path_length_m": float(self.plan.cost),
+            "path_length_m": self.candidates[trial.candidate].path_length_m,
+            "shortest_path_length_m": float(self.plan.cost),
+            "reference_time_s": point_mass_time(float(self.plan.cost)),
+            "timing": self.config.timing,
+            "robust_trials": self.config.robust.trials,
+            "robust_safe_fraction": self.robust_safe_fraction,
+            "candidate_path": trial.path,
+            "gains_flown": trial.gains,
             "raw_path_length_m": float(self.plan.raw_cost),
             "planning_time_s": float(self.plan.planning_time_s),
             "trajectory_duration_s": float(self.trajectory.duration),
@@ -166,12 +249,14 @@ class MissionResult:
             "saturated_fraction": float(m.saturated_fraction),
             "diverged": bool(m.diverged),
             "speed_limit_mps": trial.v_max,
+            "acceleration_limit_mps2": trial.a_max,
             "margin_m": self.margin,
             "trajectory": self.trajectory_kind,
             "waypoints": len(self.waypoints),
             "gains": self.gains.to_dict(),
             "speed_trials": [dataclasses.asdict(t) for t in self.trials],
             "timings_s": self.timings,
+            "config": self.config,
         }
 
 
@@ -194,42 +279,15 @@ def candidate_factors(traj: spline.Trajectory, v_limits, a_max: float) -> list[f
 
 
 @functools.lru_cache(maxsize=16)
-def _speed_evaluator(config: ro.RolloutConfig):
-    """evaluate vmapped over references (one per candidate speed); cached per configuration so
-    later flights of the same length reuse the compiled executable."""
-    return jax.vmap(ro.make_evaluate(config), in_axes=(None, 0, None, None, None, None))
+def _candidates_evaluator(config: ro.RolloutConfig):
+    """evaluate vmapped over gain sets and references (one flight each); cached per
+    configuration so later flights of the same length reuse the compiled executable."""
+    return jax.vmap(ro.make_evaluate(config), in_axes=(0, 0, None, None, None, None))
 
 
 @functools.lru_cache(maxsize=16)
 def _simulator(config: ro.RolloutConfig):
     return ro.make_rollout(config)
-
-
-def speed_references(traj: spline.Trajectory, factors, dt: float, settle: float):
-    """The same curve time-stretched by each factor, sampled at the control period.
-
-    Args:
-      traj: the refined trajectory (any speed).
-      factors: (S,) time-stretch factors (spline.scale_time).
-      dt: s; settle: s of hover at the goal after the slowest candidate ends.
-
-    Returns:
-      (scaled, references, steps): S trajectories (a leading axis), a Reference with a leading
-      (S,) axis and T = steps samples, velocity and acceleration zero once a candidate has ended.
-    """
-    scaled = jax.tree_util.tree_map(
-        lambda *xs: jnp.stack(xs), *[spline.scale_time(traj, f) for f in factors]
-    )
-    longest = float(jnp.max(scaled.durations.sum(axis=-1)))
-    steps = int(math.ceil((longest + settle) / dt))
-    times = dt * jnp.arange(steps, dtype=jnp.float32)
-
-    def sample(tr):
-        pos, vel, acc_, _ = spline.evaluate(tr, times)
-        moving = (times <= tr.duration)[:, None]
-        return ro.make_reference(pos, jnp.where(moving, vel, 0.0), jnp.where(moving, acc_, 0.0))
-
-    return scaled, jax.vmap(sample)(scaled), steps
 
 
 def fly(
@@ -241,7 +299,8 @@ def fly(
     config: MissionConfig = MissionConfig(),
     progress: Callable[[str], None] = _quiet,
 ) -> MissionResult:
-    """Plan, smooth, choose the fastest safe speed, fly and verify one problem.
+    """Plan, time the candidates, choose the fastest safe and robust flight, fly and verify one
+    problem.
 
     Args:
       map_or_world: a map file or a World (not inflated).
@@ -256,8 +315,13 @@ def fly(
     """
     if config.trajectory not in TRAJECTORIES:
         raise InputError(f"trajectory {config.trajectory!r}; use 'cubic' or 'min-snap'")
-    if not config.speeds or min(config.speeds) <= 0:
+    if config.timing not in TIMINGS:
+        raise InputError(f"timing {config.timing!r}; use 'optimal' or 'report'")
+    speeds = config.timing_speeds if config.timing == "optimal" else config.speeds
+    if not speeds or min(speeds) <= 0:
         raise InputError("speeds must be positive")
+    if config.candidate_paths < 1 or config.robust_candidates < 1:
+        raise InputError("candidate_paths and robust_candidates must be >= 1")
     kind = TRAJECTORIES[config.trajectory]
     if isinstance(map_or_world, World):
         world, map_name = map_or_world, "<world>"
@@ -300,93 +364,49 @@ def fly(
         f"(+ compile {plan.compile_time_s:.1f} s)"
     )
 
-    # --- smooth
+    # --- time the candidates: the optimal timing of the shortest distinct paths at several
+    # speed limits, or the report's (one path, stretched uniformly to each speed)
     t0 = time.perf_counter()
-    refined = spline.refine(
-        plan.path, world,
-        spline.RefineConfig(
-            method=kind, allocation="proportional" if kind == "cubic" else "trapezoidal",
-            v_max=1.0, a_max=config.a_max, margin=margin,
-        ),
-    )  # fmt: skip
-    timings["refine"] = time.perf_counter() - t0
-    progress(
-        f"smooth     {kind} spline through {len(refined.waypoints)} waypoints, collision-free at "
-        f"margin {margin:.3g} m ({timings['refine']:.2f} s)"
-    )
+    if config.timing == "optimal":
+        cands = _optimal_candidates(plan, world, margin, config, kind, progress)
+    else:
+        cands = _report_candidates(plan, world, margin, config, kind, progress)
+    timings["timing"] = time.perf_counter() - t0
 
-    # --- choose the fastest safe speed: every candidate flown at once
-    # Candidates the acceleration limit makes equal are flown once, at the lowest speed limit.
-    speeds, factors = [], []
-    for v, f in zip(
-        sorted(config.speeds),
-        candidate_factors(refined.trajectory, sorted(config.speeds), config.a_max),
-        strict=True,
-    ):
-        if not factors or f < factors[-1] * (1 - 1e-6):
-            speeds.append(v)
-            factors.append(f)
-    longest = float(refined.trajectory.duration) * max(factors) + config.settle_time
-    budget.check_flight(
-        math.ceil(longest / config.dt), len(factors), what=f"flying {len(factors)} candidate speeds"
+    # --- fly every candidate with every gain set at once; keep the fastest safe, robust one
+    gain_sets = [("given", gains)]
+    report = Gains.report()
+    if config.timing == "optimal" and config.report_gains and not _same_gains(gains, report):
+        gain_sets.append(("report", report))
+    trials, refs, steps = _fly_candidates(
+        cands, gain_sets, start, world, plan_margin, config, timings, progress
     )
-    scaled, refs, steps = speed_references(
-        refined.trajectory, factors, config.dt, config.settle_time
-    )
-    rollout_config = ro.RolloutConfig(
-        steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
-    )
-    init = quad.rest_state(jnp.asarray(start, jnp.float32))
-    params = quad.QuadParams.tello()
-    wind = jnp.zeros(3, jnp.float32)
-    evaluate = _speed_evaluator(rollout_config)
-    args = (gains, refs, init, params, world, wind)
-    progress(f"speeds     flying {len(speeds)} candidate speeds {speeds} m/s at once ...")
-    compiled, compile_s = compile_timed(evaluate, *args, compiler_options=ro.compiler_options())
-    batch, run_s = run_timed(compiled, *args)
-    timings["speeds_compile"], timings["speeds"] = compile_s, run_s
-    batch = jax.device_get(batch)
-    safety = min(config.safety_clearance, 0.5 * plan_margin)
-    trials = []
-    for i, v in enumerate(speeds):
-        safe = bool(
-            batch.reached_goal[i] and not batch.collided[i] and not batch.diverged[i]
-            and batch.min_clearance[i] > safety
-            and batch.max_pos_error[i] <= config.max_tracking_error
-        )  # fmt: skip
-        trials.append(
-            SpeedTrial(
-                v_max=float(v), duration_s=float(scaled.durations[i].sum()),
-                reached_goal=bool(batch.reached_goal[i]), collided=bool(batch.collided[i]),
-                diverged=bool(batch.diverged[i]), min_clearance_m=float(batch.min_clearance[i]),
-                tracking_rmse_m=float(batch.pos_rmse[i]),
-                max_tracking_error_m=float(batch.max_pos_error[i]),
-                goal_time_s=float(batch.goal_time[i]), safe=safe,
-            )
-        )  # fmt: skip
-    safe_ones = [i for i, t in enumerate(trials) if t.safe]
-    if not safe_ones:
+    order = sorted((i for i, t in enumerate(trials) if t.safe), key=lambda i: trials[i].goal_time_s)
+    if not order:
+        safety = min(config.safety_clearance, 0.5 * plan_margin)
         raise PlanningFailed(
-            f"no candidate speed {speeds} m/s flew to the goal with {safety:g} m clearance and "
-            f"at most {config.max_tracking_error:g} m tracking error; try slower speeds, a larger "
+            f"no candidate flew to the goal with {safety:g} m clearance and at most "
+            f"{config.max_tracking_error:g} m tracking error; try slower speeds, a larger "
             "--margin or other gains"
         )
-    chosen = max(safe_ones, key=lambda i: trials[i].v_max)
-    progress(
-        f"           fastest safe: {trials[chosen].v_max:g} m/s, min clearance "
-        f"{trials[chosen].min_clearance_m:.3f} m ({run_s:.2f} s + compile {compile_s:.1f} s)"
+    chosen, fractions = _robust_choice(
+        order, trials, _stack_gains(gain_sets), refs, steps, start, world, seed, config, timings,
+        progress,
     )
+    trial = trials[chosen]
+    cand = cands[trial.candidate]
+    flown_gains = dict(gain_sets)[trial.gains]
 
     # --- fly the chosen one with the full log (only as long as it needs), then verify it
     # independently of the in-scan check
-    one, refs, steps = speed_references(
-        refined.trajectory, [factors[chosen]], config.dt, config.settle_time
+    one, steps = _references([cand.trajectory], config.dt, config.settle_time)
+    ref = jax.tree_util.tree_map(lambda x: x[0], one)
+    rollout_config = ro.RolloutConfig(
+        steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
     )
-    traj = jax.tree_util.tree_map(lambda x: x[0], one)
-    ref = jax.tree_util.tree_map(lambda x: x[0], refs)
-    rollout_config = dataclasses.replace(rollout_config, steps=steps)
     simulate = _simulator(rollout_config)
-    fargs = (gains, ref, init, params, world, wind)
+    init = quad.rest_state(jnp.asarray(start, jnp.float32))
+    fargs = (flown_gains, ref, init, quad.QuadParams.tello(), world, jnp.zeros(3, jnp.float32))
     compiled, compile_s = compile_timed(simulate, *fargs, compiler_options=ro.compiler_options())
     log, run_s = run_timed(compiled, *fargs)
     timings["flight_compile"], timings["flight"] = compile_s, run_s
@@ -401,10 +421,221 @@ def fly(
     return MissionResult(
         map=map_name, start=start, goal=goal, seed=seed, world=world,
         cspace=inflate(world, margin=margin), margin=margin, plan=plan,
-        waypoints=np.asarray(refined.waypoints), trajectory=jax.device_get(traj),
+        waypoints=np.asarray(cand.waypoints), trajectory=jax.device_get(cand.trajectory),
         trajectory_kind=kind, trials=trials, chosen=chosen, log=log, metrics=metrics,
-        verified_collision_free=verified, gains=gains, timings=timings,
+        verified_collision_free=verified, gains=flown_gains, timings=timings, config=config,
+        candidates=cands, robust_fractions=fractions,
     )  # fmt: skip
+
+
+def point_mass_time(length: float, a_max: float = 5.0, v_max: float = 10.0) -> float:
+    """s, the least time a point mass needs over `length` m from rest to rest with |a| <= a_max
+    and |v| <= v_max (accelerate, cruise if there is room, brake): the yardstick of a flight."""
+    if length <= v_max * v_max / a_max:
+        return 2.0 * math.sqrt(length / a_max)
+    return length / v_max + v_max / a_max
+
+
+def _same_gains(a, b) -> bool:
+    return type(a) is type(b) and a.to_dict() == b.to_dict()
+
+
+def _distinct_paths(plan: planning.Solution, count: int) -> list[np.ndarray]:
+    """The `count` shortest shortened paths that differ (two planners often find the same one)."""
+    kept: list[np.ndarray] = []
+    for path in plan.paths:
+        if len(kept) == count:
+            break
+        if not any(p.shape == path.shape and np.allclose(p, path, atol=1e-3) for p in kept):
+            kept.append(path)
+    return kept or [plan.path]
+
+
+def _optimal_candidates(plan, world, margin, config, kind, progress) -> list[Candidate]:
+    paths = _distinct_paths(plan, config.candidate_paths)
+    envelopes = [
+        time_allocation.Envelope(
+            v_max=v, a_max=a, j_max=min(config.jerk_limit, config.jerk_per_acceleration * a)
+        )
+        for a in sorted(config.timing_accelerations)
+        for v in sorted(config.timing_speeds)
+    ]
+    progress(
+        f"timing     optimal timing of {len(paths)} path(s) x {len(config.timing_speeds)} speed "
+        f"x {len(config.timing_accelerations)} acceleration limits ..."
+    )
+    timed = time_allocation.allocate(paths, world, margin, envelopes, kind)
+    cands = []
+    for k, row in enumerate(timed):
+        for e, t in zip(envelopes, row, strict=True):
+            cands.append(Candidate(
+                trajectory=t.trajectory, waypoints=t.waypoints, path=k,
+                path_length_m=_length(paths[k]), v_max=float(e.v_max), a_max=float(e.a_max),
+                blend=t.blend,
+            ))  # fmt: skip
+    best = min(cands, key=lambda c: float(c.trajectory.duration))
+    progress(
+        f"           {len(cands)} candidates, the fastest {float(best.trajectory.duration):.2f} s "
+        f"(path {best.path}, {best.v_max:g} m/s, {best.a_max:g} m/s^2)"
+    )
+    return cands
+
+
+def _report_candidates(plan, world, margin, config, kind, progress) -> list[Candidate]:
+    refined = spline.refine(
+        plan.path, world,
+        spline.RefineConfig(
+            method=kind, allocation="proportional" if kind == "cubic" else "trapezoidal",
+            v_max=1.0, a_max=config.a_max, margin=margin,
+        ),
+    )  # fmt: skip
+    progress(
+        f"smooth     {kind} spline through {len(refined.waypoints)} waypoints, collision-free at "
+        f"margin {margin:.3g} m"
+    )
+    # Candidates the acceleration limit makes equal are flown once, at the lowest speed limit.
+    cands, last = [], None
+    speeds = sorted(config.speeds)
+    for v, f in zip(
+        speeds, candidate_factors(refined.trajectory, speeds, config.a_max), strict=True
+    ):
+        if last is None or f < last * (1 - 1e-6):
+            cands.append(Candidate(
+                trajectory=spline.scale_time(refined.trajectory, f), waypoints=refined.waypoints,
+                path=0, path_length_m=float(plan.cost), v_max=float(v),
+                a_max=min(config.a_max, 1.5 * float(v)), blend=0.0,
+            ))  # fmt: skip
+            last = f
+    return cands
+
+
+def _length(path) -> float:
+    return float(np.linalg.norm(np.diff(np.asarray(path, np.float64), axis=0), axis=1).sum())
+
+
+def _references(trajectories, dt: float, settle: float):
+    """The trajectories sampled at the control period on one time grid (a leading axis), each
+    holding its end point (velocity and acceleration zero) once it has ended, `settle` s past the
+    longest. Returns (Reference with a leading (N,) axis, steps)."""
+    cap = max(int(t.mask.shape[0]) for t in trajectories)
+    cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
+    padded = [jax.device_get(spline.pad_trajectory(t, cap)) for t in trajectories]
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *padded)
+    longest = max(float(t.duration) for t in trajectories)
+    steps = int(math.ceil((longest + settle) / dt))
+    return _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32)), steps
+
+
+@jax.jit
+def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
+    def sample(tr):
+        pos, vel, acc_, _ = spline.evaluate(tr, times)
+        moving = (times <= tr.duration)[:, None]
+        return ro.make_reference(pos, jnp.where(moving, vel, 0.0), jnp.where(moving, acc_, 0.0))
+
+    return jax.vmap(sample)(stacked)
+
+
+def _stack_gains(gain_sets):
+    """The gain sets as one batched pytree: plain Gains stack; with a GainSchedule among them,
+    plain sets become schedules of identical rows on its knots (they fly as themselves)."""
+    sets = [g for _, g in gain_sets]
+    like = next((g for g in sets if isinstance(g, GainSchedule)), None)
+    if like is not None:
+        sets = [g if isinstance(g, GainSchedule) else GainSchedule.of(
+            [g] * like.num_rows, np.asarray(like.knots), like.variable) for g in sets]  # fmt: skip
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sets)
+
+
+def _fly_candidates(cands, gain_sets, start, world, plan_margin, config, timings, progress):
+    """Every candidate with every gain set, nominal vehicle, one vmapped call. Returns (a
+    SpeedTrial per flight, candidate-major within each gain set (C * G,), the references (C,),
+    steps)."""
+    refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time)
+    n, g = len(cands), len(gain_sets)
+    budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
+    gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), _stack_gains(gain_sets))
+    tiled = jax.tree_util.tree_map(lambda x: jnp.tile(x, (g,) + (1,) * (x.ndim - 1)), refs)
+    rollout_config = ro.RolloutConfig(
+        steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
+    )
+    init = quad.rest_state(jnp.asarray(start, jnp.float32))
+    args = (gains, tiled, init, quad.QuadParams.tello(), world, jnp.zeros(3, jnp.float32))
+    progress(f"candidates flying {n} candidates x {g} gain set(s) at once ...")
+    evaluate = _candidates_evaluator(rollout_config)
+    compiled, compile_s = compile_timed(evaluate, *args, compiler_options=ro.compiler_options())
+    batch, run_s = run_timed(compiled, *args)
+    timings["candidates_compile"], timings["candidates"] = compile_s, run_s
+    batch = jax.device_get(batch)
+    safety = min(config.safety_clearance, 0.5 * plan_margin)
+    trials = []
+    for i in range(n * g):
+        c = cands[i % n]
+        safe = bool(
+            batch.reached_goal[i] and not batch.collided[i] and not batch.diverged[i]
+            and batch.min_clearance[i] > safety
+            and batch.max_pos_error[i] <= config.max_tracking_error
+        )  # fmt: skip
+        trials.append(
+            SpeedTrial(
+                v_max=c.v_max, duration_s=float(c.trajectory.duration),
+                reached_goal=bool(batch.reached_goal[i]), collided=bool(batch.collided[i]),
+                diverged=bool(batch.diverged[i]), min_clearance_m=float(batch.min_clearance[i]),
+                tracking_rmse_m=float(batch.pos_rmse[i]),
+                max_tracking_error_m=float(batch.max_pos_error[i]),
+                goal_time_s=float(batch.goal_time[i]), safe=safe, candidate=i % n,
+                gains=gain_sets[i // n][0], path=c.path, a_max=c.a_max,
+            )
+        )  # fmt: skip
+    safe = [t for t in trials if t.safe]
+    line = f"           {len(safe)}/{len(trials)} safe"
+    if safe:
+        f = min(safe, key=lambda t: t.goal_time_s)
+        line += (f"; fastest {f.goal_time_s:.2f} s (path {f.path}, {f.v_max:g} m/s, "
+                 f"{f.a_max:g} m/s^2, {f.gains} gains)")  # fmt: skip
+    progress(f"{line} ({run_s:.2f} s + compile {compile_s:.1f} s)")
+    return trials, refs, steps
+
+
+def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed, config,
+                   timings, progress):  # fmt: skip
+    """The first trial in `order` (fastest first) whose re-flights under config.robust's
+    randomised conditions are all safe, checked config.robust_candidates at a time (one vmapped
+    call each); when none is, the one with the largest safe fraction (fastest among equals).
+    Returns (index, {trial index: safe fraction} of every trial re-flown)."""
+    rc = config.robust
+    if rc.trials == 0:
+        return order[0], {}
+    rollout_config = ro.RolloutConfig(steps=steps, dt=config.dt, goal_tolerance=rc.goal_tolerance)
+    fly = robust.make_trials_evaluator(rollout_config)
+    # A start offset never puts the robot into a block or through the boundary: near one, the
+    # offsets shrink to 90% of the start's clearance.
+    room = 0.9 * float(geometry.clearance(jnp.asarray(start, jnp.float32)[None], inflate(world))[0])
+    rc = dataclasses.replace(rc, offset=min(rc.offset, max(room, 0.0)))
+    draws = robust.draw_trials(jax.random.fold_in(jax.random.key(seed), 17), rc, steps, config.dt)
+    start = jnp.asarray(start, jnp.float32)
+    n, chunk = len(refs.pos), config.robust_candidates
+    t0, fractions = time.perf_counter(), {}
+    for lo in range(0, len(order), chunk):
+        batch = order[lo : lo + chunk]
+        batch = batch + [batch[-1]] * (chunk - len(batch))  # one shape: one compile
+        g = np.asarray([i // n for i in batch])
+        c = np.asarray([trials[i].candidate for i in batch])
+        gains = jax.tree_util.tree_map(lambda x, g=g: x[g], stacked_gains)
+        ref = jax.tree_util.tree_map(lambda x, c=c: x[c], refs)
+        safe = robust.safe_fraction(jax.device_get(fly(gains, ref, start, draws, world)))
+        fractions.update({i: float(f) for i, f in zip(batch, safe, strict=True)})
+        passed = [i for i in batch if fractions[i] == 1.0]
+        if passed:
+            break
+    timings["robust"] = time.perf_counter() - t0
+    best = max(fractions, key=lambda i: (fractions[i], -trials[i].goal_time_s))
+    progress(
+        f"robust     {len(fractions)} candidate(s) re-flown x {rc.trials} randomised conditions; "
+        f"kept {trials[best].goal_time_s:.2f} s, {fractions[best]:.0%} safe"
+        + ("" if fractions[best] == 1.0 else " (NOT robust: no candidate passed every trial)")
+    )
+    return best, fractions
 
 
 def verify_flight(world: World, log: ro.FlightLog) -> bool:

@@ -127,6 +127,8 @@ class Solution:
       first_solution_iteration: iterations the kept planner needed for its first solution.
       tree: the kept planner's Tree (numpy arrays).
       output: the raw device output (Solved), for further analysis.
+      costs: (K,) m, every planner's shortened path length (inf where unsolved).
+      paths: [(P_k, 3)] m, every solved planner's shortened path, shortest first.
     """
 
     path: np.ndarray
@@ -140,6 +142,8 @@ class Solution:
     first_solution_iteration: int
     tree: Tree
     output: Solved
+    costs: np.ndarray
+    paths: list[np.ndarray]
 
 
 def _used(path_points, count) -> np.ndarray:
@@ -189,6 +193,8 @@ def solve(
             "margin (or check that the goal is not enclosed)"
         )
     best = int(out.best)
+    costs = np.asarray(out.costs, np.float64)
+    order = [int(k) for k in np.argsort(costs, kind="stable") if np.isfinite(costs[k])]
     pick = jax.tree_util.tree_map(lambda x: np.asarray(x[best]), results)
     return Solution(
         path=_used(out.paths.points[best], out.paths.count[best]),
@@ -202,4 +208,6 @@ def solve(
         first_solution_iteration=int(pick.first_solution_iteration),
         tree=pick.tree,
         output=out,
+        costs=costs,
+        paths=[_used(out.paths.points[k], out.paths.count[k]) for k in order],
     )

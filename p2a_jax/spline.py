@@ -694,6 +694,22 @@ _chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
 _limits_factor_jit = jax.jit(limits_factor, static_argnames=("samples_per_segment",))
 
 
+def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.005) -> np.ndarray:
+    """(M,) bool, host side: segment i of `traj` keeps the robot cuboid free at `margin` m, proven
+    by the chord test of `refine` (every chord between S samples is free in the world grown by
+    margin + delta, delta = h^2 / 8 times a Bernstein bound on |q''| <= tolerance); padded
+    segments count as free. Durations change the shape of a fitted spline, so a re-timed curve
+    needs this check again; a uniform `scale_time` does not."""
+    bound = float(jnp.max(_second_derivative_bound(traj)))
+    # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
+    need = math.ceil(math.sqrt(bound / (8.0 * tolerance))) + 1
+    samples = min(_bucket(need, 16), 4096)
+    delta = bound / (8.0 * (samples - 1) ** 2)
+    world = pad_blocks(world, _bucket(world.num_blocks, 8))
+    grow = np.float32(np.float32(margin) + delta)
+    return np.asarray(_chords_free_jit(traj, world, grow, samples=samples))
+
+
 def _clean_path(waypoints) -> np.ndarray:
     path = np.asarray(waypoints, np.float64)
     if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
@@ -768,14 +784,7 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
             jnp.asarray(padded), jnp.asarray(mask), np.float32(config.v_max),
             np.float32(config.a_max), method=config.method, allocation=config.allocation,
         )
-        bound = float(jnp.max(_second_derivative_bound(traj)))
-        # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
-        need = math.ceil(math.sqrt(bound / (8.0 * config.tolerance))) + 1
-        samples = min(_bucket(need, 16), 4096)
-        delta = bound / (8.0 * (samples - 1) ** 2)
-        ok = np.asarray(
-            _chords_free_jit(traj, world, np.float32(margin + delta), samples=samples)
-        )[:n]
+        ok = certify(traj, world, float(margin), config.tolerance)[:n]
         if ok.all():
             break
         if path.shape[0] + np.count_nonzero(~ok) > config.max_waypoints:

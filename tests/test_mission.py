@@ -30,7 +30,8 @@ SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report"]
 SUMMARY_KEYS = {
     "map", "start", "goal", "seed", "success", "collision_free", "reached_goal", "path_length_m",
     "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
-    "max_tracking_error_m", "min_clearance_m", "gains",
+    "max_tracking_error_m", "min_clearance_m", "gains", "reference_time_s", "timing",
+    "robust_trials", "robust_safe_fraction",
 }  # fmt: skip
 
 
@@ -81,6 +82,10 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert summary["flight_time_s"] <= summary["trajectory_duration_s"] + 3.0
     assert summary["min_clearance_m"] > 0
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
+    assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
+    assert summary["reference_time_s"] == pytest.approx(
+        mission.point_mass_time(summary["shortest_path_length_m"])
+    )
 
 
 def test_flown_positions_never_touch_a_block(flown):
@@ -107,12 +112,40 @@ def test_trajectory_csv_is_course_format_from_start_to_goal(flown):
 
 def test_min_snap_mission_api(room):
     config = mission.MissionConfig(planners=2, iterations=400, trajectory="min-snap")
-    result = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(), config=config)
+    result = mission.fly(room, START, GOAL, seed=1, config=config)  # the preset and the report's
     assert result.success and result.trajectory_kind == "min_snap"
     assert result.trajectory.coeffs.shape[-1] == 8  # septic pieces
     assert not robot_touches_blocks(np.asarray(result.log.pos), SMALL_MAP)
     chosen = result.trials[result.chosen]
-    assert chosen.safe and all(not t.safe for t in result.trials if t.v_max > chosen.v_max)
+    assert chosen.safe and result.robust_safe_fraction == 1.0
+    # Every safe candidate faster than the kept one was re-flown and failed a randomised trial.
+    for i, t in enumerate(result.trials):
+        if t.safe and t.goal_time_s < chosen.goal_time_s:
+            assert result.robust_fractions[i] < 1.0
+
+
+def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
+    """--timing report: the shortest path's curve at each speed (uniform stretches: one shape);
+    the optimal timing's candidates include none slower than the report's fastest one."""
+    config = mission.MissionConfig(planners=2, iterations=400, timing="report")
+    report = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(), config=config)
+    assert report.success and report.summary()["timing"] == "report"
+    shapes = {c.trajectory.coeffs.shape for c in report.candidates}
+    assert len(shapes) == 1 and {c.path for c in report.candidates} == {0}
+    d = [float(c.trajectory.duration) for c in report.candidates]
+    assert d == sorted(d, reverse=True)  # faster speed limits, shorter flights
+    optimal = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(),
+                          config=mission.MissionConfig(planners=2, iterations=400))  # fmt: skip
+    assert optimal.success
+    fastest = min(float(c.trajectory.duration) for c in optimal.candidates)
+    assert fastest <= min(d) * (1 + 1e-6)
+
+
+def test_point_mass_time_is_the_closed_form():
+    # 10 m < v^2 / a = 20 m: accelerate then brake, 2 sqrt(L / a).
+    assert mission.point_mass_time(10.0) == pytest.approx(2 * np.sqrt(2.0))
+    # 36.16 m: 1 s ramps of 10 m each and a cruise of 16.16 m at 10 m/s.
+    assert mission.point_mass_time(36.16) == pytest.approx(36.16 / 10 + 2.0)
 
 
 @pytest.mark.parametrize(
@@ -147,10 +180,15 @@ def test_fly_all_experiment_at_small_size(room, tmp_path):
     )
     fly_all = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fly_all)
-    rows = fly_all.main([
+    assert fly_all.main([
         "--problems", str(room.parent / "problems.txt"), "--gains", "report", "--planners", "2",
-        "--iterations", "400", "--out", str(tmp_path / "out"),
-    ])  # fmt: skip
-    assert [r["problem"] for r in rows] == ["room"] and rows[0]["success"]
+        "--iterations", "400", "--timings", "report", "--out", str(tmp_path / "out"),
+    ]) == 0  # fmt: skip
+    rows = json.loads((tmp_path / "out" / "summary.json").read_text())["rows"]
+    assert [(r["problem"], r["timing"]) for r in rows] == [("room", "report")]
+    assert rows[0]["success"] and rows[0]["speedup_over_report"] == pytest.approx(1.0)
+    assert rows[0]["time_ratio"] == pytest.approx(
+        rows[0]["flight_time_s"] / rows[0]["reference_time_s"]
+    )
     table = (tmp_path / "out" / "table.csv").read_text().splitlines()
-    assert table[0].startswith("problem,success") and table[1].startswith("room,True")
+    assert table[0].startswith("problem,timing,success") and table[1].startswith("room,report,True")

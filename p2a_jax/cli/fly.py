@@ -36,7 +36,7 @@ def run(args) -> int:
     gains = io.resolve_gains(args.gains)
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
-        trajectory=args.trajectory,
+        trajectory=args.trajectory, timing=args.timing,
     )  # fmt: skip
     say(
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
@@ -97,6 +97,12 @@ def run(args) -> int:
             )  # fmt: skip
             (out / "scene_blender.py").write_text(script)
     verdict = "SUCCESS" if result.success else "FAILED"
+    if result.reached_goal:
+        say(
+            f"time       {summary['flight_time_s']:.2f} s = "
+            f"{summary['flight_time_s'] / summary['reference_time_s']:.2f}x a point mass at the "
+            f"controller's limits ({summary['reference_time_s']:.2f} s), timing {args.timing}"
+        )
     flight = f"{summary['flight_time_s']:.2f} s" if result.reached_goal else "goal not reached"
     say(
         f"{verdict:10s} {flight}, path {summary['path_length_m']:.2f} m, RMSE "
@@ -116,6 +122,12 @@ def add(sub) -> None:
     add_problem_options(p)
     p.add_argument("--gains", default="tuned", help="tuned (default), report, or a gains JSON file")
     p.add_argument("--trajectory", choices=("cubic", "min-snap"), default="cubic")
+    p.add_argument(
+        "--timing", choices=mission.TIMINGS, default="optimal",
+        help="optimal (default): segment times optimised within the vehicle's envelope, several "
+        "paths and the report's gains as candidates too; report: the report's proportional "
+        "times on the shortest path, stretched uniformly to each speed",
+    )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(
         "--iterations", type=int_at_least(1), default=2000, help="RRT* iterations per planner"

@@ -1,0 +1,80 @@
+"""robust.py and the mission's robust acceptance: the trials' conditions are what they say
+(offsets on the sphere, mass and thrust within their ranges, seeded), and a constructed case: a
+candidate that grazes a wall collides under one gust and is rejected for the next, which is safe
+under every trial."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import control, mission, robust
+from p2a_jax import quadrotor as quad
+from p2a_jax import rollout as ro
+from p2a_jax.world import make_world
+
+DT, STEPS = 0.01, 500
+# A wall at y >= 1.5; candidate A ends 0.06 m from it (the robot's half width is 0.15 m),
+# candidate B flies away from it. Both start at START.
+WORLD = make_world([0, -2, 0, 4, 3, 3], [[0, 1.5, 0, 4, 2.5, 3]])
+START = np.float32([1.0, 0.5, 1.0])
+
+
+def _line(a, b, duration=2.0):
+    t = DT * np.arange(STEPS)
+    s = np.clip(t / duration, 0, 1)
+    s = 3 * s**2 - 2 * s**3
+    pos = np.asarray(a) + s[:, None] * (np.asarray(b) - np.asarray(a))
+    vel = np.gradient(pos, DT, axis=0)
+    return ro.make_reference(pos, vel, np.gradient(vel, DT, axis=0))
+
+
+def test_trials_are_drawn_as_stated():
+    config = robust.RobustConfig(trials=64, offset=0.1)
+    a = robust.draw_trials(jax.random.key(3), config, 50, DT)
+    b = robust.draw_trials(jax.random.key(3), config, 50, DT)
+    np.testing.assert_array_equal(a.offset, b.offset)
+    np.testing.assert_allclose(np.linalg.norm(a.offset, axis=1), 0.1, rtol=1e-5)
+    mass = np.asarray(a.params.mass) / quad.TELLO_MASS
+    thrust = np.asarray(a.params.thrust_scale)
+    assert np.all(np.abs(mass - 1) <= 0.1 + 1e-6) and np.all(np.abs(thrust - 1) <= 0.1 + 1e-6)
+    assert mass.std() > 0.02 and a.wind.shape == (64, 50, 3)
+    with pytest.raises(Exception, match="ranges"):
+        robust.RobustConfig(mass_range=1.5)
+
+
+def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
+    near, far = _line(START, [1.0, 1.29, 1.0]), _line(START, [1.0, -0.5, 1.0])
+    refs = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), near, far)
+    n = 4  # three calm trials and one with a 0.04 N gust toward the wall
+    params = jax.vmap(lambda m: quad.QuadParams.tello(mass=m))(jnp.full(n, quad.TELLO_MASS))
+    wind = jnp.zeros((n, STEPS, 3)).at[3, :, 1].set(0.04)
+    trials = robust.Trials(offset=jnp.zeros((n, 3)), params=params, wind=wind)
+    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: trials)
+
+    def trial(candidate):
+        return mission.SpeedTrial(
+            v_max=1.0, duration_s=2.0, reached_goal=True, collided=False, diverged=False,
+            min_clearance_m=0.06, tracking_rmse_m=0.01, max_tracking_error_m=0.05,
+            goal_time_s=2.0 + candidate, safe=True, candidate=candidate,
+        )  # fmt: skip
+
+    config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=1)
+    gains = mission._stack_gains([("given", control.Gains.tuned())])
+    lines = []
+    chosen, fractions = mission._robust_choice(
+        [0, 1], [trial(0), trial(1)], gains, refs, STEPS, START, WORLD, 0, config, {},
+        lines.append,
+    )  # fmt: skip
+    assert fractions == {0: 0.75, 1: 1.0} and chosen == 1
+    assert "kept 3.00 s, 100% safe" in lines[-1]
+    # The gust alone makes the difference: with four calm trials the near candidate passes.
+    calm = robust.Trials(offset=trials.offset, params=params, wind=jnp.zeros_like(wind))
+    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: calm)
+    chosen, fractions = mission._robust_choice(
+        [0, 1], [trial(0), trial(1)], gains, refs, STEPS, START, WORLD, 0, config, {},
+        lines.append,
+    )  # fmt: skip
+    assert chosen == 0 and fractions == {0: 1.0}
