@@ -467,6 +467,9 @@ def _optimal_candidates(plan, world, margin, config, kind, progress) -> list[Can
     timed = time_allocation.allocate(paths, world, margin, envelopes, kind)
     cands = []
     for k, row in enumerate(timed):
+        if not row:
+            progress(f"           path {k} left out: its spline could not be certified free")
+            continue
         for e, t in zip(envelopes, row, strict=True):
             cands.append(Candidate(
                 trajectory=t.trajectory, waypoints=t.waypoints, path=k,
@@ -519,11 +522,27 @@ def _references(trajectories, dt: float, settle: float):
     longest. Returns (Reference with a leading (N,) axis, steps)."""
     cap = max(int(t.mask.shape[0]) for t in trajectories)
     cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
-    padded = [jax.device_get(spline.pad_trajectory(t, cap)) for t in trajectories]
-    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *padded)
+    stacked = jax.tree_util.tree_map(
+        lambda *xs: np.stack(xs), *[_hold_padded(t, cap) for t in trajectories]
+    )
     longest = max(float(t.duration) for t in trajectories)
     steps = int(math.ceil((longest + settle) / dt))
     return _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32)), steps
+
+
+def _hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:
+    """spline.pad_trajectory on the host (numpy): `cap` segments, the extra ones holding the end
+    point (no device work per candidate)."""
+    coeffs, durations = np.asarray(traj.coeffs), np.asarray(traj.durations)
+    mask = np.asarray(traj.mask)
+    extra = cap - coeffs.shape[0]
+    last = int(np.flatnonzero(mask)[-1])
+    hold = np.zeros((extra,) + coeffs.shape[1:], coeffs.dtype)
+    hold[:, :, 0] = coeffs[last].sum(axis=-1)  # the normalised polynomial at s = 1
+    durations = np.concatenate([durations, np.zeros(extra, durations.dtype)])
+    starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]]).astype(durations.dtype)
+    return spline.Trajectory(coeffs=np.concatenate([coeffs, hold]), durations=durations,
+                             starts=starts, mask=np.concatenate([mask, np.zeros(extra, bool)]))
 
 
 @jax.jit

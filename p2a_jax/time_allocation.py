@@ -24,6 +24,7 @@ timing that spline.certify proves free, blending back toward the certified timin
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +32,7 @@ import numpy as np
 import optax
 
 from p2a_jax import spline
-from p2a_jax.errors import InputError
+from p2a_jax.errors import InputError, PlanningFailed
 from p2a_jax.world import World
 
 
@@ -216,13 +217,18 @@ _optimise_batch = jax.jit(
 
 
 _FIT_JIT = {name: jax.jit(f) for name, f in spline.FITTERS.items()}
-_envelope_factor_jit = jax.jit(envelope_factor, static_argnums=(2,))
 
 
-@jax.jit
-def _blend(report, optimised, lam):
-    return jnp.exp(lam * jnp.log(jnp.maximum(optimised, 1e-9))
-                   + (1 - lam) * jnp.log(jnp.maximum(report, 1e-9)))  # fmt: skip
+def _onto(wp, mask, report, optimised, lam, envelope, method: str, samples: int):
+    """Durations blended in log space (lam of the optimised, 1 - lam of the report's), stretched
+    onto the envelope (envelope_factor); zero on padded segments."""
+    d = jnp.exp(lam * jnp.log(jnp.maximum(optimised, 1e-9))
+                + (1 - lam) * jnp.log(jnp.maximum(report, 1e-9)))  # fmt: skip
+    d = jnp.where(mask, d, 0.0)
+    return d * envelope_factor(_fit(method)(wp, d, mask), envelope, samples)
+
+
+_onto_jit = jax.jit(_onto, static_argnames=("method", "samples"))
 
 
 def _stack_envelopes(envelopes) -> Envelope:
@@ -256,26 +262,33 @@ def allocate(
       blends: the blend weights tried, highest first.
 
     Returns:
-      timed[k][e]: path k's timing within envelopes[e].
+      timed[k][e]: path k's timing within envelopes[e]; timed[k] is empty for a path that
+      spline.refine could not certify (the others are still timed).
 
     Raises:
-      InputError, PlanningFailed: as spline.refine does.
+      InputError: a bad method or path.
+      PlanningFailed: when spline.refine fails on every path (its first error).
     """
     if method not in spline.FITTERS:
         raise InputError(f"method {method!r}; use one of {sorted(spline.FITTERS)}")
     envelopes = list(envelopes)
     slowest = min(envelopes, key=lambda e: e.v_max)
-    refined = [
-        spline.refine(p, world, spline.RefineConfig(
-            method=method, allocation="proportional", v_max=slowest.v_max,
-            a_max=slowest.a_max, margin=margin,
-        ))
-        for p in paths
-    ]  # fmt: skip
-    longest = max(len(r.waypoints) - 1 for r in refined)
+    refine_config = spline.RefineConfig(method=method, allocation="proportional",
+                                         v_max=slowest.v_max, a_max=slowest.a_max, margin=margin)
+    refined, failures = [], []
+    for p in paths:
+        try:
+            refined.append(spline.refine(p, world, refine_config))
+        except PlanningFailed as e:  # this path only: the others may still be timed
+            refined.append(None)
+            failures.append(e)
+    if all(r is None for r in refined):
+        raise failures[0]
+    kept = [r for r in refined if r is not None]
+    longest = max(len(r.waypoints) - 1 for r in kept)
     cap = max(8, 1 << (longest - 1).bit_length())  # padded sizes: few shapes compile
     jobs = []  # (waypoints, mask, start, envelope): per path, per envelope, two starts
-    for r in refined:
+    for r in kept:
         wp, mask = spline.pad_path(r.waypoints, cap)
         report = np.zeros(cap, np.float32)
         report[: len(r.waypoints) - 1] = np.asarray(r.trajectory.durations)
@@ -288,8 +301,11 @@ def allocate(
         jnp.asarray(np.stack([j[2] for j in jobs])), method,
         _stack_envelopes([j[3] for j in jobs]), config,
     ))  # fmt: skip
-    timed, per_path = [], 2 * len(envelopes)
-    for k, r in enumerate(refined):
+    timed, per_path, k = [], 2 * len(envelopes), 0
+    for r in refined:
+        if r is None:
+            timed.append([])
+            continue
         wp, mask, report, _ = jobs[k * per_path]
         mine = out[k * per_path : (k + 1) * per_path]
         row = []
@@ -302,6 +318,7 @@ def allocate(
             row.append(_certified(r, wp, mask, report, pool, world, margin, e, method, config,
                                   blends))  # fmt: skip
         timed.append(row)
+        k += 1
     return timed
 
 
@@ -309,32 +326,32 @@ def _certified(refined, wp, mask, report, optimised, world, margin, envelope, me
                blends) -> Timed:  # fmt: skip
     """The fastest of the optimised timings, each stretched onto `envelope` (or their blends
     toward the report's), that spline.certify proves free; the report's timing when none is."""
-    fit, factor = _FIT_JIT[method], _envelope_factor_jit
     wp, mask = jnp.asarray(wp), jnp.asarray(mask)
     n = len(refined.waypoints) - 1
-    report = jnp.asarray(report)
-    report = report * factor(fit(wp, report, mask), envelope, config.check_samples)
-    report_total = float(jnp.sum(report))
-    onto = [jnp.asarray(d) * factor(fit(wp, jnp.asarray(d), mask), envelope,
-                                    config.check_samples) for d in optimised]  # fmt: skip
-    candidates = sorted(onto, key=lambda d: float(d.sum()))
+    onto = functools.partial(_onto_jit, wp, mask, envelope=envelope, method=method,
+                             samples=config.check_samples)  # fmt: skip
+    report = onto(jnp.asarray(report), jnp.asarray(report), 0.0)
+    report_total = float(np.sum(np.asarray(report)))
+    candidates = sorted(
+        {float(np.sum(d)): d for d in (np.asarray(onto(report, jnp.asarray(d), 1.0))
+                                       for d in optimised)}.items()
+    )  # fastest first; equal timings once
     chosen = None
     for lam in blends:
-        for d in candidates:
+        for total, d in candidates:
             if lam < 1.0:
-                d = _blend(report, d, lam)
-                d = d * factor(fit(wp, d, mask), envelope, config.check_samples)
-            d = jnp.where(mask, d, 0.0)
-            if float(jnp.sum(d)) >= report_total:
+                d = np.asarray(onto(report, jnp.asarray(d), lam))
+                total = float(np.sum(d))
+            if total >= report_total:
                 continue  # no faster than the report's timing
-            traj = fit(wp, d, mask)
+            traj = _FIT_JIT[method](wp, jnp.asarray(d), mask)
             if spline.certify(traj, world, margin)[:n].all():
                 chosen = (traj, lam)
                 break
         if chosen is not None:
             break
     if chosen is None:
-        chosen = (fit(wp, report, mask), 0.0)
+        chosen = (_FIT_JIT[method](wp, report, mask), 0.0)
     traj, lam = jax.device_get(chosen[0]), chosen[1]
     trimmed = spline.Trajectory(
         coeffs=traj.coeffs[:n], durations=traj.durations[:n], starts=traj.starts[:n],

@@ -7,6 +7,7 @@ import csv
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -192,3 +193,14 @@ def test_fly_all_experiment_at_small_size(room, tmp_path):
     )
     table = (tmp_path / "out" / "table.csv").read_text().splitlines()
     assert table[0].startswith("problem,timing,success") and table[1].startswith("room,report,True")
+
+
+def test_host_padding_matches_pad_trajectory():
+    from p2a_jax import spline
+
+    wp = np.array([[0, 0, 1], [1, 0.5, 1.2], [2, 0, 1.0]], np.float32)
+    traj = spline.cubic(wp, np.float32([1.0, 1.5]))
+    host, device = mission._hold_padded(traj, 8), spline.pad_trajectory(traj, 8)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(host), leaves(device), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)

@@ -12,7 +12,7 @@ import pytest
 
 from p2a_jax import spline
 from p2a_jax import time_allocation as ta
-from p2a_jax.errors import InputError
+from p2a_jax.errors import InputError, PlanningFailed
 from p2a_jax.world import inflate, make_world
 
 # An L-shaped corridor: along x at y = 1, a wall block inside the corner, then up along y.
@@ -98,3 +98,15 @@ def test_bad_settings_are_refused():
         ta.TimingConfig(steps=0)
     with pytest.raises(InputError, match="method"):
         ta.allocate([L_PATH], CORRIDOR, 0.1, method="quintic")
+
+
+def test_a_path_that_cannot_be_certified_is_left_out_not_fatal():
+    """A path through a block cannot be refined; the other paths are still timed, and only when
+    every path fails does the error reach the caller."""
+    through = np.array([[0.5, 1.0, 1.5], [5.0, 5.0, 1.5]])  # crosses the corner block
+    env = [ta.Envelope(v_max=2.0, a_max=2.0, j_max=2.0)]
+    out = ta.allocate([through, L_PATH], CORRIDOR, 0.1, env, "cubic", SMALL)
+    assert out[0] == [] and len(out[1]) == 1
+    assert out[1][0].duration_s <= out[1][0].report_duration_s * (1 + 1e-6)
+    with pytest.raises(PlanningFailed, match="not free"):
+        ta.allocate([through], CORRIDOR, 0.1, env, "cubic", SMALL)

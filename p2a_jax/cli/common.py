@@ -72,7 +72,9 @@ def enable_compilation_cache() -> Path | None:
         )
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    # Every executable is kept, the small ones too: a run compiles a few hundred of them (a
+    # third of p2a fly's wall time when they were left out).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
 
