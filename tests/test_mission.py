@@ -84,6 +84,10 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert summary["min_clearance_m"] > 0
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
     assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
+    assert summary["config"]["planners"] == 2 and summary["config"]["iterations"] == 400
+    versions = summary["versions"]
+    assert {"p2a_jax", "jax", "jaxlib", "numpy", "python", "git_commit"} <= versions.keys()
+    assert versions["jax"] == __import__("jax").__version__
     assert summary["reference_time_s"] == pytest.approx(
         mission.point_mass_time(summary["shortest_path_length_m"])
     )

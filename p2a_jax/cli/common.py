@@ -7,13 +7,18 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import platform
 import signal
+import subprocess
 import sys
 import threading
 from pathlib import Path
 
 import jax
+import jaxlib
+import numpy as np
 
+import p2a_jax
 from p2a_jax import builtin, io
 from p2a_jax.errors import InputError, P2AError
 
@@ -77,6 +82,25 @@ def enable_compilation_cache() -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
+
+
+def versions() -> dict:
+    """What produced a result: p2a_jax, jax, jaxlib, numpy and Python versions, and the git
+    commit when the package runs from a checkout (None otherwise)."""
+    commit = None
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(Path(p2a_jax.__file__).resolve().parent), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=5, check=False,
+        )  # fmt: skip
+        if out.returncode == 0:
+            commit = out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {
+        "p2a_jax": p2a_jax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__, "python": platform.python_version(), "git_commit": commit,
+    }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- option types

@@ -17,6 +17,7 @@ from p2a_jax.cli.common import (
     run_folder,
     say,
     start_and_goal,
+    versions,
 )
 from p2a_jax.world import load_map
 
@@ -43,7 +44,7 @@ def run(args) -> int:
         f"seed {args.seed}"
     )
     result = mission.fly(map_path, start, goal, args.seed, gains, config, progress=say)
-    summary = result.summary()
+    summary = {**result.summary(), "versions": versions()}
     log = result.log
     traj = result.trajectory
     course_t = np.arange(0.0, float(traj.duration) + 1e-9, io.COURSE_CSV_DT)
