@@ -100,3 +100,10 @@ def test_track_disturbance_options_change_the_flight_as_stated(capsys, tmp_path)
     for bad in (["--mass-scale", "0"], ["--gust", "nan", "0", "0"]):
         code, _, err = run(capsys, "track", str(ref), "--out", str(tmp_path / "x"), *bad)
         assert code == 2 and len(err.splitlines()) == 1
+
+
+def test_version_prints_the_package_version(capsys):
+    import p2a_jax
+
+    code, text, _ = run(capsys, "--version")
+    assert code == 0 and text.strip() == f"p2a {p2a_jax.__version__}"

@@ -11,6 +11,7 @@ p2a maps             list the built-in maps
 
 from __future__ import annotations
 
+from p2a_jax import __version__
 from p2a_jax.cli import fly, maps, plan, track, tune
 from p2a_jax.cli.common import (
     Parser,
@@ -27,6 +28,7 @@ __all__ = ["add_output_options", "build_parser", "enable_compilation_cache", "gu
 
 def build_parser() -> Parser:
     parser = Parser(prog="p2a", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"p2a {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for command in (fly, plan, track, tune, maps):
         command.add(sub)
