@@ -464,3 +464,17 @@ def test_every_experiment_refuses_a_foreign_output_folder_up_front(
     out, err = capsys.readouterr()
     refused(code, out, err, str(keep), "--overwrite")
     assert snapshot(tmp_path) == before and leftovers(tmp_path) == []
+
+
+def test_a_closed_output_pipe_ends_quietly(tmp_path):
+    """`p2a maps | head -1`: the reader goes away; no traceback, exit status 141."""
+    import subprocess
+    import sys
+
+    p2a = Path(sys.executable).parent / "p2a"
+    with subprocess.Popen([str(p2a), "maps"], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE) as proc:  # fmt: skip
+        proc.stdout.close()  # before the command writes its first line
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=120) == 141
+    assert "Traceback" not in err and "BrokenPipe" not in err

@@ -237,8 +237,9 @@ def say(line: str) -> None:
 def guarded(name: str, fn) -> int:
     """Call `fn()` under the rules every command and experiment follows: an error the user caused
     (P2AError) prints one line on stderr and gives exit status 2; Ctrl-C gives 130 and SIGTERM 143,
-    each after the open run folders were cleaned up (the exception unwinds through them). An int
-    returned by `fn` is the exit status; anything else counts as 0."""
+    each after the open run folders were cleaned up (the exception unwinds through them); a closed
+    output pipe ends the command quietly with 141. An int returned by `fn` is the exit status;
+    anything else counts as 0."""
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
@@ -253,6 +254,16 @@ def guarded(name: str, fn) -> int:
     except Terminated:
         print(f"{name}: terminated", file=sys.stderr)
         return 143
+    except BrokenPipeError:
+        # The reader went away (`p2a check-map m.txt | head`): stop quietly, as Unix tools do,
+        # and keep Python from reporting the same error again when it flushes stdout at exit.
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        except (OSError, ValueError):  # stdout is not a file (captured, replaced)
+            pass
+        return 141
     finally:
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
