@@ -77,8 +77,8 @@ def enable_compilation_cache() -> Path | None:
         )
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    # Every executable is kept, the small ones too: a run compiles a few hundred of them (a
-    # third of p2a fly's wall time when they were left out).
+    # Every executable is kept, the small ones too: a run compiles a few hundred of them, and
+    # compiling them again costs seconds in every fresh process.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
