@@ -378,8 +378,9 @@ def fly(
     report = Gains.report()
     if config.timing == "optimal" and config.report_gains and not _same_gains(gains, report):
         gain_sets.append(("report", report))
+    stacked = _stack_gains(gain_sets)
     trials, refs, steps = _fly_candidates(
-        cands, gain_sets, start, world, plan_margin, config, timings, progress
+        cands, gain_sets, stacked, start, world, plan_margin, config, timings, progress
     )
     order = sorted((i for i, t in enumerate(trials) if t.safe), key=lambda i: trials[i].goal_time_s)
     if not order:
@@ -390,7 +391,7 @@ def fly(
             "--margin or other gains"
         )
     chosen, fractions = _robust_choice(
-        order, trials, _stack_gains(gain_sets), refs, steps, start, world, seed, config, timings,
+        order, trials, stacked, refs, steps, start, world, seed, config, timings,
         progress,
     )
     trial = trials[chosen]
@@ -566,14 +567,15 @@ def _stack_gains(gain_sets):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sets)
 
 
-def _fly_candidates(cands, gain_sets, start, world, plan_margin, config, timings, progress):
-    """Every candidate with every gain set, nominal vehicle, one vmapped call. Returns (a
-    SpeedTrial per flight, candidate-major within each gain set (C * G,), the references (C,),
-    steps)."""
+def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config, timings,
+                    progress):  # fmt: skip
+    """Every candidate with every gain set (`stacked`: _stack_gains(gain_sets)), nominal vehicle,
+    one vmapped call. Returns (a SpeedTrial per flight, candidate-major within each gain set
+    (C * G,), the references (C,), steps)."""
     refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time)
     n, g = len(cands), len(gain_sets)
     budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
-    gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), _stack_gains(gain_sets))
+    gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), stacked)
     tiled = jax.tree_util.tree_map(lambda x: jnp.tile(x, (g,) + (1,) * (x.ndim - 1)), refs)
     rollout_config = ro.RolloutConfig(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
