@@ -632,7 +632,8 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
     # A start offset never puts the robot into a block or through the boundary: near one, the
     # offsets shrink to 90% of the start's clearance.
     room = 0.9 * float(geometry.clearance(jnp.asarray(start, jnp.float32)[None], inflate(world))[0])
-    rc = dataclasses.replace(rc, offset=min(rc.offset, max(room, 0.0)))
+    offset = min(rc.disturbance.offset, max(room, 0.0))
+    rc = dataclasses.replace(rc, disturbance=dataclasses.replace(rc.disturbance, offset=offset))
     draws = robust.draw_trials(jax.random.fold_in(jax.random.key(seed), 17), rc, steps, config.dt)
     start = jnp.asarray(start, jnp.float32)
     n, chunk = len(refs.pos), config.robust_candidates

@@ -1,10 +1,10 @@
 """Robust acceptance: a flight is kept only if it stays safe when re-flown under randomised
 conditions (a start offset, mass and thrust errors, gusts), not only on the nominal vehicle.
 
-`draw_trials` draws the conditions (seeded, the tuner's disturbance model with the start offset
-on a sphere of the given radius); `make_trials_evaluator` flies a batch of candidates under all of
-them in one vmapped call; `safe_fraction` says how many reached the goal collision-free without
-diverging.
+`draw_trials` draws the conditions (seeded: the tuner's disturbance model, tuning.FlightConfig,
+with the start offset on a sphere of the given radius); `make_trials_evaluator` flies a batch of
+candidates under all of them in one vmapped call; `safe_fraction` says how many reached the goal
+collision-free without diverging.
 """
 
 from __future__ import annotations
@@ -19,40 +19,30 @@ import numpy as np
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.errors import InputError
+from p2a_jax.tuning.config import FlightConfig
+from p2a_jax.tuning.flight import draw_conditions
 
 
 @dataclasses.dataclass(frozen=True)
 class RobustConfig:
-    """The randomised conditions of the re-flights.
+    """The randomised re-flights.
 
     Attributes:
       trials: flights per check (0: no check).
-      offset: m, every trial starts this far from the start, in a random direction.
-      mass_range, thrust_range: relative half-ranges of the true mass and the rotors' thrust.
-      wind_mean: N, half-range of the wind's mean force per axis.
-      wind_sigma: N, the gusts' standard deviation per axis; wind_tau: s, their correlation time.
+      disturbance: the tuner's disturbance model (tuning.FlightConfig: mass and thrust errors,
+        wind and gusts); its `offset` is the start offset's length here, every trial starting
+        that far from the start in a random direction; its dt is replaced by the flight's.
       goal_tolerance: m, a disturbed flight reaches the goal within this distance (a steady
         0.02 N wind holds gains without integral action, like the report's, about 0.1 m off).
     """
 
     trials: int = 16
-    offset: float = 0.1
-    mass_range: float = 0.1
-    thrust_range: float = 0.1
-    wind_mean: float = 0.02
-    wind_sigma: float = 0.02
-    wind_tau: float = 1.0
+    disturbance: FlightConfig = FlightConfig(offset=0.1)
     goal_tolerance: float = 0.25
 
     def __post_init__(self):
-        ranges = (self.offset, self.mass_range, self.thrust_range, self.wind_mean,
-                  self.wind_sigma)  # fmt: skip
-        if self.trials < 0 or not all(r >= 0 for r in ranges) or not self.wind_tau > 0:
-            raise InputError("robust: trials and ranges must be >= 0 and wind_tau positive")
-        if not self.goal_tolerance > 0:
-            raise InputError("robust: goal_tolerance must be positive")
-        if not (self.mass_range < 1 and self.thrust_range < 1):
-            raise InputError("robust: mass and thrust ranges must be below 1")
+        if self.trials < 0 or not self.goal_tolerance > 0:
+            raise InputError("robust: trials must be >= 0 and goal_tolerance positive")
 
 
 @jax.tree_util.register_dataclass
@@ -73,23 +63,16 @@ class Trials:
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def draw_trials(key, config: RobustConfig, steps: int, dt: float) -> Trials:
-    """config.trials independent conditions for flights of `steps` control steps of `dt` s."""
-    n = config.trials
-    k_dir, k_mass, k_thrust, k_mean, k_gust = jax.random.split(key, 5)
-    direction = jax.random.normal(k_dir, (n, 3))
-    offset = config.offset * direction / jnp.linalg.norm(direction, axis=1, keepdims=True)
-
-    def spread(k, half):
-        return 1.0 + half * jax.random.uniform(k, (n,), minval=-1.0, maxval=1.0)
-
-    mass = quad.TELLO_MASS * spread(k_mass, config.mass_range)
-    thrust = spread(k_thrust, config.thrust_range)
-    params = jax.vmap(lambda m, t: quad.QuadParams.tello(mass=m, thrust_scale=t))(mass, thrust)
-    mean = config.wind_mean * jax.random.uniform(k_mean, (n, 3), minval=-1.0, maxval=1.0)
-    wind = jax.vmap(
-        lambda k, m: ro.gust_wind(k, steps, dt, m, config.wind_sigma, config.wind_tau)
-    )(jax.random.split(k_gust, n), mean)
-    return Trials(offset=offset, params=params, wind=wind)
+    """config.trials independent conditions for flights of `steps` control steps of `dt` s,
+    drawn as tuning draws its training flights' (tuning.draw_conditions), the start offsets then
+    put on the sphere of radius config.disturbance.offset."""
+    disturbance = dataclasses.replace(config.disturbance, dt=dt)
+    conds = draw_conditions(key, disturbance, (config.trials,), steps)
+    direction = conds.offset / jnp.linalg.norm(conds.offset, axis=1, keepdims=True)
+    params = jax.vmap(lambda m, t: quad.QuadParams.tello(mass=m, thrust_scale=t))(
+        conds.mass, conds.thrust_scale
+    )
+    return Trials(offset=disturbance.offset * direction, params=params, wind=conds.wind)
 
 
 @functools.lru_cache(maxsize=16)

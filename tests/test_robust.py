@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax import control, mission, robust
+from p2a_jax import control, mission, robust, tuning
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.world import make_world
@@ -32,7 +32,7 @@ def _line(a, b, duration=2.0):
 
 
 def test_trials_are_drawn_as_stated():
-    config = robust.RobustConfig(trials=64, offset=0.1)
+    config = robust.RobustConfig(trials=64, disturbance=tuning.FlightConfig(offset=0.1))
     a = robust.draw_trials(jax.random.key(3), config, 50, DT)
     b = robust.draw_trials(jax.random.key(3), config, 50, DT)
     np.testing.assert_array_equal(a.offset, b.offset)
@@ -42,7 +42,7 @@ def test_trials_are_drawn_as_stated():
     assert np.all(np.abs(mass - 1) <= 0.1 + 1e-6) and np.all(np.abs(thrust - 1) <= 0.1 + 1e-6)
     assert mass.std() > 0.02 and a.wind.shape == (64, 50, 3)
     with pytest.raises(Exception, match="ranges"):
-        robust.RobustConfig(mass_range=1.5)
+        robust.RobustConfig(disturbance=tuning.FlightConfig(mass_range=1.5))
 
 
 def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
