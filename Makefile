@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: fly test lint clean bpy-env
+.PHONY: fly test lint clean bpy-env install-check
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,19 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check p2a_jax tests experiments
+
+# A user's install: a fresh environment, `pip install .` (not editable), then the main commands and
+# the README's Python example from an empty folder, far from the checkout.
+CHECK := $(or $(TMPDIR),/tmp)/p2a-install-check
+install-check:
+	rm -rf $(CHECK) && mkdir -p $(CHECK)/empty
+	$(PYTHON) -m venv $(CHECK)/venv
+	$(CHECK)/venv/bin/python -m pip install --quiet .
+	$(PY) -c "import re,sys; print(re.search(r'\x60\x60\x60python\n(.*?)\x60\x60\x60', open('README.md').read(), re.S).group(1))" > $(CHECK)/example.py
+	cd $(CHECK)/empty && ../venv/bin/p2a fly map3 --out fly
+	cd $(CHECK)/empty && ../venv/bin/p2a track course-helix --out track
+	cd $(CHECK)/empty && ../venv/bin/python ../example.py
+	@echo "install-check: a non-editable install runs p2a fly map3, p2a track course-helix and the README example"
 
 clean:
 	rm -rf $(VENV) runs results .pytest_cache

@@ -19,7 +19,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from p2a_jax import io
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.devices import AXIS, make_mesh
 from p2a_jax.geometry import segments_free
 from p2a_jax.timing import best_of, compile_timed
@@ -122,7 +122,7 @@ def main(argv=None):
 
 def _write(args, results) -> None:
     with io.output_dir(args.out, args.overwrite, "experiments/bench_geometry.py") as out:
-        io.write_json(out / "bench.json", results)
+        io.write_json(out / "bench.json", {**results, **run_record(args)})
     print(f"wrote {args.out}/bench.json")
 
 

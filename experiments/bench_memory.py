@@ -17,7 +17,7 @@ import sys
 import textwrap
 
 from p2a_jax import budget, io
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 
 PLAN = textwrap.dedent(
     """
@@ -99,7 +99,7 @@ def main(argv=None) -> dict:
           f"{per_slot:.0f} B per planner slot (budget {budget.BYTES_PER_SLOT}); "
           f"{per_step:.0f} B per logged step (budget {budget.BYTES_PER_LOGGED_STEP})")  # fmt: skip
     with io.output_dir(args.out, args.overwrite, "experiments/bench_memory.py") as out:
-        io.write_json(out / "bench.json", results)
+        io.write_json(out / "bench.json", {**results, **run_record(args)})
     print(f"wrote {args.out}/bench.json")
     return results
 

@@ -26,7 +26,7 @@ outside) so one compilation serves every problem; JAX therefore checks more bloc
 from __future__ import annotations
 
 from p2a_jax import io
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.devices import use_all_cores
 
 use_all_cores()  # before JAX starts: one XLA CPU device per core
@@ -278,7 +278,7 @@ def main(argv=None):
 
 def _write(args, results) -> None:
     with io.output_dir(args.out, args.overwrite, "experiments/bench_planner.py") as out:
-        io.write_json(out / "bench.json", results)
+        io.write_json(out / "bench.json", {**results, **run_record(args)})
     print(f"wrote {args.out}/bench.json")
 
 

@@ -33,7 +33,7 @@ import os
 import sys
 
 from p2a_jax import io
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.devices import use_all_cores
 
 if "--pin-one-core" in sys.argv[1:]:
@@ -327,7 +327,7 @@ def main(argv=None) -> dict:
 
 def _write(args, results) -> None:
     with io.output_dir(args.out, args.overwrite, "experiments/bench_rollout.py") as out:
-        io.write_json(out / "bench.json", results)
+        io.write_json(out / "bench.json", {**results, **run_record(args)})
     print(f"wrote {args.out}/bench.json")
 
 

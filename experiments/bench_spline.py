@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from scipy.interpolate import CubicSpline  # noqa: E402
 
 from p2a_jax import io, spline  # noqa: E402
-from p2a_jax.cli import add_output_options, guarded  # noqa: E402
+from p2a_jax.cli import add_output_options, guarded, run_record  # noqa: E402
 from p2a_jax.timing import best_of, compile_timed, run_timed  # noqa: E402
 
 
@@ -159,7 +159,7 @@ def main(argv=None):
 
 def _write(args, results) -> None:
     with io.output_dir(args.out, args.overwrite, "experiments/bench_spline.py") as out:
-        io.write_json(out / "bench.json", results)
+        io.write_json(out / "bench.json", {**results, **run_record(args)})
     print(f"wrote {args.out}/bench.json")
 
 

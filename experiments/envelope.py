@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from p2a_jax import control, io, plotting, recovery, tuning
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.tuning import envelope
 
 METHODS = ("report", "shipped preset", "gradient", "gradient + refinement", "random search")
@@ -154,9 +154,9 @@ def main(argv=None) -> int:
               f"{fmt(t['recovery_m']):>10s}")  # fmt: skip
     front = pareto(seeds[0], args, config)
     summary = {"seeds": seeds, "table": table, "pareto": front,
-               "wall_s": time.perf_counter() - t0, "config": config}  # fmt: skip
+               "wall_s": time.perf_counter() - t0}  # fmt: skip
     with io.output_dir(args.out, args.overwrite, "experiments/envelope.py") as out:
-        io.write_json(out / "summary.json", summary)
+        io.write_json(out / "summary.json", {**summary, **run_record(args, tuning=config)})
         plotting.plot_pareto(out / "pareto.png", front, PARETO_TITLE)
     print(f"wrote {args.out}/ in {time.perf_counter() - t0:.0f} s")
     return 0

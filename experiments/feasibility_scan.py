@@ -28,7 +28,7 @@ import numpy as np
 from tune_pid import scoring_conditions, seed_splits
 
 from p2a_jax import control, io, tuning
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.errors import P2AError
 
 
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
     with io.output_dir(args.out, args.overwrite, "experiments/feasibility_scan.py") as out:
         summary = dict(around=args.around, split=args.split, seeds=rows,
                        best_single_set=best_single)  # fmt: skip
-        io.write_json(out / "summary.json", summary)
+        io.write_json(out / "summary.json", {**summary, **run_record(args)})
     print(f"wrote {args.out}/summary.json")
     return 0
 

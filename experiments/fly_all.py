@@ -15,13 +15,12 @@ the cache does not cover).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import statistics
 import time
 from pathlib import Path
 
 from p2a_jax import builtin, io, mission
-from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded
+from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded, run_record
 from p2a_jax.io import read_problems, resolve_gains
 
 COLUMNS = (
@@ -92,8 +91,8 @@ def main(argv=None):
     with io.output_dir(out, args.overwrite, "experiments/fly_all.py") as tmp:
         io.write_json(tmp / "summary.json", {
             "gains": args.gains, "seed": args.seed, "rows": rows,
-            "config": dataclasses.asdict(mission.MissionConfig(planners=args.planners,
-                                                               iterations=args.iterations)),
+            **run_record(args, mission=mission.MissionConfig(planners=args.planners,
+                                                             iterations=args.iterations)),
         })  # fmt: skip
         io.write_records(tmp / "table.csv", COLUMNS, rows)
     print(f"wrote {out}/table.csv")

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from p2a_jax import control, io, plotting, recovery
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.errors import P2AError
 
 RADII = recovery.DEFAULT_RADII
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     with io.output_dir(args.out, args.overwrite, "experiments/recovery.py") as out:
         io.write_json(out / "summary.json", dict(radii_m=list(RADII), duration_s=args.duration,
                                                  tolerance_m=args.tolerance, rows=rows,
-                                                 wall_s=wall))  # fmt: skip
+                                                 wall_s=wall, **run_record(args)))  # fmt: skip
         plotting.plot_recovery(out / "recovery.png", RADII, fractions, tradeoff or None,
                                title="hover recovery from an initial offset (nominal, no wind)")
     print(f"wrote {args.out}/")

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from p2a_jax import control, io, plotting, sweep, tuning
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline")
 
@@ -82,6 +82,7 @@ def main(argv=None) -> int:
                 best_vel_kp=float(coords[best, 1]),
                 best_rmse=float(agg.columns["mean_pos_rmse"][best]),
                 report_rmse=report_rmse,
+                **run_record(args),
             ),
         )
     print(f"{'':22s} {'value':>10s}")

@@ -19,7 +19,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from p2a_jax import builtin, io, plotting, rrt_star, sweep  # noqa: E402
-from p2a_jax.cli import add_output_options, guarded  # noqa: E402
+from p2a_jax.cli import add_output_options, guarded, run_record  # noqa: E402
 from p2a_jax.maps import find_problem  # noqa: E402
 from p2a_jax.world import inflate, load_map  # noqa: E402
 
@@ -96,6 +96,7 @@ def main(argv=None) -> int:
                 cost_quartiles=np.quantile(cost[ok], [0.25, 0.5, 0.75]) if ok.any() else None,
                 cost_min=float(cost[ok].min()) if ok.any() else None,
                 first_solution_median=float(np.median(out["first"][ok])) if ok.any() else None,
+                **run_record(args),
             ),
         )
         plotting.plot_cost_vs_iterations(

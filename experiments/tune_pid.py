@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from p2a_jax import control, io, plotting, tuning
 from p2a_jax import rollout as ro
-from p2a_jax.cli import add_output_options, guarded
+from p2a_jax.cli import add_output_options, guarded, run_record
 
 FAMILIES = ("hover", "line", "climb", "accel", "helix", "spline", "map")
 TARGET_RATIO = 3.5  # issue 6: >= 3.5x lower held-out RMSE than the report's gains, none worse
@@ -337,7 +337,7 @@ def main(argv=None) -> int:
         for seed, (summary, grad, curve) in runs.items():
             folder = out / f"seed{seed}"
             folder.mkdir()
-            io.write_json(folder / "summary.json", summary)
+            io.write_json(folder / "summary.json", {**summary, **run_record(args)})
             io.save_gains(folder / "gains_gradient.json", grad.gains)
             plotting.plot_tuning(
                 folder / "tuning.png", grad.loss, grad.val_steps, grad.val_score,
@@ -345,7 +345,7 @@ def main(argv=None) -> int:
                 batch=args.batch, title=f"gradient (Adam) vs random search: validation RMSE, "
                 f"seed {seed}",
             )  # fmt: skip
-        io.write_json(out / "summary.json", aggregate)
+        io.write_json(out / "summary.json", {**aggregate, **run_record(args)})
     print(f"wrote {args.out}/")
     return 0
 

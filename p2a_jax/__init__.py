@@ -5,10 +5,12 @@ The public API, by stage (every pure core is a factory whose function the caller
 differentiates):
 
     maps        load_map, parse_map, inflate, World, make_forest
-    planning    solve, make_solver, make_planner, RRTStarConfig
+    planning    solve (Solution: best path, every planner's costs and raw_costs), make_solver,
+                make_planner, RRTStarConfig
     smoothing   cubic, min_snap, refine_trajectory, evaluate, Trajectory
-    flight      Gains, make_rollout, make_evaluate, RolloutConfig, Reference, make_reference,
-                FlightLog, FlightMetrics
+    flight      Gains, fly_batch (B gain sets in one call), stack_gains, make_rollout,
+                make_evaluate, RolloutConfig, Reference, make_reference, read_reference (a course
+                CSV file -> Reference), FlightLog, FlightMetrics
     the jobs    fly (plan -> smooth -> fly -> verify), tune (the gains, with optax)
     sweeps      sharded_map, sweep_gains
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 from p2a_jax.control import Gains, InnerLoopParams
+from p2a_jax.io import read_reference
 from p2a_jax.maps import make_forest
 from p2a_jax.mission import MissionConfig, MissionResult, fly
 from p2a_jax.planning import solve
@@ -26,9 +29,11 @@ from p2a_jax.rollout import (
     FlightMetrics,
     Reference,
     RolloutConfig,
+    fly_batch,
     make_evaluate,
     make_reference,
     make_rollout,
+    stack_gains,
 )
 from p2a_jax.rrt_star import RRTStarConfig, make_planner, make_solver
 from p2a_jax.spline import Trajectory, cubic, evaluate, min_snap
@@ -45,7 +50,8 @@ except PackageNotFoundError:  # imported from a source tree that was never insta
 __all__ = [
     "FlightLog", "FlightMetrics", "Gains", "InnerLoopParams", "MissionConfig", "MissionResult",
     "RRTStarConfig", "Reference", "RolloutConfig", "Trajectory", "TuneConfig", "TuneResult",
-    "World", "__version__", "cubic", "evaluate", "fly", "inflate", "load_map", "make_evaluate",
-    "make_forest", "make_planner", "make_reference", "make_rollout", "make_solver", "min_snap",
-    "parse_map", "refine_trajectory", "sharded_map", "solve", "sweep_gains", "tune",
+    "World", "__version__", "cubic", "evaluate", "fly", "fly_batch", "inflate", "load_map",
+    "make_evaluate", "make_forest", "make_planner", "make_reference", "make_rollout", "make_solver",
+    "min_snap", "parse_map", "read_reference", "refine_trajectory", "sharded_map", "solve",
+    "stack_gains", "sweep_gains", "tune",
 ]  # fmt: skip

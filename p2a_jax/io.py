@@ -26,6 +26,7 @@ from p2a_jax import builtin
 from p2a_jax.control import Gains, gains_from_dict
 from p2a_jax.errors import InputError
 from p2a_jax.maps import Problem, parse_problems
+from p2a_jax.rollout import Reference, reference_from_course
 
 #: Sample spacing of the course's trajectory CSV (MP.csv): s.
 COURSE_CSV_DT = 0.05
@@ -34,26 +35,52 @@ COURSE_CSV_DT = 0.05
 # ----------------------------------------------------------------------------- JSON
 
 
-def _plain(obj):
-    """Arrays, numpy scalars and dataclasses -> JSON-ready Python values (NaN/inf -> None)."""
+#: Decimal places kept for a value whose key names its unit: 1e-4 m (and m/s, m/s^2), 1 ms.
+UNIT_DECIMALS = {"_m": 4, "_mps": 4, "_mps2": 4, "_s": 3}
+
+
+def _decimals(key: str, inherited: int | None) -> int | None:
+    for suffix, places in UNIT_DECIMALS.items():
+        if key.endswith(suffix):
+            return places
+    return inherited
+
+
+def _round(value: float, decimals: int | None) -> float:
+    """A float as written: `decimals` places when its unit is known, else the shortest text that
+    reads back to the same float32 (the precision the package computes in), so float32 values
+    lose nothing and no value shows float32 noise (29.010000228881836 -> 29.01)."""
+    if decimals is not None:
+        return round(value, decimals) + 0.0  # + 0.0: no "-0.0"
+    if not abs(value) < np.finfo(np.float32).max:
+        return value
+    return float(np.format_float_positional(np.float32(value), unique=True, trim="0"))
+
+
+def _plain(obj, decimals: int | None = None):
+    """Arrays, numpy scalars and dataclasses -> JSON-ready Python values (NaN/inf -> None), floats
+    rounded to what they mean (_round; a key's unit applies to everything under it)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        obj = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): _plain(v, _decimals(str(k), decimals)) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [_plain(v, decimals) for v in obj]
     if isinstance(obj, Path):
         return str(obj)
     if hasattr(obj, "__array__") and not isinstance(obj, (str, bytes)):
         arr = np.asarray(obj)
-        return _plain(arr.tolist()) if arr.ndim else _plain(arr.item())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+        return _plain(arr.tolist() if arr.ndim else arr.item(), decimals)
+    if isinstance(obj, float):
+        return _round(obj, decimals) if math.isfinite(obj) else None
     return obj
 
 
 def write_json(path: str | Path, obj) -> None:
-    """Write `obj` (dicts, lists, arrays, dataclasses) as indented JSON."""
+    """Write `obj` (dicts, lists, arrays, dataclasses) as indented JSON, floats rounded to what
+    they mean: keys ending in _m, _mps, _mps2 to 1e-4, in _s to 1e-3 (the key's unit holds for
+    everything under it); every other float to the shortest text that reads back as the same
+    float32."""
     Path(path).write_text(json.dumps(_plain(obj), indent=2) + "\n")
 
 
@@ -418,6 +445,45 @@ def read_course_csv(path: str | Path, dt: float = COURSE_CSV_DT) -> CourseRefere
         raise InputError(f"{path}: {len(rows[0])} sample; the CSV needs at least 2 columns")
     data = np.asarray(rows, np.float64)
     return CourseReference(dt=dt, pos=data[0:3].T, vel=data[3:6].T, acc=data[6:9].T)
+
+
+#: The rows of the course's trajectory CSV, top to bottom, and their units.
+COURSE_CSV_ROWS = (
+    ("x", "m"), ("y", "m"), ("z", "m"), ("vx", "m/s"), ("vy", "m/s"), ("vz", "m/s"),
+    ("ax", "m/s^2"), ("ay", "m/s^2"), ("az", "m/s^2"),
+)  # fmt: skip
+
+
+def course_csv_description(samples: int, dt: float = COURSE_CSV_DT) -> dict:
+    """What a course CSV holds, for the sidecar written beside it (the format itself has no header:
+    the course's tools read it as is)."""
+    return {
+        "format": "course trajectory CSV: one row per quantity, one column per sample, no header",
+        "rows": [{"row": i + 1, "name": n, "unit": u} for i, (n, u) in enumerate(COURSE_CSV_ROWS)],
+        "frame": "world, z up",
+        "samples": int(samples),
+        "dt_s": dt,
+        "first_sample_t_s": 0.0,
+    }
+
+
+def read_reference(path: str | Path, dt: float = 0.01, csv_dt: float = COURSE_CSV_DT) -> Reference:
+    """Read a course-format trajectory CSV (`read_course_csv`) as a rollout.Reference ready to fly
+    (`rollout.reference_from_course`: resampled at the control period, yaw zero).
+
+    Args:
+      path: the 9-row CSV (px, py, pz, vx, vy, vz, ax, ay, az), one column per sample.
+      dt: s, the control period to resample at (RolloutConfig.dt).
+      csv_dt: s, the CSV's sample spacing (the course's is 0.05 s).
+
+    Returns:
+      Reference with T = round(duration / dt) + 1 float32 samples from t = 0; fly all of it with
+      RolloutConfig(steps=T, dt=dt) (T is `.num_samples`).
+
+    Raises:
+      InputError: as read_course_csv does.
+    """
+    return reference_from_course(read_course_csv(path, csv_dt), dt)
 
 
 def write_course_csv(path: str | Path, pos, vel, acc) -> None:

@@ -219,7 +219,7 @@ class MissionResult:
         return self.collision_free and self.reached_goal
 
     def summary(self) -> dict:
-        """The summary.json contract of DESIGN.md, plus details."""
+        """What `p2a fly` writes as summary.json (its keys: docs/outputs.md)."""
         m = self.metrics
         trial = self.trials[self.chosen]
         return {

@@ -127,7 +127,10 @@ class Solution:
       first_solution_iteration: iterations the kept planner needed for its first solution.
       tree: the kept planner's Tree (numpy arrays).
       output: the raw device output (Solved), for further analysis.
-      costs: (K,) m, every planner's shortened path length (inf where unsolved).
+      costs: (K,) m, every planner's shortened path length (inf where unsolved); costs[k] is
+        planner k's, the planner that split(key, K)[k] drove.
+      raw_costs: (K,) m, every planner's RRT* path length before shortening (inf where
+        unsolved), indexed as `costs`; raw_costs >= costs where solved.
       paths: [(P_k, 3)] m, every solved planner's shortened path, shortest first.
     """
 
@@ -143,6 +146,7 @@ class Solution:
     tree: Tree
     output: Solved
     costs: np.ndarray
+    raw_costs: np.ndarray
     paths: list[np.ndarray]
 
 
@@ -209,5 +213,7 @@ def solve(
         tree=pick.tree,
         output=out,
         costs=costs,
+        # The planner's cost is already inf when unsolved; the mask says so without relying on it.
+        raw_costs=np.where(solved, np.asarray(results.cost, np.float64), np.inf),
         paths=[_used(out.paths.points[k], out.paths.count[k]) for k in order],
     )

@@ -13,6 +13,8 @@ Callers choose what to keep, never how to fly:
     `metrics(log, ...)` applies the same accumulator to a recorded log.
   * `run(config, ..., accumulator, extras)`: any other reduction (tuning's loss is one), with
     per-step extras such as sample weights.
+  * `fly_batch(gains, reference)`: the one call for B gain sets on one reference (make_evaluate,
+    vmapped over the gains and jitted once per configuration and shape) -> FlightMetrics (B,).
 
 Every function is pure over arrays (gains, reference, initial state, vehicle parameters, world,
 wind, inner-loop parameters): the caller chooses jit, vmap (over any of them; worlds of one block
@@ -38,7 +40,8 @@ stays finite), so no NaN reaches a metric, loss or gradient.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -47,6 +50,7 @@ import numpy as np
 
 from p2a_jax import control
 from p2a_jax import quadrotor as quad
+from p2a_jax.errors import InputError
 from p2a_jax.geometry import clearance, segments_free
 from p2a_jax.numerics import safe_sqrt, sum_sq3
 from p2a_jax.world import World, inflate, make_world
@@ -626,3 +630,111 @@ def metrics(log: FlightLog, reference: Reference, config: RolloutConfig) -> Flig
     sums, _ = jax.lax.scan(body, acc.init(), (log.records(), log.times))
     steps = log.pos.shape[-2]
     return _finish_metrics(sums, log.final.pos, log.ref_pos[-1], log.diverged[-1], steps)
+
+
+# ----------------------------------------------------------------------------- gain batches
+
+
+def stack_gains(gain_sets: Sequence) -> control.Gains | control.GainSchedule:
+    """B gain sets -> one pytree with a leading (B,) axis: `jax.tree.map(lambda *x: jnp.stack(x),
+    *gain_sets)`, so Gains give (B, 3) leaves. With a GainSchedule among them, every plain Gains
+    becomes a schedule of identical rows on that schedule's knots (it flies as itself); the
+    schedules must share their row count and variable. Host side.
+
+    Raises:
+      InputError: for no gain sets, or schedules that cannot share one batch.
+    """
+    sets = list(gain_sets)
+    if not sets:
+        raise InputError("stack_gains: no gain sets; give at least one Gains")
+    like = next((g for g in sets if isinstance(g, control.GainSchedule)), None)
+    if like is not None:
+        sets = [
+            g if isinstance(g, control.GainSchedule)
+            else control.GainSchedule.of([g] * like.num_rows, np.asarray(like.knots), like.variable)
+            for g in sets
+        ]  # fmt: skip
+        kinds = {(g.num_rows, g.variable) for g in sets}
+        if len(kinds) > 1:
+            raise InputError(
+                f"stack_gains: schedules of different (rows, variable) {sorted(kinds)} cannot fly "
+                "in one batch; fly each kind in its own call"
+            )
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *sets)
+
+
+def _check_batch(gains) -> None:
+    """Refuse anything but a batch of gain sets (Gains with (B, 3) leaves, a GainSchedule with
+    (B, R) knots)."""
+    if isinstance(gains, control.GainSchedule):
+        lead = jnp.shape(gains.knots)  # (R,) for one schedule
+    elif isinstance(gains, control.Gains):
+        lead = jnp.shape(gains.pos_kp)  # (3,) for one gain set
+    else:
+        raise InputError(
+            f"fly_batch: gains must be Gains or a GainSchedule (or a list of them), got "
+            f"{type(gains).__name__}"
+        )
+    if len(lead) != 2:
+        raise InputError(
+            "fly_batch: these gains are one gain set, not a batch; give a list of gain sets, "
+            "or stack them with rollout.stack_gains"
+        )
+
+
+@functools.lru_cache(maxsize=16)
+def _batch_evaluator(config: RolloutConfig):
+    """make_evaluate vmapped over the gains' leading axis and jitted: one function per
+    configuration, so its compiled executables (one per shape) are reused across calls."""
+    batched = jax.vmap(make_evaluate(config), in_axes=(0, None, None, None, None, None, None))
+    return jax.jit(batched, compiler_options=compiler_options())
+
+
+def fly_batch(
+    gains,
+    reference: Reference,
+    config: RolloutConfig | None = None,
+    params: quad.QuadParams | None = None,
+    init_state: quad.QuadState | None = None,
+    world: World | None = None,
+    wind=None,
+    inner=None,
+) -> FlightMetrics:
+    """Fly B gain sets on one reference in one compiled call: `make_evaluate(config)` vmapped over
+    the gains and jitted, compiled once per configuration and shape (later calls with other gain
+    values reuse it). Every other argument is shared by the B flights; to batch over references,
+    starts or vehicles too, vmap `make_evaluate` yourself.
+
+    Host side (it validates the batch and caches the compiled function), yet differentiable with
+    respect to the gains: `jax.jacfwd(lambda g: fly_batch([g], ref).pos_rmse[0])(gains)` is the
+    gradient of one gain set's RMSE (forward mode: cheaper than reverse through a long flight).
+
+    Args:
+      gains: a batch of B gain sets: Gains with (B, 3) leaves (`stack_gains(list_of_gains)`,
+        i.e. `jax.tree.map(lambda *x: jnp.stack(x), *list_of_gains)`, or `sweep.gain_grid`), a
+        GainSchedule with a leading (B,) axis, or a list of Gains / GainSchedules (stacked here).
+      reference: Reference, T samples at config.dt.
+      config: RolloutConfig; default `RolloutConfig(steps=T, check_collisions=world is not None)`.
+      params: quadrotor.QuadParams of the true vehicle; default the Tello's.
+      init_state: quadrotor.QuadState at t = 0; default at rest on reference sample 0.
+      world: the NON-inflated World to check collisions in; default `open_world(reference.pos)`
+        (no blocks; with the default config nothing is checked and min_clearance is +inf).
+      wind: (3,) N or (steps, 3) N, world frame; default none.
+      inner: control.InnerLoopParams; default the course's.
+
+    Returns:
+      FlightMetrics with (B,) leaves: flight b flew gain set b (e.g. `.pos_rmse`, m).
+
+    Raises:
+      InputError: for gains that are not a batch of gain sets.
+    """
+    if isinstance(gains, (list, tuple)):
+        gains = stack_gains(gains)
+    _check_batch(gains)
+    if config is None:
+        config = RolloutConfig(steps=reference.num_samples, check_collisions=world is not None)
+    params = quad.QuadParams.tello() if params is None else params
+    init_state = quad.rest_state(reference.pos[0]) if init_state is None else init_state
+    world = open_world(reference.pos) if world is None else world
+    wind = jnp.zeros(3, init_state.pos.dtype) if wind is None else wind
+    return _batch_evaluator(config)(gains, reference, init_state, params, world, wind, inner)

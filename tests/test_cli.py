@@ -1,11 +1,18 @@
-"""cli.py: check-map and make-forest; user mistakes give one stderr line and exit status 2."""
+"""The p2a command: check-map and make-forest, track's options, the conventions every command
+shares (help with defaults, --quiet, figure formats, one default gain set and margin); user
+mistakes give one stderr line and exit status 2."""
 
 from __future__ import annotations
 
+import argparse
+
+import numpy as np
 import pytest
 
-from p2a_jax.cli import main
+from p2a_jax import io
+from p2a_jax.cli import build_parser, common, main
 from p2a_jax.maps import make_forest
+from p2a_jax.mission import MissionConfig
 from p2a_jax.world import load_map
 
 
@@ -79,13 +86,16 @@ def test_track_disturbance_options_change_the_flight_as_stated(capsys, tmp_path)
 
     def fly(name, *extra):
         out = tmp_path / name
-        code, _, err = run(capsys, "track", str(ref), "--out", str(out), *extra)
+        code, text, err = run(capsys, "track", str(ref), "--out", str(out), *extra)
         assert code == 0, err
         with open(out / "flight.csv") as f:
             rows = np.asarray(list(csv.reader(f))[1:], float)
+        fly.stdout = text
         return json.loads((out / "summary.json").read_text()), rows[:, 1:4]
 
     base, p0 = fly("base")
+    assert "tracking" in fly.stdout
+    assert base["config"]["gains"] == "tuned" and base["versions"]["p2a_jax"]
     offset, p1 = fly("offset", "--start-offset", "0.3", "-0.2", "0.1")
     heavy, p2 = fly("heavy", "--mass-scale", "1.1")
     gusty, p3 = fly("gusty", "--gust", "0.05", "0", "0", "--seed", "3")
@@ -107,3 +117,71 @@ def test_version_prints_the_package_version(capsys):
 
     code, text, _ = run(capsys, "--version")
     assert code == 0 and text.strip() == f"p2a {p2a_jax.__version__}"
+
+
+def test_quiet_prints_nothing_and_figures_take_format_and_dpi(capsys, tmp_path):
+    t = np.arange(0.0, 1.0 + 1e-9, 0.05)
+    pos = np.stack([0.2 * t, 0 * t, 1 + 0 * t], axis=1)
+    ref = tmp_path / "ref.csv"
+    io.write_course_csv(ref, pos, np.gradient(pos, 0.05, axis=0), np.zeros_like(pos))
+    out = tmp_path / "svg"
+    code, text, err = run(
+        capsys, "track", str(ref), "--out", str(out), "-q", "--format", "svg", "--dpi", "80"
+    )
+    assert code == 0 and text == "", err
+    assert (out / "tracking.svg").read_text().lstrip().startswith(("<?xml", "<svg"))
+    assert (out / "flight_3d.svg").is_file() and not (out / "tracking.png").exists()
+    code, text, _ = run(capsys, "check-map", "map1", "--quiet")
+    assert code == 0 and text == ""
+    code, _, err = run(capsys, "track", str(ref), "--out", str(out), "--format", "jpg")
+    assert code == 2 and "--format" in err
+
+
+def _subparsers(parser=None, prefix=""):
+    """{"fly": parser, ..., "sweep seeds": parser}: every command, nested ones too."""
+    parser = parser or build_parser()
+    found = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found[prefix + name] = sub
+                found.update(_subparsers(sub, f"{prefix}{name} "))
+    return found
+
+
+def test_every_option_has_help_and_its_default_is_shown():
+    for name, parser in _subparsers().items():
+        text = " ".join(parser.format_help().split())
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                continue  # its commands are checked themselves
+            assert action.help, f"p2a {name} {action.option_strings or action.dest}: no help"
+            default = action.default
+            if action.option_strings and isinstance(default, (int, float, str)) and not (
+                isinstance(default, bool) or action.default == argparse.SUPPRESS
+            ):
+                shown = f"{default:g}" if isinstance(default, float) else str(default)
+                assert f"default {shown}" in text, (name, action.dest)
+
+
+def test_commands_share_the_default_gains_and_margin():
+    commands = _subparsers()
+    defaults = {name: p.parse_args(["map1"] if name in ("fly", "plan", "check-map") else
+                                   ["course-helix"] if name == "track" else [])
+                for name, p in commands.items() if name in ("fly", "plan", "track", "check-map")}
+    assert defaults["fly"].gains == defaults["track"].gains == "tuned"
+    assert defaults["fly"].margin == defaults["plan"].margin == defaults["check-map"].margin
+    assert defaults["fly"].margin == MissionConfig.margin
+
+
+def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
+    monkeypatch.setattr(common, "QUIET", False)
+    with common.StepProgress("video", "frame") as on_frame:
+        for i in range(3):
+            on_frame(i, 3)
+        assert on_frame.bar.n == on_frame.bar.total == 3
+    assert "video" in capsys.readouterr().err
+    monkeypatch.setattr(common, "QUIET", True)
+    with common.StepProgress("video", "frame") as on_frame:
+        on_frame(0, 3)
+    assert capsys.readouterr().err == ""

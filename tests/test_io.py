@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
+import hypothesis
+import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +16,7 @@ import pytest
 
 from p2a_jax import control, io, presets
 from p2a_jax.errors import InputError
+from p2a_jax.rollout import Reference
 
 
 def _write_rows(path, rows):
@@ -54,6 +58,25 @@ def test_mp_csv_loads(course_helix_csv):
     # velocity is the derivative of position (central differences at dt = 0.05 s)
     fd = (ref.pos[2:] - ref.pos[:-2]) / (2 * ref.dt)
     np.testing.assert_allclose(fd, ref.vel[1:-1], atol=0.02 * np.abs(ref.vel).max())
+
+
+def test_read_reference_is_the_course_csv_at_the_control_period(course_helix_csv):
+    """The shipped helix as a flyable Reference: 20 s at 0.01 s is 2001 float32 samples, and every
+    CSV column (0.05 s apart) is sample 5 k exactly, read here with numpy as the oracle."""
+    rows = np.loadtxt(course_helix_csv, delimiter=",")  # (9, 401): px py pz vx vy vz ax ay az
+    ref = io.read_reference(course_helix_csv)
+    assert isinstance(ref, Reference) and ref.num_samples == 2001
+    for name, k in (("pos", 0), ("vel", 3), ("acc", 6)):
+        got = getattr(ref, name)
+        assert got.dtype == jnp.float32 and got.shape == (2001, 3)
+        np.testing.assert_allclose(got[::5], rows[k : k + 3].T, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(ref.yaw, 0.0)
+    # Another control period: 0.025 s puts CSV column k at sample 2 k.
+    coarse = io.read_reference(course_helix_csv, dt=0.025)
+    assert coarse.num_samples == 801
+    np.testing.assert_allclose(coarse.pos[::2], rows[0:3].T, rtol=1e-6, atol=1e-6)
+    with pytest.raises(InputError, match="no such file"):
+        io.read_reference(Path(course_helix_csv).with_name("nope.csv"))
 
 
 @pytest.mark.parametrize(
@@ -262,7 +285,6 @@ def test_resolve_gains_takes_preset_names_or_a_file(tmp_path):
         io.resolve_gains("tunde")  # a typo of a preset name is taken as a path
 
 
-
 def test_the_tuned_presets_are_the_shipped_tables():
     def as_float32(table):
         return {k: [float(np.float32(v)) for v in vals] for k, vals in table.items()}
@@ -287,3 +309,35 @@ def test_a_gain_schedule_round_trips_through_json(tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(InputError, match="schedule.json.*ascending"):
         io.load_gains(path)
+
+
+# ----------------------------------------------------------------------------- JSON rounding
+
+
+def test_json_floats_are_rounded_to_what_they_mean(tmp_path):
+    """Keys naming a unit round to its resolution (everything under them too); other floats keep
+    exactly their float32 value without float32 noise."""
+    path = tmp_path / "r.json"
+    value32 = np.float32(29.01)
+    io.write_json(path, {
+        "flight_time_s": 29.010000228881836, "rmse_m": 0.123456789, "speed_mps": 1.23456,
+        "timings_s": {"plan": 0.1234567, "nested": [1.00049, 2.0]}, "gain": float(value32),
+        "vec": np.asarray([0.1, 1 / 3], np.float32), "tiny_m": -1e-7, "count": 3, "bad": np.nan,
+    })  # fmt: skip
+    text = path.read_text()
+    data = json.loads(text)
+    assert data["flight_time_s"] == 29.01 and data["rmse_m"] == 0.1235
+    assert data["speed_mps"] == 1.2346
+    assert data["timings_s"] == {"plan": 0.123, "nested": [1.0, 2.0]}
+    assert data["gain"] == 29.01 and np.float32(data["gain"]) == value32
+    assert [np.float32(v) for v in data["vec"]] == [np.float32(0.1), np.float32(1 / 3)]
+    assert data["tiny_m"] == 0.0 and "-0.0" not in text
+    assert data["count"] == 3 and data["bad"] is None
+    assert "29.010000228881836" not in text
+
+
+@hypothesis.given(st.floats(allow_nan=False, allow_infinity=False, width=32))
+def test_json_keeps_every_float32_exactly(x):
+    written = io._plain({"x": float(x)})["x"]
+    assert np.float32(written) == np.float32(x)
+    assert len(repr(written)) <= len(repr(float(x)))

@@ -71,8 +71,8 @@ def flown(room, tmp_path_factory):
 def test_fly_succeeds_and_writes_the_contract(flown):
     code, out = flown
     assert code == 0
-    for name in ("summary.json", "path.json", "trajectory.csv", "flight.csv", "tree.png",
-                 "flight_3d.png", "tracking.png", "scene_blender.py"):  # fmt: skip
+    for name in ("summary.json", "path.json", "trajectory.csv", "trajectory.json", "flight.csv",
+                 "tree.png", "flight_3d.png", "tracking.png", "scene_blender.py"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 100, name
     summary = json.loads((out / "summary.json").read_text())
     assert SUMMARY_KEYS <= summary.keys()
@@ -89,8 +89,8 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert {"p2a_jax", "jax", "jaxlib", "numpy", "python", "git_commit"} <= versions.keys()
     assert versions["jax"] == __import__("jax").__version__
     assert summary["reference_time_s"] == pytest.approx(
-        mission.point_mass_time(summary["shortest_path_length_m"])
-    )
+        mission.point_mass_time(summary["shortest_path_length_m"]), abs=1e-3
+    )  # both written rounded: 1e-3 s, 1e-4 m
 
 
 def test_flown_positions_never_touch_a_block(flown):
@@ -113,6 +113,10 @@ def test_trajectory_csv_is_course_format_from_start_to_goal(flown):
     np.testing.assert_allclose(ref.pos[0], START, atol=1e-4)
     np.testing.assert_allclose(ref.pos[-1], GOAL, atol=2e-3)
     np.testing.assert_allclose(ref.vel[0], 0, atol=1e-4)
+    sidecar = json.loads((out / "trajectory.json").read_text())
+    names = [r["name"] for r in sidecar["rows"]]
+    assert names == ["x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az"]
+    assert sidecar["samples"] == len(ref.pos) and sidecar["dt_s"] == ref.dt
 
 
 def test_min_snap_mission_api(room):
@@ -193,8 +197,8 @@ def test_fly_all_experiment_at_small_size(room, tmp_path):
     assert [(r["problem"], r["timing"]) for r in rows] == [("room", "report")]
     assert rows[0]["success"] and rows[0]["speedup_over_report"] == pytest.approx(1.0)
     assert rows[0]["time_ratio"] == pytest.approx(
-        rows[0]["flight_time_s"] / rows[0]["reference_time_s"]
-    )
+        rows[0]["flight_time_s"] / rows[0]["reference_time_s"], rel=1e-3
+    )  # times written to 1 ms
     table = (tmp_path / "out" / "table.csv").read_text().splitlines()
     assert table[0].startswith("problem,timing,success") and table[1].startswith("room,report,True")
 

@@ -60,8 +60,14 @@ def test_infeasible_goal_and_feasible_pair():
     planning.check_endpoints(WORLD, START, GOAL)  # both free: no exception
 
 
-def test_solve_keeps_the_shortest_shortened_path():
-    sol = planning.solve(WORLD, START, GOAL, jax.random.key(1), 3, SMALL)
+@pytest.fixture(scope="module")
+def solution():
+    """Three planners on the room, solved once for the tests below (one compile)."""
+    return planning.solve(WORLD, START, GOAL, jax.random.key(1), 3, SMALL)
+
+
+def test_solve_keeps_the_shortest_shortened_path(solution):
+    sol = solution
     costs = np.asarray(sol.output.costs)
     assert sol.planner == int(np.argmin(costs)) and sol.cost == pytest.approx(costs.min())
     np.testing.assert_allclose(sol.path[0], START)
@@ -69,3 +75,31 @@ def test_solve_keeps_the_shortest_shortened_path():
     length = float(np.linalg.norm(np.diff(sol.path, axis=0), axis=1).sum())
     assert length == pytest.approx(sol.cost, rel=1e-5)
     assert sol.raw_cost >= sol.cost - 1e-4 and sol.solved_planners >= 1
+
+
+def _length(points, count) -> float:
+    """m, the polyline through the first `count` points (the oracle for a path's cost)."""
+    p = np.asarray(points, np.float64)[: int(count)]
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def test_solution_reports_every_planners_raw_and_shortened_cost(solution):
+    sol = solution
+    results = sol.output.many.results
+    solved = np.asarray(results.solved)
+    assert sol.raw_costs.shape == sol.costs.shape == (3,)
+    assert sol.raw_costs.dtype == sol.costs.dtype == np.float64
+    np.testing.assert_array_equal(np.isfinite(sol.raw_costs), solved)
+    np.testing.assert_array_equal(np.isfinite(sol.costs), solved)
+    for k in np.flatnonzero(solved):
+        raw = _length(results.path.points[k], results.path.count[k])
+        short = _length(sol.output.paths.points[k], sol.output.paths.count[k])
+        assert sol.raw_costs[k] == pytest.approx(raw, rel=1e-5)
+        assert sol.costs[k] == pytest.approx(short, rel=1e-5)
+        # Shortening never lengthens a path.
+        assert sol.costs[k] <= sol.raw_costs[k] + 1e-4
+    assert sol.raw_cost == pytest.approx(sol.raw_costs[sol.planner])
+    # `paths` lists the solved planners' shortened paths, shortest first.
+    assert len(sol.paths) == int(solved.sum())
+    lengths = [_length(p, len(p)) for p in sol.paths]
+    np.testing.assert_allclose(lengths, np.sort(sol.costs[solved]), rtol=1e-5)

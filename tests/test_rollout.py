@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -13,6 +14,7 @@ from jax.flatten_util import ravel_pytree
 from p2a_jax import control, io
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
+from p2a_jax.errors import InputError
 from p2a_jax.world import make_world
 
 DT = 0.01
@@ -115,6 +117,71 @@ def test_evaluate_equals_metrics_of_the_log(simulate, evaluate):
     np.testing.assert_allclose(m_log.pos_rmse, np.sqrt(np.mean(err**2)), rtol=1e-5)
     np.testing.assert_allclose(m_log.max_pos_error, err.max(), rtol=1e-5)
     np.testing.assert_allclose(err[0], 0.0583095, rtol=1e-5)  # the start offset
+
+
+def _field_values(m) -> dict:
+    return {f.name: np.asarray(getattr(m, f.name)) for f in dataclasses.fields(m)}
+
+
+def test_fly_batch_equals_flying_each_gain_set_alone(evaluate):
+    """fly_batch on 3 gain sets (a list, or stacked by name) equals make_evaluate flown once per
+    set, field by field; a second call with other values reuses the compiled function."""
+    ref = _line_reference()
+    start = quad.rest_state(ref.pos[0] + jnp.asarray([0.05, -0.02, 0.03]))
+    sets = [_gains(), _gains(pos_kp=[2.0, 2.0, 2.5], vel_kd=[0.05] * 3),
+            _gains(pos_ki=[0.3] * 3, vel_kp=[3.0, 3.0, 4.0])]  # fmt: skip
+    batch = ro.fly_batch(sets, ref, CONFIG, PARAMS, start, BIG, NO_WIND)
+    assert batch.pos_rmse.shape == (3,)
+    for b, g in enumerate(sets):
+        one = _field_values(evaluate(g, ref, start, PARAMS, BIG, NO_WIND))
+        for name, value in _field_values(batch).items():
+            np.testing.assert_allclose(value[b], one[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    assert float(np.ptp(np.asarray(batch.pos_rmse))) > 1e-3  # the sets really fly differently
+    # Stacked by hand, the same batch: and no new compile for new values of the same shape.
+    fn = ro._batch_evaluator(CONFIG)
+    compiled = fn._cache_size()
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *sets)
+    again = ro.fly_batch(stacked, ref, CONFIG, PARAMS, start, BIG, NO_WIND)
+    np.testing.assert_array_equal(again.pos_rmse, batch.pos_rmse)
+    scaled = jax.tree.map(lambda x: 1.1 * x, stacked)
+    ro.fly_batch(scaled, ref, CONFIG, PARAMS, start, BIG, NO_WIND)
+    assert fn._cache_size() == compiled
+    with pytest.raises(InputError, match="one gain set, not a batch"):
+        ro.fly_batch(_gains(), ref, CONFIG)
+    with pytest.raises(InputError, match="no gain sets"):
+        ro.fly_batch([], ref, CONFIG)
+
+
+def test_fly_batch_defaults_and_mixed_gain_kinds(evaluate):
+    """Defaults: the whole reference, from rest on its first sample, in open space, no wind. A
+    list mixing Gains and a GainSchedule flies each as itself."""
+    ref = _line_reference()
+    tuned = control.Gains.tuned()
+    m = ro.fly_batch([_gains(), tuned], ref)
+    open_config = ro.RolloutConfig(steps=STEPS, check_collisions=False)
+    alone = jax.jit(ro.make_evaluate(open_config))
+    start, world = quad.rest_state(ref.pos[0]), ro.open_world(ref.pos)
+    for b, g in enumerate((_gains(), tuned)):
+        one = alone(g, ref, start, PARAMS, world, NO_WIND)
+        np.testing.assert_allclose(m.pos_rmse[b], one.pos_rmse, rtol=1e-5)
+    assert np.all(np.isinf(np.asarray(m.min_clearance)))  # open space: nothing checked
+
+
+def test_fly_batch_is_differentiable_in_the_gains():
+    """Forward mode through fly_batch gives the gradient of make_evaluate's flight (checked
+    against central differences in test_gradient_matches_central_differences_in_float64)."""
+    steps = 60
+    ref = _line_reference(steps=steps, length=0.3)
+    config = ro.RolloutConfig(steps=steps, check_collisions=False)
+    gains = _gains(pos_ki=[0.1, 0.2, 0.1], vel_kd=[0.05] * 3)
+    via_batch = jax.jacfwd(lambda g: ro.fly_batch([g], ref, config).pos_rmse[0])(gains)
+    evaluate = ro.make_evaluate(config)
+    start, world = quad.rest_state(ref.pos[0]), ro.open_world(ref.pos)
+    alone = jax.jit(jax.jacfwd(lambda g: evaluate(g, ref, start, PARAMS, world, NO_WIND).pos_rmse))
+    expected = alone(gains)
+    np.testing.assert_allclose(ravel_pytree(via_batch)[0], ravel_pytree(expected)[0], rtol=1e-4,
+                               atol=1e-7)  # fmt: skip
+    assert float(jnp.abs(via_batch.pos_kp).max()) > 1e-4
 
 
 # ----------------------------------------------------------------------------- gradients

@@ -11,19 +11,28 @@ p2a maps             list the built-in maps
 
 from __future__ import annotations
 
-from p2a_jax import __version__
-from p2a_jax.cli import fly, maps, plan, track, tune
-from p2a_jax.cli.common import (
+import matplotlib
+
+matplotlib.use("Agg")  # files only, never a window: before any command module imports pyplot
+
+from p2a_jax import __version__  # noqa: E402
+from p2a_jax.cli import common, fly, maps, plan, track, tune
+from p2a_jax.cli.common import (  # noqa: E402
     Parser,
     add_output_options,
+    add_quiet_option,
     enable_compilation_cache,
     guarded,
     input_paths,
+    run_record,
 )
-from p2a_jax.devices import use_all_cores
-from p2a_jax.io import check_output_dir
+from p2a_jax.devices import use_all_cores  # noqa: E402
+from p2a_jax.io import check_output_dir  # noqa: E402
 
-__all__ = ["add_output_options", "build_parser", "enable_compilation_cache", "guarded", "main"]
+__all__ = [
+    "add_output_options", "build_parser", "enable_compilation_cache", "guarded", "main",
+    "run_record",
+]  # fmt: skip
 
 
 def build_parser() -> Parser:
@@ -32,11 +41,15 @@ def build_parser() -> Parser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for command in (fly, plan, track, tune, maps):
         command.add(sub)
+    for name, command_parser in sub.choices.items():
+        if name != "maps":  # a listing only: nothing to keep quiet
+            add_quiet_option(command_parser)
     return parser
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    common.QUIET = getattr(args, "quiet", False)
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
     use_all_cores()
 

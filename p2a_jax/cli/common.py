@@ -37,8 +37,29 @@ FLIGHT_CSV_HEADER = (
 COURSE_HELIX = "course-helix"
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows every option's default (unless the text already says it, or there is
+    none: None, False, a suppressed one)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if "(default" in text or any(default is v for v in (None, False, argparse.SUPPRESS)):
+            return text
+        if isinstance(default, (list, tuple)):
+            default = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
+        elif isinstance(default, float):
+            default = f"{default:g}"
+        return f"{text} (default {str(default).replace('%', '%%')})"
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse that reports a usage mistake on one line (and exit status 2)."""
+    """argparse that reports a usage mistake on one line (and exit status 2) and shows the
+    defaults in its help."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -101,6 +122,18 @@ def versions() -> dict:
         "p2a_jax": p2a_jax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
         "numpy": np.__version__, "python": platform.python_version(), "git_commit": commit,
     }  # fmt: skip
+
+
+#: Parsed options that do not change a result (where it goes, how much is printed, plumbing).
+_NOT_CONFIG = frozenset({"out", "overwrite", "quiet", "no_progress", "func", "writes", "inputs"})
+
+
+def run_record(args, **settings) -> dict:
+    """{"config": every option that changes the result and the library `settings` (e.g. the
+    MissionConfig a run used), "versions": versions()}: what a results JSON carries so that it
+    can be reproduced."""
+    config = {k: v for k, v in vars(args).items() if k not in _NOT_CONFIG}
+    return {"config": {**config, **settings}, "versions": versions()}
 
 
 # ----------------------------------------------------------------------------- option types
@@ -207,13 +240,30 @@ def add_output_options(p, default: str, what: str = "folder") -> None:
     """--out and --overwrite, with the rules every output follows."""
     p.add_argument(
         "--out", default=default,
-        help=f"output {what} (default {default}); an existing {what} p2a did not write is refused "
-        "unless --overwrite",
+        help=f"output {what}; an existing {what} p2a did not write is refused unless --overwrite",
     )  # fmt: skip
     p.add_argument(
         "--overwrite", action="store_true",
         help=f"replace an existing {what} at --out even if p2a did not write it",
     )  # fmt: skip
+
+
+#: Figure file formats (matplotlib writes each from the file's suffix).
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
+def add_figure_options(p) -> None:
+    """--format and --dpi of the figures a command writes."""
+    p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help="figure file format")
+    p.add_argument(
+        "--dpi", type=int_at_least(30, 1200), default=150,
+        help="figure resolution, dots per inch (png; pdf and svg are vector graphics)",
+    )  # fmt: skip
+
+
+def figure(args, out: Path, name: str) -> Path:
+    """The path of figure `name` (no suffix) in the run folder, in the --format asked for."""
+    return out / f"{name}.{args.format}"
 
 
 def input_paths(args) -> list[str]:
@@ -230,8 +280,53 @@ def run_folder(args):
     return io.output_dir(args.out, args.overwrite, f"p2a {args.command}", input_paths(args))
 
 
+#: Set by --quiet: `say` prints nothing and progress bars stay off (errors and warnings still go
+#: to stderr).
+QUIET = False
+
+
 def say(line: str) -> None:
-    print(line, flush=True)
+    """One line of progress on stdout (nothing under --quiet)."""
+    if not QUIET:
+        print(line, flush=True)
+
+
+def progress_bar(total: int, desc: str, unit: str):
+    """A tqdm bar on stderr, or None under --quiet (the callers skip their updates then)."""
+    if QUIET:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True)
+
+
+class StepProgress:
+    """A `progress(step, total)` callback that draws a tqdm bar, its total known only at the first
+    call (e.g. the video's frames); nothing under --quiet. Use as a context manager, so the bar
+    is closed however the work ends."""
+
+    def __init__(self, desc: str, unit: str):
+        self.desc, self.unit, self.bar = desc, unit, None
+
+    def __call__(self, step: int, total: int) -> None:
+        if self.bar is None:
+            self.bar = progress_bar(total, self.desc, self.unit) or False
+        if self.bar:
+            self.bar.update(1)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.bar:
+            self.bar.close()
+
+
+def add_quiet_option(p) -> None:
+    p.add_argument(
+        "-q", "--quiet", action="store_true",
+        help="print nothing but errors and warnings (results are still written)",
+    )  # fmt: skip
 
 
 def guarded(name: str, fn) -> int:
@@ -297,5 +392,5 @@ def add_problem_options(p) -> None:
             "beside it)",
         )  # fmt: skip
     p.add_argument(
-        "--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1 (default 0)"
+        "--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1"
     )

@@ -8,8 +8,11 @@ import numpy as np
 from p2a_jax import blender, io, mission, plotting, spline
 from p2a_jax.cli.common import (
     FLIGHT_CSV_HEADER,
+    StepProgress,
+    add_figure_options,
     add_output_options,
     add_problem_options,
+    figure,
     fmt_point,
     int_at_least,
     non_negative,
@@ -67,28 +70,31 @@ def run(args) -> int:
             },
         )  # fmt: skip
         io.write_course_csv(out / "trajectory.csv", ref[0], ref[1], ref[2])
+        io.write_json(out / "trajectory.json", io.course_csv_description(len(course_t)))
         io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
-        say("figures    tree.png, flight_3d.png, tracking.png ...")
+        say(f"figures    tree, flight_3d, tracking (.{args.format}) ...")
         name = map_path.name
         plotting.plot_tree(
             result.world, result.cspace, plan.tree.positions, plan.tree.parent, plan.tree.valid,
-            plan.path, out / "tree.png", raw_path=plan.raw_path,
+            plan.path, figure(args, out, "tree"), dpi=args.dpi, raw_path=plan.raw_path,
             title=f"{name}: RRT* tree and path ({plan.cost:.2f} m)",
         )  # fmt: skip
         plotting.plot_flight_3d(
-            log.ref_pos, log.pos, out / "flight_3d.png", world=result.world,
-            title=f"{name}: smoothed ({result.trajectory_kind}) vs flown",
+            log.ref_pos, log.pos, figure(args, out, "flight_3d"), world=result.world,
+            title=f"{name}: smoothed ({result.trajectory_kind}) vs flown", times=log.times,
+            inflated=result.cspace, dpi=args.dpi,
         )  # fmt: skip
         plotting.plot_tracking(
-            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, out / "tracking.png",
-            title=name,
+            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, figure(args, out, "tracking"),
+            title=name, dpi=args.dpi,
         )  # fmt: skip
         if args.video:
             say("video      rendering (oblique + top view) ...")
-            written = plotting.animate_flight(
-                result.world, log.ref_pos, log.pos, log.times, out / "flight.mp4",
-                inflated=result.cspace, title=name,
-            )  # fmt: skip
+            with StepProgress("video", "frame") as on_frame:
+                written = plotting.animate_flight(
+                    result.world, log.ref_pos, log.pos, log.times, out / "flight.mp4",
+                    inflated=result.cspace, title=name, progress=on_frame,
+                )  # fmt: skip
             say(f"           {written.name}")
         if args.blender:
             stride = max(1, round(1 / (25 * (float(log.times[1] - log.times[0])))))
@@ -121,11 +127,16 @@ def add(sub) -> None:
         "map", nargs="?", help="map file or built-in map name (default: the project's forest)"
     )
     add_problem_options(p)
-    p.add_argument("--gains", default="tuned", help="tuned (default), report, or a gains JSON file")
-    p.add_argument("--trajectory", choices=("cubic", "min-snap"), default="cubic")
+    p.add_argument(
+        "--gains", default="tuned", help="tuned (the shipped preset), report, or a gains JSON file"
+    )
+    p.add_argument(
+        "--trajectory", choices=("cubic", "min-snap"), default="cubic",
+        help="spline through the waypoints: the report's cubic or minimum snap",
+    )  # fmt: skip
     p.add_argument(
         "--timing", choices=mission.TIMINGS, default="optimal",
-        help="optimal (default): segment times optimised within the vehicle's envelope, several "
+        help="optimal: segment times optimised within the vehicle's envelope, several "
         "paths and the report's gains as candidates too; report: the report's proportional "
         "times on the shortest path, stretched uniformly to each speed",
     )  # fmt: skip
@@ -134,11 +145,14 @@ def add(sub) -> None:
         "--iterations", type=int_at_least(1), default=2000, help="RRT* iterations per planner"
     )
     p.add_argument(
-        "--margin", type=non_negative, default=0.15, help="planning margin beyond the robot, m"
+        "--margin", type=non_negative, default=mission.MissionConfig.margin,
+        help="clearance kept beyond the robot cuboid, m (the planned path keeps "
+        f"{mission.MissionConfig.path_clearance:g} m more, room for the spline at corners)",
     )
     p.add_argument(
         "--video", action="store_true", help="also write flight.mp4 (a GIF without ffmpeg)"
     )
     p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
+    add_figure_options(p)
     add_output_options(p, "runs/fly")
     p.set_defaults(func=run, writes="folder", inputs=("map", "gains"))

@@ -8,9 +8,17 @@ import jax
 import numpy as np
 
 from p2a_jax import builtin, io
-from p2a_jax.cli.common import float_in, int_at_least, non_negative, resolve_map, seed_type
+from p2a_jax.cli.common import (
+    float_in,
+    int_at_least,
+    non_negative,
+    resolve_map,
+    say,
+    seed_type,
+)
 from p2a_jax.geometry import free_volume_fraction
 from p2a_jax.maps import make_forest
+from p2a_jax.mission import MissionConfig
 from p2a_jax.world import MAX_COORDINATE, dump_map, inflate, load_map
 
 #: The most trunks `make-forest` places.
@@ -24,19 +32,19 @@ def check_map(args) -> int:
     size = hi - lo
     raw_free = float(free_volume_fraction(world, jax.random.key(0)))
     free = float(free_volume_fraction(cspace, jax.random.key(0)))
-    print(f"map        {args.map}")
+    say(f"map        {args.map}")
     spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
-    print(f"boundary   {spans} m")
-    print(f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3")
-    print(f"blocks     {world.num_blocks}")
-    print(f"free       {100 * raw_free:.1f}% of the boundary box (point robot)")
+    say(f"boundary   {spans} m")
+    say(f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3")
+    say(f"blocks     {world.num_blocks}")
+    say(f"free       {100 * raw_free:.1f}% of the boundary box (point robot)")
     room = np.asarray(cspace.upper) - np.asarray(cspace.lower)
     if np.any(room <= 0):
         axis = "xyz"[int(np.argmin(room))]
-        print(f"c-space    no room for the 0.3 x 0.3 x 0.5 m robot in {axis} at margin "
+        say(f"c-space    no room for the 0.3 x 0.3 x 0.5 m robot in {axis} at margin "
               f"{args.margin:g} m")  # fmt: skip
     else:
-        print(
+        say(
             f"c-space    {100 * free:.1f}% free for the 0.3 x 0.3 x 0.5 m robot"
             f" (margin {args.margin:g} m, Monte Carlo +-0.1%)"
         )
@@ -52,7 +60,7 @@ def forest(args) -> int:
         sys.stdout.write(text)
     else:
         io.write_text_atomic(args.out, text, args.overwrite)
-        print(f"wrote {args.out}: {world.num_blocks} blocks")
+        say(f"wrote {args.out}: {world.num_blocks} blocks")
     return 0
 
 
@@ -72,18 +80,21 @@ def list_maps(args) -> int:
 def add(sub) -> None:
     p = sub.add_parser("check-map", help="summarise a map file or report its first error")
     p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
-    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
+    p.add_argument(
+        "--margin", type=non_negative, default=MissionConfig.margin,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )  # fmt: skip
     p.set_defaults(func=check_map)
 
     p = sub.add_parser("make-forest", help="write a deterministic random forest map")
-    p.add_argument("--seed", type=seed_type, default=0)
+    p.add_argument("--seed", type=seed_type, default=0, help="forest seed, 0 ... 2^32-1")
     p.add_argument(
         "--size", type=float_in(0.0, MAX_COORDINATE, open_low=True), nargs=3,
         default=(30.0, 20.0, 8.0), metavar=("X", "Y", "Z"),
-        help="boundary box from the origin, m (default 30 20 8)",
+        help="boundary box from the origin, m",
     )  # fmt: skip
     p.add_argument(
-        "--trees", type=int_at_least(1, MAX_TREES), default=60, help="trunks (default 60)"
+        "--trees", type=int_at_least(1, MAX_TREES), default=60, help="trunks"
     )
     p.add_argument("--out", help="output map file (default: standard output)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file at --out")

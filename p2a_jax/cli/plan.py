@@ -7,15 +7,19 @@ import numpy as np
 
 from p2a_jax import io, plotting
 from p2a_jax.cli.common import (
+    add_figure_options,
     add_output_options,
     add_problem_options,
+    figure,
     int_at_least,
     non_negative,
     resolve_map,
     run_folder,
+    run_record,
     say,
     start_and_goal,
 )
+from p2a_jax.mission import MissionConfig
 from p2a_jax.planning import solve
 from p2a_jax.rrt_star import RRTStarConfig
 from p2a_jax.world import inflate, load_map
@@ -57,15 +61,16 @@ def run(args) -> int:
         "solved_planners": sol.solved_planners,
         "first_solution_iteration": sol.first_solution_iteration,
         "tree_nodes": int(np.sum(sol.tree.valid)),
+        **run_record(args),
     }
     with run_folder(args) as out:
         io.write_json(out / "path.json", summary)
         plotting.plot_tree(
             world, inflate(world, margin=args.margin), sol.tree.positions, sol.tree.parent,
-            sol.tree.valid, sol.path, out / "tree.png", raw_path=sol.raw_path,
-            title=f"{map_path.name}: {sol.cost:.2f} m (RRT* {sol.raw_cost:.2f} m)",
+            sol.tree.valid, sol.path, figure(args, out, "tree"), raw_path=sol.raw_path,
+            title=f"{map_path.name}: {sol.cost:.2f} m (RRT* {sol.raw_cost:.2f} m)", dpi=args.dpi,
         )  # fmt: skip
-    say(f"wrote {args.out}/path.json and tree.png")
+    say(f"wrote {args.out}/path.json and tree.{args.format}")
     return 0
 
 
@@ -79,6 +84,10 @@ def add(sub) -> None:
     p.add_argument(
         "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
     )
-    p.add_argument("--margin", type=non_negative, default=0.0, help="extra inflation margin, m")
+    p.add_argument(
+        "--margin", type=non_negative, default=MissionConfig.margin,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )  # fmt: skip
+    add_figure_options(p)
     add_output_options(p, "runs/plan")
     p.set_defaults(func=run, writes="folder", inputs=("map",))

@@ -14,12 +14,15 @@ from p2a_jax.cli.common import (
     COURSE_HELIX,
     FLIGHT_CSV_HEADER,
     MAX_DT,
+    add_figure_options,
     add_output_options,
+    figure,
     finite_float,
     float_in,
     fmt_point,
     resolve_reference,
     run_folder,
+    run_record,
     say,
     seed_type,
 )
@@ -83,6 +86,7 @@ def run(args) -> int:
         "gains_source": args.gains,
         "compile_s": compile_s,
         "run_s": run_s,
+        **run_record(args),
     }
     log = jax.device_get(log)
     table = np.concatenate(
@@ -92,16 +96,19 @@ def run(args) -> int:
         io.write_json(out / "summary.json", summary)
         io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
         plotting.plot_tracking(
-            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, out / "tracking.png",
+            log.times, log.pos, log.vel, log.ref_pos, log.ref_vel, figure(args, out, "tracking"),
+            dpi=args.dpi,
             title=f"track {Path(args.ref).name}",
         )  # fmt: skip
-        plotting.plot_flight_3d(log.ref_pos, log.pos, out / "flight_3d.png")
+        plotting.plot_flight_3d(
+            log.ref_pos, log.pos, figure(args, out, "flight_3d"), times=log.times, dpi=args.dpi
+        )
     say(
         f"tracking   RMSE {m.pos_rmse:.3f} m, max {m.max_pos_error:.3f} m, "
         f"velocity RMSE {m.vel_rmse:.3f} m/s, saturated {100 * m.saturated_fraction:.1f}% of steps"
     )
     goal = f"at {m.goal_time:.2f} s" if m.reached_goal else "not reached"
-    say(f"goal       {goal}; wrote {args.out}/ (summary.json, flight.csv, 2 PNGs)")
+    say(f"goal       {goal}; wrote {args.out}/ (summary.json, flight.csv, 2 figures)")
     if m.diverged:
         say("warning    the flight diverged (vehicle frozen at its last sane state); check gains")
     return 0
@@ -116,11 +123,11 @@ def add(sub) -> None:
         "(the course's MP.csv)",
     )  # fmt: skip
     p.add_argument(
-        "--gains", default="report", help="report (default), tuned, or a gains JSON file"
+        "--gains", default="tuned", help="tuned (the shipped preset), report, or a gains JSON file"
     )
     p.add_argument(
         "--dt", type=float_in(0.0, MAX_DT, open_low=True), default=0.01,
-        help=f"control period, s (default 0.01; at most {MAX_DT:g}, the PIDs' derivative filter)",
+        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
     )  # fmt: skip
     p.add_argument(
         "--start-offset", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0),
@@ -128,15 +135,15 @@ def add(sub) -> None:
     )  # fmt: skip
     p.add_argument(
         "--mass-scale", type=float_in(0.5, 2.0), default=1.0,
-        help="the vehicle's true mass over the controller's model (default 1; tuning uses "
-        "0.9-1.1)",
+        help="the vehicle's true mass over the controller's model (tuning uses 0.9-1.1)",
     )  # fmt: skip
     p.add_argument(
         "--gust", type=float_in(-1.0, 1.0), nargs=3, default=(0.0, 0.0, 0.0),
         metavar=("FX", "FY", "FZ"),
         help="mean wind force, N, world frame, with tuning's gusts on top (0.02 N, 1 s); "
-        "default none",
+        "0 0 0: none",
     )  # fmt: skip
-    p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts (default 0)")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts")
+    add_figure_options(p)
     add_output_options(p, "runs/track")
     p.set_defaults(func=run, writes="folder", inputs=("ref", "gains"))

@@ -7,19 +7,23 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from p2a_jax import control, io, plotting, tuning
 from p2a_jax import rollout as ro
 from p2a_jax.cli.common import (
+    add_figure_options,
     add_output_options,
+    figure,
     float_in,
     int_at_least,
     non_negative,
     positive,
+    progress_bar,
     run_folder,
+    run_record,
     say,
     seed_type,
+    versions,
 )
 from p2a_jax.errors import InputError
 from p2a_jax.tuning import envelope
@@ -110,8 +114,7 @@ def run(args) -> int:
         f"held-out ({', '.join(held.names)}); references built in "
         f"{time.perf_counter() - start:.1f} s ({jax.default_backend()})"
     )
-    bar = None if args.no_progress else tqdm(total=args.steps, desc="tune", unit="step",
-                                             leave=False)  # fmt: skip
+    bar = None if args.no_progress else progress_bar(args.steps, "tune", "step")
 
     def on_step(step, objective, val_score):
         if bar is not None:
@@ -123,14 +126,17 @@ def run(args) -> int:
     finally:
         if bar is not None:
             bar.close()
-    summary = {"init": args.init, **result.summary(), "total_s": time.perf_counter() - start}
+    summary = {
+        "init": args.init, **result.summary(), "total_s": time.perf_counter() - start,
+        "options": run_record(args)["config"], "versions": versions(),
+    }  # fmt: skip
     grad, select = result.gradient, config.optimiser.select
     with run_folder(args) as out:
         io.save_gains(out / "gains.json", result.gains)
         io.write_json(out / "tuning.json", summary)
         refined = result.refined
         plotting.plot_tuning(
-            out / "tuning.png", grad.loss, grad.val_steps, grad.val_score,
+            figure(args, out, "tuning"), grad.loss, grad.val_steps, grad.val_score, dpi=args.dpi,
             best_step=grad.best_step, batch=config.optimiser.batch,
             refined_score=None if refined is None else refined.selection_score(select),
             title=f"p2a tune: {', '.join(train.names)}", select=select,
@@ -147,7 +153,7 @@ def run(args) -> int:
         say(line)
     say(
         f"done       best step {grad.best_step}; wrote {args.out}/ (gains.json, tuning.json, "
-        f"tuning.png) in {time.perf_counter() - start:.1f} s"
+        f"tuning.{args.format}) in {time.perf_counter() - start:.1f} s"
     )
     return 0
 
@@ -175,9 +181,9 @@ def add(sub) -> None:
         help="held-out references (default: the held-out variants of --references)",
     )  # fmt: skip
     p.add_argument(
-        "--steps", type=int_at_least(1), default=100, help="optimiser steps (default 100)"
+        "--steps", type=int_at_least(1), default=100, help="optimiser steps"
     )
-    p.add_argument("--batch", type=int_at_least(1), default=16, help="flights per step (16)")
+    p.add_argument("--batch", type=int_at_least(1), default=16, help="flights per step")
     p.add_argument(
         "--horizon", type=int_at_least(1), default=tuning.ObjectiveConfig.horizon,
         help=f"control steps per flight ({tuning.ObjectiveConfig.horizon})",
@@ -186,7 +192,7 @@ def add(sub) -> None:
         "--window", type=int_at_least(0), default=tuning.ObjectiveConfig.window,
         help=f"truncated-BPTT window ({tuning.ObjectiveConfig.window})",
     )  # fmt: skip
-    p.add_argument("--lr", type=positive, default=0.015, help="Adam learning rate (0.015)")
+    p.add_argument("--lr", type=positive, default=0.015, help="Adam learning rate")
     p.add_argument(
         "--gain-margin", type=float_in(0.0, 10.0), default=tuning.ObjectiveConfig.gain_margin,
         help="fly every other training flight with the gains (1 + this) times higher "
@@ -212,7 +218,13 @@ def add(sub) -> None:
         help="keep the gradient's gains (skip the structured refinement on validation)",
     )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
-    p.add_argument("--seed", type=seed_type, default=0)
+    p.add_argument(
+        "--seed", type=seed_type, default=0, help="seed of the minibatches and conditions"
+    )
+    add_figure_options(p)
     add_output_options(p, "runs/tune")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-progress", action="store_true",
+        help="no progress bar (the stage lines stay; --quiet drops both)",
+    )  # fmt: skip
     p.set_defaults(func=run, writes="folder", inputs=("init", "references", "validation"))
