@@ -29,7 +29,7 @@ CHECK := $(or $(TMPDIR),/tmp)/p2a-install-check
 install-check:
 	rm -rf $(CHECK) && mkdir -p $(CHECK)/empty
 	$(PYTHON) -m venv $(CHECK)/venv
-	$(CHECK)/venv/bin/python -m pip install --quiet .
+	$(CHECK)/venv/bin/python -m pip install --quiet . && rm -rf build
 	$(PY) -c "import re,sys; print(re.search(r'\x60\x60\x60python\n(.*?)\x60\x60\x60', open('README.md').read(), re.S).group(1))" > $(CHECK)/example.py
 	cd $(CHECK)/empty && ../venv/bin/p2a fly map3 --out fly
 	cd $(CHECK)/empty && ../venv/bin/p2a track course-helix --out track

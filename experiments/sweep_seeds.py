@@ -1,7 +1,7 @@
 """RRT* over many seeds on a project problem, OMPL-benchmark style: success rate, final cost
 distribution, and median / quartiles of the best cost against iterations. The planners run in
-batches (rrt_star.plan_many, one compiled loop per batch), each batch split over all JAX devices
-(one per core).
+batches (distributed.plan_seeds: one compiled loop per batch), each batch split over all JAX
+devices (one per core). `p2a sweep seeds` runs the same planners on several processes or machines.
 
     .venv/bin/python experiments/sweep_seeds.py [--problem slalom] [--seeds 1000]
 """
@@ -18,7 +18,7 @@ import time  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from p2a_jax import builtin, io, plotting, rrt_star, sweep  # noqa: E402
+from p2a_jax import builtin, distributed, io, plotting, rrt_star  # noqa: E402
 from p2a_jax.cli import add_output_options, guarded, run_record  # noqa: E402
 from p2a_jax.maps import find_problem  # noqa: E402
 from p2a_jax.world import inflate, load_map  # noqa: E402
@@ -40,20 +40,7 @@ def main(argv=None) -> int:
     cspace = inflate(world, margin=0.05)
     checkpoints = tuple(range(args.every, args.iterations + 1, args.every))
     config = rrt_star.RRTStarConfig(iterations=args.iterations, checkpoints=checkpoints)
-    # Each device runs its share of a batch in its own loop (shard_map inside the planner).
-    planner = rrt_star.make_planner(config, mesh=sweep.make_mesh())
     start, goal = np.asarray(problem.start, np.float32), np.asarray(problem.goal, np.float32)
-
-    def batch(seeds):  # (chunk,) uint32 -> per-planner results
-        keys = jax.vmap(jax.random.key)(seeds)
-        res = planner(cspace, start, goal, keys).results
-        return dict(
-            cost=res.cost,
-            solved=res.solved,
-            checkpoints=res.checkpoint_costs,
-            first=res.first_solution_iteration,
-            nodes=res.num_nodes,
-        )
 
     seeds = np.arange(args.seeds, dtype=np.uint32)
     print(
@@ -61,13 +48,15 @@ def main(argv=None) -> int:
         f"{args.chunk} on {len(jax.devices())} device(s)"
     )
     t0 = time.perf_counter()
-    out = sweep.sharded_map(batch, seeds, chunk=args.chunk, vectorized=True)
+    # Each device runs its share of a batch in its own loop (shard_map inside the planner); the
+    # same library call `p2a sweep seeds` makes in each of its processes.
+    out = distributed.plan_seeds(cspace, start, goal, seeds, config, args.chunk)
     wall = time.perf_counter() - t0
-    cp = out["checkpoints"]  # (K, C), inf before a solution
+    cp = out.checkpoint_costs  # (K, C), inf before a solution
     solved_by = np.isfinite(cp).mean(axis=0)
     # Quantiles over all runs, unsolved counting as +inf (defined once enough runs solved).
     q25, q50, q75 = (np.quantile(cp, q, axis=0, method="inverted_cdf") for q in (0.25, 0.5, 0.75))
-    cost = out["cost"]
+    cost, first = out.cost, out.first_solution
     ok = np.isfinite(cost)
     straight = float(np.linalg.norm(goal - start))
     with io.output_dir(args.out, args.overwrite, "experiments/sweep_seeds.py") as folder:
@@ -75,7 +64,7 @@ def main(argv=None) -> int:
             folder / "seeds.csv",
             ["seed", "cost", "solved", "first_solution", "nodes"],
             np.stack(
-                [seeds, np.where(ok, cost, np.nan), out["solved"], out["first"], out["nodes"]],
+                [seeds, np.where(ok, cost, np.nan), out.solved, first, out.nodes],
                 axis=1,
             ),
         )
@@ -95,7 +84,7 @@ def main(argv=None) -> int:
                 straight_line_m=straight,
                 cost_quartiles=np.quantile(cost[ok], [0.25, 0.5, 0.75]) if ok.any() else None,
                 cost_min=float(cost[ok].min()) if ok.any() else None,
-                first_solution_median=float(np.median(out["first"][ok])) if ok.any() else None,
+                first_solution_median=float(np.median(first[ok])) if ok.any() else None,
                 **run_record(args),
             ),
         )

@@ -29,7 +29,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import budget, geometry, planning, robust, rrt_star, spline, time_allocation
+from p2a_jax import (
+    broadphase,
+    budget,
+    geometry,
+    planning,
+    robust,
+    rrt_star,
+    spline,
+    time_allocation,
+)
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.control import Gains, GainSchedule
@@ -47,7 +56,10 @@ class MissionConfig:
 
     Attributes:
       planners: K RRT* planners run at once; the shortest shortened path is kept.
-      iterations: RRT* iterations per planner.
+      iterations: RRT* iterations per planner (more on maps whose free volume asks for more:
+        planning.PlanBudget).
+      time_budget_s: s, planning time after which no further round starts when the planners
+        found no path at the smallest margin (each round doubles the iterations); None: one.
       margin: m, clearance planned and kept beyond the robot cuboid (room for tracking error);
         lowered automatically (halved, then 0) when a narrow passage or an end point needs it.
       path_clearance: m, further clearance the planned path keeps beyond `margin`: the room the
@@ -86,6 +98,7 @@ class MissionConfig:
 
     planners: int = 8
     iterations: int = 2000
+    time_budget_s: float | None = 60.0
     margin: float = 0.15
     path_clearance: float = 0.03
     trajectory: str = "cubic"
@@ -264,6 +277,10 @@ def _quiet(_: str) -> None:
     pass
 
 
+def _no_steps(stage: str, done: int, total: int) -> None:
+    pass
+
+
 def _end_point_room(world: World, start, goal) -> float:
     """m: 90% of the robot's clearance at the start or goal, whichever is less (a margin larger
     than that would put an end point out of the planner's free space)."""
@@ -298,6 +315,7 @@ def fly(
     gains: Gains | None = None,
     config: MissionConfig = MissionConfig(),
     progress: Callable[[str], None] = _quiet,
+    on_step: Callable[[str, int, int], None] = _no_steps,
 ) -> MissionResult:
     """Plan, time the candidates, choose the fastest safe and robust flight, fly and verify one
     problem.
@@ -309,6 +327,8 @@ def fly(
       gains: controller gains (default: the shipped preset, Gains.tuned()).
       config: MissionConfig.
       progress: called with one line per stage.
+      on_step: called as on_step(stage, done, total) within the stages that loop on the host
+        (the timing's certifications), e.g. for a progress bar.
 
     Raises:
       MapError, InfeasibleProblem, PlanningFailed, InputError.
@@ -347,9 +367,11 @@ def fly(
             f"margin {plan_margin:.3g} m ..."
         )
         try:
+            # Further rounds only at the last margin: a wider one may just be too narrow.
+            seconds = config.time_budget_s if i == len(tries) - 1 else None
             plan = planning.solve(
                 world, start, goal, jax.random.key(seed), config.planners, rrt_config,
-                margin=plan_margin,
+                margin=plan_margin, plan_budget=planning.PlanBudget(time_budget_s=seconds),
             )  # fmt: skip
             break
         except PlanningFailed:
@@ -358,9 +380,12 @@ def fly(
             progress(f"           no path at margin {plan_margin:.3g} m; trying a smaller margin")
     timings["plan_compile"] = plan.compile_time_s
     timings["plan"] = plan.planning_time_s
+    more = "" if plan.iterations == config.iterations else (
+        f", {plan.iterations} iterations in {plan.rounds} round(s)"
+    )  # fmt: skip
     progress(
         f"           {plan.cost:.2f} m (RRT* {plan.raw_cost:.2f} m), {plan.solved_planners}/"
-        f"{config.planners} solved, {plan.planning_time_s:.2f} s "
+        f"{config.planners} solved{more}, {plan.planning_time_s:.2f} s "
         f"(+ compile {plan.compile_time_s:.1f} s)"
     )
 
@@ -368,7 +393,7 @@ def fly(
     # speed limits, or the report's (one path, stretched uniformly to each speed)
     t0 = time.perf_counter()
     if config.timing == "optimal":
-        cands = _optimal_candidates(plan, world, margin, config, kind, progress)
+        cands = _optimal_candidates(plan, world, margin, config, kind, progress, on_step)
     else:
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
@@ -452,7 +477,7 @@ def _distinct_paths(plan: planning.Solution, count: int) -> list[np.ndarray]:
     return kept or [plan.path]
 
 
-def _optimal_candidates(plan, world, margin, config, kind, progress) -> list[Candidate]:
+def _optimal_candidates(plan, world, margin, config, kind, progress, on_step) -> list[Candidate]:
     paths = _distinct_paths(plan, config.candidate_paths)
     envelopes = [
         time_allocation.Envelope(
@@ -465,7 +490,10 @@ def _optimal_candidates(plan, world, margin, config, kind, progress) -> list[Can
         f"timing     optimal timing of {len(paths)} path(s) x {len(config.timing_speeds)} speed "
         f"x {len(config.timing_accelerations)} acceleration limits ..."
     )
-    timed = time_allocation.allocate(paths, world, margin, envelopes, kind)
+    timed = time_allocation.allocate(
+        paths, world, margin, envelopes, kind,
+        progress=lambda done, total: on_step("timing", done, total),
+    )  # fmt: skip
     cands = []
     for k, row in enumerate(timed):
         if not row:
@@ -663,7 +691,8 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
 def verify_flight(world: World, log: ro.FlightLog) -> bool:
     """Re-check a flown log on the host: every step-to-step segment of the robot cuboid's centre,
     the last step to the final state included, against the world inflated by the robot (exact
-    slab test)."""
+    slab test; through the broad phase on large maps: `world.grid` when it reaches the robot
+    cuboid, else one built here, which changes no answer)."""
     pos = np.concatenate([np.asarray(log.pos, np.float32), np.asarray(log.final.pos)[None]])
-    cspace = inflate(world, ROBOT_HALF_EXTENTS)
+    cspace = broadphase.inflate(world, ROBOT_HALF_EXTENTS)
     return bool(np.all(np.asarray(geometry.segments_free(pos[:-1], pos[1:], cspace))))

@@ -1,28 +1,32 @@
 """Planning for the robot cuboid, host side: validate the problem, run K RRT* planners and the
 shortening in one compiled call (rrt_star.make_solver, the pure core), keep the shortest path.
 
-`solve` checks the start and goal (`check_endpoints`: the reason and the fix in one line), the
-request's size against the machine (budget.check_planning), splits the planners over every device
-when there are several, times compilation apart from planning, and raises PlanningFailed when no
-planner found a path.
+`solve` checks the start and goal (`check_endpoints`: the reason and the fix in one line), gives
+the planners as many iterations as the map's free volume asks for and, when a time budget is
+given, further rounds until one finds a path (`PlanBudget`), checks the request's size against
+the machine (budget.check_planning), splits the planners over every device when there are
+several, pads the block list to a shape bucket (maps of similar size share one compiled planner),
+times compilation apart from planning, and raises PlanningFailed when no round found a path.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import budget, geometry
+from p2a_jax import broadphase, budget, geometry
 from p2a_jax.devices import make_mesh
 from p2a_jax.errors import InfeasibleProblem, PlanningFailed
 from p2a_jax.rrt_star import RRTStarConfig, Solved, Tree, make_solver
 from p2a_jax.shorten import ShortenConfig
-from p2a_jax.timing import compile_timed, run_timed
-from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate
+from p2a_jax.timing import compile_cached, run_timed
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks
 
 
 def _planner_mesh(planners: int):
@@ -41,6 +45,61 @@ _shared_solver = functools.lru_cache(maxsize=16)(make_solver)
 
 #: m, a start and goal closer than this are one point (nothing to plan or fly).
 SAME_POINT = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanBudget:
+    """How much planning a problem gets beyond the RRTStarConfig it comes with.
+
+    A tree needs about one node per eta^3 of free space to reach across it (edges are at most
+    eta long), so a fixed iteration count that suits a 20 x 5 x 6 m course map cannot cross a
+    60 x 60 x 8 m room. With `scale_to_map` the iterations grow to `nodes_per_cell` x the free
+    volume / eta^3 (rounded up to a shape bucket, so similar maps share one compiled planner);
+    course maps keep the configured count. When the first round finds no path and time is left,
+    further rounds run with twice the iterations and fresh planners.
+
+    Attributes:
+      scale_to_map: raise the iterations to what the map's free volume asks for.
+      nodes_per_cell: iterations per eta^3 of free configuration space.
+      time_budget_s: s, wall time (compilation included) after which no further round starts;
+        None: one round.
+      max_iterations: the most iterations per planner any round gets.
+    """
+
+    scale_to_map: bool = True
+    nodes_per_cell: float = 1.0
+    time_budget_s: float | None = None
+    max_iterations: int = 1 << 15
+
+
+#: Monte Carlo samples of the free-volume estimate behind the scaled iterations (+-0.4%).
+_VOLUME_SAMPLES = 1 << 14
+_free_fraction = jax.jit(geometry.free_volume_fraction, static_argnames="num_samples")
+
+
+def scaled_iterations(config: RRTStarConfig, cspace: World, plan_budget: PlanBudget) -> int:
+    """The iterations per planner for this configuration space (see PlanBudget). Host side."""
+    if not plan_budget.scale_to_map:
+        return config.iterations
+    free = float(_free_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES))
+    size = np.maximum(np.asarray(cspace.upper) - np.asarray(cspace.lower), 0.0)
+    wanted = plan_budget.nodes_per_cell * free * float(np.prod(size)) / config.eta**3
+    if wanted <= config.iterations:
+        return config.iterations
+    return min(broadphase.bucket(math.ceil(wanted)), max(plan_budget.max_iterations,
+                                                         config.iterations))  # fmt: skip
+
+
+def _block_bucket(n: int) -> int:
+    """Blocks padded to the next power of two (at least 8): the planner compiles once per bucket,
+    e.g. twice for any number of forests of 20-40 blocks."""
+    return max(8, 1 << (max(n, 1) - 1).bit_length())
+
+
+def _with_iterations(config: RRTStarConfig, iterations: int) -> RRTStarConfig:
+    grow = iterations / config.iterations
+    capacity = None if config.capacity is None else math.ceil(config.capacity * grow)
+    return dataclasses.replace(config, iterations=iterations, capacity=capacity)
 
 
 def check_endpoints(
@@ -132,6 +191,9 @@ class Solution:
       raw_costs: (K,) m, every planner's RRT* path length before shortening (inf where
         unsolved), indexed as `costs`; raw_costs >= costs where solved.
       paths: [(P_k, 3)] m, every solved planner's shortened path, shortest first.
+      iterations: iterations per planner of the round that found the path (PlanBudget).
+      rounds: rounds run (1 unless the first found no path and a time budget allowed more).
+      wall_time_s: s, all of `solve`: inflation, the broad phase, every round, compilation.
     """
 
     path: np.ndarray
@@ -148,6 +210,9 @@ class Solution:
     costs: np.ndarray
     raw_costs: np.ndarray
     paths: list[np.ndarray]
+    iterations: int
+    rounds: int
+    wall_time_s: float
 
 
 def _used(path_points, count) -> np.ndarray:
@@ -164,6 +229,7 @@ def solve(
     shorten_config: ShortenConfig = ShortenConfig(),
     half_extents=ROBOT_HALF_EXTENTS,
     margin: float = 0.0,
+    plan_budget: PlanBudget = PlanBudget(),
 ) -> Solution:
     """Plan for the robot cuboid: validate, run `planners` RRT* planners, shorten, keep the best.
 
@@ -173,29 +239,55 @@ def solve(
     Args:
       world: the obstacle world (inflated here by half_extents + margin).
       start, goal: (3,) m, world frame.
-      key: PRNG key; planner k uses split(key, planners)[k].
+      key: PRNG key; in the first round planner k uses split(key, planners)[k], in round r > 1
+        split(fold_in(key, r - 1), planners)[k].
+      config: the planners' settings; `plan_budget` may raise their iterations.
+      plan_budget: iterations scaled to the map and further rounds (PlanBudget).
 
     Raises:
       InfeasibleProblem: start or goal not in free space.
-      PlanningFailed: no planner found a path.
+      PlanningFailed: no round found a path.
     """
-    budget.check_planning(planners, config.num_slots - 1)
     check_endpoints(world, start, goal, half_extents, margin)
-    cspace = inflate(world, half_extents, margin)
+    began = time.perf_counter()
+    # A broad phase on large maps (none below broadphase.MIN_BLOCKS blocks: course maps compile
+    # and run as before): cells >= 1.05 eta keep every tree edge in one grid row, and its reach
+    # covers the shortening's clearance world.
+    cspace = broadphase.inflate(
+        pad_blocks(world, _block_bucket(world.num_blocks)), half_extents, margin,
+        min_cell=1.05 * config.eta, extra_reach=shorten_config.clearance,
+    )  # fmt: skip
+    config = _with_iterations(config, scaled_iterations(config, cspace, plan_budget))
     start = jnp.asarray(start, jnp.float32)
     goal = jnp.asarray(goal, jnp.float32)
-    keys = jax.random.split(key, planners)
-    solver = _shared_solver(config, shorten_config, _planner_mesh(planners))
-    compiled, compile_s = compile_timed(solver, cspace, start, goal, keys)
-    out, run_s = run_timed(compiled, cspace, start, goal, keys)
-    results = out.many.results
-    solved = np.asarray(results.solved)
-    if not solved.any():
-        raise PlanningFailed(
-            f"no path from {_fmt_point(start)} to {_fmt_point(goal)} within {planners} planners x "
-            f"{config.iterations} iterations; give more iterations or planners, or a smaller "
-            "margin (or check that the goal is not enclosed)"
-        )
+    compile_s = run_s = 0.0
+    for round_ in range(1, 64):
+        budget.check_planning(planners, config.num_slots - 1)
+        round_key = key if round_ == 1 else jax.random.fold_in(key, round_ - 1)
+        keys = jax.random.split(round_key, planners)
+        solver = _shared_solver(config, shorten_config, _planner_mesh(planners))
+        compiled, c = compile_cached(solver, cspace, start, goal, keys)
+        out, r = run_timed(compiled, cspace, start, goal, keys)
+        compile_s, run_s = compile_s + c, run_s + r
+        results = out.many.results
+        solved = np.asarray(results.solved)
+        if solved.any():
+            break
+        elapsed = time.perf_counter() - began
+        more = min(2 * config.iterations, plan_budget.max_iterations)
+        if plan_budget.time_budget_s is None or elapsed >= plan_budget.time_budget_s or (
+            more <= config.iterations
+        ):
+            spent = "" if plan_budget.time_budget_s is None else (
+                f" ({round_} round(s), {elapsed:.1f} s of a {plan_budget.time_budget_s:g} s budget)"
+            )  # fmt: skip
+            raise PlanningFailed(
+                f"no path from {_fmt_point(start)} to {_fmt_point(goal)} within {planners} "
+                f"planners x {config.iterations} iterations{spent}; give more iterations, "
+                "planners or time (--time-budget), or a smaller margin (or check that the goal "
+                "is not enclosed)"
+            )
+        config = _with_iterations(config, more)
     best = int(out.best)
     costs = np.asarray(out.costs, np.float64)
     order = [int(k) for k in np.argsort(costs, kind="stable") if np.isfinite(costs[k])]
@@ -216,4 +308,7 @@ def solve(
         # The planner's cost is already inf when unsolved; the mask says so without relying on it.
         raw_costs=np.where(solved, np.asarray(results.cost, np.float64), np.inf),
         paths=[_used(out.paths.points[k], out.paths.count[k]) for k in order],
+        iterations=config.iterations,
+        rounds=round_,
+        wall_time_s=time.perf_counter() - began,
     )

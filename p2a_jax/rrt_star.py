@@ -498,8 +498,12 @@ def _extend(st: _Static, prob: _Problem, s: _State, p: _Proposal, near, near_ok)
     near_parent = s.parent[near]
     near_children = s.children[near]
     near_goal_edge = s.goal_edge[near]
-    # One exact check for every candidate edge and the goal edge.
-    ends_a = jnp.concatenate([s.pos[:, cand].T, goal[None, :]])
+    # One exact check for every candidate edge and the goal edge. A goal edge longer than eta is
+    # never used, so x_new -> x_new stands in for it: every checked segment then fits one
+    # broad-phase row (no fallback for long segments in every iteration on large maps).
+    d_goal = _norm(goal - x_new)
+    goal_end = jnp.where(d_goal <= st.eta, goal, x_new)
+    ends_a = jnp.concatenate([s.pos[:, cand].T, goal_end[None, :]])
     ends_b = jnp.broadcast_to(x_new[None, :], ends_a.shape)
     free = geometry.segments_free(ends_a, ends_b, prob.world)
     cand_len = jnp.sqrt(p.d2_new[cand])
@@ -513,7 +517,6 @@ def _extend(st: _Static, prob: _Problem, s: _State, p: _Proposal, near, near_ok)
     idx = s.num_nodes
     add = p.sampled & jnp.isfinite(cost_new) & (idx < st.n_slots) & (p.gap > 1e-6)
 
-    d_goal = _norm(goal - x_new)
     goal_new = jnp.where(free[-1] & (d_goal <= st.eta), d_goal, jnp.inf)
 
     # Rewire: near nodes that are cheaper through the new node.

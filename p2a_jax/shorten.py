@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import geometry
+from p2a_jax import broadphase, geometry
 from p2a_jax.world import World, inflate
 
 #: Dimension of the configuration space.
@@ -281,12 +281,16 @@ def shorten_many(paths: Path, cspace: World, config: ShortenConfig = ShortenConf
     Args:
       paths: Path with a leading (K,) axis, capacity M >= config.capacity.
       cspace: the configuration space the paths were planned in; the new segments stay in
-        `clearance_world(cspace, config.clearance)`.
+        `clearance_world(cspace, config.clearance)`. A broad phase on it (cspace.grid) must
+        reach config.clearance further (broadphase.inflate's extra_reach, as planning.solve
+        builds it), since it serves the clearance world too.
 
     Returns:
       Path with a leading (K,) axis, capacity M, each never longer than its input. Works under jit.
     """
-    tight = clearance_world(cspace, config.clearance)
+    # The broad phase of `cspace` stays exact for it when built with the clearance as reach
+    # (planning.solve does so); clearance_world alone would drop it.
+    tight = broadphase.attach(clearance_world(cspace, config.clearance), cspace.grid)
     cut = jax.vmap(shortcut, in_axes=(0, None))(paths, tight)
     num = min(config.candidates, paths.count.shape[0])
     _, top = jax.lax.top_k(-jax.vmap(path_length)(cut), num)

@@ -45,9 +45,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import geometry
+from p2a_jax import broadphase, geometry
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.world import World, inflate, pad_blocks
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks
 
 #: Shortest segment duration the allocators return (for repeated waypoints): s.
 MIN_DURATION = 1e-3
@@ -679,15 +679,33 @@ def _fit_for_refine(waypoints, mask, v_max, a_max, method: str, allocation: str)
 _fit_for_refine_jit = jax.jit(_fit_for_refine, static_argnames=("method", "allocation"))
 
 
-def _chords_free(traj: Trajectory, world: World, grow, samples: int):
+def _chords_free(traj: Trajectory, world: World, grid, grow, samples: int):
     """(M,) bool: every chord between consecutive samples of segment i is free in `world` grown by
-    `grow` (robot cuboid, margin and the curve-to-chord bound); padded segments count as free."""
+    `grow` (robot cuboid, margin and the curve-to-chord bound); padded segments count as free.
+    `grid`: a broad phase that stays exact at that growth (`_grid_reaching`), or None."""
     pts = sample_segments(traj, samples, 0)  # (M, S, 3)
     a = pts[:, :-1].reshape(-1, 3)
     b = pts[:, 1:].reshape(-1, 3)
-    cspace = inflate(world, margin=grow)
+    cspace = broadphase.attach(inflate(world, margin=grow), grid)
     free = geometry.segments_free(a, b, cspace).reshape(pts.shape[0], samples - 1)
     return jnp.all(free, axis=1) | ~traj.mask
+
+
+def _grid_reaching(world: World, margin) -> broadphase.Grid | None:
+    """Host side: `world.grid` when it stays exact for the robot cuboid plus `margin` m, else None
+    (brute force: the same answers)."""
+    need = np.asarray(ROBOT_HALF_EXTENTS, np.float64) + float(margin)
+    return world.grid if broadphase.covers(world.grid, need) else None
+
+
+def _with_refine_grid(world: World, margin: float, tolerance: float) -> World:
+    """`world` with a broad phase that serves every check of one `refine` call (the robot cuboid
+    plus margin plus a curve-to-chord bound up to twice the tolerance), built once here unless
+    the world already carries one that reaches as far; none on small maps."""
+    reach = np.asarray(ROBOT_HALF_EXTENTS, np.float64) + margin + 2.0 * tolerance
+    if broadphase.covers(world.grid, reach):
+        return world
+    return broadphase.with_grid(broadphase.attach(world, None), reach=reach)
 
 
 _chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
@@ -699,7 +717,8 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     by the chord test of `refine` (every chord between S samples is free in the world grown by
     margin + delta, delta = h^2 / 8 times a Bernstein bound on |q''| <= tolerance); padded
     segments count as free. Durations change the shape of a fitted spline, so a re-timed curve
-    needs this check again; a uniform `scale_time` does not."""
+    needs this check again; a uniform `scale_time` does not. A `world.grid` (broadphase) that
+    reaches the robot cuboid plus margin + delta speeds the check up on large maps."""
     bound = float(jnp.max(_second_derivative_bound(traj)))
     # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
     need = math.ceil(math.sqrt(bound / (8.0 * tolerance))) + 1
@@ -707,7 +726,9 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     delta = bound / (8.0 * (samples - 1) ** 2)
     world = pad_blocks(world, _bucket(world.num_blocks, 8))
     grow = np.float32(np.float32(margin) + delta)
-    return np.asarray(_chords_free_jit(traj, world, grow, samples=samples))
+    grid = _grid_reaching(world, grow)
+    bare = broadphase.attach(world, None)  # the grid travels apart: one traced structure
+    return np.asarray(_chords_free_jit(traj, bare, grid, grow, samples=samples))
 
 
 def _clean_path(waypoints) -> np.ndarray:
@@ -739,7 +760,9 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     acceleration are within config.v_max and config.a_max.
 
     Host-level loop, not jit/vmap-able: the number of waypoints changes from round to round. Inside,
-    paths and block lists are padded to powers of two so only a few shapes compile.
+    paths and block lists are padded to powers of two so only a few shapes compile. On large maps
+    a broad phase (broadphase, built once per call unless `world.grid` reaches far enough) makes
+    the checks cost little more than on small ones; it changes no answer.
 
     Args:
       waypoints: (n, 3) m, world frame, a path whose straight segments are free for the robot
@@ -764,10 +787,10 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     path = _clean_path(waypoints)
     world = pad_blocks(world, _bucket(world.num_blocks, 8))
     margin = np.float32(config.margin)
+    world = _with_refine_grid(world, float(margin), config.tolerance)
 
-    line_free = np.asarray(
-        geometry.segments_free(path[:-1], path[1:], inflate(world, margin=margin))
-    )
+    cspace = broadphase.attach(inflate(world, margin=margin), _grid_reaching(world, margin))
+    line_free = np.asarray(geometry.segments_free(path[:-1], path[1:], cspace))
     if not line_free.all():
         i = int(np.argmin(line_free))
         raise PlanningFailed(

@@ -244,6 +244,7 @@ def allocate(
     method: str = "cubic",
     config: TimingConfig = TimingConfig(),
     blends=(1.0, 0.75, 0.5, 0.25),
+    progress=None,
 ) -> list[list[Timed]]:
     """The fastest certified timing of each path within each envelope (host side).
 
@@ -260,6 +261,8 @@ def allocate(
       envelopes: the limits to time each path for (e.g. several speed limits).
       method, config: "cubic" or "min_snap", TimingConfig.
       blends: the blend weights tried, highest first.
+      progress: None, or called as progress(done, total) after each path's refinement and each
+        certification (total = paths x (1 + envelopes)), e.g. to draw a progress bar.
 
     Returns:
       timed[k][e]: path k's timing within envelopes[e]; timed[k] is empty for a path that
@@ -275,6 +278,15 @@ def allocate(
     slowest = min(envelopes, key=lambda e: e.v_max)
     refine_config = spline.RefineConfig(method=method, allocation="proportional",
                                          v_max=slowest.v_max, a_max=slowest.a_max, margin=margin)
+    total, done = len(paths) * (1 + len(envelopes)), 0
+
+    def tick(steps: int = 1) -> None:
+        nonlocal done
+        for _ in range(steps):
+            done += 1
+            if progress is not None:
+                progress(done - 1, total)
+
     refined, failures = [], []
     for p in paths:
         try:
@@ -282,6 +294,8 @@ def allocate(
         except PlanningFailed as e:  # this path only: the others may still be timed
             refined.append(None)
             failures.append(e)
+            tick(len(envelopes))  # nothing to certify for this path
+        tick()
     if all(r is None for r in refined):
         raise failures[0]
     kept = [r for r in refined if r is not None]
@@ -317,6 +331,7 @@ def allocate(
                     for s in (0, 1)]  # fmt: skip
             row.append(_certified(r, wp, mask, report, pool, world, margin, e, method, config,
                                   blends))  # fmt: skip
+            tick()
         timed.append(row)
         k += 1
     return timed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import time
 
 import jax
@@ -18,6 +19,53 @@ def compile_timed(fn, *args, compiler_options=None, **kwargs):
     start = time.perf_counter()
     compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args, **kwargs).compile()
     return compiled, time.perf_counter() - start
+
+
+#: Executables compile_cached keeps in memory (each holds its code, so the cache is bounded).
+CACHE_SIZE = 32
+_compiled: collections.OrderedDict = collections.OrderedDict()
+_compiles = 0
+
+
+def _signature(args, kwargs):
+    """What a jitted function is specialised on: the tree structure and every leaf's shape, dtype,
+    weak type and sharding (never a value)."""
+    leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
+    specs = []
+    for x in leaves:
+        if isinstance(x, (bool, int, float, complex)):
+            specs.append((type(x),))  # a Python scalar traces weakly typed, whatever its value
+        else:
+            specs.append((x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding))
+    return tree, tuple(specs)
+
+
+def compile_cached(fn, *args, compiler_options=None):
+    """compile_timed, but an executable already compiled in this process for the same `fn` (the
+    same object: cache the factories' functions, e.g. with functools.lru_cache) and the same
+    argument shapes is reused, with 0 s compile time. Callers that pad their inputs to shape
+    buckets (world.pad_blocks) thereby compile once per bucket.
+
+    Returns:
+      (compiled, seconds), as compile_timed.
+    """
+    global _compiles
+    options = tuple(sorted((compiler_options or {}).items()))
+    key = (fn, options, _signature(args, {}))
+    if key in _compiled:
+        _compiled.move_to_end(key)
+        return _compiled[key], 0.0
+    compiled, seconds = compile_timed(fn, *args, compiler_options=compiler_options)
+    _compiles += 1
+    _compiled[key] = compiled
+    if len(_compiled) > CACHE_SIZE:
+        _compiled.popitem(last=False)
+    return compiled, seconds
+
+
+def compile_count() -> int:
+    """How many executables compile_cached has compiled in this process (cache hits excluded)."""
+    return _compiles
 
 
 def run_timed(compiled, *args, **kwargs):

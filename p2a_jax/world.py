@@ -16,12 +16,16 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import MapError
+
+if TYPE_CHECKING:
+    from p2a_jax.broadphase import Grid
 
 #: Half extents of the course robot, an axis-aligned 0.3 x 0.3 x 0.5 m cuboid: (3,) m.
 ROBOT_HALF_EXTENTS = (0.15, 0.15, 0.25)
@@ -40,11 +44,15 @@ class World:
       boundary: (6,) [xmin, ymin, zmin, xmax, ymax, zmax] of the flyable region.
       blocks: (B, 6) one row [xmin, ymin, zmin, xmax, ymax, zmax] per obstacle; B may be 0.
       colors: (B, 3) RGB of each block, 0-255.
+      grid: the broad phase the geometry kernels use for these blocks (broadphase.with_grid), or
+        None: every query tests every block. It changes no answer, only the cost; it belongs to
+        these blocks, so `inflate` drops it (broadphase.inflate keeps or rebuilds it).
     """
 
     boundary: jax.Array
     blocks: jax.Array
     colors: jax.Array
+    grid: Grid | None = None
 
     @property
     def num_blocks(self) -> int:
@@ -128,6 +136,60 @@ def parse_map(text: str, name: str = "<string>") -> World:
         a colour outside 0-255, an unknown keyword or a file with no map in it.
     """
     text = text.removeprefix("\ufeff")  # a byte-order mark some editors write
+    world = _parse_clean(text)
+    if world is not None:
+        return world
+    return _parse_checked(text, name)
+
+
+#: The tokens of DEFAULT_COLOR, for `_parse_clean`.
+_DEFAULT_COLOR_TOKENS = tuple(repr(c) for c in DEFAULT_COLOR)
+
+
+def _parse_clean(text: str) -> World | None:
+    """The fast path of `parse_map`: the same World for a map without any error, or None for
+    anything `_parse_checked` might refuse (it then finds the first error and its line). Floats
+    are read by Python's float (as there) in one pass and checked with numpy: a 100 000-block
+    map parses in well under a second instead of seconds."""
+    if "\x00" in text:
+        return None
+    boundary, tokens, rows = None, [], 0
+    has_comments = "#" in text
+    for raw in text.splitlines():
+        fields = (raw.split("#", 1)[0] if has_comments else raw).split()
+        if not fields:
+            continue
+        keyword = fields[0]
+        if keyword == "block" and len(fields) == 10:
+            tokens += fields[1:]
+        elif keyword == "block" and len(fields) == 7:
+            tokens += fields[1:]
+            tokens += _DEFAULT_COLOR_TOKENS
+        elif keyword == "boundary" and len(fields) == 7 and boundary is None:
+            boundary = fields[1:]
+            continue
+        else:
+            return None
+        rows += 1
+    if boundary is None:
+        return None
+    try:
+        values = np.array([float(t) for t in boundary + tokens], np.float64)
+    except ValueError:
+        return None
+    if not (np.all(np.isfinite(values)) and np.all(np.abs(values) <= MAX_COORDINATE)):
+        return None
+    box, table = values[:6], values[6:].reshape(rows, 9)
+    blocks, colors = table[:, :6], table[:, 6:]
+    if not (np.all(box[:3] < box[3:]) and np.all(blocks[:, :3] < blocks[:, 3:])):
+        return None
+    if not np.all((colors >= 0.0) & (colors <= 255.0)):
+        return None
+    return make_world(box, blocks, colors if rows else None)
+
+
+def _parse_checked(text: str, name: str) -> World:
+    """`parse_map` line by line, raising the first error (see there)."""
     boundary: list[float] | None = None
     boundary_line = 0
     blocks: list[list[float]] = []
@@ -270,7 +332,9 @@ def inflate_fraction(world: World, fraction: float = 0.1) -> World:
 def pad_blocks(world: World, num: int) -> World:
     """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
     boundary, which no check inside the boundary ever touches: worlds of different block counts
-    then share one compiled shape (and stack for vmap). Works under jit (num is static).
+    then share one compiled shape (and stack for vmap). Works under jit (num is static). A grid
+    is kept: it lists the original blocks by index, and the far boxes meet no query whose answer
+    counts (a point or segment end outside the boundary is never free).
 
     Raises:
       ValueError: if the world already has more than `num` blocks.
@@ -284,4 +348,5 @@ def pad_blocks(world: World, num: int) -> World:
         boundary=world.boundary,
         blocks=jnp.concatenate([world.blocks, box.astype(world.blocks.dtype)]),
         colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
+        grid=world.grid,
     )

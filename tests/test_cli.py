@@ -177,10 +177,18 @@ def test_commands_share_the_default_gains_and_margin():
 def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
     monkeypatch.setattr(common, "QUIET", False)
     with common.StepProgress("video", "frame") as on_frame:
-        for i in range(3):
+        for i in range(2):
             on_frame(i, 3)
-        assert on_frame.bar.n == on_frame.bar.total == 3
+        assert on_frame.bar.n == 2 and on_frame.bar.total == 3
+        on_frame(2, 3)
+        assert on_frame.bar is False  # closed at the last step
     assert "video" in capsys.readouterr().err
+    with common.StepProgress("fly", "step") as bar:
+        for stage in ("timing", "robust"):
+            for i in range(2):
+                bar.stage(stage, i, 2)
+    err = capsys.readouterr().err
+    assert "timing" in err and "robust" in err
     monkeypatch.setattr(common, "QUIET", True)
     with common.StepProgress("video", "frame") as on_frame:
         on_frame(0, 3)

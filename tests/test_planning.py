@@ -103,3 +103,57 @@ def test_solution_reports_every_planners_raw_and_shortened_cost(solution):
     assert len(sol.paths) == int(solved.sum())
     lengths = [_length(p, len(p)) for p in sol.paths]
     np.testing.assert_allclose(lengths, np.sort(sol.costs[solved]), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- PlanBudget
+
+
+def test_iterations_scale_with_the_free_volume():
+    """One iteration per eta^3 of free space, rounded up to a bucket; a small map keeps the
+    configured count; scale_to_map=False keeps it anywhere."""
+    config = R.RRTStarConfig(iterations=500, eta=1.5)
+    big = make_world([0, 0, 0, 60, 60, 8], [])
+    cspace = planning.inflate(big)  # 59.7 x 59.7 x 7.5 m, all free
+    wanted = 59.7 * 59.7 * 7.5 / 1.5**3
+    n = planning.scaled_iterations(config, cspace, planning.PlanBudget())
+    assert wanted <= n <= 1.34 * wanted * 1.01  # the bucket wastes at most a third
+    assert n == planning.broadphase.bucket(n)
+    twice = planning.scaled_iterations(config, cspace, planning.PlanBudget(nodes_per_cell=2.0))
+    assert twice >= 2 * wanted * 0.99
+    assert planning.scaled_iterations(config, planning.inflate(WORLD), planning.PlanBudget()) == 500
+    off = planning.PlanBudget(scale_to_map=False)
+    assert planning.scaled_iterations(config, cspace, off) == 500
+    capped = planning.PlanBudget(max_iterations=4096)
+    assert planning.scaled_iterations(config, cspace, capped) == 4096
+
+
+def test_rounds_double_the_iterations_until_solved():
+    """Too few iterations fail in one round without a time budget; with one, later rounds with
+    doubled iterations and fresh keys find the path, and the Solution says how."""
+    tiny = R.RRTStarConfig(iterations=8)
+    one = planning.PlanBudget(scale_to_map=False)
+    with pytest.raises(PlanningFailed, match="8 iterations"):
+        planning.solve(WORLD, START, GOAL, jax.random.key(0), 2, tiny, plan_budget=one)
+    budget = planning.PlanBudget(scale_to_map=False, time_budget_s=600.0)
+    sol = planning.solve(WORLD, START, GOAL, jax.random.key(0), 2, tiny, plan_budget=budget)
+    assert sol.rounds > 1 and sol.iterations == 8 * 2 ** (sol.rounds - 1)
+    assert np.isfinite(sol.cost) and sol.wall_time_s >= sol.planning_time_s
+
+
+def test_maps_of_similar_block_counts_share_one_compiled_planner():
+    """20 and 30 blocks pad to one bucket: the second solve compiles nothing."""
+    from p2a_jax import timing
+
+    rng = np.random.default_rng(0)
+
+    def forest(n):
+        xy = rng.uniform(2.0, 10.0, (n, 2))
+        return make_world([0, 0, 0, 12, 6, 4],
+                          np.column_stack([xy[:, 0], xy[:, 1] % 5, np.zeros(n), xy[:, 0] + 0.1,
+                                           xy[:, 1] % 5 + 0.1, np.full(n, 0.5)]))  # fmt: skip
+
+    a, b = forest(20), forest(30)
+    planning.solve(a, START, GOAL, jax.random.key(0), 2, SMALL)
+    before = timing.compile_count()
+    sol = planning.solve(b, START, GOAL, jax.random.key(0), 2, SMALL)
+    assert timing.compile_count() == before and sol.compile_time_s == 0.0

@@ -4,6 +4,7 @@ p2a fly [MAP]        plan, smooth, fly and verify (the main job)
 p2a plan MAP         batched RRT* + shortening
 p2a track REF        fly a course-format reference CSV
 p2a tune             tune the 18 PID gains (Adam + refinement)
+p2a sweep seeds MAP  RRT* over many seeds; p2a sweep gains REF: a grid of gains (any processes)
 p2a check-map FILE   summarise a map or report its first error
 p2a make-forest      write a random forest map
 p2a maps             list the built-in maps
@@ -16,7 +17,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only, never a window: before any command module imports pyplot
 
 from p2a_jax import __version__  # noqa: E402
-from p2a_jax.cli import common, fly, maps, plan, track, tune
+from p2a_jax.cli import common, fly, maps, plan, sweep, track, tune
 from p2a_jax.cli.common import (  # noqa: E402
     Parser,
     add_output_options,
@@ -39,7 +40,7 @@ def build_parser() -> Parser:
     parser = Parser(prog="p2a", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"p2a {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for command in (fly, plan, track, tune, maps):
+    for command in (fly, plan, track, tune, sweep, maps):
         command.add(sub)
     for name, command_parser in sub.choices.items():
         if name != "maps":  # a listing only: nothing to keep quiet

@@ -313,6 +313,17 @@ class StepProgress:
             self.bar = progress_bar(total, self.desc, self.unit) or False
         if self.bar:
             self.bar.update(1)
+            if step + 1 >= total:  # the last step: the bar makes way for the next stage's lines
+                self.bar.close()
+                self.bar = False
+
+    def stage(self, name: str, step: int, total: int) -> None:
+        """The same for mission.fly's on_step(stage, step, total): a bar per stage, named."""
+        if step == 0 or name != self.desc:
+            if self.bar:
+                self.bar.close()
+            self.desc, self.bar = name, None
+        self(step, total)
 
     def __enter__(self):
         return self
@@ -381,6 +392,16 @@ def start_and_goal(args, map_path: Path):
             "give --start X Y Z --goal X Y Z"
         )
     return problem.start, problem.goal
+
+
+def add_time_budget_option(p) -> None:
+    from p2a_jax.mission import MissionConfig
+
+    p.add_argument(
+        "--time-budget", type=non_negative, default=MissionConfig.time_budget_s, metavar="S",
+        help="seconds of planning after which no further round starts when no planner found a "
+        "path (each round doubles the iterations; 0: one round)",
+    )  # fmt: skip
 
 
 def add_problem_options(p) -> None:

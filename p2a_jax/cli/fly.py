@@ -12,6 +12,7 @@ from p2a_jax.cli.common import (
     add_figure_options,
     add_output_options,
     add_problem_options,
+    add_time_budget_option,
     figure,
     fmt_point,
     int_at_least,
@@ -41,12 +42,16 @@ def run(args) -> int:
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory, timing=args.timing,
+        time_budget_s=args.time_budget or None,
     )  # fmt: skip
     say(
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
         f"seed {args.seed}"
     )
-    result = mission.fly(map_path, start, goal, args.seed, gains, config, progress=say)
+    with StepProgress("fly", "step") as bar:
+        result = mission.fly(
+            map_path, start, goal, args.seed, gains, config, progress=say, on_step=bar.stage
+        )
     summary = {**result.summary(), "versions": versions()}
     log = result.log
     traj = result.trajectory
@@ -142,7 +147,8 @@ def add(sub) -> None:
     )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(
-        "--iterations", type=int_at_least(1), default=2000, help="RRT* iterations per planner"
+        "--iterations", type=int_at_least(1), default=2000,
+        help="RRT* iterations per planner (more where the map's free volume asks for more)",
     )
     p.add_argument(
         "--margin", type=non_negative, default=mission.MissionConfig.margin,
@@ -154,5 +160,6 @@ def add(sub) -> None:
     )
     p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
     add_figure_options(p)
+    add_time_budget_option(p)
     add_output_options(p, "runs/fly")
     p.set_defaults(func=run, writes="folder", inputs=("map", "gains"))

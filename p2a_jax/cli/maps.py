@@ -7,7 +7,7 @@ import sys
 import jax
 import numpy as np
 
-from p2a_jax import builtin, io
+from p2a_jax import broadphase, builtin, io
 from p2a_jax.cli.common import (
     float_in,
     int_at_least,
@@ -19,19 +19,26 @@ from p2a_jax.cli.common import (
 from p2a_jax.geometry import free_volume_fraction
 from p2a_jax.maps import make_forest
 from p2a_jax.mission import MissionConfig
-from p2a_jax.world import MAX_COORDINATE, dump_map, inflate, load_map
+from p2a_jax.world import MAX_COORDINATE, ROBOT_HALF_EXTENTS, dump_map, load_map
 
 #: The most trunks `make-forest` places.
 MAX_TREES = 100_000
 
+_free_volume_fraction = jax.jit(free_volume_fraction, static_argnames="num_samples")
+
 
 def check_map(args) -> int:
     world = load_map(resolve_map(args.map))
-    cspace = inflate(world, margin=args.margin)
+    # One broad phase serves both estimates: registered for the blocks grown by the robot and the
+    # margin, it stays exact for the raw blocks and for the configuration space (none on maps too
+    # small for it to pay). Both share one compiled estimate.
+    grow = np.asarray(ROBOT_HALF_EXTENTS) + args.margin
+    world = broadphase.with_grid(world, reach=grow)
+    cspace = broadphase.inflate(world, margin=args.margin)
     lo, hi = np.asarray(world.lower), np.asarray(world.upper)
     size = hi - lo
-    raw_free = float(free_volume_fraction(world, jax.random.key(0)))
-    free = float(free_volume_fraction(cspace, jax.random.key(0)))
+    raw_free = float(_free_volume_fraction(world, jax.random.key(0)))
+    free = float(_free_volume_fraction(cspace, jax.random.key(0)))
     say(f"map        {args.map}")
     spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
     say(f"boundary   {spans} m")

@@ -10,6 +10,7 @@ from p2a_jax.cli.common import (
     add_figure_options,
     add_output_options,
     add_problem_options,
+    add_time_budget_option,
     figure,
     int_at_least,
     non_negative,
@@ -20,7 +21,7 @@ from p2a_jax.cli.common import (
     start_and_goal,
 )
 from p2a_jax.mission import MissionConfig
-from p2a_jax.planning import solve
+from p2a_jax.planning import PlanBudget, solve
 from p2a_jax.rrt_star import RRTStarConfig
 from p2a_jax.world import inflate, load_map
 
@@ -35,13 +36,14 @@ def run(args) -> int:
         f"(seed {args.seed}, margin {args.margin:g} m) ..."
     )
     sol = solve(
-        world, start, goal, jax.random.key(args.seed), args.planners, config, margin=args.margin
+        world, start, goal, jax.random.key(args.seed), args.planners, config, margin=args.margin,
+        plan_budget=PlanBudget(time_budget_s=args.time_budget or None),
     )
     say(f"compiled in {sol.compile_time_s:.2f} s (once; cached for later runs)")
     say(
         f"planned in {sol.planning_time_s:.3f} s: {sol.solved_planners}/{args.planners} planners "
-        f"solved; RRT* {sol.raw_cost:.3f} m ({len(sol.raw_path)} points) -> shortened "
-        f"{sol.cost:.3f} m ({len(sol.path)} points)"
+        f"x {sol.iterations} iterations solved (round {sol.rounds}); RRT* {sol.raw_cost:.3f} m "
+        f"({len(sol.raw_path)} points) -> shortened {sol.cost:.3f} m ({len(sol.path)} points)"
     )
     summary = {
         "map": str(args.map),
@@ -50,6 +52,9 @@ def run(args) -> int:
         "seed": args.seed,
         "planners": args.planners,
         "iterations": args.iterations,
+        "iterations_used": sol.iterations,
+        "rounds": sol.rounds,
+        "wall_time_s": sol.wall_time_s,
         "margin": args.margin,
         "path": np.round(sol.path, 6),
         "cost": sol.cost,
@@ -82,12 +87,14 @@ def add(sub) -> None:
         "--planners", type=int_at_least(1), default=8, help="RRT* planners run at once (best kept)"
     )
     p.add_argument(
-        "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
+        "--iterations", type=int_at_least(1), default=2000,
+        help="iterations per planner (more where the map's free volume asks for more)",
     )
     p.add_argument(
         "--margin", type=non_negative, default=MissionConfig.margin,
         help="clearance beyond the robot cuboid, m (p2a fly's default too)",
     )  # fmt: skip
     add_figure_options(p)
+    add_time_budget_option(p)
     add_output_options(p, "runs/plan")
     p.set_defaults(func=run, writes="folder", inputs=("map",))

@@ -1,0 +1,598 @@
+"""`p2a sweep seeds` and `p2a sweep gains`: the experiments' sweeps behind one command, on one
+process, several local processes or several machines (p2a_jax.distributed), with the same results.
+
+    p2a sweep seeds MAP --seeds N            one RRT* planner per seed
+    p2a sweep gains REF --grid NAME=LO:HI:N  one flight per point of a gain grid
+
+`--processes P` launches P processes of the same command on this machine (each with its share of
+the cores as XLA devices) and waits for them; `--coordinator HOST:PORT --num-processes N
+--process-id I` is one process of a run across machines (start the same command on each). Process
+0 alone writes --out: results.csv (one row per seed or grid point) and summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+
+from p2a_jax import budget, distributed, io
+from p2a_jax import rollout as ro
+from p2a_jax.cli.common import (
+    COURSE_HELIX,
+    MAX_DT,
+    MAX_SEED,
+    add_output_options,
+    add_problem_options,
+    float_in,
+    int_at_least,
+    non_negative,
+    resolve_map,
+    resolve_reference,
+    run_folder,
+    run_record,
+    say,
+    start_and_goal,
+)
+from p2a_jax.control import GAIN_NAMES
+from p2a_jax.errors import InputError
+from p2a_jax.mission import MissionConfig
+from p2a_jax.planning import check_endpoints
+from p2a_jax.rrt_star import RRTStarConfig
+from p2a_jax.world import inflate, load_map
+
+#: Parsed options that say where the process runs, not what it computes.
+_LAUNCH = ("processes", "coordinator", "num_processes", "process_id", "join_timeout")
+#: Each sweep's parser, to rebuild its command line for the processes `--processes` launches.
+_PARSERS: dict[str, argparse.ArgumentParser] = {}
+_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+SEEDS_HEADER = ("seed", "solved", "cost_m", "first_solution", "nodes")
+FLIGHT_HEADER = (
+    "tracking_rmse_m", "max_tracking_error_m", "final_error_m", "reached_goal", "goal_time_s",
+    "diverged",
+)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- option types
+
+
+def coordinator_type(text: str) -> str:
+    """HOST:PORT of process 0 (a name, an IPv4 address or [IPv6]), port 1 ... 65535."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not HOST:PORT (e.g. 10.0.0.1:8476, a port in 1 ... 65535)"
+        )
+    return text
+
+
+_GRID = re.compile(r"^(?P<field>[a-z_]+)(?:\.(?P<axes>[a-z]+))?=(?P<values>.+)$")
+
+
+def grid_type(text: str) -> distributed.GridAxis:
+    """NAME[.AXES]=LO:HI:N (N values LO ... HI, evenly spaced), NAME[.AXES]=LO:HI:N:log
+    (geometric) or NAME[.AXES]=V1,V2,...; NAME a gain, AXES some of x, y, z (default all)."""
+    example = "e.g. pos_kp.xy=0.5:4:8, vel_kp=1:8:4:log or pos_kd.z=0,0.1,0.2"
+    m = _GRID.match(text.strip())
+    if m is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME[.AXES]=LO:HI:N ({example})")
+    field, axes, values = m["field"], m["axes"] or "xyz", m["values"]
+    if field not in GAIN_NAMES:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: unknown gain {field!r}; use one of {', '.join(GAIN_NAMES)}"
+        )
+    if set(axes) - set("xyz") or len(set(axes)) != len(axes):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: axes {axes!r} must be some of x, y, z, each once (e.g. {field}.xy)"
+        )
+    try:
+        if ":" in values:
+            parts = values.split(":")
+            if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "log"):
+                raise ValueError
+            lo, hi, count = float(parts[0]), float(parts[1]), int(parts[2])
+            log = len(parts) == 4
+        else:
+            points = [float(v) for v in values.split(",")]
+            lo = hi = count = log = None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: values are not LO:HI:N ({example})") from None
+    if count is not None:
+        if not 1 <= count <= 10_000:
+            raise argparse.ArgumentTypeError(f"{text!r}: N = {count} must be in 1 ... 10000")
+        if count == 1 and lo != hi:
+            raise argparse.ArgumentTypeError(f"{text!r}: one value needs LO = HI (or give V1)")
+        if log and min(lo, hi) <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r}: a log grid needs LO, HI > 0")
+        points = (np.geomspace if log else np.linspace)(lo, hi, count)
+    points = np.asarray(points, np.float64)
+    if not np.all(np.isfinite(points)) or np.any(points < 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: gains must be finite and >= 0")
+    return distributed.GridAxis(
+        spec=text.strip(), field=field, axes=tuple(sorted("xyz".index(a) for a in axes)),
+        values=points.astype(np.float32),
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def _cluster(args) -> distributed.Cluster:
+    """The launch options as a Cluster (validated); --processes P > 1 is the launcher's, not a
+    cluster of its own (the processes it starts each get --coordinator ...)."""
+    machine = [args.coordinator, args.num_processes, args.process_id]
+    if args.processes is not None and any(v is not None for v in machine):
+        raise InputError(
+            "--processes launches its own local processes; give either --processes P or "
+            "--coordinator HOST:PORT --num-processes N --process-id I, not both"
+        )
+    if any(v is not None for v in machine) and any(v is None for v in machine):
+        raise InputError(
+            "a run across processes needs all three of --coordinator HOST:PORT, "
+            "--num-processes N and --process-id I"
+        )
+    if args.coordinator is None:
+        return distributed.Cluster()
+    return distributed.Cluster(
+        args.coordinator, args.num_processes, args.process_id, args.join_timeout
+    )
+
+
+def _wait_for_coordinator(cluster: distributed.Cluster) -> None:
+    """Refuse, with one line, a coordinator that cannot be used: process 0's port taken, or no
+    process 0 listening at the address within the timeout (JAX itself would abort the process
+    with a stack trace)."""
+    host, _, port = cluster.coordinator.rpartition(":")
+    host, port = host.strip("[]"), int(port)
+    if cluster.process_id == 0:
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind(("", port))
+        except OSError as e:
+            raise InputError(
+                f"--coordinator {cluster.coordinator}: process 0 cannot listen on port {port} "
+                f"({e.strerror}); choose a free port"
+            ) from None
+        return
+    deadline = time.monotonic() + cluster.timeout_s
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=2).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise InputError(
+                    f"--coordinator {cluster.coordinator}: no process 0 answered within "
+                    f"{cluster.timeout_s} s; start process 0 (--process-id 0) on that host "
+                    "first, or check the address"
+                ) from None
+            time.sleep(0.2)
+
+
+def _child_argv(args) -> list[str]:
+    """The command line that repeats this sweep (launch options left out)."""
+    parser = _PARSERS[args.sweep]
+    argv = ["sweep", args.sweep]
+    for action in parser._actions:  # argparse has no public list of a parser's options
+        dest = action.dest
+        if dest in _LAUNCH or dest in ("help", "quiet"):
+            continue
+        value = getattr(args, dest, None)
+        if not action.option_strings:
+            argv.append(str(value))
+        elif isinstance(value, bool):
+            argv += [action.option_strings[-1]] if value else []
+        elif value is not None:
+            values = value if isinstance(value, (list, tuple)) else [value]
+            text = [v.spec if isinstance(v, distributed.GridAxis) else str(v) for v in values]
+            argv += [action.option_strings[-1], *text]
+    return argv + (["--quiet"] if getattr(args, "quiet", False) else [])
+
+
+def _device_count() -> int:
+    """The XLA host devices this process asked for (use_all_cores: one per core), else cores."""
+    m = re.search(rf"{_DEVICE_FLAG}=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    if m:
+        return int(m.group(1))
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(args) -> int:
+    """Run the sweep as args.processes local processes; their exit status (the first failure's).
+
+    Each process gets an equal share of this process's XLA devices (at least one). When one fails
+    the others are stopped; so are all on Ctrl-C or SIGTERM (raised here by `guarded`).
+    """
+    count = args.processes
+    per = max(1, _device_count() // count)
+    flags = re.sub(rf"{_DEVICE_FLAG}=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
+    env = {**os.environ, "XLA_FLAGS": f"{flags} {_DEVICE_FLAG}={per}".strip()}
+    port = _free_port()
+    command = [sys.executable, "-m", "p2a_jax.cli", *_child_argv(args)]
+    say(f"launching {count} processes here ({per} device(s) each), coordinator 127.0.0.1:{port}")
+    procs = []
+    try:
+        for i in range(count):
+            procs.append(subprocess.Popen(command + [
+                "--coordinator", f"127.0.0.1:{port}", "--num-processes", str(count),
+                "--process-id", str(i), "--join-timeout", str(args.join_timeout),
+            ], env=env))  # fmt: skip
+        while True:
+            codes = [p.poll() for p in procs]
+            failed = [c for c in codes if c not in (None, 0)]
+            if failed:
+                return failed[0] if failed[0] > 0 else 128 - failed[0]  # -N: killed by signal N
+            if all(c == 0 for c in codes):
+                return 0
+            time.sleep(0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:  # stuck in a collective: SIGTERM waits for it
+                p.kill()
+                p.wait()
+
+
+def _digest(config: dict, *arrays) -> bytes:
+    """sha256 of a sweep's settings and inputs, to check that every process runs the same."""
+    h = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+    return h.digest()
+
+
+def _settings(args) -> dict:
+    """The options that change the result (launch and output options left out)."""
+    config = run_record(args)["config"]
+    return {k: v for k, v in config.items() if k not in _LAUNCH}
+
+
+def _sweep(args, prepare, execute) -> int:
+    """The run shared by both sweeps: validate (`prepare`), then launch local processes, or join
+    the cluster (a no-op alone), prepare there, check that every process got the same work, and
+    `execute` it (process 0 writes)."""
+    cluster = _cluster(args)
+    if (args.processes or 1) > 1:
+        prepare(args)  # every user error once, here, before any process starts
+        return _launch(args)
+    if cluster.is_multi:
+        _wait_for_coordinator(cluster)
+    with distributed.join(cluster):
+        job = prepare(args)  # after joining: JAX's backends start here
+        with _quiet_stdout(cluster.is_multi):  # gloo's "[Gloo] Rank 0 is connected ..." lines
+            distributed.check_same(job["digest"])  # the first collective
+        return execute(args, job)
+
+
+@contextlib.contextmanager
+def _quiet_stdout(on: bool):
+    """Send what C++ code prints on file descriptor 1 to /dev/null for the block."""
+    if not on:
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _f32(value) -> str:
+    """The shortest text that reads back as the same float32 (what the sweeps compute in)."""
+    return str(np.float32(value))
+
+
+def _lead() -> bool:
+    return jax.process_index() == 0
+
+
+# ----------------------------------------------------------------------------- seeds
+
+
+def _prepare_seeds(args) -> dict:
+    map_path = resolve_map(args.map)
+    world = load_map(map_path)
+    start, goal = start_and_goal(args, map_path)
+    if args.seed + args.seeds - 1 > MAX_SEED:
+        raise InputError(
+            f"--seed {args.seed} with --seeds {args.seeds} passes the largest seed {MAX_SEED}; "
+            "start lower"
+        )
+    budget.check_planning(min(args.chunk, args.seeds), args.iterations)
+    check_endpoints(world, start, goal, margin=args.margin)
+    cspace = inflate(world, margin=args.margin)
+    seeds = args.seed + np.arange(args.seeds, dtype=np.uint64)
+    digest = _digest(_settings(args), cspace.boundary, cspace.blocks, start, goal)
+    return dict(world=world, cspace=cspace, start=start, goal=goal, seeds=seeds, digest=digest)
+
+
+def _run_seeds(args, job) -> int:
+    config = RRTStarConfig(iterations=args.iterations)
+    if _lead():
+        say(
+            f"sweep      {args.map}: {args.seeds} RRT* planners (seeds {args.seed} ... "
+            f"{args.seed + args.seeds - 1}) x {args.iterations} iterations on "
+            f"{jax.process_count()} process(es), {jax.device_count()} device(s) ..."
+        )
+    t0 = time.perf_counter()
+    plan = distributed.seed_planner(job["cspace"], job["start"], job["goal"], config, args.chunk)
+    runs = distributed.process_map(plan, job["seeds"].astype(np.uint32))
+    wall = time.perf_counter() - t0
+    if not _lead():
+        return 0
+    ok = np.asarray(runs.solved, bool)
+    cost = np.asarray(runs.cost, np.float64)
+    rows = [
+        {"seed": int(s), "solved": int(v), "cost_m": _f32(c) if v else None,
+         "first_solution": int(f), "nodes": int(n)}
+        for s, v, c, f, n in zip(runs.seed, ok, cost, runs.first_solution, runs.nodes, strict=True)
+    ]  # fmt: skip
+    solved_cost = cost[ok]
+    summary = {
+        "sweep": "seeds",
+        "map": str(args.map),
+        "start": list(job["start"]),
+        "goal": list(job["goal"]),
+        "margin": args.margin,
+        "seeds": args.seeds,
+        "first_seed": args.seed,
+        "iterations": args.iterations,
+        "solved": int(ok.sum()),
+        "success_rate": float(ok.mean()),
+        "cost_min_m": float(solved_cost.min()) if ok.any() else None,
+        "cost_quartiles_m": np.quantile(solved_cost, [0.25, 0.5, 0.75]) if ok.any() else None,
+        "first_solution_median": float(np.median(runs.first_solution[ok])) if ok.any() else None,
+        **_throughput(wall, planners=args.seeds,
+                      planner_iterations=args.seeds * args.iterations),  # fmt: skip
+        **run_record(args),
+    }
+    with run_folder(args) as out:
+        io.write_records(out / "results.csv", SEEDS_HEADER, rows)
+        io.write_json(out / "summary.json", summary)
+    median = f"{np.median(solved_cost):.3f} m" if ok.any() else "-"
+    say(
+        f"solved     {ok.sum()}/{args.seeds} seeds, median cost {median}; {wall:.2f} s incl. "
+        f"compilation ({args.seeds * args.iterations / wall:.0f} planner-iterations/s)"
+    )
+    say(f"wrote      {args.out}/ (results.csv, summary.json)")
+    return 0
+
+
+def _throughput(wall: float, **work) -> dict:
+    """Where it ran, how long it took, and each kind of work per second."""
+    return {
+        "processes": jax.process_count(),
+        "devices": jax.device_count(),
+        "devices_per_process": len(jax.local_devices()),
+        "backend": jax.default_backend(),
+        "wall_s": wall,
+        **work,
+        **{f"{k}_per_s": v / wall for k, v in work.items()},
+    }
+
+
+# ----------------------------------------------------------------------------- gains
+
+
+def _prepare_gains(args) -> dict:
+    course = io.read_course_csv(resolve_reference(args.ref))
+    reference = ro.reference_from_course(course, dt=args.dt)
+    if args.duration is not None:
+        if args.duration > course.duration:
+            raise InputError(
+                f"--duration {args.duration:g} s is longer than the reference "
+                f"({course.duration:g} s); give at most that"
+            )
+        steps = int(round(args.duration / args.dt)) + 1
+        reference = jax.tree.map(lambda x: x[:steps], reference)
+    steps = reference.num_samples
+    if steps < 2:
+        raise InputError(f"the flight is under one --dt {args.dt:g} s; give a longer --duration")
+    base = io.resolve_gains(args.gains)
+    gains, coords = distributed.gain_points(base, args.grid)
+    budget.check_flight(
+        steps, min(args.chunk, len(coords)), what=f"--dt {args.dt:g} over {steps} samples"
+    )
+    digest = _digest(_settings(args), reference.pos, reference.vel, reference.acc, base.stack())
+    return dict(reference=reference, gains=gains, coords=coords, base=base, digest=digest)
+
+
+def _run_gains(args, job) -> int:
+    reference, coords = job["reference"], job["coords"]
+    config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
+    points = len(coords)
+    if _lead():
+        axes = " x ".join(a.name for a in args.grid)
+        say(
+            f"sweep      {args.ref}: {points} gain settings ({axes}) from {args.gains}, "
+            f"{config.steps} steps at {args.dt:g} s, on "
+            f"{jax.process_count()} process(es), {jax.device_count()} device(s) ..."
+        )
+    t0 = time.perf_counter()
+    fly = distributed.gain_flyer(reference, config, args.chunk)
+    m = distributed.process_map(fly, job["gains"])
+    wall = time.perf_counter() - t0
+    if not _lead():
+        return 0
+    names = [a.name for a in args.grid]
+    metrics = (m.pos_rmse, m.max_pos_error, m.final_pos_error, m.reached_goal, m.goal_time,
+               m.diverged)  # fmt: skip
+    rows = []
+    for g in range(points):
+        row = {"point": g, **{n: _f32(coords[g, a]) for a, n in enumerate(names)}}
+        for key, col in zip(FLIGHT_HEADER, metrics, strict=True):
+            v = np.asarray(col[g])
+            row[key] = int(v) if v.dtype == bool else (_f32(v) if np.isfinite(v) else None)
+        rows.append(row)
+    ok = ~np.asarray(m.diverged, bool)
+    rmse = np.where(ok, np.asarray(m.pos_rmse, np.float64), np.inf)
+    best = int(np.argmin(rmse))
+    summary = {
+        "sweep": "gains",
+        "reference": str(args.ref),
+        "steps": config.steps,
+        "dt": args.dt,
+        "grid": {a.name: a.values for a in args.grid},
+        "base_gains": job["base"].to_dict(),
+        "gains_source": args.gains,
+        "diverged": int((~ok).sum()),
+        "reached_goal": int(np.sum(m.reached_goal)),
+        "best_point": best if np.isfinite(rmse[best]) else None,
+        "best_gains": {n: float(coords[best, a]) for a, n in enumerate(names)},
+        "best_tracking_rmse_m": float(rmse[best]) if np.isfinite(rmse[best]) else None,
+        **_throughput(wall, flights=points, flight_steps=points * config.steps),
+        **run_record(args),
+    }
+    with run_folder(args) as out:
+        io.write_records(out / "results.csv", ["point", *names, *FLIGHT_HEADER], rows)
+        io.write_json(out / "summary.json", summary)
+    say(
+        f"flown      {points} settings in {wall:.2f} s incl. compilation ({points / wall:.1f} "
+        f"flights/s); {int((~ok).sum())} diverged; best RMSE {rmse[best]:.4f} m at "
+        + ", ".join(f"{n} {coords[best, a]:g}" for a, n in enumerate(names))
+    )
+    say(f"wrote      {args.out}/ (results.csv, summary.json)")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parsers
+
+
+def run_seeds(args) -> int:
+    return _sweep(args, _prepare_seeds, _run_seeds)
+
+
+def run_gains(args) -> int:
+    return _sweep(args, _prepare_gains, _run_gains)
+
+
+def _add_common(p) -> None:
+    g = p.add_argument_group("processes and machines")
+    g.add_argument(
+        "--processes", type=int_at_least(1, 64), metavar="P",
+        help="run as P processes on this machine, the cores shared out as devices (default 1: "
+        "this process alone)",
+    )  # fmt: skip
+    g.add_argument(
+        "--coordinator", type=coordinator_type, metavar="HOST:PORT",
+        help="address of process 0 in a run across machines (process 0 listens on PORT)",
+    )  # fmt: skip
+    g.add_argument(
+        "--num-processes", type=int_at_least(1), metavar="N",
+        help="processes in a run across machines, all machines together",
+    )  # fmt: skip
+    g.add_argument(
+        "--process-id", type=int_at_least(0), metavar="I",
+        help="this process's index, 0 ... N-1, in a run across machines (0 writes --out)",
+    )  # fmt: skip
+    g.add_argument(
+        "--join-timeout", type=int_at_least(1), default=300, metavar="S",
+        help="seconds to wait for every process to join a multi-process run",
+    )  # fmt: skip
+    # Also after the sweep's name (`p2a sweep seeds ... -q`); SUPPRESS keeps `p2a sweep -q seeds`.
+    p.add_argument(
+        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+        help="print nothing but errors and warnings (results are still written)",
+    )  # fmt: skip
+
+
+def add(sub) -> None:
+    top = sub.add_parser(
+        "sweep", help="sweep planner seeds or a gain grid, on one or many processes / machines",
+        description="Sweep planner seeds or a gain grid, on one process, several local processes "
+        "or several machines, with the same results.",
+    )  # fmt: skip
+    kinds = top.add_subparsers(dest="sweep", required=True, parser_class=type(top))
+
+    p = kinds.add_parser(
+        "seeds", help="one RRT* planner per seed on a map: success, cost, first solution",
+        description="One RRT* planner per seed on a map (planner s: jax.random.key(s)); writes "
+        "results.csv (seed, solved, cost_m, first_solution, nodes) and summary.json.",
+    )  # fmt: skip
+    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
+    add_problem_options(p)
+    for action in p._actions:  # argparse has no public way to reword an option's help
+        if action.dest == "seed":
+            action.help = "the first seed: planners use seeds SEED ... SEED + N - 1"
+    p.add_argument("--seeds", type=int_at_least(1), default=64, metavar="N", help="planners")
+    p.add_argument(
+        "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
+    )
+    p.add_argument(
+        "--margin", type=non_negative, default=MissionConfig.margin,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )  # fmt: skip
+    p.add_argument(
+        "--chunk", type=int_at_least(1), default=256,
+        help="planners per compiled call in each process (bounds memory)",
+    )  # fmt: skip
+    _add_common(p)
+    add_output_options(p, "runs/sweep-seeds")
+    p.set_defaults(func=run_seeds, writes="folder", inputs=("map",))
+    _PARSERS["seeds"] = p
+
+    p = kinds.add_parser(
+        "gains", help="fly every point of a gain grid on a reference: RMSE, max error, ...",
+        description="Fly every point of a grid over some of the 18 PID gains (the others from "
+        "--gains) on a reference, as p2a track does; writes results.csv (one row per point: "
+        "the gains, tracking_rmse_m, max_tracking_error_m, final_error_m, reached_goal, "
+        "goal_time_s, diverged) and summary.json.",
+    )  # fmt: skip
+    p.add_argument(
+        "ref", help=f"reference CSV (course 9-row format, 0.05 s spacing), or {COURSE_HELIX} "
+        "(the course's MP.csv)",
+    )  # fmt: skip
+    p.add_argument(
+        "--grid", type=grid_type, nargs="+", action="extend", required=True,
+        metavar="NAME=LO:HI:N",
+        help="a grid axis: NAME[.AXES]=LO:HI:N (N values, evenly spaced), LO:HI:N:log "
+        f"(geometric) or V1,V2,...; NAME one of {', '.join(GAIN_NAMES)}, AXES some of x, y, z "
+        "(default all three, one value), e.g. pos_kp.xy=0.5:4:8 vel_kp.z=1,2,4; several axes "
+        "make their product; a schedule's rows all take the value",
+    )  # fmt: skip
+    p.add_argument(
+        "--gains", default="tuned",
+        help="the gains off the grid: tuned (the shipped preset), report, or a gains JSON file",
+    )  # fmt: skip
+    p.add_argument(
+        "--dt", type=float_in(0.0, MAX_DT, open_low=True), default=0.01,
+        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
+    )  # fmt: skip
+    p.add_argument(
+        "--duration", type=float_in(0.0, open_low=True), metavar="S",
+        help="fly only the reference's first S seconds (default: all of it)",
+    )  # fmt: skip
+    p.add_argument(
+        "--chunk", type=int_at_least(1), default=512,
+        help="flights per compiled call in each process (bounds memory)",
+    )  # fmt: skip
+    _add_common(p)
+    add_output_options(p, "runs/sweep-gains")
+    p.set_defaults(func=run_gains, writes="folder", inputs=("ref", "gains"))
+    _PARSERS["gains"] = p
+
