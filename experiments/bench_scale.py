@@ -30,8 +30,9 @@ ROOM = (60.0, 60.0, 8.0)
 START, GOAL = (1.0, 1.0, 1.5), (59.0, 59.0, 1.5)
 PILLAR = 0.15
 CUBE = 0.05
-COLUMNS = ("map", "blocks", "solved", "cost", "planning_time_s", "compile_time_s", "iterations_used",
-           "rounds", "solved_planners", "wall_s", "peak_rss_mb", "error")  # fmt: skip
+COLUMNS = ("map", "blocks", "solved", "cost", "planning_time_s", "compile_time_s",
+           "iterations_used", "rounds", "solved_planners", "wall_s", "peak_rss_mb",
+           "error")  # fmt: skip
 
 FORESTS = textwrap.dedent(
     """

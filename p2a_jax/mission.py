@@ -403,7 +403,7 @@ def fly(
     report = Gains.report()
     if config.timing == "optimal" and config.report_gains and not _same_gains(gains, report):
         gain_sets.append(("report", report))
-    stacked = _stack_gains(gain_sets)
+    stacked = ro.stack_gains([g for _, g in gain_sets])
     trials, refs, steps = _fly_candidates(
         cands, gain_sets, stacked, start, world, plan_margin, config, timings, progress
     )
@@ -584,22 +584,11 @@ def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
     return jax.vmap(sample)(stacked)
 
 
-def _stack_gains(gain_sets):
-    """The gain sets as one batched pytree: plain Gains stack; with a GainSchedule among them,
-    plain sets become schedules of identical rows on its knots (they fly as themselves)."""
-    sets = [g for _, g in gain_sets]
-    like = next((g for g in sets if isinstance(g, GainSchedule)), None)
-    if like is not None:
-        sets = [g if isinstance(g, GainSchedule) else GainSchedule.of(
-            [g] * like.num_rows, np.asarray(like.knots), like.variable) for g in sets]  # fmt: skip
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sets)
-
-
 def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config, timings,
                     progress):  # fmt: skip
-    """Every candidate with every gain set (`stacked`: _stack_gains(gain_sets)), nominal vehicle,
-    one vmapped call. Returns (a SpeedTrial per flight, candidate-major within each gain set
-    (C * G,), the references (C,), steps)."""
+    """Every candidate with every gain set (`stacked`: rollout.stack_gains of them), nominal
+    vehicle, one vmapped call. Returns (a SpeedTrial per flight, candidate-major within each
+    gain set (C * G,), the references (C,), steps)."""
     refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time)
     n, g = len(cands), len(gain_sets)
     budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")

@@ -5,6 +5,7 @@ mistakes give one stderr line and exit status 2."""
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 import pytest
@@ -175,6 +176,7 @@ def test_commands_share_the_default_gains_and_margin():
 
 
 def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
+    monkeypatch.setattr(common.sys.stderr, "isatty", lambda: True)  # as on a terminal
     monkeypatch.setattr(common, "QUIET", False)
     with common.StepProgress("video", "frame") as on_frame:
         for i in range(2):
@@ -189,7 +191,20 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
                 bar.stage(stage, i, 2)
     err = capsys.readouterr().err
     assert "timing" in err and "robust" in err
+    with common.StepProgress("fly", "step") as bar:
+        bar.line("plan       8 RRT* planners ...")
+        time.sleep(0.7)  # the stage's seconds tick on stderr
+        bar.line("           done")
+    out, err = capsys.readouterr()
+    assert out.splitlines() == ["plan       8 RRT* planners ...", "           done"]
+    assert "plan: 00:0" in err
     monkeypatch.setattr(common, "QUIET", True)
     with common.StepProgress("video", "frame") as on_frame:
         on_frame(0, 3)
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(common, "QUIET", False)
+    monkeypatch.setattr(common.sys.stderr, "isatty", lambda: False)  # piped: no bars either
+    with common.StepProgress("plan", "step") as bar:
+        bar.line("plan       ...")
+        bar(0, 2)
     assert capsys.readouterr().err == ""

@@ -62,7 +62,7 @@ def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
         )  # fmt: skip
 
     config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=1)
-    gains = mission._stack_gains([("given", control.Gains.tuned())])
+    gains = ro.stack_gains([control.Gains.tuned()])
     lines = []
     chosen, fractions = mission._robust_choice(
         [0, 1], [trial(0), trial(1)], gains, refs, STEPS, START, WORLD, 0, config, {},

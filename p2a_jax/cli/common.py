@@ -291,9 +291,16 @@ def say(line: str) -> None:
         print(line, flush=True)
 
 
+def show_progress() -> bool:
+    """Progress bars only on a terminal and not under --quiet: piped or captured stderr keeps
+    the one-line errors alone."""
+    return not QUIET and sys.stderr.isatty()
+
+
 def progress_bar(total: int, desc: str, unit: str):
-    """A tqdm bar on stderr, or None under --quiet (the callers skip their updates then)."""
-    if QUIET:
+    """A tqdm bar on stderr, or None off a terminal or under --quiet (show_progress; the callers
+    skip their updates then)."""
+    if not show_progress():
         return None
     from tqdm import tqdm
 
@@ -301,14 +308,23 @@ def progress_bar(total: int, desc: str, unit: str):
 
 
 class StepProgress:
-    """A `progress(step, total)` callback that draws a tqdm bar, its total known only at the first
-    call (e.g. the video's frames); nothing under --quiet. Use as a context manager, so the bar
-    is closed however the work ends."""
+    """Progress bars on stderr (none off a terminal or under --quiet: show_progress); use as a
+    context manager, so every bar is closed however the work ends.
+
+    - As `progress(step, total)`: one bar whose total is known at the first call (the video's
+      frames).
+    - `stage(name, step, total)`: the same per named stage (mission.fly's on_step).
+    - `line(text)`: say(text), and after a stage's opening line (one ending in "...") a bar that
+      counts the stage's seconds until the next line: the stages that are one compiled call
+      cannot report steps, so they show that they are still running.
+    """
 
     def __init__(self, desc: str, unit: str):
         self.desc, self.unit, self.bar = desc, unit, None
+        self._ticking: tuple[threading.Event, threading.Thread] | None = None
 
     def __call__(self, step: int, total: int) -> None:
+        self._stop_ticking()
         if self.bar is None:
             self.bar = progress_bar(total, self.desc, self.unit) or False
         if self.bar:
@@ -318,17 +334,46 @@ class StepProgress:
                 self.bar = False
 
     def stage(self, name: str, step: int, total: int) -> None:
-        """The same for mission.fly's on_step(stage, step, total): a bar per stage, named."""
+        """`progress(step, total)` for the stage `name`: a new bar when the stage changes."""
         if step == 0 or name != self.desc:
             if self.bar:
                 self.bar.close()
             self.desc, self.bar = name, None
         self(step, total)
 
+    def line(self, text: str) -> None:
+        self._stop_ticking()
+        say(text)
+        if text.endswith("...") and show_progress():
+            self._start_ticking(text.split()[0])
+
+    def _start_ticking(self, name: str) -> None:
+        from tqdm import tqdm
+
+        stop = threading.Event()
+        bar = tqdm(desc=name, bar_format="{desc}: {elapsed} ...", leave=False)
+
+        def tick():
+            while not stop.wait(0.5):
+                bar.refresh()
+            bar.close()
+
+        thread = threading.Thread(target=tick, daemon=True)
+        thread.start()
+        self._ticking = (stop, thread)
+
+    def _stop_ticking(self) -> None:
+        if self._ticking is not None:
+            stop, thread = self._ticking
+            stop.set()
+            thread.join()
+            self._ticking = None
+
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
+        self._stop_ticking()
         if self.bar:
             self.bar.close()
 

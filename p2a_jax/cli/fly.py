@@ -50,7 +50,7 @@ def run(args) -> int:
     )
     with StepProgress("fly", "step") as bar:
         result = mission.fly(
-            map_path, start, goal, args.seed, gains, config, progress=say, on_step=bar.stage
+            map_path, start, goal, args.seed, gains, config, progress=bar.line, on_step=bar.stage
         )
     summary = {**result.summary(), "versions": versions()}
     log = result.log

@@ -7,6 +7,7 @@ import numpy as np
 
 from p2a_jax import io, plotting
 from p2a_jax.cli.common import (
+    StepProgress,
     add_figure_options,
     add_output_options,
     add_problem_options,
@@ -31,14 +32,15 @@ def run(args) -> int:
     world = load_map(map_path)
     start, goal = start_and_goal(args, map_path)
     config = RRTStarConfig(iterations=args.iterations)
-    say(
-        f"planning {args.map}: {args.planners} RRT* planners x {args.iterations} iterations "
-        f"(seed {args.seed}, margin {args.margin:g} m) ..."
-    )
-    sol = solve(
-        world, start, goal, jax.random.key(args.seed), args.planners, config, margin=args.margin,
-        plan_budget=PlanBudget(time_budget_s=args.time_budget or None),
-    )
+    with StepProgress("plan", "step") as bar:
+        bar.line(
+            f"planning {args.map}: {args.planners} RRT* planners x {args.iterations} iterations "
+            f"(seed {args.seed}, margin {args.margin:g} m) ..."
+        )
+        sol = solve(
+            world, start, goal, jax.random.key(args.seed), args.planners, config,
+            margin=args.margin, plan_budget=PlanBudget(time_budget_s=args.time_budget or None),
+        )
     say(f"compiled in {sol.compile_time_s:.2f} s (once; cached for later runs)")
     say(
         f"planned in {sol.planning_time_s:.3f} s: {sol.solved_planners}/{args.planners} planners "
