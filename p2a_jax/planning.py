@@ -253,9 +253,13 @@ def solve(
     # A broad phase on large maps (none below broadphase.MIN_BLOCKS blocks: course maps compile
     # and run as before): cells >= 1.05 eta keep every tree edge in one grid row, and its reach
     # covers the shortening's clearance world.
+    # Whether a grid pays is the real block count's question, not the padded one's.
+    padded = pad_blocks(world, _block_bucket(world.num_blocks))
+    few = world.num_blocks < broadphase.MIN_BLOCKS
     cspace = broadphase.inflate(
-        pad_blocks(world, _block_bucket(world.num_blocks)), half_extents, margin,
-        min_cell=1.05 * config.eta, extra_reach=shorten_config.clearance,
+        padded, half_extents, margin, min_cell=1.05 * config.eta,
+        extra_reach=shorten_config.clearance,
+        min_blocks=padded.num_blocks + 1 if few else broadphase.MIN_BLOCKS,
     )  # fmt: skip
     config = _with_iterations(config, scaled_iterations(config, cspace, plan_budget))
     start = jnp.asarray(start, jnp.float32)
