@@ -26,7 +26,7 @@ from p2a_jax.errors import InfeasibleProblem, PlanningFailed
 from p2a_jax.rrt_star import RRTStarConfig, Solved, Tree, make_solver
 from p2a_jax.shorten import ShortenConfig
 from p2a_jax.timing import compile_cached, run_timed
-from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
 
 
 def _planner_mesh(planners: int):
@@ -88,12 +88,6 @@ def scaled_iterations(config: RRTStarConfig, cspace: World, plan_budget: PlanBud
         return config.iterations
     return min(broadphase.bucket(math.ceil(wanted)), max(plan_budget.max_iterations,
                                                          config.iterations))  # fmt: skip
-
-
-def _block_bucket(n: int) -> int:
-    """Blocks padded to the next power of two (at least 8): the planner compiles once per bucket,
-    e.g. twice for any number of forests of 20-40 blocks."""
-    return max(8, 1 << (max(n, 1) - 1).bit_length())
 
 
 def _with_iterations(config: RRTStarConfig, iterations: int) -> RRTStarConfig:
@@ -253,8 +247,9 @@ def solve(
     # A broad phase on large maps (none below broadphase.MIN_BLOCKS blocks: course maps compile
     # and run as before): cells >= 1.05 eta keep every tree edge in one grid row, and its reach
     # covers the shortening's clearance world.
-    # Whether a grid pays is the real block count's question, not the padded one's.
-    padded = pad_blocks(world, _block_bucket(world.num_blocks))
+    # Blocks padded to a power of two (at least 8): one compiled planner per bucket, e.g. two for
+    # any number of forests of 20-40 blocks. Whether a grid pays is the real count's question.
+    padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
     few = world.num_blocks < broadphase.MIN_BLOCKS
     cspace = broadphase.inflate(
         padded, half_extents, margin, min_cell=1.05 * config.eta,

@@ -47,7 +47,7 @@ import numpy as np
 
 from p2a_jax import broadphase, geometry
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
 
 #: Shortest segment duration the allocators return (for repeated waypoints): s.
 MIN_DURATION = 1e-3
@@ -648,11 +648,6 @@ class Refined(NamedTuple):
     waypoints: np.ndarray
 
 
-def _bucket(n: int, least: int) -> int:
-    """Next power of two >= max(n, least): padded sizes, so refinement compiles few shapes."""
-    return max(least, 1 << max(0, (n - 1).bit_length()))
-
-
 @jax.jit
 def _second_derivative_bound(traj: Trajectory) -> jax.Array:
     """(M, 3) m: bound on |q_i''(s)| over s in [0, 1] per segment and axis, from the Bernstein
@@ -722,9 +717,9 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     bound = float(jnp.max(_second_derivative_bound(traj)))
     # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
     need = math.ceil(math.sqrt(bound / (8.0 * tolerance))) + 1
-    samples = min(_bucket(need, 16), 4096)
+    samples = min(pow2_bucket(need, 16), 4096)
     delta = bound / (8.0 * (samples - 1) ** 2)
-    world = pad_blocks(world, _bucket(world.num_blocks, 8))
+    world = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
     grow = np.float32(np.float32(margin) + delta)
     grid = _grid_reaching(world, grow)
     bare = broadphase.attach(world, None)  # the grid travels apart: one traced structure
@@ -785,7 +780,7 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     if not (config.v_max > 0 and config.a_max > 0 and config.tolerance > 0):
         raise InputError("v_max, a_max and tolerance must be positive")
     path = _clean_path(waypoints)
-    world = pad_blocks(world, _bucket(world.num_blocks, 8))
+    world = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
     margin = np.float32(config.margin)
     world = _with_refine_grid(world, float(margin), config.tolerance)
 
@@ -801,7 +796,7 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
 
     for _ in range(config.max_rounds + 1):
         n = path.shape[0] - 1
-        cap = _bucket(n, 8)
+        cap = pow2_bucket(n, 8)
         padded, mask = pad_path(path, cap)
         traj = _fit_for_refine_jit(
             jnp.asarray(padded), jnp.asarray(mask), np.float32(config.v_max),

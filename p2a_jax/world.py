@@ -329,6 +329,11 @@ def inflate_fraction(world: World, fraction: float = 0.1) -> World:
     )
 
 
+def pow2_bucket(n: int, least: int = 1) -> int:
+    """Next power of two >= max(n, least): padded sizes, so callers compile few shapes."""
+    return max(least, 1 << max(0, (n - 1).bit_length()))
+
+
 def pad_blocks(world: World, num: int) -> World:
     """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
     boundary, which no check inside the boundary ever touches: worlds of different block counts
