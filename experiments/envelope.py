@@ -3,6 +3,7 @@
 split of the envelope (tuning.envelope: 24 references from hover recoveries to 3 m/s corners).
 
     .venv/bin/python experiments/envelope.py [--seeds 0 1 2 3 4] [--out results/envelope]
+    .venv/bin/python experiments/envelope.py --no-tune     # the report's gains and the preset only
 
 Per seed: the envelope's train / validation / test splits are drawn from the seed; `p2a tune`'s
 pipeline (tuning.tune with TuneConfig()'s defaults) tunes on train and selects on validation; the
@@ -10,9 +11,10 @@ random search gets the gradient's training flights. Every gain set is flown on t
 under --conditions randomised conditions per reference. Reported per method: the median over test
 references of (report's RMSE / the method's RMSE), on the whole split, its gentle half (peak
 speed <= 1.5 m/s, the hovers included) and its fast half; references worse than the report's;
-diverged and crashed flights; and the hover-recovery radius (14 directions). The Pareto front of
-accuracy against recovery radius comes from seed 0's refinement candidates (their integral gains
-scaled), the shipped preset marked.
+diverged and crashed flights, and of those the ones whose twin flight (same reference, same
+conditions) the report's gains survive; and the hover-recovery radius (14 directions). The
+Pareto front of accuracy against recovery radius comes from seed 0's refinement candidates (their
+integral gains scaled), the shipped preset marked.
 """
 
 from __future__ import annotations
@@ -25,14 +27,16 @@ import numpy as np
 
 from p2a_jax import control, io, plotting, recovery, tuning
 from p2a_jax.cli import add_output_options, guarded, run_record
+from p2a_jax.errors import InputError
 from p2a_jax.tuning import envelope
 
 METHODS = ("report", "shipped preset", "gradient", "gradient + refinement", "random search")
 PARETO_TITLE = "the shipped preset with its integral gains scaled (seed 0's test split)"
 
 
-def _score(gains, test, conds, base_rmse, config) -> dict:
-    """The targets' figures of one gain set on one test split."""
+def _score(gains, test, conds, base_rmse, config, base_stats=None) -> dict:
+    """The targets' figures of one gain set on one test split (base_stats: the report's gains'
+    FlightStats on the same flights, to count the flights lost only by this gain set)."""
     stats = tuning.evaluate_gains(gains, test, conds, config.flight, config.objective)
     rmse = stats.pos_rmse.mean(axis=1)
     ratio = base_rmse / rmse
@@ -47,15 +51,31 @@ def _score(gains, test, conds, base_rmse, config) -> dict:
         "references_worse": int(np.sum(rmse > base_rmse)),
         "diverged_flights": int(stats.diverged.sum()),
         "crashed_flights": int(stats.crashed.sum()),
+        **({} if base_stats is None else {
+            "diverged_beyond_report": int(np.sum(stats.diverged & ~base_stats.diverged)),
+            "crashed_beyond_report": int(np.sum(stats.crashed & ~base_stats.crashed)),
+        }),
         "recovery_m": rec.min_radius,
         "ratio": ratio.tolist(),
         "rmse_m": rmse.tolist(),
     }
 
 
+def _print_rows(rows: dict) -> None:
+    for name, r in rows.items():
+        print(f"  {name:22s} median {r['median_ratio']:.2f}x (gentle {r['gentle_median_ratio']:.2f}"
+              f", fast {r['fast_median_ratio']:.2f}), least {r['least_ratio']:.2f}, worse "
+              f"{r['references_worse']}, diverged {r['diverged_flights']} "
+              f"({r['diverged_beyond_report']} beyond the report's), crashed "
+              f"{r['crashed_flights']} ({r['crashed_beyond_report']}), recovery "
+              f"{r['recovery_m']:.2f} m", flush=True)  # fmt: skip
+
+
 def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
     t0 = time.perf_counter()
-    train, val, test = envelope.envelope_sets(seed)
+    splits = ("test",) if args.no_tune else envelope.SPLITS
+    *trainval, test = envelope.envelope_sets(seed, splits=splits)
+    train, val = trainval if trainval else (None, None)
     print(f"seed {seed}: envelope built in {time.perf_counter() - t0:.0f} s", flush=True)
     conds = tuning.draw_conditions(
         jax.random.fold_in(jax.random.key(seed), 99), config.flight,
@@ -64,6 +84,12 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
     report = control.Gains.report()
     base = tuning.evaluate_gains(report, test, conds, config.flight, config.objective)
     base_rmse = base.pos_rmse.mean(axis=1)
+    if args.no_tune:
+        gains = {"report": report, "shipped preset": control.Gains.tuned(), **args.gains}
+        rows = {name: _score(g, test, conds, base_rmse, config, base) for name, g in gains.items()}
+        _print_rows(rows)
+        return {"seed": seed, "test_names": list(test.names), "test_speeds": list(test.speeds),
+                "rows": rows}  # fmt: skip
     init = config.schedule.start(report)
     t0 = time.perf_counter()
     tuned = tuning.tune(train, val, report, seed, config)
@@ -78,15 +104,11 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
         "gradient": tuned.gradient.gains, "gradient + refinement": tuned.gains,
         "random search": search.gains,
     }  # fmt: skip
-    rows = {name: _score(g, test, conds, base_rmse, config) for name, g in gains.items()}
+    rows = {name: _score(g, test, conds, base_rmse, config, base) for name, g in gains.items()}
     rows["gradient"]["flights"] = flights
     rows["gradient + refinement"]["flights"] = flights + tuned.refined.flights
     rows["random search"]["flights"] = search.rollouts_used
-    for name, r in rows.items():
-        print(f"  {name:22s} median {r['median_ratio']:.2f}x (gentle {r['gentle_median_ratio']:.2f}"
-              f", fast {r['fast_median_ratio']:.2f}), least {r['least_ratio']:.2f}, worse "
-              f"{r['references_worse']}, diverged {r['diverged_flights']}, crashed "
-              f"{r['crashed_flights']}, recovery {r['recovery_m']:.2f} m", flush=True)  # fmt: skip
+    _print_rows(rows)
     return {
         "seed": seed, "test_names": list(test.names), "test_speeds": list(test.speeds),
         "rows": rows, "tune_s": tune_s, "tuned_gains": tuned.gains.to_dict(),
@@ -121,43 +143,65 @@ def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
     return points
 
 
+def _gains_files(items: list[str], no_tune: bool) -> dict:
+    """{label: gains} from --gains LABEL=FILE items (InputError naming what to fix)."""
+    if items and not no_tune:
+        raise InputError("--gains goes with --no-tune")
+    out = {}
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not (sep and label and path):
+            raise InputError(f"--gains {item!r}: write LABEL=FILE")
+        out[label] = io.resolve_gains(path)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--conditions", type=int, default=8, help="test conditions per reference")
     ap.add_argument("--steps", type=int, default=tuning.OptimiserConfig.steps)
+    ap.add_argument("--no-tune", action="store_true",
+                    help="score only the report's gains, the shipped preset and --gains (no "
+                    "tuning, no random search, no Pareto front): re-checks gains in minutes")
+    ap.add_argument("--gains", nargs="+", default=[], metavar="LABEL=FILE",
+                    help="with --no-tune: gains files to score too (e.g. a p2a tune gains.json)")
     add_output_options(ap, "results/envelope")
     args = ap.parse_args(argv)
+    args.gains = _gains_files(args.gains, args.no_tune)
     io.check_output_dir(args.out, args.overwrite)
     config = tuning.TuneConfig(optimiser=tuning.OptimiserConfig(steps=args.steps))
     t0 = time.perf_counter()
     seeds = [run_seed(seed, args, config) for seed in args.seeds]
     table = []
-    for name in METHODS:
+    for name in (*(n for n in METHODS if n in seeds[0]["rows"]), *args.gains):
         rows = [s["rows"][name] for s in seeds]
         table.append({
             "method": name,
             **{k: [r[k] for r in rows] for k in ("median_ratio", "gentle_median_ratio",
                                                  "fast_median_ratio", "references_worse",
-                                                 "diverged_flights", "crashed_flights",
+                                                 "diverged_flights", "diverged_beyond_report",
+                                                 "crashed_flights", "crashed_beyond_report",
                                                  "recovery_m")},
             "flights": [r.get("flights", 0) for r in rows],
         })  # fmt: skip
     print(f"\n{'method':22s} {'median x':>18s} {'gentle x':>18s} {'fast x':>18s} {'worse':>6s} "
-          f"{'div':>5s} {'crash':>6s} {'rec m':>10s}")  # fmt: skip
+          f"{'div (beyond)':>13s} {'crash (beyond)':>15s} {'rec m':>10s}")  # fmt: skip
     for t in table:
         fmt = lambda v: f"{min(v):.2f}-{max(v):.2f}"  # noqa: E731
         print(f"{t['method']:22s} {fmt(t['median_ratio']):>18s} "
               f"{fmt(t['gentle_median_ratio']):>18s} {fmt(t['fast_median_ratio']):>18s} "
               f"{sum(t['references_worse']):6d} "
-              f"{sum(t['diverged_flights']):5d} {sum(t['crashed_flights']):6d} "
+              f"{sum(t['diverged_flights']):6d} ({sum(t['diverged_beyond_report']):3d}) "
+              f"{sum(t['crashed_flights']):8d} ({sum(t['crashed_beyond_report']):3d}) "
               f"{fmt(t['recovery_m']):>10s}")  # fmt: skip
-    front = pareto(seeds[0], args, config)
+    front = None if args.no_tune else pareto(seeds[0], args, config)
     summary = {"seeds": seeds, "table": table, "pareto": front,
                "wall_s": time.perf_counter() - t0}  # fmt: skip
     with io.output_dir(args.out, args.overwrite, "experiments/envelope.py") as out:
         io.write_json(out / "summary.json", {**summary, **run_record(args, tuning=config)})
-        plotting.plot_pareto(out / "pareto.png", front, PARETO_TITLE)
+        if front is not None:
+            plotting.plot_pareto(out / "pareto.png", front, PARETO_TITLE)
     print(f"wrote {args.out}/ in {time.perf_counter() - t0:.0f} s")
     return 0
 

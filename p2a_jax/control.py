@@ -151,10 +151,14 @@ class Gains:
 
 
 #: What a GainSchedule may be indexed by (see GainSchedule.variable).
-SCHEDULE_VARIABLES = ("error", "tracking", "speed")
+SCHEDULE_VARIABLES = ("error", "tracking", "speed", "tilt")
 #: s, the weight of the velocity error in the "tracking" variable (a metre of position error
 #: counts as much as 1 / TRACKING_TAU m/s of velocity error).
 TRACKING_TAU = 0.5
+#: m, how much a unit gap between the reference's thrust direction and the body z axis counts in
+#: the "tilt" variable (a 22 degree gap, the turn a 4 m/s^2 acceleration step asks for, counts as
+#: 0.57 m of tracking error).
+TILT_LENGTH = 1.5
 
 
 @functools.partial(
@@ -173,8 +177,12 @@ class GainSchedule:
       rows: Gains with (R, 3) leaves, row r's gains.
       knots: (R,) ascending values of the variable where each row applies.
       variable: "error" (|r - x|, m, the position error's magnitude), "tracking"
-        (sqrt(|r - x|^2 + (TRACKING_TAU |r' - v|)^2), m: position and velocity error together) or
-        "speed" (|r'|, m/s, the reference's speed). Static.
+        (sqrt(|r - x|^2 + (TRACKING_TAU |r' - v|)^2), m: position and velocity error together),
+        "tilt" (sqrt(tracking^2 + (TILT_LENGTH |n_ref - b_z|)^2), m: tracking plus the gap
+        between the thrust direction the reference's acceleration asks for, n_ref = unit(r'' +
+        g e_z), and the body z axis b_z; it rises the moment the reference turns faster than the
+        attitude loop follows, before the error has grown) or "speed" (|r'|, m/s, the
+        reference's speed). Static.
     """
 
     rows: Gains
@@ -277,8 +285,15 @@ class GainSchedule:
             raise InputError(f"{source}: {e}") from None
 
 
-def schedule_value(variable: str, state: quad.QuadState, ref_pos, ref_vel) -> jax.Array:
+def schedule_value(
+    variable: str, state: quad.QuadState, ref_pos, ref_vel, ref_acc, gravity=quad.GRAVITY
+) -> jax.Array:
     """() the value of a GainSchedule's variable at this step (see GainSchedule.variable)."""
+    if variable == "tilt":
+        e, ev = ref_pos - state.pos, TRACKING_TAU * (ref_vel - state.vel)
+        f = jnp.stack([ref_acc[0], ref_acc[1], ref_acc[2] + gravity])
+        dn = TILT_LENGTH * (f * (1.0 / safe_norm(f)) - quad.quat_body_z(state.quat))
+        return safe_sqrt(sum_sq3(e) + sum_sq3(ev) + sum_sq3(dn), 1e-12)
     if variable == "error":
         return safe_norm(ref_pos - state.pos)
     if variable == "tracking":
@@ -287,11 +302,13 @@ def schedule_value(variable: str, state: quad.QuadState, ref_pos, ref_vel) -> ja
     return safe_norm(ref_vel)
 
 
-def gains_at(gains, state: quad.QuadState, ref_pos, ref_vel) -> Gains:
+def gains_at(
+    gains, state: quad.QuadState, ref_pos, ref_vel, ref_acc, gravity=quad.GRAVITY
+) -> Gains:
     """The Gains to fly this step: `gains` itself, or a GainSchedule evaluated at its variable."""
     if isinstance(gains, Gains):
         return gains
-    return gains.at(schedule_value(gains.variable, state, ref_pos, ref_vel))
+    return gains.at(schedule_value(gains.variable, state, ref_pos, ref_vel, ref_acc, gravity))
 
 
 def scale_gains(gains, factor):
@@ -485,7 +502,7 @@ def step(
       ctrl: the new controller memory.
       info: StepInfo with the saturation flags.
     """
-    gains = gains_at(gains, state, ref_pos, ref_vel)
+    gains = gains_at(gains, state, ref_pos, ref_vel, ref_acc, inner.gravity)
     alpha = dt / inner.filter_tau
     # Position loop -> velocity set-point.
     dv, pos_mem, vel_clamped = _pid(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -214,10 +215,32 @@ def test_schedule_weights_blend_neighbouring_rows_smoothly():
     # The "tracking" variable counts velocity error too; "speed" reads the reference.
     state = quad.rest_state(np.float32([0.0, 0.0, 1.0]))
     ref_pos, ref_vel = jnp.float32([0.3, 0.0, 1.0]), jnp.float32([0.0, 0.8, 0.0])
-    tracking = control.schedule_value("tracking", state, ref_pos, ref_vel)
+    zero = jnp.zeros(3, jnp.float32)
+    tracking = control.schedule_value("tracking", state, ref_pos, ref_vel, zero)
     np.testing.assert_allclose(tracking, np.hypot(0.3, control.TRACKING_TAU * 0.8), rtol=1e-6)
-    np.testing.assert_allclose(control.schedule_value("error", state, ref_pos, ref_vel), 0.3)
-    np.testing.assert_allclose(control.schedule_value("speed", state, ref_pos, ref_vel), 0.8)
+    np.testing.assert_allclose(control.schedule_value("error", state, ref_pos, ref_vel, zero), 0.3)
+    np.testing.assert_allclose(control.schedule_value("speed", state, ref_pos, ref_vel, zero), 0.8)
+
+
+def test_the_tilt_variable_adds_the_turn_the_reference_asks_for():
+    """Hand-worked: a level vehicle asked for a = (4, 0, 0) m/s^2 must turn its thrust from e_z to
+    (4, 0, g) / |(4, 0, g)|, a gap |n - e_z|^2 = 2 - 2 g / sqrt(16 + g^2), counted TILT_LENGTH m
+    per unit; a matched reference (level, no acceleration) leaves the tracking error alone."""
+    state = quad.rest_state(np.float32([0.0, 0.0, 1.0]))
+    ref_pos, ref_vel = jnp.float32([0.3, 0.0, 1.0]), jnp.float32([0.0, 0.8, 0.0])
+    g = quad.GRAVITY
+    tracking = float(control.schedule_value("tracking", state, ref_pos, ref_vel, jnp.zeros(3)))
+    level = control.schedule_value("tilt", state, ref_pos, ref_vel, jnp.zeros(3))
+    np.testing.assert_allclose(level, tracking, rtol=1e-6)
+    turn = control.schedule_value("tilt", state, ref_pos, ref_vel, jnp.float32([4.0, 0.0, 0.0]))
+    gap_sq = 2.0 - 2.0 * g / np.hypot(4.0, g)
+    expect = np.sqrt(tracking**2 + control.TILT_LENGTH**2 * gap_sq)
+    np.testing.assert_allclose(turn, expect, rtol=1e-5)
+    # A vehicle already tilted onto that thrust direction has no gap left.
+    n = np.float32([4.0, 0.0, g]) / np.hypot(4.0, g)
+    tilted = dataclasses.replace(state, quat=control.tilt_quaternion(jnp.asarray(n)))
+    matched = control.schedule_value("tilt", tilted, ref_pos, ref_vel, jnp.float32([4, 0, 0]))
+    np.testing.assert_allclose(matched, tracking, rtol=1e-5)
 
 
 def test_schedules_scale_their_rows_and_refuse_bad_tables():

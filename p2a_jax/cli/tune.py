@@ -95,6 +95,7 @@ def run(args) -> int:
         schedule=tuning.ScheduleConfig(
             variable=None if variable == "none" else variable,
             knots=tuple(_knots(knots)) if variable != "none" else (),
+            soft_cap=not args.no_soft_cap,
         ),
     )  # fmt: skip
     init = io.resolve_gains(args.init)
@@ -175,6 +176,11 @@ def add(sub) -> None:
         f"({', '.join(control.SCHEDULE_VARIABLES)}) and its knots, or none for plain gains "
         f"(default {tuning.ScheduleConfig.variable} "
         f"{' '.join(map(str, tuning.ScheduleConfig.knots))})",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-soft-cap", action="store_true",
+        help="let the schedule's last row (flown far from the reference) grow stiffer than the "
+        "--init gains (by default it is held at or below them)",
     )  # fmt: skip
     p.add_argument(
         "--validation", nargs="+", metavar="REF",

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from p2a_jax import control
 from p2a_jax.errors import InputError
 
@@ -213,10 +215,15 @@ class ScheduleConfig:
     Attributes:
       variable: the scheduling variable (control.SCHEDULE_VARIABLES), or None for plain gains.
       knots: its values where each row applies (the first row at the first knot).
+      soft_cap: hold the last row (the gains flown far from the reference) at or below the
+        baseline's (the report's) wherever the baseline's gain is positive, a box constraint on
+        the log gains applied after every optimiser step: stiffer gains there are what loses the
+        vehicle on fast corners and acceleration steps, where the report's stay bounded.
     """
 
-    variable: str | None = "tracking"
+    variable: str | None = "tilt"
     knots: tuple[float, ...] = (0.0, 0.6)
+    soft_cap: bool = True
 
     def __post_init__(self):
         if self.variable is None:
@@ -233,6 +240,16 @@ class ScheduleConfig:
         if self.variable is None:
             return gains
         return control.GainSchedule.of([gains] * len(self.knots), self.knots, self.variable)
+
+    def log_upper_bound(self, start, baseline: control.Gains) -> np.ndarray | None:
+        """The box constraint on theta = log(gains) (start's stack shape), or None: +inf except,
+        with soft_cap on a schedule, the last row at log(baseline) where the baseline is > 0."""
+        if not (self.soft_cap and isinstance(start, control.GainSchedule)):
+            return None
+        upper = np.full(np.shape(start.stack()), np.inf, np.float32)
+        base = np.asarray(baseline.stack(), np.float32)
+        upper[-1] = np.where(base > 0, np.log(np.where(base > 0, base, 1.0)), np.inf)
+        return upper
 
 
 @dataclasses.dataclass(frozen=True)

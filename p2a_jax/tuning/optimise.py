@@ -76,13 +76,14 @@ class Method(NamedTuple):
 
 def adam(
     train: ScenarioSet, flight: FlightConfig, objective: ObjectiveConfig, config: OptimiserConfig,
-    inner=None, like=None, baseline=None,
+    inner=None, like=None, baseline=None, upper=None,
 ) -> Method:  # fmt: skip
     """Adam on `config.batch` flights a step: the N training scenarios cycled from a random
     offset, each under freshly drawn conditions. The gradient is clipped by its global norm, the
     step cosine-decays to 10% over config.steps, and a non-finite update is skipped. `like`: the
     GainSchedule theta parametrises, if any (see flight.gains_from_params); `baseline`: the gains
-    the objective's constraint compares every flight with (objective.baseline_weight)."""
+    the objective's constraint compares every flight with (objective.baseline_weight); `upper`:
+    theta's box constraint (see `project`)."""
     loss_fn = make_batch_loss(flight, objective, like=like, baseline=baseline)
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps, alpha=0.1)
     parts = [optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)]
@@ -100,7 +101,7 @@ def adam(
         (value, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(theta, batch, conds, inner)
         updates, state = opt.update(grads, state, theta)
         info = StepInfo(value, optax.tree.norm(grads), jnp.ones((), jnp.int32))
-        return optax.apply_updates(theta, updates), state, info
+        return project(optax.apply_updates(theta, updates), upper), state, info
 
     def rescale(state, factor):
         return optax.tree_utils.tree_set(state, step_size=jnp.asarray(factor, jnp.float32))
@@ -110,13 +111,20 @@ def adam(
     )
 
 
+def project(theta: jax.Array, upper) -> jax.Array:
+    """theta clipped to its box constraint theta <= upper (same shape, +inf where free; None:
+    unconstrained), the projection of projected gradient descent."""
+    return theta if upper is None else jnp.minimum(theta, upper)
+
+
 def lbfgs(
     train: ScenarioSet, conditions: Conditions, flight: FlightConfig, objective: ObjectiveConfig,
-    inner=None, like=None, baseline=None,
+    inner=None, like=None, baseline=None, upper=None,
 ) -> Method:  # fmt: skip
     """L-BFGS (optax's, zoom line search) on the deterministic objective of the N training
     scenarios flown under `conditions` (N, C) (e.g. a random search's draws, to minimise exactly
-    its objective); `evaluations` counts every line-search evaluation."""
+    its objective); `evaluations` counts every line-search evaluation. `upper` projects each
+    step's result (see `project`; the line search itself is not constrained)."""
     if jax.tree_util.tree_leaves(conditions)[0].shape[0] != len(train):
         raise InputError(f"tuning: conditions must have a leading axis of {len(train)} scenarios")
     loss_fn = make_batch_loss(flight, objective, like=like, baseline=baseline)
@@ -131,7 +139,7 @@ def lbfgs(
         updates, state = opt.update(grads, state, theta, value=value, grad=grads, value_fn=value_fn)
         evaluations = optax.tree_utils.tree_get(state, "num_linesearch_steps")
         info = StepInfo(value, optax.tree.norm(grads), evaluations)
-        return optax.apply_updates(theta, updates), state, info
+        return project(optax.apply_updates(theta, updates), upper), state, info
 
     flights = int(jax.tree_util.tree_leaves(flat_conds)[0].shape[0])
     return Method(opt.init, step, (flat_scen, flat_conds), flights, 1)
@@ -240,6 +248,7 @@ def optimise(
     conditions: Conditions | None = None,
     on_step: Callable[[int, float, float], None] | None = None,
     baseline=None,
+    upper=None,
 ) -> OptimiseResult:
     """Search the 18 gains with config.method, keeping the best-validation gains.
 
@@ -260,6 +269,8 @@ def optimise(
         a progress display.
       baseline: the gains the constraint and the "ratio" selection compare with (default the
         report's gains).
+      upper: theta's box constraint (log gains, init_gains' stack shape; +inf where free), e.g.
+        ScheduleConfig.log_upper_bound; None: unconstrained. The start is projected onto it.
     """
     validation = train if validation is None else validation
     budget.check_gradient(config.batch, objective.horizon)
@@ -274,9 +285,9 @@ def optimise(
     if config.method == "lbfgs":
         if conditions is None:
             conditions = default_lbfgs_conditions(key, train, flight, objective, config)
-        method = lbfgs(train, conditions, flight, objective, inner, init_gains, baseline)
+        method = lbfgs(train, conditions, flight, objective, inner, init_gains, baseline, upper)
     else:
-        method = adam(train, flight, objective, config, inner, init_gains, baseline)
+        method = adam(train, flight, objective, config, inner, init_gains, baseline, upper)
     val_conds = validation_draws(key, flight, config, validation)
     evaluate = make_evaluator(flight, objective, validation.num_samples)
     base_rmse = None
@@ -291,7 +302,8 @@ def optimise(
             return jnp.mean(stats.pos_rmse)
         return selection_score(stats, base_rmse)
 
-    theta = params_from_gains(init_gains, config.zero_gain)
+    upper = None if upper is None else jnp.asarray(upper, jnp.float32)
+    theta = project(params_from_gains(init_gains, config.zero_gain), upper)
     state = method.init(theta)
     keys = jax.random.split(training_key(key), config.steps)
     t0 = time.perf_counter()

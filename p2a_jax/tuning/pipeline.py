@@ -182,6 +182,7 @@ def tune(
     grad = optimise(
         train, start, key, config.flight, config.objective, opt, validation, inner,
         on_step=on_step, baseline=baseline,
+        upper=config.schedule.log_upper_bound(start, baseline),
     )  # fmt: skip
     timings["optimise_compile"], timings["optimise"] = grad.compile_s, grad.run_s
     progress(

@@ -150,3 +150,29 @@ def test_ratio_selection_scores_log_ratios_plus_violations(scenarios):
     )
     score = float(selection_score(stand_in, jnp.asarray(base)))
     assert score == pytest.approx(np.log(2.0) / 2 + 1.0, rel=1e-5)
+
+
+def test_the_box_constraint_holds_every_step_and_binds_where_the_free_run_rises(scenarios, tuned):
+    """Gains capped at the report's (where positive) never pass them at any validated step, and
+    sit exactly on the cap where the unconstrained run raised them."""
+    base = np.asarray(REPORT.stack())
+    upper = np.where(base > 0, np.log(np.where(base > 0, base, 1.0)), np.inf)
+    capped = _optimise(scenarios, upper=upper.astype(np.float32))
+    positive = base > 0
+    assert np.all(capped.val_gains[:, positive] <= base[positive] * (1 + 1e-6))
+    rose = positive & (np.asarray(tuned.gains.stack()) > 1.01 * base)
+    assert rose.any()
+    np.testing.assert_allclose(np.asarray(capped.gains.stack())[rose], base[rose], rtol=1e-5)
+
+
+def test_the_soft_cap_bounds_only_the_last_row_of_a_schedule():
+    schedule = tuning.ScheduleConfig(variable="tilt", knots=(0.0, 0.3, 0.6))
+    start = schedule.start(REPORT)
+    upper = schedule.log_upper_bound(start, REPORT)
+    base = np.asarray(REPORT.stack())
+    assert upper.shape == (3, 6, 3) and np.all(np.isinf(upper[:2]))
+    np.testing.assert_allclose(np.exp(upper[-1][base > 0]), base[base > 0], rtol=1e-6)
+    assert np.all(np.isinf(upper[-1][base == 0]))
+    assert dataclasses.replace(schedule, soft_cap=False).log_upper_bound(start, REPORT) is None
+    plain = tuning.ScheduleConfig(variable=None)
+    assert plain.log_upper_bound(plain.start(REPORT), REPORT) is None

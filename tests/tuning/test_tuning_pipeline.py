@@ -48,7 +48,8 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
     extra = refined["rollouts_used"] - 97 * 4
     assert extra >= 0 and extra % 56 == 0
     grad = control.gains_from_dict(refined["gradient_gains"])
-    assert isinstance(grad, control.GainSchedule) and grad.variable == "tracking"
+    assert isinstance(grad, control.GainSchedule)
+    assert grad.variable == tuning.ScheduleConfig.variable
     pick = refined["index"]
     expected = grad.stack() if pick < 0 else tuning.refine_grid(grad)[pick]
     np.testing.assert_allclose(gains.stack(), expected, rtol=1e-6)
