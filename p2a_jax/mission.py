@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax import (
+    approach,
     broadphase,
     budget,
     geometry,
@@ -64,7 +65,13 @@ class MissionConfig:
         lowered automatically (halved, then 0) when a narrow passage or an end point needs it.
       path_clearance: m, further clearance the planned path keeps beyond `margin`: the room the
         smooth spline may bulge into at the corners of the taut path (the planner's margin is
-        margin + path_clearance, the spline's is margin; both shrink together near an end point).
+        margin + path_clearance, the spline's is margin; both shrink to an end point's room when
+        it has less, or, with `approaches`, only along the short straight approach to it).
+      approaches: when a start or goal has less room than the planner's margin, plan between
+        approach points that have it (approach.approach_point: the nearest, reached by a straight
+        segment keeping the end point's room) instead of shrinking the margin of the whole path.
+        Optimal timing only: the report's proportional timing stretches the whole curve for the
+        sharp corner an approach point makes (map2: 136 s against 99 s without).
       trajectory: "cubic" (the report's) or "min-snap".
       timing: "optimal" (per-segment durations optimised within the envelope, several paths and
         gain sets; time_allocation) or "report" (the report's proportional timing, one path,
@@ -101,6 +108,7 @@ class MissionConfig:
     time_budget_s: float | None = 60.0
     margin: float = 0.15
     path_clearance: float = 0.03
+    approaches: bool = True
     trajectory: str = "cubic"
     timing: str = "optimal"
     speeds: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0)
@@ -288,6 +296,41 @@ def _end_point_room(world: World, start, goal) -> float:
     return 0.9 * float(jnp.min(geometry.clearance(ends, inflate(world))))
 
 
+def _plan_ends(world: World, start, goal, full: float, room: float, enabled: bool):
+    """(planner start, planner goal) with `full` margin: an end point with less room than `full`
+    replaced by its approach point (approach.approach_point, the segment keeping `room`); None
+    when both end points have the room, approaches are off, or one has no approach point."""
+    if not enabled or room >= full:
+        return None
+    ends = []
+    for point in (start, goal):
+        own = _end_point_room(world, point, point)
+        p = point if own >= full else approach.approach_point(world, point, full, room)
+        if p is None:
+            return None
+        ends.append(np.asarray(p, np.float64))
+    return tuple(ends)
+
+
+def _with_ends(plan: planning.Solution, start, goal) -> planning.Solution:
+    """`plan` (between approach points) with the start and goal added at its ends (paths and
+    lengths), so every later stage flies from the real start to the real goal."""
+    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+
+    def ends(path):
+        path = np.asarray(path, np.float64)
+        head = [] if np.allclose(path[0], start) else [start]
+        tail = [] if np.allclose(path[-1], goal) else [goal]
+        return np.concatenate([np.reshape(head, (-1, 3)), path, np.reshape(tail, (-1, 3))])
+
+    extra = _length(ends(plan.path)) - _length(plan.path)
+    return dataclasses.replace(
+        plan, path=ends(plan.path), raw_path=ends(plan.raw_path),
+        paths=[ends(p) for p in plan.paths], cost=plan.cost + extra,
+        raw_cost=plan.raw_cost + extra, costs=plan.costs + extra, raw_costs=plan.raw_costs + extra,
+    )  # fmt: skip
+
+
 def candidate_factors(traj: spline.Trajectory, v_limits, a_max: float) -> list[float]:
     """Time-stretch factors that bring `traj` to each speed limit v (with acceleration limit
     min(a_max, 1.5 v)), as in spline.limits_factor but allowed below 1 (faster than `traj`)."""
@@ -360,19 +403,32 @@ def fly(
     tries = [config.margin, config.margin / 2, 0.0] if config.margin > 0 else [0.0]
     plan = None
     for i, wanted in enumerate(tries):
-        plan_margin = min(wanted + config.path_clearance, room)
-        margin = plan_margin * wanted / (wanted + config.path_clearance)
+        # plan_margin: the clearance the whole path keeps (the end points' room at most); the
+        # planner keeps `full` between approach points when an end point has less room.
+        full = wanted + config.path_clearance
+        plan_margin = min(full, room)
+        margin = plan_margin * wanted / full if full > 0 else 0.0
+        ends = _plan_ends(world, start, goal, full, room,
+                          config.approaches and config.timing == "optimal")  # fmt: skip
+        planner_margin = plan_margin if ends is None else full
+        moved = "" if ends is None else (
+            f" between approach points {_length(np.stack([start, ends[0]])):.2f} m and "
+            f"{_length(np.stack([ends[1], goal])):.2f} m out from the start and goal"
+        )  # fmt: skip
         progress(
             f"plan       {config.planners} RRT* planners x {config.iterations} iterations, "
-            f"margin {plan_margin:.3g} m ..."
+            f"margin {planner_margin:.3g} m{moved} ..."
         )
         try:
             # Further rounds only at the last margin: a wider one may just be too narrow.
             seconds = config.time_budget_s if i == len(tries) - 1 else None
             plan = planning.solve(
-                world, start, goal, jax.random.key(seed), config.planners, rrt_config,
-                margin=plan_margin, plan_budget=planning.PlanBudget(time_budget_s=seconds),
+                world, *((start, goal) if ends is None else ends), jax.random.key(seed),
+                config.planners, rrt_config, margin=planner_margin,
+                plan_budget=planning.PlanBudget(time_budget_s=seconds),
             )  # fmt: skip
+            if ends is not None:
+                plan = _with_ends(plan, start, goal)
             break
         except PlanningFailed:
             if i == len(tries) - 1:
@@ -662,7 +718,8 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
         c = np.asarray([trials[i].candidate for i in batch])
         gains = jax.tree_util.tree_map(lambda x, g=g: x[g], stacked_gains)
         ref = jax.tree_util.tree_map(lambda x, c=c: x[c], refs)
-        safe = robust.safe_fraction(jax.device_get(fly(gains, ref, start, draws, world)))
+        until = [trials[i].duration_s + rc.hold_s for i in batch]
+        safe = robust.safe_fraction(jax.device_get(fly(gains, ref, start, draws, world)), until)
         fractions.update({i: float(f) for i, f in zip(batch, safe, strict=True)})
         passed = [i for i in batch if fractions[i] == 1.0]
         if passed:

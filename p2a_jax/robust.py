@@ -34,15 +34,20 @@ class RobustConfig:
         that far from the start in a random direction; its dt is replaced by the flight's.
       goal_tolerance: m, a disturbed flight reaches the goal within this distance (a steady
         0.02 N wind holds gains without integral action, like the report's, about 0.1 m off).
+      hold_s: s, how long after its trajectory ends a re-flight must stay clear, hovering at the
+        goal in the gusts (collisions later are not counted: see `safe_fraction`).
     """
 
     trials: int = 16
     disturbance: FlightConfig = FlightConfig(offset=0.1)
     goal_tolerance: float = 0.25
+    hold_s: float = 2.0
 
     def __post_init__(self):
-        if self.trials < 0 or not self.goal_tolerance > 0:
-            raise InputError("robust: trials must be >= 0 and goal_tolerance positive")
+        if self.trials < 0 or not self.goal_tolerance > 0 or not self.hold_s >= 0:
+            raise InputError(
+                "robust: trials and hold_s must be >= 0 and goal_tolerance positive"
+            )
 
 
 @jax.tree_util.register_dataclass
@@ -96,9 +101,17 @@ def make_trials_evaluator(config: ro.RolloutConfig):
     return jax.jit(fly, compiler_options=ro.compiler_options())
 
 
-def safe_fraction(metrics: ro.FlightMetrics) -> np.ndarray:
+def safe_fraction(metrics: ro.FlightMetrics, until=None) -> np.ndarray:
     """(...,) the fraction of flights over the last axis (the trials) that reached the goal
-    without a collision or a divergence (host side)."""
-    ok = (np.asarray(metrics.reached_goal) & ~np.asarray(metrics.collided)
-          & ~np.asarray(metrics.diverged))  # fmt: skip
+    without a collision or a divergence (host side).
+
+    until: (...,) s, per leading index (a candidate): collisions after it are not counted, so
+    every candidate is judged over its own flight and the same hold at the goal (RobustConfig.
+    hold_s) rather than over the batch's common length, which would keep a fast candidate
+    hovering in the gusts for as long as the slowest one flies. None: the whole flight."""
+    collided = np.asarray(metrics.collided)
+    if until is not None:
+        until = np.asarray(until, np.float64)[..., None]
+        collided = collided & (np.asarray(metrics.collision_time) <= until)
+    ok = np.asarray(metrics.reached_goal) & ~collided & ~np.asarray(metrics.diverged)
     return ok.mean(axis=-1)

@@ -78,3 +78,22 @@ def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
         lines.append,
     )  # fmt: skip
     assert chosen == 0 and fractions == {0: 1.0}
+
+
+def test_collisions_after_a_candidates_hold_are_not_counted():
+    """Each candidate is judged over its own flight and hold (until), not the batch's length."""
+    import types
+
+    metrics = types.SimpleNamespace(
+        reached_goal=np.array([[True, True, True], [True, True, False]]),
+        collided=np.array([[False, True, True], [True, False, False]]),
+        collision_time=np.array([[np.inf, 3.0, 9.0], [1.0, np.inf, np.inf]]),
+        diverged=np.zeros((2, 3), bool),
+    )
+    np.testing.assert_allclose(robust.safe_fraction(metrics), [1 / 3, 1 / 3])
+    # Candidate 0 flies 2 s and holds 2 s: its collisions at 3 s counts, at 9 s not; candidate 1's
+    # collision at 1 s counts with holds past it, and a trial short of the goal is never safe.
+    np.testing.assert_allclose(robust.safe_fraction(metrics, [4.0, 10.0]), [2 / 3, 1 / 3])
+    np.testing.assert_allclose(robust.safe_fraction(metrics, [2.5, 1.5]), [1.0, 1 / 3])
+    with pytest.raises(Exception, match="hold_s"):
+        robust.RobustConfig(hold_s=-1.0)
