@@ -16,10 +16,10 @@ import sys
 import jax
 import numpy as np
 import pytest
+from test_cli import run as _run
 
 from p2a_jax import control, distributed, io
 from p2a_jax import rollout as ro
-from p2a_jax.cli import main
 from p2a_jax.errors import InputError
 
 TIMEOUT = 300
@@ -38,15 +38,6 @@ def _p2a(*argv, cwd=None):
 def _rows(folder) -> list[dict]:
     with open(folder / "results.csv", newline="") as f:
         return list(csv.DictReader(f))
-
-
-def _run(capsys, *argv):
-    try:
-        code = main(list(argv))
-    except SystemExit as e:  # argparse usage errors
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 8, 13])

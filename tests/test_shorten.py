@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from segment_reference import ref_segment_free
 
 from p2a_jax import rrt_star
 from p2a_jax import shorten as S
@@ -15,34 +16,6 @@ from p2a_jax.world import inflate, make_world
 SHORTEN = S.ShortenConfig()
 
 # ----------------------------------------------------------------------------- references
-
-
-def ref_segment_free(a, b, cspace) -> bool:
-    """Float64 Liang-Barsky: the segment a-b misses every closed block and both ends are strictly
-    inside the boundary (free space is open)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    lo = np.asarray(cspace.boundary[:3], np.float64)
-    hi = np.asarray(cspace.boundary[3:], np.float64)
-    for p in (a, b):
-        if not (np.all(p > lo) and np.all(p < hi)):
-            return False
-    d = b - a
-    for box in np.asarray(cspace.blocks, np.float64):
-        t0, t1, hit = 0.0, 1.0, True
-        for k in range(3):
-            if d[k] == 0.0:
-                if a[k] < box[k] or a[k] > box[k + 3]:
-                    hit = False
-                    break
-                continue
-            ta, tb = (box[k] - a[k]) / d[k], (box[k + 3] - a[k]) / d[k]
-            t0, t1 = max(t0, min(ta, tb)), min(t1, max(ta, tb))
-            if t0 > t1:
-                hit = False
-                break
-        if hit:
-            return False
-    return True
 
 
 def used(path) -> np.ndarray:
