@@ -37,6 +37,11 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
     assert len(summary["loss_history"]) == 2 and summary["rollouts_used"] == 4
     assert set(summary["rmse"]["validation"]) == {"line", "mean"}
     assert summary["rmse"]["train"]["hover"]["rmse_before_m"] > 0
+    # The soft cap (on by default): the schedule's last row is never stiffer than the report's.
+    report = np.asarray(control.Gains.report().stack())
+    last = np.asarray(gains.stack())[-1]
+    assert np.all(last[report > 0] <= report[report > 0] * (1 + 1e-6))
+    assert summary["config"]["schedule"]["soft_cap"] is True
     # The report's gains settle from 3 m (test_recovery); two tiny steps barely move them.
     assert summary["recovery"]["least_radius_before_m"] == pytest.approx(3.0)
     assert len(summary["recovery"]["radius_after_m"]) == 14
