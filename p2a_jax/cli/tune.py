@@ -83,7 +83,7 @@ def run(args) -> int:
     config = tuning.TuneConfig(
         objective=tuning.ObjectiveConfig(
             horizon=args.horizon, window=args.window, gain_margin=args.gain_margin,
-            baseline_weight=args.baseline_weight,
+            baseline_weight=args.baseline_weight, constraint=args.constraint,
         ),
         optimiser=tuning.OptimiserConfig(
             steps=args.steps, batch=args.batch, learning_rate=args.lr
@@ -208,6 +208,10 @@ def add(sub) -> None:
         "--baseline-weight", type=non_negative, default=tuning.ObjectiveConfig.baseline_weight,
         help="weight of the constraint that every training flight beat the --init gains "
         f"(default {tuning.ObjectiveConfig.baseline_weight:g}; 0: off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--constraint", choices=("max", "mean"), default=tuning.ObjectiveConfig.constraint,
+        help="the constraint prices each minibatch's worst flight (max) or its mean excess",
     )  # fmt: skip
     p.add_argument(
         "--recovery-radius", type=non_negative, default=tuning.RefineConfig.recovery_radius,

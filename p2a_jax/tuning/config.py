@@ -87,6 +87,8 @@ class ObjectiveConfig:
         (1 + baseline_margin) times better than with the baseline gains (the report's) on the
         same flight (flight.objective_value; 0: off).
       baseline_margin: how much better than the baseline each flight is asked to be.
+      constraint: "max" (the constraint prices the batch's worst flight) or "mean" (its mean
+        excess over the batch).
     """
 
     horizon: int = 900
@@ -97,12 +99,15 @@ class ObjectiveConfig:
     clear_weight: float = 100.0
     clear_margin: float = 0.05
     gain_margin: float = 0.25
-    baseline_weight: float = 1.0
+    baseline_weight: float = 0.3
     baseline_margin: float = 0.25
+    constraint: str = "max"
 
     def __post_init__(self):
         if not (self.baseline_weight >= 0 and self.baseline_margin >= 0):
             raise InputError("tuning: baseline_weight and baseline_margin must be >= 0")
+        if self.constraint not in ("max", "mean"):
+            raise InputError(f"tuning: constraint {self.constraint!r}; use 'max' or 'mean'")
         if self.horizon < 1:
             raise InputError(f"tuning: horizon = {self.horizon}; it must be >= 1")
         if self.window < 0 or (self.window and self.horizon % self.window):

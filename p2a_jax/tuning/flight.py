@@ -239,15 +239,18 @@ def objective_value(losses: jax.Array, objective: ObjectiveConfig, baseline=None
     """() the batch objective from per-flight losses J (any shape): mean log J or mean J, plus,
     given the baseline gains' losses J_b on the same flights, the constraint term
 
-        baseline_weight * mean relu(log J - log J_b + log(1 + baseline_margin))
+        baseline_weight * max (or mean) relu(log J - log J_b + log(1 + baseline_margin))
 
     that is zero exactly when every flight is at least (1 + baseline_margin) times better than
-    with the baseline gains (a hinge on the per-flight log ratio: scale free, like log J)."""
+    with the baseline gains (a hinge on the per-flight log ratio: scale free, like log J). The
+    max (objective.constraint) prices the batch's worst flight, the hard requirement; the mean
+    lets many good flights pay for a bad one."""
     value = jnp.mean(jnp.log(losses + 1e-8)) if objective.loss == "log" else jnp.mean(losses)
     if baseline is None or not objective.baseline_weight:
         return value
-    return value + objective.baseline_weight * jnp.mean(constraint_excess(losses, baseline,
-                                                                           objective))  # fmt: skip
+    reduce = jnp.max if objective.constraint == "max" else jnp.mean
+    return value + objective.baseline_weight * reduce(constraint_excess(losses, baseline,
+                                                                         objective))  # fmt: skip
 
 
 def constraint_excess(losses, baseline, objective: ObjectiveConfig) -> jax.Array:

@@ -113,8 +113,9 @@ def test_config_refuses_bad_settings():
 
 def test_the_constraint_term_is_zero_exactly_when_every_flight_beats_the_baseline():
     """objective_value's constraint: zero iff every J <= J_b / (1 + margin); positive, and equal
-    to the weighted mean log excess, otherwise."""
-    objective = tuning.ObjectiveConfig(baseline_weight=2.0, baseline_margin=0.25)
+    to the weighted mean (or, by default, the largest) log excess, otherwise."""
+    objective = tuning.ObjectiveConfig(baseline_weight=2.0, baseline_margin=0.25,
+                                       constraint="mean")  # fmt: skip
     base = jnp.asarray([1.0, 0.5, 0.2, 0.1])
     plain = tuning.objective_value(0.5 * base, objective)  # without a baseline
     assert float(tuning.objective_value(0.8 * base, objective, base)) == pytest.approx(
@@ -127,6 +128,23 @@ def test_the_constraint_term_is_zero_exactly_when_every_flight_beats_the_baselin
     np.testing.assert_allclose(
         value - tuning.objective_value(worse, objective), 2.0 * excess / 4, rtol=1e-5
     )
+    # "max" prices the worst flight alone: the same flight, its whole excess; two bad flights,
+    # the larger excess (where "mean" would add both).
+    worst = dataclasses.replace(objective, constraint="max")
+    assert tuning.ObjectiveConfig().constraint == "max"
+    np.testing.assert_allclose(
+        tuning.objective_value(worse, worst, base) - tuning.objective_value(worse, worst),
+        2.0 * excess, rtol=1e-5,
+    )  # fmt: skip
+    two = worse.at[3].set(0.11)
+    second = np.log(0.11 / 0.1) + np.log(1.25)
+    np.testing.assert_allclose(
+        tuning.objective_value(two, worst, base) - tuning.objective_value(two, worst),
+        2.0 * max(excess, second), rtol=1e-5,
+    )  # fmt: skip
+    np.testing.assert_allclose(tuning.objective_value(0.5 * base, worst, base), plain)
+    with pytest.raises(InputError, match="constraint"):
+        tuning.ObjectiveConfig(constraint="sum")
     margin0 = tuning.ObjectiveConfig(baseline_weight=1.0, baseline_margin=0.0)
     equal = tuning.constraint_excess(base, base, margin0)
     np.testing.assert_allclose(equal, 0.0, atol=1e-6)  # as good as the baseline: no penalty
