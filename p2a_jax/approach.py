@@ -72,9 +72,10 @@ def approach_point(
       (3,) m, or None.
     """
     point = np.asarray(point, np.float64)
-    dist = max_distance * np.arange(1, steps + 1) / steps
-    rays = sphere_directions(directions)
-    cands = (point[None, None] + dist[:, None, None] * rays[None]).reshape(-1, 3)
+    # Candidate k: distance dist[k] along ray[k] (every ray at every distance, nearest first).
+    dist = np.repeat(max_distance * np.arange(1, steps + 1) / steps, directions)
+    ray = np.tile(sphere_directions(directions), (steps, 1))
+    cands = point[None] + dist[:, None] * ray
     at_margin = inflate(world, margin=margin)
     ends = jnp.asarray(cands, jnp.float32)
     starts = jnp.broadcast_to(jnp.asarray(point, jnp.float32), ends.shape)
@@ -83,13 +84,10 @@ def approach_point(
     )
     if not ok.any():
         return None
-    normal = _wall_normal(world, point)
-    cos = np.abs(np.repeat(rays[None], steps, axis=0).reshape(-1, 3) @ normal)
-    dist_all = np.repeat(dist, directions)
+    cos = np.abs(ray @ _wall_normal(world, point))
     glancing = ok & (cos <= max_cos)
     if glancing.any():
-        nearest = dist_all[glancing].min()
-        pick = glancing & np.isclose(dist_all, nearest)
+        pick = glancing & np.isclose(dist, dist[glancing].min())
     else:
         pick = ok & np.isclose(cos, cos[ok].min())
     idx = np.flatnonzero(pick)

@@ -289,17 +289,16 @@ def schedule_value(
     variable: str, state: quad.QuadState, ref_pos, ref_vel, ref_acc, gravity=quad.GRAVITY
 ) -> jax.Array:
     """() the value of a GainSchedule's variable at this step (see GainSchedule.variable)."""
-    if variable == "tilt":
-        e, ev = ref_pos - state.pos, TRACKING_TAU * (ref_vel - state.vel)
-        f = jnp.stack([ref_acc[0], ref_acc[1], ref_acc[2] + gravity])
-        dn = TILT_LENGTH * (f * (1.0 / safe_norm(f)) - quad.quat_body_z(state.quat))
-        return safe_sqrt(sum_sq3(e) + sum_sq3(ev) + sum_sq3(dn), 1e-12)
     if variable == "error":
         return safe_norm(ref_pos - state.pos)
-    if variable == "tracking":
-        e, ev = ref_pos - state.pos, TRACKING_TAU * (ref_vel - state.vel)
-        return safe_sqrt(sum_sq3(e) + sum_sq3(ev), 1e-12)
-    return safe_norm(ref_vel)
+    if variable == "speed":
+        return safe_norm(ref_vel)
+    tracking_sq = sum_sq3(ref_pos - state.pos) + sum_sq3(TRACKING_TAU * (ref_vel - state.vel))
+    if variable == "tilt":
+        f = jnp.stack([ref_acc[0], ref_acc[1], ref_acc[2] + gravity])
+        gap = f * (1.0 / safe_norm(f)) - quad.quat_body_z(state.quat)
+        tracking_sq = tracking_sq + sum_sq3(TILT_LENGTH * gap)
+    return safe_sqrt(tracking_sq, 1e-12)
 
 
 def gains_at(

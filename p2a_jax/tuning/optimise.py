@@ -281,6 +281,7 @@ def optimise(
     if conditions is not None and config.method != "lbfgs":
         raise InputError("tuning: fixed conditions are for method 'lbfgs'")
     baseline = control.Gains.report() if baseline is None else baseline
+    upper = None if upper is None else jnp.asarray(upper, jnp.float32)
     train = cut_to(train, objective.horizon)
     if config.method == "lbfgs":
         if conditions is None:
@@ -302,7 +303,6 @@ def optimise(
             return jnp.mean(stats.pos_rmse)
         return selection_score(stats, base_rmse)
 
-    upper = None if upper is None else jnp.asarray(upper, jnp.float32)
     theta = project(params_from_gains(init_gains, config.zero_gain), upper)
     state = method.init(theta)
     keys = jax.random.split(training_key(key), config.steps)
