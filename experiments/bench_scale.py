@@ -6,6 +6,7 @@ then one process planning 20 random forests of 20-40 blocks in turn (how often t
 compiles).
 
     .venv/bin/python experiments/bench_scale.py [--pillars 2000] [--cubes 30 300 3000 30000]
+        [--warm-cache]
 """
 
 from __future__ import annotations
@@ -45,13 +46,13 @@ FORESTS = textwrap.dedent(
     for seed in range(count):
         trees = 20 + (seed * 7) % 21  # 20 ... 40 blocks
         world = make_forest(seed=seed, num_trees=trees)
-        before = timing.compile_count()
+        before = timing.compile_count("planner")
         t = time.perf_counter()
         sol = planning.solve(world, (1.0, 2.0, 1.5), (29.0, 18.0, 2.5), jax.random.key(seed), 8)
         rows.append(dict(seed=seed, blocks=world.num_blocks,
-                         compiled=timing.compile_count() - before, compile_s=sol.compile_time_s,
-                         planning_s=sol.planning_time_s, wall_s=time.perf_counter() - t,
-                         cost=sol.cost))
+                         compiled=timing.compile_count("planner") - before,
+                         compile_s=sol.compile_time_s, planning_s=sol.planning_time_s,
+                         wall_s=time.perf_counter() - t, cost=sol.cost))
     print(json.dumps(rows))
     """
 )
@@ -73,13 +74,16 @@ def room(blocks: int, kind: str, seed: int = 0) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plan_in_fresh_process(map_file: Path, out: Path) -> dict:
-    """`p2a plan` with defaults in a fresh process: its path.json figures and peak RSS."""
+def plan_in_fresh_process(map_file: Path, out: Path, cache: Path | None) -> dict:
+    """`p2a plan` with defaults in a fresh process: its path.json figures and peak RSS. `cache`:
+    an empty folder for its compilation cache (a cold start), None for the user's cache."""
     p2a = Path(sys.executable).with_name("p2a")
     cmd = [str(p2a), "plan", str(map_file), "--start", *map(str, START), "--goal", *map(str, GOAL),
            "--out", str(out), "--quiet"]  # fmt: skip
+    env = dict(os.environ) if cache is None else {**os.environ, "XDG_CACHE_HOME": str(cache)}
     t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)  # fmt: skip
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     err = proc.stderr.read()
@@ -99,6 +103,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cubes", type=int, nargs="*", default=[30, 300, 3000, 30000],
                     help="cube counts")
     ap.add_argument("--forests", type=int, default=20, help="forests planned in one process")
+    ap.add_argument("--warm-cache", action="store_true",
+                    help="plan with the user's compilation cache (default: an empty one per map, "
+                         "so compile times and peak memory are a cold start's)")  # fmt: skip
     add_output_options(ap, "results/bench_scale")
     args = ap.parse_args(argv)
     io.check_output_dir(args.out, args.overwrite)
@@ -107,7 +114,8 @@ def main(argv=None) -> int:
         for kind, n in [("pillars", n) for n in args.pillars] + [("cubes", n) for n in args.cubes]:
             map_file = Path(tmp) / f"{kind}{n}.txt"
             map_file.write_text(room(n, kind))
-            plan = plan_in_fresh_process(map_file, Path(tmp) / f"plan_{kind}{n}")
+            cache = None if args.warm_cache else Path(tmp) / f"cache_{kind}{n}"
+            plan = plan_in_fresh_process(map_file, Path(tmp) / f"plan_{kind}{n}", cache)
             row = {"map": kind, "blocks": n, **plan}
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -1,5 +1,6 @@
 """Planning for the robot cuboid, host side: validate the problem, run K RRT* planners and the
-shortening in one compiled call (rrt_star.make_solver, the pure core), keep the shortest path.
+shortening (rrt_star.make_planner and make_shortener, the pure core, compiled as two programs so
+their compilations never hold memory at once), keep the shortest path.
 
 `solve` checks the start and goal (`check_endpoints`: the reason and the fix in one line), gives
 the planners as many iterations as the map's free volume asks for and, when a time budget is
@@ -23,7 +24,7 @@ import numpy as np
 from p2a_jax import broadphase, budget, geometry
 from p2a_jax.devices import make_mesh
 from p2a_jax.errors import InfeasibleProblem, PlanningFailed
-from p2a_jax.rrt_star import RRTStarConfig, Solved, Tree, make_solver
+from p2a_jax.rrt_star import RRTStarConfig, Solved, Tree, make_planner, make_shortener
 from p2a_jax.shorten import ShortenConfig
 from p2a_jax.timing import compile_cached, run_timed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
@@ -38,9 +39,10 @@ def _fmt_point(p) -> str:
     return "(" + ", ".join(f"{float(v):g}" for v in p) + ")"
 
 
-#: One solver function per configuration, so repeated `solve` calls (several problems, margin
-#: retries) reuse its compiled executable instead of tracing a fresh closure each time.
-_shared_solver = functools.lru_cache(maxsize=16)(make_solver)
+#: One planner and one shortener function per configuration, so repeated `solve` calls (several
+#: problems, margin retries) reuse their compiled executables instead of tracing fresh closures.
+_shared_planner = functools.lru_cache(maxsize=16)(make_planner)
+_shared_shortener = functools.lru_cache(maxsize=16)(make_shortener)
 
 
 #: m, a start and goal closer than this are one point (nothing to plan or fly).
@@ -228,7 +230,7 @@ def solve(
     """Plan for the robot cuboid: validate, run `planners` RRT* planners, shorten, keep the best.
 
     Host side, not jit-able: it validates the input and raises, and times compilation apart from
-    planning (`make_solver` is the pure, jit-able core).
+    planning (`rrt_star.make_solver` is the pure, jit-able core).
 
     Args:
       world: the obstacle world (inflated here by half_extents + margin).
@@ -264,13 +266,17 @@ def solve(
         budget.check_planning(planners, config.num_slots - 1)
         round_key = key if round_ == 1 else jax.random.fold_in(key, round_ - 1)
         keys = jax.random.split(round_key, planners)
-        solver = _shared_solver(config, shorten_config, _planner_mesh(planners))
-        compiled, c = compile_cached(solver, cspace, start, goal, keys)
-        out, r = run_timed(compiled, cspace, start, goal, keys)
+        planner = _shared_planner(config, _planner_mesh(planners))
+        compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner")
+        many, r = run_timed(compiled, cspace, start, goal, keys)
         compile_s, run_s = compile_s + c, run_s + r
-        results = out.many.results
-        solved = np.asarray(results.solved)
+        solved = np.asarray(many.results.solved)
         if solved.any():
+            shortener = _shared_shortener(shorten_config)
+            compiled, c = compile_cached(shortener, cspace, many, label="shortener")
+            out, r = run_timed(compiled, cspace, many)
+            compile_s, run_s = compile_s + c, run_s + r
+            results = out.many.results
             break
         elapsed = time.perf_counter() - began
         more = min(2 * config.iterations, plan_budget.max_iterations)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.collections import LineCollection
+from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
@@ -338,23 +338,37 @@ def draw_world_2d(
       style: "map" or "neutral", as in `draw_world`.
     """
     i, j = PLANES[plane]
-    for box, color in zip(np.asarray(world.blocks), block_colors(world, style), strict=True):
-        ax.add_patch(
-            Rectangle((box[i], box[j]), box[i + 3] - box[i], box[j + 3] - box[j],
-                      facecolor=(*color, alpha), edgecolor=(0, 0, 0, 0.3), lw=0.4, zorder=1)
+    # One collection per kind of box, not one patch per block: maps of 10^4-10^5 blocks draw in
+    # seconds instead of minutes.
+    blocks = np.asarray(world.blocks, np.float64)
+    if len(blocks):
+        colors = np.asarray(block_colors(world, style), np.float64).reshape(-1, 3)
+        ax.add_collection(
+            PolyCollection(_rectangles(blocks, i, j), facecolors=np.column_stack(
+                [colors, np.full(len(colors), alpha)]), edgecolors=(0, 0, 0, 0.3),
+                linewidths=0.4, zorder=1)
         )  # fmt: skip
     b = np.asarray(world.boundary, np.float64)
     if inflated is not None:
-        for box in _inside(inflated, b):
-            ax.add_patch(
-                Rectangle((box[i], box[j]), box[i + 3] - box[i], box[j + 3] - box[j], fill=False,
-                          edgecolor=INFLATED_COLOR, ls="--", lw=0.7, zorder=1.5)
+        grown = np.asarray(_inside(inflated, b), np.float64).reshape(-1, 6)
+        if len(grown):
+            ax.add_collection(
+                PolyCollection(_rectangles(grown, i, j), facecolors="none",
+                               edgecolors=INFLATED_COLOR, linestyles="--", linewidths=0.7,
+                               zorder=1.5)
             )  # fmt: skip
     ax.add_patch(
         Rectangle((b[i], b[j]), b[i + 3] - b[i], b[j + 3] - b[j], fill=False, edgecolor="k",
                   lw=1.0, zorder=2)
     )  # fmt: skip
     _set_box_2d(ax, b[:3], b[3:], plane)
+
+
+def _rectangles(boxes: np.ndarray, i: int, j: int) -> np.ndarray:
+    """(B, 6) boxes -> (B, 4, 2) the corners of their projections on world axes i, j."""
+    lo_i, lo_j, hi_i, hi_j = boxes[:, i], boxes[:, j], boxes[:, i + 3], boxes[:, j + 3]
+    return np.stack([np.column_stack(c) for c in ((lo_i, lo_j), (hi_i, lo_j), (hi_i, hi_j),
+                                                  (lo_i, hi_j))], axis=1)  # fmt: skip
 
 
 def _set_box_2d(ax, lo, hi, plane: str) -> None:

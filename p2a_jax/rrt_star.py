@@ -9,9 +9,10 @@ Conventions: every `world` argument is a configuration space (`world.inflate(...
 treats the robot as a point there. Positions are (.., 3) m, world frame, z up. Costs are path
 lengths in m; `inf` means "no path".
 
-Pipeline (its pure core `make_solver`; `planning.solve` is the host side that validates, times
-and raises): plan_many (K seeds) -> greedy shortcut of every planner's path -> the taut-path
-optimiser on the shortest few (`shorten.shorten_many`) -> keep the shortest.
+Pipeline (its pure core `make_solver` = `make_planner` then `make_shortener`; `planning.solve` is
+the host side that validates, times and raises): plan_many (K seeds) -> greedy shortcut of every
+planner's path -> the taut-path optimiser on the shortest few (`shorten.shorten_many`) -> keep the
+shortest.
 
 Size: one algorithm (its configuration, pytrees, stages and loop) in one module, about 800 lines;
 the host side lives in planning.py and shortening in shorten.py.
@@ -498,16 +499,20 @@ def _extend(st: _Static, prob: _Problem, s: _State, p: _Proposal, near, near_ok)
     near_parent = s.parent[near]
     near_children = s.children[near]
     near_goal_edge = s.goal_edge[near]
-    # One exact check for every candidate edge and the goal edge. A goal edge longer than eta is
-    # never used, so x_new -> x_new stands in for it: every checked segment then fits one
-    # broad-phase row (no fallback for long segments in every iteration on large maps).
+    # One exact check for every candidate edge and the goal edge. An edge that is never used (a
+    # padding candidate of a ball with fewer than K nodes, or one longer than eta: a goal edge,
+    # or a padding slot that still holds the start far away) is replaced by x_new -> x_new:
+    # every checked segment then fits one broad-phase row (no fallback for long segments in
+    # every iteration on large maps).
+    cand_len = jnp.sqrt(p.d2_new[cand])
+    usable = cand_ok & (cand_len <= st.eta)
     d_goal = _norm(goal - x_new)
     goal_end = jnp.where(d_goal <= st.eta, goal, x_new)
-    ends_a = jnp.concatenate([s.pos[:, cand].T, goal_end[None, :]])
+    cand_end = jnp.where(usable[:, None], s.pos[:, cand].T, x_new[None, :])
+    ends_a = jnp.concatenate([cand_end, goal_end[None, :]])
     ends_b = jnp.broadcast_to(x_new[None, :], ends_a.shape)
     free = geometry.segments_free(ends_a, ends_b, prob.world)
-    cand_len = jnp.sqrt(p.d2_new[cand])
-    cand_free = free[:-1] & cand_ok & (cand_len <= st.eta)
+    cand_free = free[:-1] & usable
 
     # Choose parent.
     via = jnp.where(cand_free, cand_cost + cand_len, jnp.inf)
@@ -802,12 +807,29 @@ def plan_many(world: World, start, goal, keys, config: RRTStarConfig = RRTStarCo
 # ----------------------------------------------------------------------------- solving
 
 
-def _solve_batch(planner, shorten_config: ShortenConfig, cspace: World, start, goal, keys):
-    """`make_solver`'s function: the planners, then `shorten_many`, then the shortest."""
-    many = planner(cspace, start, goal, keys)
+def _shorten_batch(shorten_config: ShortenConfig, cspace: World, many: ManyResult) -> Solved:
+    """`make_shortener`'s function: `shorten_many` on every planner's path, then the shortest."""
     paths = shorten_many(many.results.path, cspace, shorten_config)
     costs = jax.vmap(path_length)(paths)
     return Solved(many, paths, costs, jnp.argmin(costs).astype(jnp.int32))
+
+
+def make_shortener(shorten_config: ShortenConfig = ShortenConfig()):
+    """Build the shortening step of `make_solver` on its own.
+
+    Returns:
+      shorten(cspace, many) -> Solved, pure; many: a planner's ManyResult on this configuration
+      space. Every path is shortcut, the `shorten_config.candidates` shortest are tightened, all
+      in `shorten.clearance_world(cspace, shorten_config.clearance)` (`shorten.shorten_many`).
+      Works under jit. Compiled apart from the planner (as `planning.solve` does), the two
+      programs' compilations never hold their memory at the same time, and a round in which no
+      planner found a path needs no shortening.
+    """
+    return functools.partial(_shorten_batch, shorten_config)
+
+
+def _solve_batch(planner, shortener, cspace: World, start, goal, keys) -> Solved:
+    return shortener(cspace, planner(cspace, start, goal, keys))
 
 
 def make_solver(
@@ -820,9 +842,9 @@ def make_solver(
     `mesh` splits the planners over devices (`make_planner`).
 
     Returns:
-      solve(cspace, start, goal, keys) -> Solved, pure; cspace: the configuration space, keys: (K,).
-      Every path is shortcut, the `shorten_config.candidates` shortest are tightened, all in
-      `shorten.clearance_world(cspace, shorten_config.clearance)` (`shorten.shorten_many`). Works
-      under jit.
+      solve(cspace, start, goal, keys) -> Solved, pure; cspace: the configuration space, keys: (K,):
+      `make_planner(config, mesh)` followed by `make_shortener(shorten_config)`. Works under jit.
     """
-    return functools.partial(_solve_batch, make_planner(config, mesh), shorten_config)
+    return functools.partial(
+        _solve_batch, make_planner(config, mesh), make_shortener(shorten_config)
+    )

@@ -92,13 +92,19 @@ def pad_tail(points: jax.Array, count: jax.Array) -> jax.Array:
     return points[idx]
 
 
+#: Points `shortcut` tests for sight at once: only the used part of a path is scanned, this many
+#: at a time, so a planner's path (capacity N + 1, a few dozen points used) costs what it uses.
+SIGHT_CHUNK = 64
+
+
 def shortcut(path: Path, world: World) -> Path:
     """Greedy shortcut: from each kept point jump to the farthest later point in straight sight.
 
     Every new segment is checked exactly (`segments_free`); where even the next point is not in
     sight in `world` (a path planned in a less inflated world) the original segment is kept, so the
     result never leaves the original path's free space. Never longer than the input (triangle
-    inequality).
+    inequality). From point i only the used points i + 1 .. count - 1 are tested, SIGHT_CHUNK at a
+    time: the work grows with the used length, not the capacity.
 
     Args:
       path: capacity M.
@@ -109,7 +115,23 @@ def shortcut(path: Path, world: World) -> Path:
     """
     points, count = path.points, path.count
     m = points.shape[0]
-    j_all = jnp.arange(m)
+    offsets = jnp.arange(min(SIGHT_CHUNK, m))
+
+    def farthest_in_sight(i):
+        def more(state):
+            first, _ = state
+            return first < count
+
+        def chunk(state):
+            first, best = state
+            j = first + offsets
+            b = points[jnp.minimum(j, m - 1)]
+            a = jnp.broadcast_to(points[i][None, :], b.shape)
+            seen = geometry.segments_free(a, b, world) & (j < count)
+            return first + offsets.shape[0], jnp.maximum(best, jnp.max(jnp.where(seen, j, -1)))
+
+        _, best = jax.lax.while_loop(more, chunk, (i + 1, jnp.int32(-1)))
+        return jnp.maximum(best, i + 1)
 
     def cond(state):
         i, _, k = state
@@ -117,13 +139,10 @@ def shortcut(path: Path, world: World) -> Path:
 
     def body(state):
         i, out, k = state
-        a = jnp.broadcast_to(points[i][None, :], points.shape)
-        seen = geometry.segments_free(a, points, world) & (j_all > i) & (j_all < count)
-        j = jnp.maximum(jnp.max(jnp.where(seen, j_all, -1)), i + 1)
+        j = farthest_in_sight(i)
         return j, out.at[k].set(points[j]), k + 1
 
-    out0 = points.at[0].set(points[0])
-    _, out, k = jax.lax.while_loop(cond, body, (jnp.int32(0), out0, jnp.int32(1)))
+    _, out, k = jax.lax.while_loop(cond, body, (jnp.int32(0), points, jnp.int32(1)))
     new_count = jnp.where(count > 0, k, 0).astype(jnp.int32)
     return Path(pad_tail(out, new_count), new_count)
 

@@ -24,7 +24,7 @@ def compile_timed(fn, *args, compiler_options=None, **kwargs):
 #: Executables compile_cached keeps in memory (each holds its code, so the cache is bounded).
 CACHE_SIZE = 32
 _compiled: collections.OrderedDict = collections.OrderedDict()
-_compiles = 0
+_compiles: collections.Counter = collections.Counter()
 
 
 def _signature(args, kwargs):
@@ -40,32 +40,33 @@ def _signature(args, kwargs):
     return tree, tuple(specs)
 
 
-def compile_cached(fn, *args, compiler_options=None):
+def compile_cached(fn, *args, compiler_options=None, label: str = "other"):
     """compile_timed, but an executable already compiled in this process for the same `fn` (the
     same object: cache the factories' functions, e.g. with functools.lru_cache) and the same
     argument shapes is reused, with 0 s compile time. Callers that pad their inputs to shape
-    buckets (world.pad_blocks) thereby compile once per bucket.
+    buckets (world.pad_blocks) thereby compile once per bucket. `label` names the program in
+    `compile_count` (e.g. "planner").
 
     Returns:
       (compiled, seconds), as compile_timed.
     """
-    global _compiles
     options = tuple(sorted((compiler_options or {}).items()))
     key = (fn, options, _signature(args, {}))
     if key in _compiled:
         _compiled.move_to_end(key)
         return _compiled[key], 0.0
     compiled, seconds = compile_timed(fn, *args, compiler_options=compiler_options)
-    _compiles += 1
+    _compiles[label] += 1
     _compiled[key] = compiled
     if len(_compiled) > CACHE_SIZE:
         _compiled.popitem(last=False)
     return compiled, seconds
 
 
-def compile_count() -> int:
-    """How many executables compile_cached has compiled in this process (cache hits excluded)."""
-    return _compiles
+def compile_count(label: str | None = None) -> int:
+    """How many executables compile_cached has compiled in this process (cache hits excluded):
+    all of them, or those compiled under `label`."""
+    return sum(_compiles.values()) if label is None else _compiles[label]
 
 
 def run_timed(compiled, *args, **kwargs):

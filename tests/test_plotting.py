@@ -12,9 +12,9 @@ import pytest
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from p2a_jax import builtin, plotting  # noqa: E402
 from p2a_jax.world import inflate, load_map, make_world  # noqa: E402
@@ -302,7 +302,7 @@ def _face_colours(fig) -> set:
     colours = set()
     for ax in fig.axes:
         for c in ax.collections:
-            if isinstance(c, Poly3DCollection):
+            if isinstance(c, PolyCollection):  # the 3D views' and the 2D views' blocks
                 colours |= {tuple(np.round(f[:3], 3)) for f in c.get_facecolor()}
         for p in ax.patches:
             if isinstance(p, Rectangle) and p.get_fill():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from segment_reference import ref_segment_free
 
-from p2a_jax import rrt_star
+from p2a_jax import geometry, rrt_star
 from p2a_jax import shorten as S
 from p2a_jax.world import inflate, make_world
 
@@ -97,6 +97,31 @@ def test_shortcut_never_lengthens_and_stays_free(raw):
         pairs = zip(after[:-1], after[1:], strict=True)
         assert all(ref_segment_free(p, q, CSPACE) for p, q in pairs)
         assert length(after) <= float(costs[k])
+
+
+def test_shortcut_is_the_greedy_farthest_in_sight_rule(raw):
+    # A raw path cut into 40 points per edge (sight then reaches over several SIGHT_CHUNKs), in
+    # a capacity far larger still, shortcut against a walk of the rule over the table of every
+    # pair's exact check: from each kept point, the farthest later point in sight (else the next).
+    paths, _ = raw
+    clear = S.clearance_world(CSPACE, SHORTEN.clearance)
+    pts = used(row(paths, int(np.argmax(np.asarray(paths.count)))))
+    dense = np.concatenate(
+        [a + np.linspace(0.0, 1.0, 40, endpoint=False)[:, None] * (b - a)
+         for a, b in zip(pts[:-1], pts[1:], strict=True)] + [pts[-1:]]
+    ).astype(np.float32)  # fmt: skip
+    n, capacity = len(dense), 3 * len(dense) + 7
+    assert n > 2 * S.SIGHT_CHUNK
+    a, b = np.repeat(dense, n, axis=0), np.tile(dense, (n, 1))
+    sight = np.asarray(jax.jit(geometry.segments_free)(a, b, clear)).reshape(n, n)
+    want, i = [0], 0
+    while i < n - 1:
+        i = max([j for j in range(i + 1, n) if sight[i, j]], default=i + 1)
+        want.append(i)
+    padded = S.pad_tail(jnp.asarray(np.resize(dense, (capacity, 3))), jnp.int32(n))
+    got = used(jax.jit(S.shortcut)(S.Path(padded, jnp.int32(n)), clear))
+    assert 2 < len(want) and max(np.diff(want)) > 2 * S.SIGHT_CHUNK
+    np.testing.assert_array_equal(got, dense[want])
 
 
 def test_shorten_many_tightens_the_shortest_shortcuts(raw):
