@@ -3,10 +3,11 @@ each map in a fresh process (planning time after compile, compile time, the iter
 asked for, rounds, peak memory): the room with 2000 pillars (0.15 m poles, floor to ceiling),
 and the room with B small cubes (0.05 m, anywhere) for the planning time against the block count;
 then one process planning 20 random forests of 20-40 blocks in turn (how often the planner
-compiles).
+compiles), and one flying 10 of them with `mission.fly` (how often the planner and the flights'
+programs compile).
 
     .venv/bin/python experiments/bench_scale.py [--pillars 2000] [--cubes 30 300 3000 30000]
-        [--warm-cache]
+        [--warm-cache] [--forests 20] [--fly-forests 10]
 """
 
 from __future__ import annotations
@@ -58,6 +59,30 @@ FORESTS = textwrap.dedent(
 )
 
 
+FLY_FORESTS = textwrap.dedent(
+    """
+    import json, sys, time
+    from p2a_jax import mission, timing
+    from p2a_jax.maps import make_forest
+    count = int(sys.argv[1])
+    rows = []
+    for seed in range(count):
+        trees = 20 + (seed * 7) % 21  # 20 ... 40 blocks
+        world = make_forest(seed=seed, num_trees=trees)
+        before = {k: timing.compile_count(k) for k in ("planner", "flight")}
+        t = time.perf_counter()
+        result = mission.fly(world, (1.0, 2.0, 1.5), (29.0, 18.0, 2.5), seed)
+        s = result.summary()
+        rows.append(dict(seed=seed, blocks=world.num_blocks,
+                         planner_compiles=timing.compile_count("planner") - before["planner"],
+                         flight_compiles=timing.compile_count("flight") - before["flight"],
+                         flight_time_s=s["flight_time_s"], success=s["success"],
+                         wall_s=time.perf_counter() - t))
+    print(json.dumps(rows))
+    """
+)
+
+
 def room(blocks: int, kind: str, seed: int = 0) -> str:
     """The room with `blocks` pillars or cubes at uniform random places, 2.5 m around the start
     and goal kept clear, as map text."""
@@ -103,6 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cubes", type=int, nargs="*", default=[30, 300, 3000, 30000],
                     help="cube counts")
     ap.add_argument("--forests", type=int, default=20, help="forests planned in one process")
+    ap.add_argument("--fly-forests", type=int, default=10,
+                    help="forests flown (mission.fly) in one process")  # fmt: skip
     ap.add_argument("--warm-cache", action="store_true",
                     help="plan with the user's compilation cache (default: an empty one per map, "
                          "so compile times and peak memory are a cold start's)")  # fmt: skip
@@ -125,9 +152,19 @@ def main(argv=None) -> int:
     compiles = sum(r["compiled"] for r in forests)
     print(f"{args.forests} forests of 20-40 blocks in one process: the planner compiled "
           f"{compiles} time(s)")  # fmt: skip
+    flown = []
+    if args.fly_forests:
+        proc = subprocess.run([sys.executable, "-c", FLY_FORESTS, str(args.fly_forests)],
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        flown = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"{args.fly_forests} forests flown (mission.fly) in one process: the planner "
+              f"compiled {sum(r['planner_compiles'] for r in flown)} time(s), the flights' "
+              f"programs {sum(r['flight_compiles'] for r in flown)} time(s) "
+              f"({[r['flight_compiles'] for r in flown]} per forest)")  # fmt: skip
     with io.output_dir(args.out, args.overwrite, "experiments/bench_scale.py") as out:
         io.write_json(out / "bench.json", {"room": rows, "forests": forests,
-                                           "forest_compiles": compiles, **run_record(args)})
+                                           "forest_compiles": compiles, "flown_forests": flown,
+                                           **run_record(args)})
         io.write_records(out / "room.csv", COLUMNS, rows)
     print(f"wrote {args.out}/")
     return 0

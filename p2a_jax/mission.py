@@ -44,8 +44,8 @@ from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.control import Gains, GainSchedule
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.timing import compile_timed, run_timed
-from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, load_map
+from p2a_jax.timing import compile_cached, run_timed
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, load_map, pad_blocks, pow2_bucket
 
 TRAJECTORIES = {"cubic": "cubic", "min-snap": "min_snap", "min_snap": "min_snap"}
 TIMINGS = ("optimal", "report")
@@ -350,6 +350,17 @@ def _simulator(config: ro.RolloutConfig):
     return ro.make_rollout(config)
 
 
+_trials_evaluator = functools.lru_cache(maxsize=16)(robust.make_trials_evaluator)
+
+
+def step_bucket(steps: int) -> int:
+    """The flight length `steps` rounded up to a multiple of the largest power of two at most
+    1/8 of it (less than 1/8 more steps): flights of similar length share a compiled rollout."""
+    steps = max(int(steps), 1)
+    quantum = 1 << max(0, steps.bit_length() - 4)
+    return -(-steps // quantum) * quantum
+
+
 def fly(
     map_or_world: str | Path | World,
     start,
@@ -454,14 +465,17 @@ def fly(
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
 
-    # --- fly every candidate with every gain set at once; keep the fastest safe, robust one
+    # --- fly every candidate with every gain set at once; keep the fastest safe, robust one.
+    # The flights see the blocks padded to a shape bucket (and their steps rounded up to one):
+    # maps of similar size and flights of similar length share compiled executables.
+    flight_world = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
     gain_sets = [("given", gains)]
     report = Gains.report()
     if config.timing == "optimal" and config.report_gains and not _same_gains(gains, report):
         gain_sets.append(("report", report))
     stacked = ro.stack_gains([g for _, g in gain_sets])
     trials, refs, steps = _fly_candidates(
-        cands, gain_sets, stacked, start, world, plan_margin, config, timings, progress
+        cands, gain_sets, stacked, start, flight_world, plan_margin, config, timings, progress
     )
     order = sorted((i for i, t in enumerate(trials) if t.safe), key=lambda i: trials[i].goal_time_s)
     if not order:
@@ -472,7 +486,7 @@ def fly(
             "--margin or other gains"
         )
     chosen, fractions = _robust_choice(
-        order, trials, stacked, refs, steps, start, world, seed, config, timings,
+        order, trials, stacked, refs, steps, start, flight_world, seed, config, timings,
         progress,
     )
     trial = trials[chosen]
@@ -488,8 +502,10 @@ def fly(
     )
     simulate = _simulator(rollout_config)
     init = quad.rest_state(jnp.asarray(start, jnp.float32))
-    fargs = (flown_gains, ref, init, quad.QuadParams.tello(), world, jnp.zeros(3, jnp.float32))
-    compiled, compile_s = compile_timed(simulate, *fargs, compiler_options=ro.compiler_options())
+    fargs = (flown_gains, ref, init, quad.QuadParams.tello(), flight_world,
+             jnp.zeros(3, jnp.float32))  # fmt: skip
+    compiled, compile_s = compile_cached(simulate, *fargs, compiler_options=ro.compiler_options(),
+                                         label="flight")  # fmt: skip
     log, run_s = run_timed(compiled, *fargs)
     timings["flight_compile"], timings["flight"] = compile_s, run_s
     log = jax.device_get(log)
@@ -603,15 +619,16 @@ def _length(path) -> float:
 
 def _references(trajectories, dt: float, settle: float):
     """The trajectories sampled at the control period on one time grid (a leading axis), each
-    holding its end point (velocity and acceleration zero) once it has ended, `settle` s past the
-    longest. Returns (Reference with a leading (N,) axis, steps)."""
+    holding its end point (velocity and acceleration zero) once it has ended, at least `settle` s
+    past the longest (the steps rounded up by `step_bucket`). Returns (Reference with a leading
+    (N,) axis, steps)."""
     cap = max(int(t.mask.shape[0]) for t in trajectories)
     cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
     stacked = jax.tree_util.tree_map(
         lambda *xs: np.stack(xs), *[_hold_padded(t, cap) for t in trajectories]
     )
     longest = max(float(t.duration) for t in trajectories)
-    steps = int(math.ceil((longest + settle) / dt))
+    steps = step_bucket(int(math.ceil((longest + settle) / dt)))
     return _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32)), steps
 
 
@@ -657,7 +674,8 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     args = (gains, tiled, init, quad.QuadParams.tello(), world, jnp.zeros(3, jnp.float32))
     progress(f"candidates flying {n} candidates x {g} gain set(s) at once ...")
     evaluate = _candidates_evaluator(rollout_config)
-    compiled, compile_s = compile_timed(evaluate, *args, compiler_options=ro.compiler_options())
+    compiled, compile_s = compile_cached(evaluate, *args, compiler_options=ro.compiler_options(),
+                                         label="flight")  # fmt: skip
     batch, run_s = run_timed(compiled, *args)
     timings["candidates_compile"], timings["candidates"] = compile_s, run_s
     batch = jax.device_get(batch)
@@ -701,7 +719,7 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
     if rc.trials == 0:
         return order[0], {}
     rollout_config = ro.RolloutConfig(steps=steps, dt=config.dt, goal_tolerance=rc.goal_tolerance)
-    fly = robust.make_trials_evaluator(rollout_config)
+    fly = _trials_evaluator(rollout_config)
     # A start offset never puts the robot into a block or through the boundary: near one, the
     # offsets shrink to 90% of the start's clearance.
     room = 0.9 * float(geometry.clearance(jnp.asarray(start, jnp.float32)[None], inflate(world))[0])
@@ -719,7 +737,10 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
         gains = jax.tree_util.tree_map(lambda x, g=g: x[g], stacked_gains)
         ref = jax.tree_util.tree_map(lambda x, c=c: x[c], refs)
         until = [trials[i].duration_s + rc.hold_s for i in batch]
-        safe = robust.safe_fraction(jax.device_get(fly(gains, ref, start, draws, world)), until)
+        args = (gains, ref, start, draws, world)
+        compiled, _ = compile_cached(fly, *args, compiler_options=ro.compiler_options(),
+                                     label="flight")  # fmt: skip
+        safe = robust.safe_fraction(jax.device_get(compiled(*args)), until)
         fractions.update({i: float(f) for i, f in zip(batch, safe, strict=True)})
         passed = [i for i in batch if fractions[i] == 1.0]
         if passed:

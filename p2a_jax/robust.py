@@ -82,10 +82,11 @@ def draw_trials(key, config: RobustConfig, steps: int, dt: float) -> Trials:
 
 @functools.lru_cache(maxsize=16)
 def make_trials_evaluator(config: ro.RolloutConfig):
-    """A jitted `fly(gains, reference, start, trials, world) -> FlightMetrics` for a batch of C
+    """`fly(gains, reference, start, trials, world) -> FlightMetrics`, pure, for a batch of C
     candidates (gains and references with a leading (C,) axis) under the same N trials: metrics
     (C, N), each reference flown from start + each trial's offset under its vehicle and wind.
-    Cached per configuration (one compile for every batch of one size and flight length)."""
+    Jit it with `rollout.compiler_options()` (mission.py compiles it once per configuration and
+    shapes with timing.compile_cached)."""
     evaluate = ro.make_evaluate(config)
 
     def one(gains, reference, start, offset, params, wind, world):
@@ -98,7 +99,7 @@ def make_trials_evaluator(config: ro.RolloutConfig):
         return per_candidate(gains, reference, start, trials.offset, trials.params, trials.wind,
                              world)  # fmt: skip
 
-    return jax.jit(fly, compiler_options=ro.compiler_options())
+    return fly
 
 
 def safe_fraction(metrics: ro.FlightMetrics, until=None) -> np.ndarray:

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from p2a_jax import mission
+from p2a_jax import mission, timing
 from p2a_jax.cli import main
 from p2a_jax.control import Gains
 from p2a_jax.io import read_course_csv
@@ -148,6 +148,33 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
     assert optimal.success
     fastest = min(float(c.trajectory.duration) for c in optimal.candidates)
     assert fastest <= min(d) * (1 + 1e-6)
+
+
+def test_maps_of_one_bucket_share_the_compiled_planner_and_flights(room):
+    """The room and the room with one block listed twice (4 and 5 blocks: one bucket) plan and fly
+    the same; the second mission compiles neither a planner nor a flight."""
+    config = mission.MissionConfig(planners=2, iterations=400)
+    first = mission.fly(room, START, GOAL, seed=2, gains=Gains.report(), config=config)
+    twice = SMALL_MAP + SMALL_MAP.strip().splitlines()[-1] + "\n"
+    before = {label: timing.compile_count(label) for label in ("planner", "flight")}
+    second = mission.fly(parse_map(twice), START, GOAL, seed=2, gains=Gains.report(),
+                         config=config)  # fmt: skip
+    assert {label: timing.compile_count(label) for label in before} == before
+    assert second.summary()["flight_time_s"] == first.summary()["flight_time_s"]
+    assert second.world.num_blocks == 5  # the user's map, not the padded one
+
+
+@pytest.mark.parametrize("steps", [1, 7, 15, 16, 17, 100, 1000, 1023, 1025, 4097, 123457])
+def test_step_bucket_rounds_up_by_less_than_an_eighth(steps):
+    b = mission.step_bucket(steps)
+    assert steps <= b < steps + max(1, steps / 8)
+    assert mission.step_bucket(b) == b  # a bucket is its own bucket
+    # From 16 steps on, the steps of one octave [2^k, 2^(k+1)) go to its start plus multiples of
+    # 2^k / 8 (brute force over the octave): 8 compiled lengths per doubling.
+    if steps >= 16:
+        octave = 1 << (steps.bit_length() - 1)
+        buckets = {mission.step_bucket(n) for n in range(octave, 2 * octave)}
+        assert buckets == {octave + k * (octave // 8) for k in range(9)}
 
 
 def test_point_mass_time_is_the_closed_form():
