@@ -465,17 +465,15 @@ def fly(
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
 
-    # --- fly every candidate with every gain set at once; keep the fastest safe, robust one.
-    # The flights see the blocks padded to a shape bucket (and their steps rounded up to one):
-    # maps of similar size and flights of similar length share compiled executables.
-    flight_world = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
+    # --- fly every candidate with every gain set at once; keep the fastest safe, robust one
+    flown_in = flight_world(world)
     gain_sets = [("given", gains)]
     report = Gains.report()
     if config.timing == "optimal" and config.report_gains and not _same_gains(gains, report):
         gain_sets.append(("report", report))
     stacked = ro.stack_gains([g for _, g in gain_sets])
     trials, refs, steps = _fly_candidates(
-        cands, gain_sets, stacked, start, flight_world, plan_margin, config, timings, progress
+        cands, gain_sets, stacked, start, flown_in, plan_margin, config, timings, progress
     )
     order = sorted((i for i, t in enumerate(trials) if t.safe), key=lambda i: trials[i].goal_time_s)
     if not order:
@@ -486,7 +484,7 @@ def fly(
             "--margin or other gains"
         )
     chosen, fractions = _robust_choice(
-        order, trials, stacked, refs, steps, start, flight_world, seed, config, timings,
+        order, trials, stacked, refs, steps, start, flown_in, seed, config, timings,
         progress,
     )
     trial = trials[chosen]
@@ -502,7 +500,7 @@ def fly(
     )
     simulate = _simulator(rollout_config)
     init = quad.rest_state(jnp.asarray(start, jnp.float32))
-    fargs = (flown_gains, ref, init, quad.QuadParams.tello(), flight_world,
+    fargs = (flown_gains, ref, init, quad.QuadParams.tello(), flown_in,
              jnp.zeros(3, jnp.float32))  # fmt: skip
     compiled, compile_s = compile_cached(simulate, *fargs, compiler_options=ro.compiler_options(),
                                          label="flight")  # fmt: skip
@@ -524,6 +522,17 @@ def fly(
         verified_collision_free=verified, gains=flown_gains, timings=timings, config=config,
         candidates=cands, robust_fractions=fractions,
     )  # fmt: skip
+
+
+def flight_world(world: World) -> World:
+    """The world the flights are checked in (host side): its blocks padded to a power of two, so
+    maps of similar size share compiled flights (their steps are rounded up too: `step_bucket`),
+    and, from broadphase.MIN_BLOCKS real blocks, a broad phase reaching the robot cuboid, so each
+    step tests a few blocks instead of every one (rollout.run; the same answers)."""
+    padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
+    if world.num_blocks < broadphase.MIN_BLOCKS:
+        return broadphase.attach(padded, None)
+    return broadphase.with_grid(padded, reach=ROBOT_HALF_EXTENTS)
 
 
 def point_mass_time(length: float, a_max: float = 5.0, v_max: float = 10.0) -> float:

@@ -29,7 +29,9 @@ boundary, open set, i.e. the centre point against `world.inflate(world)`, over e
 segment x_k -> x_{k+1} with the exact segment test (a collision between samples counts), from the
 first step. (The course starts checking once the vehicle has reached the start point; every flight
 here starts at its start point or within a disturbance offset of it, so checking from the first
-step is the same for the first and the stricter for the second.)
+step is the same for the first and the stricter for the second.) A world carrying a broad phase
+that reaches the robot cuboid (`broadphase.with_grid(world, reach=ROBOT_HALF_EXTENTS)`) is checked
+through it, with the same answers; one that does not reach is checked against every block.
 
 Divergence rule: a state that is non-finite, or runs away (farther than `runaway_distance` from
 the reference, faster than `max_speed`, spinning faster than `max_rate`) sets `diverged`; from then
@@ -48,12 +50,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import control
+from p2a_jax import broadphase, control
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
 from p2a_jax.geometry import clearance, segments_free
 from p2a_jax.numerics import safe_sqrt, sum_sq3
-from p2a_jax.world import World, inflate, make_world
+from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, make_world
 
 # ----------------------------------------------------------------------------- reference
 
@@ -391,9 +393,32 @@ class _Sample(NamedTuple):
     wind: jax.Array
 
 
-def _make_step(config: RolloutConfig, gains, params, inner, cspace: World):
+def _collision_check(world: World):
+    """check(a, b) -> (collided, clearance at a): the step's segment a -> b ((3,) m each) of the
+    robot cuboid against the NON-inflated `world`. Through `world.grid` when it reaches the
+    cuboid (decided in the compiled code: the reach is an array), else against every block; the
+    answers are the same."""
+    cspace = inflate(world)  # world.inflate: no grid
+
+    def against(w: World):
+        def check(a, b):
+            hit = ~segments_free(a[None], b[None], w)[0]
+            return hit, clearance(a[None], w)[0].astype(a.dtype)
+
+        return check
+
+    brute = against(cspace)
+    if world.grid is None:
+        return brute
+    gridded = against(broadphase.attach(cspace, world.grid))
+    reaches = jnp.all(world.grid.reach >= jnp.asarray(ROBOT_HALF_EXTENTS, jnp.float32))
+    return lambda a, b: jax.lax.cond(reaches, gridded, brute, a, b)
+
+
+def _make_step(config: RolloutConfig, gains, params, inner, world: World):
     """The flight step of one vehicle: (FlightState, _Sample) -> (FlightState, StepRecord)."""
     dt = config.dt
+    check = _collision_check(world) if config.check_collisions else None
 
     def step(carry: FlightState, x: _Sample):
         state = carry.vehicle
@@ -406,9 +431,8 @@ def _make_step(config: RolloutConfig, gains, params, inner, cspace: World):
         # freeze: from a finite state every PID term stays finite (clamped outputs and integrals),
         # and a select per memory leaf (and per tangent in forward mode) would cost a kernel each.
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), state, new_state)
-        if config.check_collisions:
-            collided = ~segments_free(state.pos[None], new_state.pos[None], cspace)[0]
-            clear = clearance(state.pos[None], cspace)[0].astype(state.pos.dtype)
+        if check is not None:
+            collided, clear = check(state.pos, new_state.pos)
         else:
             collided = jnp.zeros((), bool)
             clear = jnp.full((), jnp.inf, state.pos.dtype)
@@ -444,7 +468,8 @@ def run(
       reference: Reference with at least config.steps samples at config.dt.
       init_state: quadrotor.QuadState at t = 0.
       params: quadrotor.QuadParams (the true vehicle; the controller keeps its nominal model).
-      world: the NON-inflated World (blocks and boundary), used when config.check_collisions.
+      world: the NON-inflated World (blocks and boundary), used when config.check_collisions;
+        with a broad phase that reaches the robot cuboid (see the module doc) on large maps.
       wind: (3,) N constant or (steps, 3) N per step, world frame.
       inner: control.InnerLoopParams, default the course's.
       accumulator: the reduction to apply inside the scan; None stacks every StepRecord.
@@ -469,7 +494,7 @@ def run(
     elif wind.shape != (n, 3):
         raise ValueError(f"wind must be (3,) or ({n}, 3), got {wind.shape}")
     xs = _Sample(reference.pos[:n], reference.vel[:n], reference.acc[:n], reference.yaw[:n], wind)
-    step = _make_step(config, gains, params, inner, inflate(world))
+    step = _make_step(config, gains, params, inner, world)
     carry = FlightState(
         vehicle=init_state,
         controller=jax.tree_util.tree_map(

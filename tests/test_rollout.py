@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from p2a_jax import control, io
+from p2a_jax import broadphase, control, io
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.errors import InputError
-from p2a_jax.world import make_world
+from p2a_jax.world import ROBOT_HALF_EXTENTS, make_world
 
 DT = 0.01
 STEPS = 120
@@ -304,6 +304,31 @@ def test_robot_cuboid_collision_and_clearance_against_blocks(evaluate):
     np.testing.assert_allclose(m.collision_time[0], 0.0)
     np.testing.assert_allclose(m.min_clearance[:2], [-0.01, 0.01], atol=1e-4)
     assert float(m.min_clearance[2]) <= 1e-6
+
+
+def test_a_broad_phase_that_reaches_the_cuboid_gives_the_brute_force_flight(simulate):
+    """A forest of 150 poles: the same flights checked through a grid that reaches the robot
+    cuboid, through one that does not (reach 0: every block is scanned instead), and against
+    every block record the same collisions and clearances, bit for bit."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0.5, 11.5, (150, 2))
+    poles = np.column_stack([xy, np.zeros(150), xy + 0.2, np.full(150, 4.0)])
+    brute = make_world([0.0, 0.0, 0.0, 12.0, 12.0, 4.0], poles)
+    # Cells of 0.25 m: a pole grown by the cuboid reaches cells a reach-0 grid does not list it in.
+    reaching = broadphase.with_grid(brute, 0.25, reach=ROBOT_HALF_EXTENTS, min_blocks=0)
+    short = broadphase.with_grid(brute, 0.25, reach=0.0, min_blocks=0)
+    assert reaching.grid is not None and short.grid is not None
+    collided = []
+    for x0, y0 in rng.uniform(1.0, 9.0, (6, 2)):
+        ref = _line_reference(length=2.0, start=(x0, y0, 1.0))
+        start = quad.rest_state(ref.pos[0])
+        logs = [simulate(_gains(), ref, start, PARAMS, w, NO_WIND) for w in (brute, reaching,
+                                                                               short)]  # fmt: skip
+        for log in logs[1:]:
+            np.testing.assert_array_equal(log.collided, logs[0].collided)
+            np.testing.assert_array_equal(log.clearance, logs[0].clearance)
+        collided.append(bool(np.any(logs[0].collided)))
+    assert any(collided) and not all(collided)
 
 
 def test_segment_check_catches_a_wall_between_samples(simulate):
