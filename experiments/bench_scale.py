@@ -36,51 +36,41 @@ COLUMNS = ("map", "blocks", "solved", "cost", "planning_time_s", "compile_time_s
            "iterations_used", "rounds", "solved_planners", "wall_s", "peak_rss_mb",
            "error")  # fmt: skip
 
+#: Forests of 20-40 trees in one process, in turn: "plan" (planning.solve) or "fly" (mission.fly)
+#: each, with how often the planner and the flights' programs compiled for it.
 FORESTS = textwrap.dedent(
     """
     import json, sys, time
     import jax
-    from p2a_jax import planning, timing
+    from p2a_jax import mission, planning, timing
     from p2a_jax.maps import make_forest
-    count = int(sys.argv[1])
+    mode, count = sys.argv[1], int(sys.argv[2])
+    start, goal = (1.0, 2.0, 1.5), (29.0, 18.0, 2.5)
     rows = []
     for seed in range(count):
-        trees = 20 + (seed * 7) % 21  # 20 ... 40 blocks
-        world = make_forest(seed=seed, num_trees=trees)
-        before = timing.compile_count("planner")
-        t = time.perf_counter()
-        sol = planning.solve(world, (1.0, 2.0, 1.5), (29.0, 18.0, 2.5), jax.random.key(seed), 8)
-        rows.append(dict(seed=seed, blocks=world.num_blocks,
-                         compiled=timing.compile_count("planner") - before,
-                         compile_s=sol.compile_time_s, planning_s=sol.planning_time_s,
-                         wall_s=time.perf_counter() - t, cost=sol.cost))
-    print(json.dumps(rows))
-    """
-)
-
-
-FLY_FORESTS = textwrap.dedent(
-    """
-    import json, sys, time
-    from p2a_jax import mission, timing
-    from p2a_jax.maps import make_forest
-    count = int(sys.argv[1])
-    rows = []
-    for seed in range(count):
-        trees = 20 + (seed * 7) % 21  # 20 ... 40 blocks
-        world = make_forest(seed=seed, num_trees=trees)
+        world = make_forest(seed=seed, num_trees=20 + (seed * 7) % 21)  # 20 ... 40 trees
         before = {k: timing.compile_count(k) for k in ("planner", "flight")}
         t = time.perf_counter()
-        result = mission.fly(world, (1.0, 2.0, 1.5), (29.0, 18.0, 2.5), seed)
-        s = result.summary()
-        rows.append(dict(seed=seed, blocks=world.num_blocks,
-                         planner_compiles=timing.compile_count("planner") - before["planner"],
-                         flight_compiles=timing.compile_count("flight") - before["flight"],
-                         flight_time_s=s["flight_time_s"], success=s["success"],
-                         wall_s=time.perf_counter() - t))
+        if mode == "plan":
+            sol = planning.solve(world, start, goal, jax.random.key(seed), 8)
+            row = dict(compile_s=sol.compile_time_s, planning_s=sol.planning_time_s,
+                       cost=sol.cost)
+        else:
+            s = mission.fly(world, start, goal, seed).summary()
+            row = dict(flight_time_s=s["flight_time_s"], success=s["success"])
+        rows.append(dict(seed=seed, blocks=world.num_blocks, wall_s=time.perf_counter() - t,
+                         **{f"{k}_compiles": timing.compile_count(k) - n
+                            for k, n in before.items()}, **row))
     print(json.dumps(rows))
     """
 )
+
+
+def forests_in_one_process(mode: str, count: int) -> list[dict]:
+    """The FORESTS script's rows, run in a fresh process."""
+    proc = subprocess.run([sys.executable, "-c", FORESTS, mode, str(count)], capture_output=True,
+                          text=True, check=True)  # fmt: skip
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def room(blocks: int, kind: str, seed: int = 0) -> str:
@@ -146,17 +136,12 @@ def main(argv=None) -> int:
             row = {"map": kind, "blocks": n, **plan}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    proc = subprocess.run([sys.executable, "-c", FORESTS, str(args.forests)], capture_output=True,
-                          text=True, check=True)  # fmt: skip
-    forests = json.loads(proc.stdout.strip().splitlines()[-1])
-    compiles = sum(r["compiled"] for r in forests)
+    forests = forests_in_one_process("plan", args.forests)
+    compiles = sum(r["planner_compiles"] for r in forests)
     print(f"{args.forests} forests of 20-40 blocks in one process: the planner compiled "
           f"{compiles} time(s)")  # fmt: skip
-    flown = []
-    if args.fly_forests:
-        proc = subprocess.run([sys.executable, "-c", FLY_FORESTS, str(args.fly_forests)],
-                              capture_output=True, text=True, check=True)  # fmt: skip
-        flown = json.loads(proc.stdout.strip().splitlines()[-1])
+    flown = forests_in_one_process("fly", args.fly_forests) if args.fly_forests else []
+    if flown:
         print(f"{args.fly_forests} forests flown (mission.fly) in one process: the planner "
               f"compiled {sum(r['planner_compiles'] for r in flown)} time(s), the flights' "
               f"programs {sum(r['flight_compiles'] for r in flown)} time(s) "
