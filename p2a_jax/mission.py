@@ -350,9 +350,6 @@ def _simulator(config: ro.RolloutConfig):
     return ro.make_rollout(config)
 
 
-_trials_evaluator = functools.lru_cache(maxsize=16)(robust.make_trials_evaluator)
-
-
 def step_bucket(steps: int) -> int:
     """The flight length `steps` rounded up to a multiple of the largest power of two at most
     1/8 of it (less than 1/8 more steps): flights of similar length share a compiled rollout."""
@@ -728,7 +725,7 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
     if rc.trials == 0:
         return order[0], {}
     rollout_config = ro.RolloutConfig(steps=steps, dt=config.dt, goal_tolerance=rc.goal_tolerance)
-    fly = _trials_evaluator(rollout_config)
+    fly = robust.make_trials_evaluator(rollout_config)  # cached per configuration
     # A start offset never puts the robot into a block or through the boundary: near one, the
     # offsets shrink to 90% of the start's clearance.
     room = 0.9 * float(geometry.clearance(jnp.asarray(start, jnp.float32)[None], inflate(world))[0])
