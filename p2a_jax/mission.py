@@ -33,6 +33,7 @@ from p2a_jax import (
     approach,
     broadphase,
     budget,
+    corridor,
     geometry,
     planning,
     robust,
@@ -72,6 +73,9 @@ class MissionConfig:
         segment keeping the end point's room) instead of shrinking the margin of the whole path.
         Optimal timing only: the report's proportional timing stretches the whole curve for the
         sharp corner an approach point makes (map2: 136 s against 99 s without).
+      widen: optimal timing: when the path had to be planned at less than the first margin (a
+        narrow passage), move the candidate paths within their corridor towards that margin
+        (corridor.widen), so the flight passes the narrow part in its middle, not at its edge.
       trajectory: "cubic" (the report's) or "min-snap".
       timing: "optimal" (per-segment durations optimised within the envelope, several paths and
         gain sets; time_allocation) or "report" (the report's proportional timing, one path,
@@ -109,6 +113,7 @@ class MissionConfig:
     margin: float = 0.15
     path_clearance: float = 0.03
     approaches: bool = True
+    widen: bool = True
     trajectory: str = "cubic"
     timing: str = "optimal"
     speeds: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0)
@@ -198,6 +203,10 @@ class MissionResult:
       candidates: the timed trajectories (Candidate).
       robust_fractions: {trial index: the share of its randomised re-flights that were safe},
         for every trial re-flown (empty when the check is off).
+      goal_hold_fractions: {gain label: the share of the randomised conditions under which a
+        hover at the goal, from rest, stayed clear for robust.hold_s} (empty when the check is
+        off); below 1, the goal cannot be held in the gusts with those gains, and their re-flights
+        were judged until they settled there (robust.judged_fraction).
     """
 
     map: str
@@ -221,6 +230,7 @@ class MissionResult:
     config: MissionConfig
     candidates: list[Candidate]
     robust_fractions: dict[int, float]
+    goal_hold_fractions: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def robust_safe_fraction(self) -> float | None:
@@ -257,6 +267,7 @@ class MissionResult:
             "timing": self.config.timing,
             "robust_trials": self.config.robust.trials,
             "robust_safe_fraction": self.robust_safe_fraction,
+            "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
             "candidate_path": trial.path,
             "gains_flown": trial.gains,
             "raw_path_length_m": float(self.plan.raw_cost),
@@ -457,7 +468,11 @@ def fly(
     # speed limits, or the report's (one path, stretched uniformly to each speed)
     t0 = time.perf_counter()
     if config.timing == "optimal":
-        cands = _optimal_candidates(plan, world, margin, config, kind, progress, on_step)
+        # A path planned at less than the first margin (a narrow passage) is widened within its
+        # corridor towards it where the corridor has the room.
+        wanted = tries[0] + config.path_clearance
+        widen = (planner_margin, wanted) if config.widen and planner_margin < wanted else None
+        cands = _optimal_candidates(plan, world, margin, config, kind, progress, on_step, widen)
     else:
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
@@ -480,10 +495,10 @@ def fly(
             f"{config.max_tracking_error:g} m tracking error; try slower speeds, a larger "
             "--margin or other gains"
         )
-    chosen, fractions = _robust_choice(
-        order, trials, stacked, refs, steps, start, flown_in, seed, config, timings,
-        progress,
-    )
+    chosen, fractions, hold = _robust_choice(
+        order, trials, stacked, [label for label, _ in gain_sets], refs, steps, start, flown_in,
+        seed, config, timings, progress,
+    )  # fmt: skip
     trial = trials[chosen]
     cand = cands[trial.candidate]
     flown_gains = dict(gain_sets)[trial.gains]
@@ -517,7 +532,7 @@ def fly(
         waypoints=np.asarray(cand.waypoints), trajectory=jax.device_get(cand.trajectory),
         trajectory_kind=kind, trials=trials, chosen=chosen, log=log, metrics=metrics,
         verified_collision_free=verified, gains=flown_gains, timings=timings, config=config,
-        candidates=cands, robust_fractions=fractions,
+        candidates=cands, robust_fractions=fractions, goal_hold_fractions=hold,
     )  # fmt: skip
 
 
@@ -555,8 +570,21 @@ def _distinct_paths(plan: planning.Solution, count: int) -> list[np.ndarray]:
     return kept or [plan.path]
 
 
-def _optimal_candidates(plan, world, margin, config, kind, progress, on_step) -> list[Candidate]:
+def _optimal_candidates(plan, world, margin, config, kind, progress, on_step,
+                        widen=None) -> list[Candidate]:  # fmt: skip
+    """The optimal timing's candidates; widen: None, or (floor, target) m to widen the paths
+    from and towards (corridor.widen)."""
     paths = _distinct_paths(plan, config.candidate_paths)
+    if widen is not None:
+        floor, target = widen
+        moved = corridor.widen(paths, inflate(world), floor, target)
+        done = [w for w in moved if w.widened]
+        progress(
+            f"widen      {len(done)}/{len(moved)} path(s) moved within their corridor"
+            + (f", clearance {floor:.3g} -> {min(w.clearance for w in done):.3g}-"
+               f"{max(w.clearance for w in done):.3g} m" if done else "")
+        )  # fmt: skip
+        paths = [w.path for w in moved]
     envelopes = [
         time_allocation.Envelope(
             v_max=v, a_max=a, j_max=min(config.jerk_limit, config.jerk_per_acceleration * a)
@@ -715,15 +743,17 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     return trials, refs, steps
 
 
-def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed, config,
-                   timings, progress):  # fmt: skip
+def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start, world, seed,
+                   config, timings, progress):  # fmt: skip
     """The first trial in `order` (fastest first) whose re-flights under config.robust's
-    randomised conditions are all safe, checked config.robust_candidates at a time (one vmapped
-    call each); when none is, the one with the largest safe fraction (fastest among equals).
-    Returns (index, {trial index: safe fraction} of every trial re-flown)."""
+    randomised conditions are all safe (robust.judged_fraction), checked config.robust_candidates
+    at a time (one vmapped call each); when none is, the one with the largest safe fraction
+    (fastest among equals). Returns (index, {trial index: safe fraction} of every trial re-flown,
+    {gain label: the share of hovers at the goal that stayed clear}); ({}, {}) with the check
+    off."""
     rc = config.robust
     if rc.trials == 0:
-        return order[0], {}
+        return order[0], {}, {}
     rollout_config = ro.RolloutConfig(steps=steps, dt=config.dt, goal_tolerance=rc.goal_tolerance)
     fly = robust.make_trials_evaluator(rollout_config)  # cached per configuration
     # A start offset never puts the robot into a block or through the boundary: near one, the
@@ -734,22 +764,42 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
     draws = robust.draw_trials(jax.random.fold_in(jax.random.key(seed), 17), rc, steps, config.dt)
     start = jnp.asarray(start, jnp.float32)
     n, chunk = len(refs.pos), config.robust_candidates
-    t0, fractions = time.perf_counter(), {}
+    t0 = time.perf_counter()
+
+    def flown(g, c, starts_at, conditions, reference=lambda r: r):
+        gains = jax.tree_util.tree_map(lambda x: x[np.asarray(g)], stacked_gains)
+        ref = reference(jax.tree_util.tree_map(lambda x: x[np.asarray(c)], refs))
+        args = (gains, ref, starts_at, conditions, world)
+        compiled, _ = compile_cached(fly, *args, compiler_options=ro.compiler_options(),
+                                     label="flight")  # fmt: skip
+        return jax.device_get(compiled(*args))
+
+    # Can the goal be held in the gusts at all? Each gain set hovers there from rest under the
+    # same conditions (one batch of the same shape: the same compiled flight).
+    g = [k % len(gain_labels) for k in range(chunk)]
+    goal = jnp.asarray(refs.pos[0, -1], jnp.float32)
+    hover = flown(g, [0] * chunk, goal, robust.without_offsets(draws), robust.hover_references)
+    held = robust.safe_fraction(hover, np.full(chunk, rc.hold_s))
+    hold = {label: float(held[k]) for k, label in enumerate(gain_labels)}
+    for label, f in hold.items():
+        if f < 1.0:
+            progress(
+                f"robust     the goal cannot be held in the gusts with the {label} gains: hovering "
+                f"there touches a block in {round((1 - f) * rc.trials)}/{rc.trials} trials; their "
+                "re-flights are judged until they settle at the goal"
+            )
+
+    fractions = {}
     for lo in range(0, len(order), chunk):
         batch = order[lo : lo + chunk]
         batch = batch + [batch[-1]] * (chunk - len(batch))  # one shape: one compile
-        g = np.asarray([i // n for i in batch])
-        c = np.asarray([trials[i].candidate for i in batch])
-        gains = jax.tree_util.tree_map(lambda x, g=g: x[g], stacked_gains)
-        ref = jax.tree_util.tree_map(lambda x, c=c: x[c], refs)
-        until = [trials[i].duration_s + rc.hold_s for i in batch]
-        args = (gains, ref, start, draws, world)
-        compiled, _ = compile_cached(fly, *args, compiler_options=ro.compiler_options(),
-                                     label="flight")  # fmt: skip
-        safe = robust.safe_fraction(jax.device_get(compiled(*args)), until)
+        metrics = flown([i // n for i in batch], [trials[i].candidate for i in batch], start, draws)
+        safe = robust.judged_fraction(
+            metrics, [trials[i].duration_s for i in batch], rc.hold_s,
+            [hold[trials[i].gains] == 1.0 for i in batch],
+        )  # fmt: skip
         fractions.update({i: float(f) for i, f in zip(batch, safe, strict=True)})
-        passed = [i for i in batch if fractions[i] == 1.0]
-        if passed:
+        if any(fractions[i] == 1.0 for i in batch):
             break
     timings["robust"] = time.perf_counter() - t0
     best = max(fractions, key=lambda i: (fractions[i], -trials[i].goal_time_s))
@@ -758,7 +808,7 @@ def _robust_choice(order, trials, stacked_gains, refs, steps, start, world, seed
         f"kept {trials[best].goal_time_s:.2f} s, {fractions[best]:.0%} safe"
         + ("" if fractions[best] == 1.0 else " (NOT robust: no candidate passed every trial)")
     )
-    return best, fractions
+    return best, fractions, hold
 
 
 def verify_flight(world: World, log: ro.FlightLog) -> bool:

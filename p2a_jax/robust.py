@@ -4,7 +4,12 @@ conditions (a start offset, mass and thrust errors, gusts), not only on the nomi
 `draw_trials` draws the conditions (seeded: the tuner's disturbance model, tuning.FlightConfig,
 with the start offset on a sphere of the given radius); `make_trials_evaluator` flies a batch of
 candidates under all of them in one vmapped call; `safe_fraction` says how many reached the goal
-collision-free without diverging.
+collision-free without diverging, and `judged_fraction` applies the acceptance rule: each
+re-flight is judged over its candidate's flight and a hold at the goal, except at a goal that
+cannot be held in the gusts at all (`hover_references`: hovering there alone, from rest, touches
+a block under some of the conditions), where it is judged until it has settled at the goal. No
+timing can change what the gusts do to a hover at the goal; judging it there would make the
+choice a lottery over which candidate's draws happen to stay clear.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ class RobustConfig:
       goal_tolerance: m, a disturbed flight reaches the goal within this distance (a steady
         0.02 N wind holds gains without integral action, like the report's, about 0.1 m off).
       hold_s: s, how long after its trajectory ends a re-flight must stay clear, hovering at the
-        goal in the gusts (collisions later are not counted: see `safe_fraction`).
+        goal in the gusts (collisions later are not counted), where the goal can be held at all
+        (see `judged_fraction`).
     """
 
     trials: int = 16
@@ -102,17 +108,57 @@ def make_trials_evaluator(config: ro.RolloutConfig):
     return fly
 
 
-def safe_fraction(metrics: ro.FlightMetrics, until=None) -> np.ndarray:
+def hover_references(refs: ro.Reference) -> ro.Reference:
+    """References (any leading axes, samples on the second to last) that hold each one's last
+    sample for their whole length: a hover at the goal, at rest."""
+    last = lambda x: jnp.broadcast_to(x[..., -1:, :], x.shape)  # noqa: E731
+    return ro.Reference(pos=last(refs.pos), vel=jnp.zeros_like(refs.vel),
+                        acc=jnp.zeros_like(refs.acc),
+                        yaw=jnp.broadcast_to(refs.yaw[..., -1:], refs.yaw.shape))  # fmt: skip
+
+
+def without_offsets(trials: Trials) -> Trials:
+    """The same conditions, every flight starting on its point (a hover's trials)."""
+    return dataclasses.replace(trials, offset=jnp.zeros_like(trials.offset))
+
+
+def safe_fraction(metrics: ro.FlightMetrics, until=None, settled=None) -> np.ndarray:
     """(...,) the fraction of flights over the last axis (the trials) that reached the goal
     without a collision or a divergence (host side).
 
-    until: (...,) s, per leading index (a candidate): collisions after it are not counted, so
-    every candidate is judged over its own flight and the same hold at the goal (RobustConfig.
-    hold_s) rather than over the batch's common length, which would keep a fast candidate
-    hovering in the gusts for as long as the slowest one flies. None: the whole flight."""
+    until: s, collisions after it are not counted: (...,) one time per leading index (a
+      candidate) or the metrics' own shape (one per flight). None: the whole flight.
+    settled: (...,) bool per leading index, True where a flight reaches the goal only when it
+      has settled there (FlightMetrics.settle_time finite) rather than come within the goal
+      tolerance once. None: nowhere."""
     collided = np.asarray(metrics.collided)
     if until is not None:
-        until = np.asarray(until, np.float64)[..., None]
+        until = np.asarray(until, np.float64)
+        if until.ndim < collided.ndim:
+            until = until[..., None]
         collided = collided & (np.asarray(metrics.collision_time) <= until)
-    ok = np.asarray(metrics.reached_goal) & ~collided & ~np.asarray(metrics.diverged)
+    reached = np.asarray(metrics.reached_goal)
+    if settled is not None:
+        settle = np.isfinite(np.asarray(metrics.settle_time))
+        reached = np.where(np.asarray(settled, bool)[..., None], settle, reached)
+    ok = reached & ~collided & ~np.asarray(metrics.diverged)
     return ok.mean(axis=-1)
+
+
+def judged_fraction(metrics: ro.FlightMetrics, durations, hold_s: float, holdable) -> np.ndarray:
+    """(C,) each candidate's share of safe re-flights under the acceptance rule (host side).
+
+    Args:
+      metrics: FlightMetrics (C, N): C candidates under N trials.
+      durations: (C,) s, each candidate's trajectory duration.
+      hold_s: s (RobustConfig.hold_s).
+      holdable: (C,) bool, whether the goal can be held in the gusts with each candidate's gains
+        (every hover of `hover_references` stays clear for hold_s).
+
+    A re-flight is safe when it reaches the goal without diverging and without a collision
+    until: its candidate's duration + hold_s where the goal is holdable; elsewhere its own
+    settle time (it must settle: arrive, slow down and stay clear until then)."""
+    holdable = np.asarray(holdable, bool)
+    until = np.where(holdable[:, None], np.asarray(durations, np.float64)[:, None] + hold_s,
+                     np.asarray(metrics.settle_time, np.float64))  # fmt: skip
+    return safe_fraction(metrics, until, settled=~holdable)

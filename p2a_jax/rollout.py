@@ -177,6 +177,8 @@ class RolloutConfig:
       check_collisions: run the swept collision test every step (off: `collided` is False and
         `clearance` +inf, for flights in open space).
       goal_tolerance: m, the goal (the reference's last sample) counts as reached within this.
+      settle_speed: m/s, a vehicle within goal_tolerance of the goal, slower than this once the
+        reference has come to rest there, has settled (FlightMetrics.settle_time).
       runaway_distance: m, farther than this from the reference counts as diverged.
       max_speed: m/s, faster counts as diverged.
       max_rate: rad/s, body rates above this count as diverged.
@@ -192,6 +194,7 @@ class RolloutConfig:
     dt: float = 0.01
     check_collisions: bool = True
     goal_tolerance: float = 0.1
+    settle_speed: float = 0.1
     runaway_distance: float = 20.0
     max_speed: float = 100.0
     max_rate: float = 200.0
@@ -349,6 +352,8 @@ class FlightMetrics:
       collision_time: s, the first colliding step's t_k (+inf if none).
       reached_goal: bool, some x_k came within goal_tolerance of the reference's last sample.
       goal_time: s, the first such t_k (+inf if never).
+      settle_time: s, the first t_k at which the reference rests at the goal and the vehicle is
+        within goal_tolerance of it, slower than RolloutConfig.settle_speed (+inf if never).
       saturated_fraction: fraction of steps whose motor commands were clipped to [0, 1].
       diverged: bool, the flight diverged (see module doc); the other metrics then describe the
         frozen vehicle.
@@ -363,6 +368,7 @@ class FlightMetrics:
     collision_time: jax.Array
     reached_goal: jax.Array
     goal_time: jax.Array
+    settle_time: jax.Array
     saturated_fraction: jax.Array
     diverged: jax.Array
 
@@ -556,25 +562,35 @@ class _MetricSums:
     min_clear: jax.Array
     collision_time: jax.Array
     goal_time: jax.Array
+    settle_time: jax.Array
     saturated: jax.Array
 
 
-def metrics_accumulator(goal, goal_tolerance: float, dtype=jnp.float32) -> Accumulator:
+#: m, m/s: a reference within this of its goal, this slow, has come to rest there.
+_REST = 1e-3
+
+
+def metrics_accumulator(
+    goal, goal_tolerance: float, dtype=jnp.float32, settle_speed: float = 0.1
+) -> Accumulator:
     """The FlightMetrics reduction; its extras are the step times t_k (s).
 
     Args:
       goal: (3,) m, the point that counts as the goal (the reference's last sample).
       goal_tolerance: m.
+      settle_speed: m/s (RolloutConfig.settle_speed).
     """
     goal = jnp.asarray(goal, dtype)
 
     def init():
         zero, inf = jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype)
-        return _MetricSums(zero, zero, zero, inf, inf, inf, zero)
+        return _MetricSums(zero, zero, zero, inf, inf, inf, inf, zero)
 
     def update(acc: _MetricSums, rec: StepRecord, t):
         pos_sq = sum_sq3(rec.state.pos - rec.ref_pos)
         in_goal = sum_sq3(rec.state.pos - goal) <= goal_tolerance**2
+        at_rest = (sum_sq3(rec.ref_pos - goal) <= _REST**2) & (sum_sq3(rec.ref_vel) <= _REST**2)
+        settled = in_goal & at_rest & (sum_sq3(rec.state.vel) <= settle_speed**2)
         return _MetricSums(
             pos_sq=acc.pos_sq + pos_sq,
             vel_sq=acc.vel_sq + sum_sq3(rec.state.vel - rec.ref_vel),
@@ -582,6 +598,7 @@ def metrics_accumulator(goal, goal_tolerance: float, dtype=jnp.float32) -> Accum
             min_clear=jnp.minimum(acc.min_clear, rec.clearance),
             collision_time=jnp.minimum(acc.collision_time, jnp.where(rec.collided, t, jnp.inf)),
             goal_time=jnp.minimum(acc.goal_time, jnp.where(in_goal, t, jnp.inf)),
+            settle_time=jnp.minimum(acc.settle_time, jnp.where(settled, t, jnp.inf)),
             saturated=acc.saturated + rec.info.motor_clipped.astype(dtype),
         )
 
@@ -601,6 +618,7 @@ def _finish_metrics(acc: _MetricSums, final_pos, last_ref, diverged, steps: int)
         collision_time=acc.collision_time,
         reached_goal=jnp.isfinite(acc.goal_time),
         goal_time=acc.goal_time,
+        settle_time=acc.settle_time,
         saturated_fraction=acc.saturated / steps,
         diverged=diverged,
     )
@@ -618,7 +636,8 @@ def make_evaluate(config: RolloutConfig):
 
     def evaluate(gains, reference, init_state, params, world, wind, inner=None) -> FlightMetrics:
         dtype = init_state.pos.dtype
-        acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype)
+        acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype,
+                                  config.settle_speed)
         final, sums = run(config, gains, reference, init_state, params, world, wind, inner,
                           acc, _times(config, dtype))  # fmt: skip
         last = reference.pos[config.steps - 1].astype(dtype)
@@ -647,7 +666,8 @@ def metrics(log: FlightLog, reference: Reference, config: RolloutConfig) -> Flig
     """Reduce a FlightLog to FlightMetrics with the accumulator `make_evaluate` uses inside its
     scan (the goal is the reference's last sample). Works under jit/vmap."""
     dtype = log.pos.dtype
-    acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype)
+    acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype,
+                                  config.settle_speed)
 
     def body(sums, x):
         return acc.update(sums, *x), None

@@ -45,39 +45,76 @@ def test_trials_are_drawn_as_stated():
         robust.RobustConfig(disturbance=tuning.FlightConfig(mass_range=1.5))
 
 
-def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
-    near, far = _line(START, [1.0, 1.29, 1.0]), _line(START, [1.0, -0.5, 1.0])
-    refs = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), near, far)
-    n = 4  # three calm trials and one with a 0.04 N gust toward the wall
+def _trial(candidate, goal_time):
+    return mission.SpeedTrial(
+        v_max=1.0, duration_s=2.0, reached_goal=True, collided=False, diverged=False,
+        min_clearance_m=0.06, tracking_rmse_m=0.01, max_tracking_error_m=0.05,
+        goal_time_s=goal_time, safe=True, candidate=candidate,
+    )  # fmt: skip
+
+
+def _gusty(n):
+    """n trials: n - 1 calm ones and one with a 0.04 N gust toward the wall."""
     params = jax.vmap(lambda m: quad.QuadParams.tello(mass=m))(jnp.full(n, quad.TELLO_MASS))
-    wind = jnp.zeros((n, STEPS, 3)).at[3, :, 1].set(0.04)
-    trials = robust.Trials(offset=jnp.zeros((n, 3)), params=params, wind=wind)
+    wind = jnp.zeros((n, STEPS, 3)).at[n - 1, :, 1].set(0.04)
+    return robust.Trials(offset=jnp.zeros((n, 3)), params=params, wind=wind)
+
+
+def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
+    # Candidate 0 (index 0 of the references: the goal the hover is tried at) flies away from the
+    # wall; candidate 1, faster, ends 0.06 m from it.
+    far, near = _line(START, [1.0, -0.5, 1.0]), _line(START, [1.0, 1.29, 1.0])
+    refs = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), far, near)
+    n = 4
+    trials = _gusty(n)
     monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: trials)
-
-    def trial(candidate):
-        return mission.SpeedTrial(
-            v_max=1.0, duration_s=2.0, reached_goal=True, collided=False, diverged=False,
-            min_clearance_m=0.06, tracking_rmse_m=0.01, max_tracking_error_m=0.05,
-            goal_time_s=2.0 + candidate, safe=True, candidate=candidate,
-        )  # fmt: skip
-
     config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=1)
     gains = ro.stack_gains([control.Gains.tuned()])
     lines = []
-    chosen, fractions = mission._robust_choice(
-        [0, 1], [trial(0), trial(1)], gains, refs, STEPS, START, WORLD, 0, config, {},
-        lines.append,
+    chosen, fractions, hold = mission._robust_choice(
+        [0, 1], [_trial(1, 2.0), _trial(0, 3.0)], gains, ["given"], refs, STEPS, START, WORLD, 0,
+        config, {}, lines.append,
     )  # fmt: skip
-    assert fractions == {0: 0.75, 1: 1.0} and chosen == 1
+    assert fractions == {0: 0.75, 1: 1.0} and chosen == 1 and hold == {"given": 1.0}
     assert "kept 3.00 s, 100% safe" in lines[-1]
     # The gust alone makes the difference: with four calm trials the near candidate passes.
-    calm = robust.Trials(offset=trials.offset, params=params, wind=jnp.zeros_like(wind))
+    calm = robust.Trials(offset=trials.offset, params=trials.params,
+                         wind=jnp.zeros_like(trials.wind))  # fmt: skip
     monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: calm)
-    chosen, fractions = mission._robust_choice(
-        [0, 1], [trial(0), trial(1)], gains, refs, STEPS, START, WORLD, 0, config, {},
-        lines.append,
+    chosen, fractions, _ = mission._robust_choice(
+        [0, 1], [_trial(1, 2.0), _trial(0, 3.0)], gains, ["given"], refs, STEPS, START, WORLD, 0,
+        config, {}, lines.append,
     )  # fmt: skip
     assert chosen == 0 and fractions == {0: 1.0}
+
+
+def test_a_goal_that_cannot_be_held_is_judged_until_the_flight_settles(monkeypatch):
+    # Both candidates end 0.06 m from the wall; a hover there alone touches it in the gust.
+    near = _line(START, [1.0, 1.29, 1.0])
+    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), near)
+    n = 4
+    trials = _gusty(n)
+    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: trials)
+    config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=2)
+    gains = ro.stack_gains([control.Gains.tuned()])
+    lines = []
+    chosen, fractions, hold = mission._robust_choice(
+        [0, 1], [_trial(0, 2.0), _trial(1, 2.5)], gains, ["given"], refs, STEPS, START, WORLD, 0,
+        config, {}, lines.append,
+    )  # fmt: skip
+    assert hold == {"given": 0.75}
+    assert any("cannot be held" in line and "1/4 trials" in line for line in lines)
+    # The gusty re-flight touches the wall while it arrives, before it settles: still unsafe
+    # (the settling is judged, only the hover after it is not). Checked independently below.
+    fly = jax.jit(robust.make_trials_evaluator(ro.RolloutConfig(steps=STEPS, goal_tolerance=0.25)))
+    both = jax.tree_util.tree_map(lambda x: x[np.array([0, 0])], gains)
+    m = jax.device_get(fly(both, refs, jnp.asarray(START), trials, WORLD))
+    settle, hit = float(m.settle_time[0, n - 1]), float(m.collision_time[0, n - 1])
+    assert hit < settle < np.inf
+    assert np.isfinite(np.asarray(m.settle_time)).all()  # the calm ones settle too
+    np.testing.assert_allclose(robust.judged_fraction(m, [2.0, 2.0], 2.0, [False, False]),
+                               [0.75, 0.75])  # fmt: skip
+    assert fractions == {0: 0.75, 1: 0.75} and chosen == 0 and "NOT robust" in lines[-1]
 
 
 def test_collisions_after_a_candidates_hold_are_not_counted():
@@ -97,3 +134,37 @@ def test_collisions_after_a_candidates_hold_are_not_counted():
     np.testing.assert_allclose(robust.safe_fraction(metrics, [2.5, 1.5]), [1.0, 1 / 3])
     with pytest.raises(Exception, match="hold_s"):
         robust.RobustConfig(hold_s=-1.0)
+
+
+def test_the_acceptance_rule_by_hand():
+    import types
+
+    inf = np.inf
+    metrics = types.SimpleNamespace(
+        reached_goal=np.array([[True, True, True], [True, True, True]]),
+        collided=np.array([[False, True, True], [False, True, True]]),
+        collision_time=np.array([[inf, 3.0, 5.0], [inf, 3.0, 5.0]]),
+        settle_time=np.array([[2.5, 2.5, inf], [2.5, 2.5, inf]]),
+        diverged=np.zeros((2, 3), bool),
+    )
+    # Holdable goal (row 0): judged to duration 2 + hold 2 = 4 s: the touch at 3 s counts, the
+    # one at 5 s does not. Goal not holdable (row 1): judged to each settle time, and a trial
+    # that never settles is not safe.
+    np.testing.assert_allclose(
+        robust.judged_fraction(metrics, [2.0, 2.0], 2.0, [True, False]), [2 / 3, 2 / 3]
+    )
+    np.testing.assert_allclose(robust.judged_fraction(metrics, [2.0, 2.0], 2.0, [False, True]),
+                               [2 / 3, 2 / 3])  # fmt: skip
+    metrics.collision_time = np.array([[inf, 2.0, 5.0], [inf, 2.0, 5.0]])
+    np.testing.assert_allclose(
+        robust.judged_fraction(metrics, [2.0, 2.0], 2.0, [True, False]), [2 / 3, 1 / 3]
+    )
+
+
+def test_hover_references_hold_the_last_sample():
+    ref = _line(START, [2.0, 0.5, 1.5], duration=1.0)
+    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), ref)
+    hover = robust.hover_references(refs)
+    np.testing.assert_array_equal(hover.pos, np.broadcast_to(ref.pos[-1], hover.pos.shape))
+    assert float(jnp.abs(hover.vel).max()) == 0.0 and float(jnp.abs(hover.acc).max()) == 0.0
+    assert float(jnp.abs(robust.without_offsets(_gusty(3)).offset).max()) == 0.0

@@ -413,6 +413,27 @@ def test_gust_wind_has_the_requested_statistics():
 # ----------------------------------------------------------------------------- the course helix
 
 
+def test_settle_time_is_the_first_rest_at_the_goal(simulate, evaluate):
+    move = _line_reference(STEPS // 2, length=0.1)
+    rest = _hover_reference(move.pos[-1], STEPS - STEPS // 2)
+    ref = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), move, rest)
+    start = quad.rest_state(ref.pos[0] + jnp.asarray([0.02, 0.0, -0.01]))
+    log = simulate(_gains(), ref, start, PARAMS, BIG, NO_WIND)
+    m = evaluate(_gains(), ref, start, PARAMS, BIG, NO_WIND)
+    # Brute force over the log: the reference at rest on its goal, the vehicle near and slow.
+    goal = np.asarray(ref.pos[-1], np.float64)
+    still = (np.linalg.norm(np.asarray(ref.pos) - goal, axis=1) <= 1e-3) & (
+        np.linalg.norm(np.asarray(ref.vel), axis=1) <= 1e-3
+    )
+    near = np.linalg.norm(np.asarray(log.pos) - goal, axis=1) <= CONFIG.goal_tolerance
+    slow = np.linalg.norm(np.asarray(log.vel), axis=1) <= CONFIG.settle_speed
+    settled = still & near & slow
+    assert settled.any()
+    np.testing.assert_allclose(float(m.settle_time), float(log.times[np.argmax(settled)]),
+                               rtol=1e-6)  # fmt: skip
+    assert float(ro.metrics(log, ref, CONFIG).settle_time) == float(m.settle_time)
+
+
 def test_report_gains_track_the_course_helix(course_helix_csv):
     course = io.read_course_csv(course_helix_csv)
     ref = ro.reference_from_course(course)
