@@ -7,9 +7,10 @@ once per timing (optimal and the report's), side by side in one run.
 Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
 collision-free, path length, flight time, its ratio to the point-mass reference time, the
 speed-up over the report's timing, tracking RMSE, largest error, least clearance, the robust
-re-flights' safe fraction, the chosen speed limit, path and gains, wall time) and prints the
-table. The persistent compilation cache is on, as in the CLI (wall_s includes whatever compiling
-the cache does not cover).
+re-flights' safe fraction, the share of hovers at the goal that stay clear in the gusts (below
+1: the re-flights were judged until they settled there), the chosen speed limit, path and gains,
+wall time) and prints the table. The persistent compilation cache is on, as in the CLI (wall_s
+includes whatever compiling the cache does not cover).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from p2a_jax.io import read_problems, resolve_gains
 COLUMNS = (
     "problem", "timing", "success", "collision_free", "path_length_m", "reference_time_s",
     "flight_time_s", "time_ratio", "speedup_over_report", "tracking_rmse_m",
-    "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "speed_limit_mps",
+    "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "goal_hold_safe_fraction",
+    "speed_limit_mps",
     "candidate_path", "gains_flown", "wall_s",
 )  # fmt: skip
 
@@ -78,7 +80,9 @@ def main(argv=None):
                 f" s = {row['time_ratio'] or float('nan'):4.2f}x ref  speed-up "
                 f"{row['speedup_over_report'] or float('nan'):4.2f}  max err "
                 f"{row['max_tracking_error_m']:.3f} m  clearance {row['min_clearance_m']:.3f} m  "
-                f"robust {row['robust_safe_fraction']:.2f}  v {row['speed_limit_mps']:g} m/s "
+                f"robust {row['robust_safe_fraction']:.2f}  goal hold "
+                f"{row['goal_hold_safe_fraction'] or float('nan'):.2f}  "
+                f"v {row['speed_limit_mps']:g} m/s "
                 f"path {row['candidate_path']} {row['gains_flown']} ({row['wall_s']:.0f} s)",
                 flush=True,
             )  # fmt: skip

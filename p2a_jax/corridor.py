@@ -8,7 +8,9 @@ middle leaves 0.2 m. `widen` moves the path into the middle:
 
     densify (points at most `spacing` apart; the end points fixed)
       -> gradient descent on an elastic band's energy plus a penalty on clearance short of
-         `target` (geometry.clearance: the robot cuboid's signed distance, differentiable)
+         `target` and some slack (`box_clearance`: the margin a point keeps in the sense of
+         world.inflate, where a margin grows each box by a cube, so that the descent and the
+         ladder below measure the same thing; differentiable almost everywhere)
       -> the largest level of a ladder from `floor` to `target` at which every segment of the
          moved polyline is free (exact slab tests)
       -> shorten.shortcut in the configuration space grown by that level (taut again, but at it).
@@ -31,7 +33,7 @@ import numpy as np
 
 from p2a_jax import geometry, shorten
 from p2a_jax.errors import InputError
-from p2a_jax.world import World, pow2_bucket
+from p2a_jax.world import World, pad_blocks, pow2_bucket
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,17 +48,22 @@ class WidenConfig:
       stiffness: weight of the band's elastic energy (sum of squared edge lengths / spacing)
         against the clearance penalty (sum of squared shortfalls / target^2).
       levels: rungs of the clearance ladder from `floor` to `target`.
+      slack: m, how far beyond `target` the band aims: a chord between two of its points cuts
+        the square corner of a grown box by up to about half the spacing.
     """
 
     spacing: float = 0.2
     steps: int = 300
-    step_size: float = 0.004
-    stiffness: float = 1.0
+    step_size: float = 0.01
+    stiffness: float = 0.1
     levels: int = 16
+    slack: float = 0.2
 
     def __post_init__(self):
-        if not (self.spacing > 0 and self.step_size > 0 and self.stiffness >= 0):
-            raise InputError("widen: spacing and step_size must be positive, stiffness >= 0")
+        if not (self.spacing > 0 and self.step_size > 0 and self.stiffness >= 0 <= self.slack):
+            raise InputError(
+                "widen: spacing and step_size must be positive, stiffness and slack >= 0"
+            )
         if self.steps < 1 or self.levels < 2:
             raise InputError("widen: steps must be >= 1 and levels >= 2")
 
@@ -87,20 +94,53 @@ def densify(path, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+def box_clearance(points, cspace: World) -> jax.Array:
+    """(N,) m: for each point, the largest margin c with the point free in `cspace` grown by c
+    (shorten.clearance_world: every block grown by c on each side, the boundary shrunk by c),
+    i.e. its Chebyshev distance to the blocks and the boundary's faces; negative inside.
+
+    Args:
+      points: (N, 3) m.
+      cspace: a configuration space (its broad phase is not used).
+    """
+    lo, hi = cspace.blocks[None, :, :3], cspace.blocks[None, :, 3:]
+    p = points[:, None, :]
+    gap = jnp.max(jnp.maximum(lo - p, p - hi), axis=2)  # (N, B): > c iff outside the grown box
+    to_blocks = jnp.min(gap, axis=1, initial=jnp.inf)
+    walls = jnp.minimum(jnp.min(points - cspace.boundary[None, :3], axis=1),
+                        jnp.min(cspace.boundary[None, 3:] - points, axis=1))  # fmt: skip
+    return jnp.minimum(to_blocks, walls)
+
+
+def _nearby(cspace: World, points: np.ndarray, reach: float) -> World:
+    """`cspace` keeping only the blocks within `reach` m (Chebyshev) of some point, padded to a
+    power of two by far boxes (world.pad_blocks), so the band's cost grows with its own
+    neighbourhood, not the map (host side)."""
+    blocks = np.asarray(cspace.blocks, np.float64)
+    keep = np.zeros(len(blocks), bool)
+    for chunk in np.array_split(points, max(1, len(points) // 64)):
+        gap = np.maximum(blocks[None, :, :3] - chunk[:, None], chunk[:, None] - blocks[None, :, 3:])
+        keep |= (gap.max(axis=2) <= reach).any(axis=0)
+    near = World(boundary=cspace.boundary, blocks=cspace.blocks[np.flatnonzero(keep)],
+                 colors=cspace.colors[np.flatnonzero(keep)])  # fmt: skip
+    return pad_blocks(near, pow2_bucket(near.num_blocks, 8))
+
+
 def _band_energy(points, fixed, count, cspace: World, target, config: WidenConfig):
     """Elastic energy of the used band plus the clearance penalty of its movable points."""
     m = points.shape[0]
     used_edge = jnp.arange(m - 1) < count - 1
     edges = points[1:] - points[:-1]
     elastic = jnp.sum(jnp.where(used_edge, jnp.sum(edges**2, axis=1), 0.0)) / config.spacing
-    short = jnp.maximum(target - geometry.clearance(points, cspace), 0.0)
+    short = jnp.maximum(target - box_clearance(points, cspace), 0.0)
     penalty = jnp.sum(jnp.where(fixed, 0.0, short**2)) / target**2
     return config.stiffness * elastic + penalty
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _widen_band(points, count, cspace: World, floor, target, config: WidenConfig):
-    """(M, 3) band with `count` used points -> (shortened Path, level): see the module doc."""
+def _widen_band(points, count, near: World, cspace: World, floor, target, config: WidenConfig):
+    """(M, 3) band with `count` used points -> (shortened Path, level): see the module doc. The
+    descent sees the blocks `near` the band; the exact tests (ladder, shortcut) all of `cspace`."""
     m = points.shape[0]
     index = jnp.arange(m)
     fixed = (index == 0) | (index >= count - 1)
@@ -108,7 +148,7 @@ def _widen_band(points, count, cspace: World, floor, target, config: WidenConfig
 
     def step(p, k):
         size = config.step_size * (1.0 - k / config.steps)
-        g = grad(p, fixed, count, cspace, target, config)
+        g = grad(p, fixed, count, near, target + config.slack, config)
         return p - size * jnp.where(fixed[:, None], 0.0, g), None
 
     moved, _ = jax.lax.scan(step, points, jnp.arange(config.steps, dtype=points.dtype))
@@ -149,12 +189,16 @@ def widen(paths, cspace: World, floor: float, target: float,
         raise InputError(f"widen: target {target:g} m must exceed floor {floor:g} m >= 0")
     dense = [densify(p, config.spacing) for p in paths]
     capacity = pow2_bucket(max(len(d) for d in dense), 64)
+    # A point moves about `target` from its path at most (the penalty stops pushing there): the
+    # blocks farther than that again cannot pull on the band.
+    reach = 2.0 * target + config.spacing
     cspace = World(boundary=cspace.boundary, blocks=cspace.blocks, colors=cspace.colors)
     out = []
     for path, d in zip(paths, dense, strict=True):
+        near = _nearby(cspace, d, reach)
         points = np.concatenate([d, np.repeat(d[-1:], capacity - len(d), axis=0)])
         taut, level = jax.device_get(_widen_band(
-            jnp.asarray(points, jnp.float32), jnp.int32(len(d)), cspace, jnp.float32(floor),
+            jnp.asarray(points, jnp.float32), jnp.int32(len(d)), near, cspace, jnp.float32(floor),
             jnp.float32(target), config,
         ))  # fmt: skip
         level = float(level)

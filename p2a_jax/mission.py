@@ -471,8 +471,9 @@ def fly(
         # A path planned at less than the first margin (a narrow passage) is widened within its
         # corridor towards it where the corridor has the room.
         wanted = tries[0] + config.path_clearance
-        widen = (planner_margin, wanted) if config.widen and planner_margin < wanted else None
-        cands = _optimal_candidates(plan, world, margin, config, kind, progress, on_step, widen)
+        narrow = config.widen and planner_margin < wanted
+        cands = _optimal_candidates(plan, world, margin, config, kind, progress, on_step,
+                                    planner_margin, wanted if narrow else None)  # fmt: skip
     else:
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
@@ -570,20 +571,19 @@ def _distinct_paths(plan: planning.Solution, count: int) -> list[np.ndarray]:
     return kept or [plan.path]
 
 
-def _optimal_candidates(plan, world, margin, config, kind, progress, on_step,
-                        widen=None) -> list[Candidate]:  # fmt: skip
-    """The optimal timing's candidates; widen: None, or (floor, target) m to widen the paths
-    from and towards (corridor.widen)."""
+def _optimal_candidates(plan, world, margin, config, kind, progress, on_step, clearance,
+                        narrow=None) -> list[Candidate]:  # fmt: skip
+    """The optimal timing's candidates: the shortest distinct paths (clearance: m, the margin
+    they were planned at), widened towards `narrow` m when not None (a lowered margin), each
+    timed for every envelope."""
     paths = _distinct_paths(plan, config.candidate_paths)
-    if widen is not None:
-        floor, target = widen
-        moved = corridor.widen(paths, inflate(world), floor, target)
-        done = [w for w in moved if w.widened]
+    if narrow is not None:
+        moved = corridor.widen(paths, inflate(world), clearance, narrow)
+        done = [w.clearance for w in moved if w.widened]
         progress(
             f"widen      {len(done)}/{len(moved)} path(s) moved within their corridor"
-            + (f", clearance {floor:.3g} -> {min(w.clearance for w in done):.3g}-"
-               f"{max(w.clearance for w in done):.3g} m" if done else "")
-        )  # fmt: skip
+            + (f", clearance {clearance:.3g} -> {min(done):.3g}-{max(done):.3g} m" if done else "")
+        )
         paths = [w.path for w in moved]
     envelopes = [
         time_allocation.Envelope(

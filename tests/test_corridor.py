@@ -4,11 +4,12 @@ whose room is known in closed form."""
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from segment_reference import ref_segment_free
 
-from p2a_jax import corridor
+from p2a_jax import corridor, geometry
 from p2a_jax.errors import InputError
 from p2a_jax.world import inflate, make_world
 
@@ -51,6 +52,18 @@ def _length(path) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
 
 
+def test_box_clearance_is_the_margin_a_point_is_free_at():
+    """Against geometry.points_free in the grown configuration space, either side of the value."""
+    points = np.random.default_rng(0).uniform([0.2, 0.2, 0.2], [8.8, 2.8, 3.3], (200, 3))
+    c = np.asarray(corridor.box_clearance(jnp.asarray(points, jnp.float32), CSPACE))
+    assert (c > 0.05).sum() > 50 and (c < 0).sum() > 5  # both sides of the wall, and inside it
+    for level, sign in ((c - 1e-4, True), (c + 1e-4, False)):
+        for p, lv in zip(points, level, strict=True):
+            if lv > 0:
+                free = bool(geometry.points_free(jnp.asarray([p], jnp.float32), _grown(lv))[0])
+                assert free == sign
+
+
 def test_densify_keeps_the_points_and_the_spacing():
     dense = corridor.densify(TAUT, 0.2)
     assert np.all(np.linalg.norm(np.diff(dense, axis=0), axis=1) <= 0.2 + 1e-12)
@@ -62,7 +75,7 @@ def test_densify_keeps_the_points_and_the_spacing():
 def test_a_taut_path_moves_into_the_middle_of_the_window():
     assert _all_free(TAUT, 0.029) and not _all_free(TAUT, 0.031)
     (out,) = corridor.widen([TAUT], CSPACE, floor=0.03, target=0.2)
-    assert out.widened and 0.12 <= out.clearance <= 0.2
+    assert out.widened and 0.12 <= out.clearance <= 0.2 + 1e-6
     np.testing.assert_array_equal(out.path[[0, -1]], TAUT[[0, -1]])
     assert _all_free(out.path, out.clearance - 1e-5)
     # Between the segment tests, by brute force: every point along it keeps the level.

@@ -32,7 +32,7 @@ SUMMARY_KEYS = {
     "map", "start", "goal", "seed", "success", "collision_free", "reached_goal", "path_length_m",
     "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "gains", "reference_time_s", "timing",
-    "robust_trials", "robust_safe_fraction",
+    "robust_trials", "robust_safe_fraction", "goal_hold_safe_fraction",
 }  # fmt: skip
 
 
@@ -84,6 +84,7 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert summary["min_clearance_m"] > 0
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
     assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
+    assert summary["goal_hold_safe_fraction"] == 1.0  # the goal is far from every block
     assert summary["config"]["planners"] == 2 and summary["config"]["iterations"] == 400
     versions = summary["versions"]
     assert {"p2a_jax", "jax", "jaxlib", "numpy", "python", "git_commit"} <= versions.keys()
@@ -117,6 +118,22 @@ def test_trajectory_csv_is_course_format_from_start_to_goal(flown):
     names = [r["name"] for r in sidecar["rows"]]
     assert names == ["x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az"]
     assert sidecar["samples"] == len(ref.pos) and sidecar["dt_s"] == ref.dt
+
+
+def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
+    """A door 0.7 m tall leaves the 0.5 m robot 0.1 m above and below: no path at the first two
+    margins (0.18, 0.105 m), so the path is planned at 0.03 m and then moved into the door's
+    middle (corridor.widen), the flight keeping more than the planned margin."""
+    narrow = SMALL_MAP.replace("3.2 2.5 0.6", "3.2 2.5 0.9").replace("1.5 2.2 3.2", "1.5 1.6 3.2")
+    lines = []
+    config = mission.MissionConfig(planners=2, iterations=400)
+    result = mission.fly(parse_map(narrow), START, GOAL, seed=1, gains=Gains.report(),
+                         config=config, progress=lines.append)  # fmt: skip
+    assert result.success and not robot_touches_blocks(np.asarray(result.log.pos), narrow)
+    assert any("no path at margin 0.105" in line for line in lines)
+    widened = [line for line in lines if line.startswith("widen")]
+    assert widened and "clearance 0.03 ->" in widened[0]
+    assert float(result.metrics.min_clearance) > 0.06  # without widening: 0.04 m
 
 
 def test_min_snap_mission_api(room):
