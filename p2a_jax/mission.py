@@ -776,11 +776,13 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
 
     # Can the goal be held in the gusts at all? Each gain set hovers there from rest under the
     # same conditions (one batch of the same shape: the same compiled flight).
-    g = [k % len(gain_labels) for k in range(chunk)]
-    goal = jnp.asarray(refs.pos[0, -1], jnp.float32)
-    hover = flown(g, [0] * chunk, goal, robust.without_offsets(draws), robust.hover_references)
-    held = robust.safe_fraction(hover, np.full(chunk, rc.hold_s))
-    hold = {label: float(held[k]) for k, label in enumerate(gain_labels)}
+    goal, calm_start = jnp.asarray(refs.pos[0, -1], jnp.float32), robust.without_offsets(draws)
+    hold = {}
+    for lo in range(0, len(gain_labels), chunk):
+        g = [(lo + k) % len(gain_labels) for k in range(chunk)]
+        hover = flown(g, [0] * chunk, goal, calm_start, robust.hover_references)
+        held = robust.safe_fraction(hover, np.full(chunk, rc.hold_s))
+        hold.update({gain_labels[i]: float(f) for i, f in zip(g, held, strict=True)})
     for label, f in hold.items():
         if f < 1.0:
             progress(

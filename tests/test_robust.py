@@ -1,9 +1,12 @@
 """robust.py and the mission's robust acceptance: the trials' conditions are what they say
-(offsets on the sphere, mass and thrust within their ranges, seeded), and a constructed case: a
+(offsets on the sphere, mass and thrust within their ranges, seeded); constructed cases: a
 candidate that grazes a wall collides under one gust and is rejected for the next, which is safe
-under every trial."""
+under every trial, and a goal a hover cannot hold in the gust, whose re-flights are judged until
+they settle (one touching the wall while arriving is still rejected); the rule by hand."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -60,32 +63,41 @@ def _gusty(n):
     return robust.Trials(offset=jnp.zeros((n, 3)), params=params, wind=wind)
 
 
+GAINS = ro.stack_gains([control.Gains.tuned()])
+
+
+def _choose(monkeypatch, refs, trials, conditions, robust_candidates, gains=GAINS,
+            labels=("given",)):  # fmt: skip
+    """mission._robust_choice over trials [0, 1] under `conditions`: (chosen, fractions, hold,
+    progress lines)."""
+    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: conditions)
+    config = mission.MissionConfig(robust=robust.RobustConfig(trials=len(conditions.offset)),
+                                   robust_candidates=robust_candidates)  # fmt: skip
+    lines = []
+    chosen, fractions, hold = mission._robust_choice(
+        [0, 1], trials, gains, list(labels), refs, STEPS, START, WORLD, 0, config, {},
+        lines.append,
+    )  # fmt: skip
+    return chosen, fractions, hold, lines
+
+
 def test_a_candidate_that_collides_under_one_gust_is_rejected(monkeypatch):
     # Candidate 0 (index 0 of the references: the goal the hover is tried at) flies away from the
     # wall; candidate 1, faster, ends 0.06 m from it.
     far, near = _line(START, [1.0, -0.5, 1.0]), _line(START, [1.0, 1.29, 1.0])
     refs = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), far, near)
-    n = 4
-    trials = _gusty(n)
-    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: trials)
-    config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=1)
-    gains = ro.stack_gains([control.Gains.tuned()])
-    lines = []
-    chosen, fractions, hold = mission._robust_choice(
-        [0, 1], [_trial(1, 2.0), _trial(0, 3.0)], gains, ["given"], refs, STEPS, START, WORLD, 0,
-        config, {}, lines.append,
-    )  # fmt: skip
+    trials, gusty = [_trial(1, 2.0), _trial(0, 3.0)], _gusty(4)
+    chosen, fractions, hold, lines = _choose(monkeypatch, refs, trials, gusty, 1)
     assert fractions == {0: 0.75, 1: 1.0} and chosen == 1 and hold == {"given": 1.0}
     assert "kept 3.00 s, 100% safe" in lines[-1]
     # The gust alone makes the difference: with four calm trials the near candidate passes.
-    calm = robust.Trials(offset=trials.offset, params=trials.params,
-                         wind=jnp.zeros_like(trials.wind))  # fmt: skip
-    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: calm)
-    chosen, fractions, _ = mission._robust_choice(
-        [0, 1], [_trial(1, 2.0), _trial(0, 3.0)], gains, ["given"], refs, STEPS, START, WORLD, 0,
-        config, {}, lines.append,
-    )  # fmt: skip
+    calm = dataclasses.replace(gusty, wind=jnp.zeros_like(gusty.wind))
+    chosen, fractions, _, _ = _choose(monkeypatch, refs, trials, calm, 1)
     assert chosen == 0 and fractions == {0: 1.0}
+    # Two gain sets re-flown one candidate at a time: the goal's hover is tried with each.
+    two = ro.stack_gains([control.Gains.tuned(), control.Gains.report()])
+    _, _, hold, _ = _choose(monkeypatch, refs, trials, calm, 1, two, ("given", "report"))
+    assert hold == {"given": 1.0, "report": 1.0}
 
 
 def test_a_goal_that_cannot_be_held_is_judged_until_the_flight_settles(monkeypatch):
@@ -94,20 +106,15 @@ def test_a_goal_that_cannot_be_held_is_judged_until_the_flight_settles(monkeypat
     refs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), near)
     n = 4
     trials = _gusty(n)
-    monkeypatch.setattr(robust, "draw_trials", lambda key, config, steps, dt: trials)
-    config = mission.MissionConfig(robust=robust.RobustConfig(trials=n), robust_candidates=2)
-    gains = ro.stack_gains([control.Gains.tuned()])
-    lines = []
-    chosen, fractions, hold = mission._robust_choice(
-        [0, 1], [_trial(0, 2.0), _trial(1, 2.5)], gains, ["given"], refs, STEPS, START, WORLD, 0,
-        config, {}, lines.append,
-    )  # fmt: skip
+    chosen, fractions, hold, lines = _choose(
+        monkeypatch, refs, [_trial(0, 2.0), _trial(1, 2.5)], trials, 2
+    )
     assert hold == {"given": 0.75}
     assert any("cannot be held" in line and "1/4 trials" in line for line in lines)
     # The gusty re-flight touches the wall while it arrives, before it settles: still unsafe
     # (the settling is judged, only the hover after it is not). Checked independently below.
     fly = jax.jit(robust.make_trials_evaluator(ro.RolloutConfig(steps=STEPS, goal_tolerance=0.25)))
-    both = jax.tree_util.tree_map(lambda x: x[np.array([0, 0])], gains)
+    both = jax.tree_util.tree_map(lambda x: x[np.array([0, 0])], GAINS)
     m = jax.device_get(fly(both, refs, jnp.asarray(START), trials, WORLD))
     settle, hit = float(m.settle_time[0, n - 1]), float(m.collision_time[0, n - 1])
     assert hit < settle < np.inf
