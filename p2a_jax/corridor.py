@@ -49,7 +49,9 @@ class WidenConfig:
         against the clearance penalty (sum of squared shortfalls / target^2).
       levels: rungs of the clearance ladder from `floor` to `target`.
       slack: m, how far beyond `target` the band aims: a chord between two of its points cuts
-        the square corner of a grown box by up to about half the spacing.
+        the square corner of a grown box, and the descent stops short of the penalty's zero
+        (on slalom's walls, with these defaults the ladder reached a 0.4 m target; with slack
+        0.1 m and step_size 0.004 it stopped at 0.31 m).
     """
 
     spacing: float = 0.2

@@ -2,13 +2,15 @@
 verify.
 
     load -> inflate (robot cuboid + margin) -> K RRT* planners + shortening
-         -> candidates: the shortest distinct paths, each refined (certified collision-free) and
+         -> candidates: the shortest distinct paths (widened within their corridor when the
+            margin had to be lowered: corridor.py), each refined (certified collision-free) and
             timed for several speed limits by optimisation (time_allocation; timing "optimal"),
             or the shortest path at the report's proportional timing stretched to each speed
             ("report")
          -> fly every candidate with every gain set at once (vmap) -> the fastest that reaches
             the goal collision-free with the safety clearance and a bounded tracking error
-         -> re-fly it under randomised conditions (robust.py); keep the first that is safe in all
+         -> re-fly it under randomised conditions (robust.py; at a goal that cannot be held in the
+            gusts, each re-flight judged until it settles there); keep the first safe in all
          -> fly it (full log) -> verify the flown robot cuboid with the exact segment test
 
 `fly` is host-level (it validates, raises, times compilation apart from running and retries with a
@@ -749,8 +751,8 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
     randomised conditions are all safe (robust.judged_fraction), checked config.robust_candidates
     at a time (one vmapped call each); when none is, the one with the largest safe fraction
     (fastest among equals). Returns (index, {trial index: safe fraction} of every trial re-flown,
-    {gain label: the share of hovers at the goal that stayed clear}); ({}, {}) with the check
-    off."""
+    {gain label: the share of hovers at the goal that stayed clear}); (order[0], {}, {}) with
+    the check off."""
     rc = config.robust
     if rc.trials == 0:
         return order[0], {}, {}
