@@ -25,7 +25,6 @@ space without margin (world.inflate(world)).
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -139,7 +138,6 @@ def _band_energy(points, fixed, count, cspace: World, target, config: WidenConfi
     return config.stiffness * elastic + penalty
 
 
-@functools.partial(jax.jit, static_argnames="config")
 def _widen_band(points, count, near: World, cspace: World, floor, target, config: WidenConfig):
     """(M, 3) band with `count` used points -> (shortened Path, level): see the module doc. The
     descent sees the blocks `near` the band; the exact tests (ladder, shortcut) all of `cspace`."""
@@ -171,6 +169,13 @@ def _widen_band(points, count, near: World, cspace: World, floor, target, config
     return taut, level
 
 
+#: `_widen_band` over a leading (P,) axis of bands (the same worlds and levels for all).
+_widen_bands = jax.jit(
+    jax.vmap(_widen_band, in_axes=(0, 0, None, None, None, None, None)),
+    static_argnames="config",
+)
+
+
 def widen(paths, cspace: World, floor: float, target: float,
           config: WidenConfig = WidenConfig()) -> list[Widened]:  # fmt: skip
     """Each path moved within its corridor towards `target` m of clearance (host side).
@@ -193,19 +198,21 @@ def widen(paths, cspace: World, floor: float, target: float,
     capacity = pow2_bucket(max(len(d) for d in dense), 64)
     # A point moves about `target` from its path at most (the penalty stops pushing there): the
     # blocks farther than that again cannot pull on the band.
-    reach = 2.0 * target + config.spacing
+    near = _nearby(cspace, np.concatenate(dense), 2.0 * target + config.spacing)
+    # One batch for all paths, padded to a power of two by repeating the last (few shapes).
+    bands = dense + [dense[-1]] * (pow2_bucket(len(dense)) - len(dense))
+    points = np.stack([np.concatenate([d, np.repeat(d[-1:], capacity - len(d), axis=0)])
+                       for d in bands])  # fmt: skip
     cspace = World(boundary=cspace.boundary, blocks=cspace.blocks, colors=cspace.colors)
+    taut, levels = jax.device_get(_widen_bands(
+        jnp.asarray(points, jnp.float32), jnp.asarray([len(d) for d in bands], jnp.int32), near,
+        cspace, jnp.float32(floor), jnp.float32(target), config,
+    ))  # fmt: skip
     out = []
-    for path, d in zip(paths, dense, strict=True):
-        near = _nearby(cspace, d, reach)
-        points = np.concatenate([d, np.repeat(d[-1:], capacity - len(d), axis=0)])
-        taut, level = jax.device_get(_widen_band(
-            jnp.asarray(points, jnp.float32), jnp.int32(len(d)), near, cspace, jnp.float32(floor),
-            jnp.float32(target), config,
-        ))  # fmt: skip
-        level = float(level)
+    for k, path in enumerate(paths):
+        level = float(levels[k])
         if level > floor:
-            kept = np.asarray(taut.points[: int(taut.count)], np.float64)
+            kept = np.asarray(taut.points[k, : int(taut.count[k])], np.float64)
             kept[0], kept[-1] = path[0], path[-1]  # exactly, not their float32 roundings
             out.append(Widened(path=kept, clearance=level, widened=True))
         else:

@@ -571,7 +571,7 @@ _REST = 1e-3
 
 
 def metrics_accumulator(
-    goal, goal_tolerance: float, dtype=jnp.float32, settle_speed: float = 0.1
+    goal, goal_tolerance: float, dtype=jnp.float32, settle_speed=RolloutConfig.settle_speed
 ) -> Accumulator:
     """The FlightMetrics reduction; its extras are the step times t_k (s).
 
@@ -667,7 +667,7 @@ def metrics(log: FlightLog, reference: Reference, config: RolloutConfig) -> Flig
     scan (the goal is the reference's last sample). Works under jit/vmap."""
     dtype = log.pos.dtype
     acc = metrics_accumulator(reference.pos[-1], config.goal_tolerance, dtype,
-                                  config.settle_speed)
+                              config.settle_speed)  # fmt: skip
 
     def body(sums, x):
         return acc.update(sums, *x), None
