@@ -2,7 +2,7 @@
 once per timing (optimal and the report's), side by side in one run.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
-        [--timings optimal report]
+        [--timings optimal report] [--lead S]
 
 Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
 collision-free, path length, flight time, its ratio to the point-mass reference time, the
@@ -44,6 +44,8 @@ def main(argv=None):
     )
     parser.add_argument("--timings", nargs="+", choices=mission.TIMINGS,
                         default=list(mission.TIMINGS))  # fmt: skip
+    parser.add_argument("--lead", type=float, default=mission.MissionConfig.feedforward_lead,
+                        help="acceleration feed-forward lead, s (0: the course's)")
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -60,7 +62,7 @@ def main(argv=None):
         times = {}
         for timing in args.timings:
             config = mission.MissionConfig(planners=args.planners, iterations=args.iterations,
-                                           timing=timing)  # fmt: skip
+                                           timing=timing, feedforward_lead=args.lead)  # fmt: skip
             t0 = time.perf_counter()
             result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)
             s = result.summary()
@@ -95,8 +97,8 @@ def main(argv=None):
     with io.output_dir(out, args.overwrite, "experiments/fly_all.py") as tmp:
         io.write_json(tmp / "summary.json", {
             "gains": args.gains, "seed": args.seed, "rows": rows,
-            **run_record(args, mission=mission.MissionConfig(planners=args.planners,
-                                                             iterations=args.iterations)),
+            **run_record(args, mission=mission.MissionConfig(
+                planners=args.planners, iterations=args.iterations, feedforward_lead=args.lead)),
         })  # fmt: skip
         io.write_records(tmp / "table.csv", COLUMNS, rows)
     print(f"wrote {out}/table.csv")

@@ -97,6 +97,9 @@ class MissionConfig:
       jerk_per_acceleration: 1/s, an optimal-timing candidate's jerk limit per m/s^2 of its
         acceleration limit (time_allocation.Envelope.j_max), capped at jerk_limit.
       jerk_limit: m/s^3, the largest jerk asked for (the attitude loop's reach).
+      feedforward_lead: s, every flight's acceleration feed-forward is taken this far ahead on its
+        reference (rollout.lead_feedforward): the attitude loop, time constant 0.3 s, realises a
+        commanded acceleration about that much late. 0: the course's feed-forward.
       robust: the randomised re-flights a kept flight must pass (robust.RobustConfig; trials 0
         turns the check off).
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
@@ -126,6 +129,7 @@ class MissionConfig:
     a_max: float = 4.0
     jerk_per_acceleration: float = 1.0
     jerk_limit: float = 6.0
+    feedforward_lead: float = 0.3
     robust: robust.RobustConfig = robust.RobustConfig()
     robust_candidates: int = 8
     safety_clearance: float = 0.03
@@ -267,6 +271,7 @@ class MissionResult:
             "shortest_path_length_m": float(self.plan.cost),
             "reference_time_s": point_mass_time(float(self.plan.cost)),
             "timing": self.config.timing,
+            "feedforward_lead_s": self.config.feedforward_lead,
             "robust_trials": self.config.robust.trials,
             "robust_safe_fraction": self.robust_safe_fraction,
             "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
@@ -404,6 +409,8 @@ def fly(
     speeds = config.timing_speeds if config.timing == "optimal" else config.speeds
     if not speeds or min(speeds) <= 0:
         raise InputError("speeds must be positive")
+    if not (0 <= config.feedforward_lead < 5):
+        raise InputError(f"feed-forward lead {config.feedforward_lead!r} s: give 0 to 5 s")
     if config.candidate_paths < 1 or config.robust_candidates < 1:
         raise InputError("candidate_paths and robust_candidates must be >= 1")
     kind = TRAJECTORIES[config.trajectory]
@@ -508,7 +515,8 @@ def fly(
 
     # --- fly the chosen one with the full log (only as long as it needs), then verify it
     # independently of the in-scan check
-    one, steps = _references([cand.trajectory], config.dt, config.settle_time)
+    one, steps = _references([cand.trajectory], config.dt, config.settle_time,
+                             config.feedforward_lead)
     ref = jax.tree_util.tree_map(lambda x: x[0], one)
     rollout_config = ro.RolloutConfig(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
@@ -653,11 +661,11 @@ def _length(path) -> float:
     return float(np.linalg.norm(np.diff(np.asarray(path, np.float64), axis=0), axis=1).sum())
 
 
-def _references(trajectories, dt: float, settle: float):
+def _references(trajectories, dt: float, settle: float, lead: float):
     """The trajectories sampled at the control period on one time grid (a leading axis), each
     holding its end point (velocity and acceleration zero) once it has ended, at least `settle` s
-    past the longest (the steps rounded up by `step_bucket`). Returns (Reference with a leading
-    (N,) axis, steps)."""
+    past the longest (the steps rounded up by `step_bucket`), the acceleration feed-forward `lead`
+    s ahead (rollout.lead_feedforward). Returns (Reference with a leading (N,) axis, steps)."""
     cap = max(int(t.mask.shape[0]) for t in trajectories)
     cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
     stacked = jax.tree_util.tree_map(
@@ -665,7 +673,8 @@ def _references(trajectories, dt: float, settle: float):
     )
     longest = max(float(t.duration) for t in trajectories)
     steps = step_bucket(int(math.ceil((longest + settle) / dt)))
-    return _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32)), steps
+    refs = _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32))
+    return ro.lead_feedforward(refs, lead, dt), steps
 
 
 def _hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:
@@ -698,7 +707,8 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     """Every candidate with every gain set (`stacked`: rollout.stack_gains of them), nominal
     vehicle, one vmapped call. Returns (a SpeedTrial per flight, candidate-major within each
     gain set (C * G,), the references (C,), steps)."""
-    refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time)
+    refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time,
+                              config.feedforward_lead)
     n, g = len(cands), len(gain_sets)
     budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
     gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), stacked)

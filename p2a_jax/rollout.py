@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -94,6 +95,33 @@ def make_reference(pos, vel=None, acc=None, yaw=None) -> Reference:
         if yaw is None
         else jnp.asarray(yaw, jnp.float32),
     )
+
+
+def lead_feedforward(reference: Reference, lead: float, dt: float) -> Reference:
+    """The reference with its acceleration feed-forward taken `lead` s ahead (round(lead / dt)
+    samples; the last sample held), position, velocity and yaw unchanged.
+
+    The cascade turns an acceleration command into thrust direction through the attitude loop, a
+    first-order lag of time constant control.InnerLoopParams.att_tau (0.3 s): a command that
+    changes at a steady rate is realised that much late, and the position loop sees the turn as
+    error only afterwards. Commanding each acceleration `att_tau` early lets the vehicle's own
+    acceleration meet the reference's (on map3's fastest candidates the nominal flight's largest
+    error drops from 0.50 to 0.14 m; docs/timing.md). What is tracked, and what every error is
+    measured against, stays the reference's own position and velocity.
+
+    Args:
+      reference: samples on the second-to-last axis ((..., T, 3) leaves), `dt` s apart.
+      lead: s, >= 0 (0: the course's feed-forward, the reference unchanged).
+      dt: s, the sample spacing.
+    """
+    if not (lead >= 0 and math.isfinite(lead)):
+        raise InputError(f"feed-forward lead {lead!r} s: give a finite lead >= 0 s")
+    k = int(round(lead / dt))
+    if k == 0:
+        return reference
+    acc = reference.acc
+    held = jnp.repeat(acc[..., -1:, :], min(k, acc.shape[-2]), axis=-2)
+    return dataclasses.replace(reference, acc=jnp.concatenate([acc[..., k:, :], held], axis=-2))
 
 
 def reference_from_course(course, dt: float = 0.01) -> Reference:

@@ -32,7 +32,7 @@ SUMMARY_KEYS = {
     "map", "start", "goal", "seed", "success", "collision_free", "reached_goal", "path_length_m",
     "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "gains", "reference_time_s", "timing",
-    "robust_trials", "robust_safe_fraction", "goal_hold_safe_fraction",
+    "robust_trials", "robust_safe_fraction", "goal_hold_safe_fraction", "feedforward_lead_s",
 }  # fmt: skip
 
 
@@ -84,6 +84,7 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert summary["min_clearance_m"] > 0
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
     assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
+    assert summary["feedforward_lead_s"] == mission.MissionConfig.feedforward_lead == 0.3
     assert summary["goal_hold_safe_fraction"] == 1.0  # the goal is far from every block
     assert summary["config"]["planners"] == 2 and summary["config"]["iterations"] == 400
     versions = summary["versions"]
@@ -256,3 +257,25 @@ def test_host_padding_matches_pad_trajectory():
     leaves = jax.tree_util.tree_leaves
     for a, b in zip(leaves(host), leaves(device), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+
+def test_flown_references_command_each_acceleration_the_lead_early():
+    """The references every flight gets: the spline's own position and velocity, its acceleration
+    `lead` s later (spline.evaluate at t + lead), zero once that is past the end."""
+    from p2a_jax import spline
+
+    wp = np.array([[0, 0, 1], [1, 0.5, 1.2], [2, 0, 1.0], [3, 1, 1.5]], np.float32)
+    traj = spline.cubic(wp, np.float32([1.0, 1.5, 0.8]))
+    dt, lead = 0.01, 0.3
+    refs, steps = mission._references([traj], dt, 1.0, lead)
+    t = dt * np.arange(steps, dtype=np.float32)
+    pos, vel, _, _ = spline.evaluate(traj, t)
+    _, _, ahead, _ = spline.evaluate(traj, t + lead)
+    moving = t <= float(traj.duration)
+    np.testing.assert_allclose(refs.pos[0], pos, atol=1e-5)
+    np.testing.assert_allclose(refs.vel[0][moving], np.asarray(vel)[moving], atol=1e-5)
+    within = t + lead <= float(traj.duration) - dt  # one sample of rounding at the end
+    np.testing.assert_allclose(refs.acc[0][within], np.asarray(ahead)[within], atol=1e-4)
+    np.testing.assert_array_equal(refs.acc[0][t + lead > float(traj.duration) + dt], 0.0)
+    plain, _ = mission._references([traj], dt, 1.0, 0.0)
+    assert np.abs(np.asarray(plain.acc) - np.asarray(refs.acc)).max() > 0.1

@@ -62,6 +62,47 @@ def _gains(**overrides):
 # ----------------------------------------------------------------------------- reference
 
 
+def test_lead_feedforward_shifts_the_acceleration_and_nothing_else():
+    rng = np.random.default_rng(3)
+    ref = ro.Reference(*(jnp.asarray(rng.normal(size=(2, 50, 3)), jnp.float32) for _ in range(3)),
+                       yaw=jnp.asarray(rng.normal(size=(2, 50)), jnp.float32))  # fmt: skip
+    led = ro.lead_feedforward(ref, 0.07, 0.01)  # 7 samples ahead
+    np.testing.assert_array_equal(led.acc[:, :43], ref.acc[:, 7:])
+    np.testing.assert_array_equal(led.acc[:, 43:], np.repeat(ref.acc[:, -1:], 7, axis=1))
+    for name in ("pos", "vel", "yaw"):
+        assert getattr(led, name) is getattr(ref, name)
+    assert ro.lead_feedforward(ref, 0.0, 0.01) is ref
+    whole = ro.lead_feedforward(ref, 1.0, 0.01)  # past the end: the last sample throughout
+    np.testing.assert_array_equal(whole.acc, np.repeat(ref.acc[:, -1:], 50, axis=1))
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(InputError, match="lead"):
+            ro.lead_feedforward(ref, bad, 0.01)
+
+
+def test_leading_the_feedforward_by_the_attitude_lag_cuts_the_lag_error():
+    """A steady sinusoid in x (2 rad/s, 2.5 m/s^2): the attitude loop's lag (time constant 0.3 s)
+    is most of the tracking error; the feed-forward taken att_tau ahead removes most of it, and
+    att_tau does better than half or one and a half times it."""
+    steps, w, a = 400, 2.0, 2.5
+    t = DT * np.arange(steps)
+    amp, z = a / w**2, np.zeros_like(t)
+    pos = np.stack([amp * np.sin(w * t), z, z + 1.0], axis=1)
+    vel = np.stack([amp * w * np.cos(w * t), z, z], axis=1)
+    ref = ro.make_reference(pos, vel, np.stack([-a * np.sin(w * t), z, z], axis=1))
+    start = dataclasses.replace(quad.rest_state(pos[0]), vel=jnp.asarray(vel[0], jnp.float32))
+    simulate = jax.jit(ro.make_rollout(ro.RolloutConfig(steps=steps)))
+    tau = float(control.InnerLoopParams.course().att_tau)
+
+    def steady_rmse(lead):  # the second half: past the start's transient
+        log = simulate(_gains(), ro.lead_feedforward(ref, lead, DT), start, PARAMS, BIG, NO_WIND)
+        err = np.linalg.norm(np.asarray(log.pos) - pos, axis=1)[steps // 2 :]
+        return float(np.sqrt(np.mean(err**2)))
+
+    course, led = steady_rmse(0.0), steady_rmse(tau)
+    assert led < 0.4 * course
+    assert led < steady_rmse(0.5 * tau) and led < steady_rmse(1.5 * tau)
+
+
 def test_reference_from_course_is_exact_for_cubics():
     h = 0.05
     t = h * np.arange(21)

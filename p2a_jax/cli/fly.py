@@ -14,6 +14,7 @@ from p2a_jax.cli.common import (
     add_problem_options,
     add_time_budget_option,
     figure,
+    float_in,
     fmt_point,
     int_at_least,
     non_negative,
@@ -42,7 +43,7 @@ def run(args) -> int:
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory, timing=args.timing,
-        time_budget_s=args.time_budget or None,
+        time_budget_s=args.time_budget or None, feedforward_lead=args.lead,
     )  # fmt: skip
     say(
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
@@ -144,6 +145,11 @@ def add(sub) -> None:
         help="optimal: segment times optimised within the vehicle's envelope, several "
         "paths and the report's gains as candidates too; report: the report's proportional "
         "times on the shortest path, stretched uniformly to each speed",
+    )  # fmt: skip
+    p.add_argument(
+        "--lead", type=float_in(0.0, 5.0), default=mission.MissionConfig.feedforward_lead,
+        metavar="S", help="acceleration feed-forward taken this far ahead on the reference, s "
+        "(the attitude loop realises it about 0.3 s late); 0: the course's feed-forward",
     )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(

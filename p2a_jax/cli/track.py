@@ -37,7 +37,8 @@ def run(args) -> int:
         what=f"--dt {args.dt:g} on the {course.duration:g} s reference",
     )  # fmt: skip
     gains = io.resolve_gains(args.gains)
-    reference = ro.reference_from_course(course, dt=args.dt)
+    reference = ro.lead_feedforward(ro.reference_from_course(course, dt=args.dt), args.lead,
+                                    args.dt)
     config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
     offset = np.asarray(args.start_offset, np.float32)
     init = quad.rest_state(np.asarray(reference.pos[0]) + offset)
@@ -81,6 +82,7 @@ def run(args) -> int:
         "start_offset_m": offset.tolist(),
         "mass_scale": args.mass_scale,
         "gust_mean_n": list(args.gust),
+        "feedforward_lead_s": args.lead,
         "seed": args.seed,
         "gains": gains.to_dict(),
         "gains_source": args.gains,
@@ -142,6 +144,11 @@ def add(sub) -> None:
         metavar=("FX", "FY", "FZ"),
         help="mean wind force, N, world frame, with tuning's gusts on top (0.02 N, 1 s); "
         "0 0 0: none",
+    )  # fmt: skip
+    p.add_argument(
+        "--lead", type=float_in(0.0, 5.0), default=0.0, metavar="S",
+        help="acceleration feed-forward taken this far ahead on the reference, s (0: the "
+        "course's, as tuning flies; p2a fly uses 0.3)",
     )  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts")
     add_figure_options(p)
