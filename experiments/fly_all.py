@@ -2,15 +2,15 @@
 once per timing (optimal and the report's), side by side in one run.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
-        [--timings optimal report] [--lead S]
+        [--timings optimal report] [--leads S ...]
 
 Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
 collision-free, path length, flight time, its ratio to the point-mass reference time, the
 speed-up over the report's timing, tracking RMSE, largest error, least clearance, the robust
 re-flights' safe fraction, the share of hovers at the goal that stay clear in the gusts (below
-1: the re-flights were judged until they settled there), the chosen speed limit, path and gains,
-wall time) and prints the table. The persistent compilation cache is on, as in the CLI (wall_s
-includes whatever compiling the cache does not cover).
+1: the re-flights were judged until they settled there), the chosen speed limit, path, gains and
+feed-forward lead, wall time) and prints the table. The persistent compilation cache is on, as in
+the CLI (wall_s includes whatever compiling the cache does not cover).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ COLUMNS = (
     "flight_time_s", "time_ratio", "speedup_over_report", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "goal_hold_safe_fraction",
     "speed_limit_mps",
-    "candidate_path", "gains_flown", "wall_s",
+    "candidate_path", "gains_flown", "feedforward_lead_s", "wall_s",
 )  # fmt: skip
 
 
@@ -44,8 +44,9 @@ def main(argv=None):
     )
     parser.add_argument("--timings", nargs="+", choices=mission.TIMINGS,
                         default=list(mission.TIMINGS))  # fmt: skip
-    parser.add_argument("--lead", type=float, default=mission.MissionConfig.feedforward_lead,
-                        help="acceleration feed-forward lead, s (0: the course's)")
+    parser.add_argument("--leads", type=float, nargs="+",
+                        default=list(mission.MissionConfig.feedforward_leads),
+                        help="acceleration feed-forward leads, s (0: the course's)")
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -62,7 +63,8 @@ def main(argv=None):
         times = {}
         for timing in args.timings:
             config = mission.MissionConfig(planners=args.planners, iterations=args.iterations,
-                                           timing=timing, feedforward_lead=args.lead)  # fmt: skip
+                                           timing=timing,
+                                           feedforward_leads=tuple(args.leads))  # fmt: skip
             t0 = time.perf_counter()
             result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)
             s = result.summary()
@@ -85,7 +87,8 @@ def main(argv=None):
                 f"robust {row['robust_safe_fraction']:.2f}  goal hold "
                 f"{row['goal_hold_safe_fraction'] or float('nan'):.2f}  "
                 f"v {row['speed_limit_mps']:g} m/s "
-                f"path {row['candidate_path']} {row['gains_flown']} ({row['wall_s']:.0f} s)",
+                f"path {row['candidate_path']} {row['gains_flown']} lead "
+                f"{row['feedforward_lead_s']:g} s ({row['wall_s']:.0f} s)",
                 flush=True,
             )  # fmt: skip
     for timing in args.timings:
@@ -98,7 +101,8 @@ def main(argv=None):
         io.write_json(tmp / "summary.json", {
             "gains": args.gains, "seed": args.seed, "rows": rows,
             **run_record(args, mission=mission.MissionConfig(
-                planners=args.planners, iterations=args.iterations, feedforward_lead=args.lead)),
+                planners=args.planners, iterations=args.iterations,
+                feedforward_leads=tuple(args.leads))),
         })  # fmt: skip
         io.write_records(tmp / "table.csv", COLUMNS, rows)
     print(f"wrote {out}/table.csv")

@@ -95,11 +95,17 @@ class MissionConfig:
         min(a_max, 1.5 v / s) so faster candidates may also brake and turn harder (the velocity
         loop clamps at 5 m/s^2).
       jerk_per_acceleration: 1/s, an optimal-timing candidate's jerk limit per m/s^2 of its
-        acceleration limit (time_allocation.Envelope.j_max), capped at jerk_limit.
-      jerk_limit: m/s^3, the largest jerk asked for (the attitude loop's reach).
-      feedforward_lead: s, every flight's acceleration feed-forward is taken this far ahead on its
-        reference (rollout.lead_feedforward): the attitude loop, time constant 0.3 s, realises a
-        commanded acceleration about that much late. 0: the course's feed-forward.
+        acceleration limit (time_allocation.Envelope.j_max), capped at jerk_limit: 2 lets a
+        turn reverse its acceleration in about a second.
+      jerk_limit: m/s^3, the largest jerk asked for: the thrust direction then turns at about
+        jerk / g = 0.8 rad/s, half the body-rate clamp (the rest is the feedback's), its lag
+        taken up by the feed-forward lead.
+      feedforward_leads: s, the acceleration feed-forwards every candidate is flown with (a
+        candidate axis, like the gain sets): each lead takes the reference's acceleration that far
+        ahead (rollout.lead_feedforward; the attitude loop, time constant 0.3 s, realises a
+        commanded acceleration about that much late), 0 is the course's feed-forward. The lead
+        flies the fast curves closer (map3's fastest: 0.14 m against 0.50 m); at a goal 5 cm from
+        a wall (map2) the course's feed-forward passes the randomised re-flights sooner.
       robust: the randomised re-flights a kept flight must pass (robust.RobustConfig; trials 0
         turns the check off).
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
@@ -127,9 +133,9 @@ class MissionConfig:
     candidate_paths: int = 4
     report_gains: bool = True
     a_max: float = 4.0
-    jerk_per_acceleration: float = 1.0
-    jerk_limit: float = 6.0
-    feedforward_lead: float = 0.3
+    jerk_per_acceleration: float = 2.0
+    jerk_limit: float = 8.0
+    feedforward_leads: tuple[float, ...] = (0.3, 0.0)
     robust: robust.RobustConfig = robust.RobustConfig()
     robust_candidates: int = 8
     safety_clearance: float = 0.03
@@ -152,6 +158,8 @@ class Candidate:
       a_max: m/s^2, the acceleration limit it was timed for.
       blend: optimal timing: 1 as optimised, lower where it was blended toward the report's
         timing to pass the collision certificate, 0 for the report's timing.
+      lead: s, the acceleration feed-forward's lead it is flown with (MissionConfig
+        .feedforward_leads).
     """
 
     trajectory: spline.Trajectory
@@ -161,12 +169,14 @@ class Candidate:
     v_max: float
     a_max: float
     blend: float
+    lead: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
 class SpeedTrial:
     """One candidate flown with one gain set in the batch. Times in s, distances in m; candidate
-    indexes MissionResult.candidates, gains is "given" (fly's gains) or "report"."""
+    indexes MissionResult.candidates, gains is "given" (fly's gains) or "report", lead (s) is the
+    candidate's acceleration feed-forward lead."""
 
     v_max: float
     duration_s: float
@@ -182,6 +192,7 @@ class SpeedTrial:
     gains: str = "given"
     path: int = 0
     a_max: float = 0.0
+    lead: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,7 +282,7 @@ class MissionResult:
             "shortest_path_length_m": float(self.plan.cost),
             "reference_time_s": point_mass_time(float(self.plan.cost)),
             "timing": self.config.timing,
-            "feedforward_lead_s": self.config.feedforward_lead,
+            "feedforward_lead_s": trial.lead,
             "robust_trials": self.config.robust.trials,
             "robust_safe_fraction": self.robust_safe_fraction,
             "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
@@ -409,8 +420,11 @@ def fly(
     speeds = config.timing_speeds if config.timing == "optimal" else config.speeds
     if not speeds or min(speeds) <= 0:
         raise InputError("speeds must be positive")
-    if not (0 <= config.feedforward_lead < 5):
-        raise InputError(f"feed-forward lead {config.feedforward_lead!r} s: give 0 to 5 s")
+    leads = tuple(dict.fromkeys(float(x) for x in config.feedforward_leads))
+    if not leads or not all(0 <= x <= 5 for x in leads):
+        raise InputError(
+            f"feed-forward leads {config.feedforward_leads!r} s: give one or more leads, 0 to 5 s"
+        )
     if config.candidate_paths < 1 or config.robust_candidates < 1:
         raise InputError("candidate_paths and robust_candidates must be >= 1")
     kind = TRAJECTORIES[config.trajectory]
@@ -486,6 +500,7 @@ def fly(
     else:
         cands = _report_candidates(plan, world, margin, config, kind, progress)
     timings["timing"] = time.perf_counter() - t0
+    cands = [dataclasses.replace(c, lead=lead) for lead in leads for c in cands]
 
     # --- fly every candidate with every gain set at once; keep the fastest safe, robust one
     flown_in = flight_world(world)
@@ -505,18 +520,21 @@ def fly(
             f"{config.max_tracking_error:g} m tracking error; try slower speeds, a larger "
             "--margin or other gains"
         )
+    # A speed limit the timing never reached gives the same trajectory as a lower one: re-fly
+    # each distinct flight once, so every robust batch holds as many different candidates.
+    twin = _first_twins(order, trials, cands)
     chosen, fractions, hold = _robust_choice(
-        order, trials, stacked, [label for label, _ in gain_sets], refs, steps, start, flown_in,
-        seed, config, timings, progress,
+        [i for i in order if twin[i] == i], trials, stacked, [label for label, _ in gain_sets],
+        refs, steps, start, flown_in, seed, config, timings, progress,
     )  # fmt: skip
+    fractions.update({i: fractions[t] for i, t in twin.items() if t != i and t in fractions})
     trial = trials[chosen]
     cand = cands[trial.candidate]
     flown_gains = dict(gain_sets)[trial.gains]
 
     # --- fly the chosen one with the full log (only as long as it needs), then verify it
     # independently of the in-scan check
-    one, steps = _references([cand.trajectory], config.dt, config.settle_time,
-                             config.feedforward_lead)
+    one, steps = _references([cand], config.dt, config.settle_time)
     ref = jax.tree_util.tree_map(lambda x: x[0], one)
     rollout_config = ro.RolloutConfig(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
@@ -661,11 +679,13 @@ def _length(path) -> float:
     return float(np.linalg.norm(np.diff(np.asarray(path, np.float64), axis=0), axis=1).sum())
 
 
-def _references(trajectories, dt: float, settle: float, lead: float):
-    """The trajectories sampled at the control period on one time grid (a leading axis), each
-    holding its end point (velocity and acceleration zero) once it has ended, at least `settle` s
-    past the longest (the steps rounded up by `step_bucket`), the acceleration feed-forward `lead`
-    s ahead (rollout.lead_feedforward). Returns (Reference with a leading (N,) axis, steps)."""
+def _references(cands, dt: float, settle: float):
+    """The candidates' trajectories sampled at the control period on one time grid (a leading
+    axis), each holding its end point (velocity and acceleration zero) once it has ended, at least
+    `settle` s past the longest (the steps rounded up by `step_bucket`), each one's acceleration
+    feed-forward its `lead` s ahead (rollout.lead_feedforward). Returns (Reference with a leading
+    (N,) axis, steps)."""
+    trajectories = [c.trajectory for c in cands]
     cap = max(int(t.mask.shape[0]) for t in trajectories)
     cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
     stacked = jax.tree_util.tree_map(
@@ -674,7 +694,12 @@ def _references(trajectories, dt: float, settle: float, lead: float):
     longest = max(float(t.duration) for t in trajectories)
     steps = step_bucket(int(math.ceil((longest + settle) / dt)))
     refs = _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32))
-    return ro.lead_feedforward(refs, lead, dt), steps
+    leads = np.asarray([c.lead for c in cands])
+    acc = refs.acc
+    for lead in set(leads.tolist()) - {0.0}:
+        led = ro.lead_feedforward(refs, lead, dt).acc
+        acc = jnp.where(jnp.asarray(leads == lead)[:, None, None], led, acc)
+    return dataclasses.replace(refs, acc=acc), steps
 
 
 def _hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:
@@ -702,13 +727,23 @@ def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
     return jax.vmap(sample)(stacked)
 
 
+def _first_twins(order, trials, cands) -> dict[int, int]:
+    """{trial index: the first trial in `order` flying the same gains on the same trajectory}."""
+    first, twin = {}, {}
+    for i in order:
+        t = cands[trials[i].candidate].trajectory
+        key = (trials[i].gains, trials[i].lead, np.asarray(t.coeffs).tobytes(),
+               np.asarray(t.durations).tobytes())
+        twin[i] = first.setdefault(key, i)
+    return twin
+
+
 def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config, timings,
                     progress):  # fmt: skip
     """Every candidate with every gain set (`stacked`: rollout.stack_gains of them), nominal
     vehicle, one vmapped call. Returns (a SpeedTrial per flight, candidate-major within each
     gain set (C * G,), the references (C,), steps)."""
-    refs, steps = _references([c.trajectory for c in cands], config.dt, config.settle_time,
-                              config.feedforward_lead)
+    refs, steps = _references(cands, config.dt, config.settle_time)
     n, g = len(cands), len(gain_sets)
     budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
     gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), stacked)
@@ -718,7 +753,9 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     )
     init = quad.rest_state(jnp.asarray(start, jnp.float32))
     args = (gains, tiled, init, quad.QuadParams.tello(), world, jnp.zeros(3, jnp.float32))
-    progress(f"candidates flying {n} candidates x {g} gain set(s) at once ...")
+    leads = len({c.lead for c in cands})
+    progress(f"candidates flying {n // leads} candidates x {leads} feed-forward(s) x {g} gain "
+             "set(s) at once ...")  # fmt: skip
     evaluate = _candidates_evaluator(rollout_config)
     compiled, compile_s = compile_cached(evaluate, *args, compiler_options=ro.compiler_options(),
                                          label="flight")  # fmt: skip
@@ -742,7 +779,7 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
                 tracking_rmse_m=float(batch.pos_rmse[i]),
                 max_tracking_error_m=float(batch.max_pos_error[i]),
                 goal_time_s=float(batch.goal_time[i]), safe=safe, candidate=i % n,
-                gains=gain_sets[i // n][0], path=c.path, a_max=c.a_max,
+                gains=gain_sets[i // n][0], path=c.path, a_max=c.a_max, lead=c.lead,
             )
         )  # fmt: skip
     safe = [t for t in trials if t.safe]

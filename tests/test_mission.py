@@ -4,6 +4,7 @@ independent re-check of the flown cuboid, and bad problems refused with nothing 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -84,7 +85,9 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert summary["min_clearance_m"] > 0
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
     assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
-    assert summary["feedforward_lead_s"] == mission.MissionConfig.feedforward_lead == 0.3
+    assert summary["feedforward_lead_s"] in mission.MissionConfig.feedforward_leads == (0.3, 0.0)
+    flown = {(t["lead"], t["gains"]) for t in summary["speed_trials"]}
+    assert flown == {(0.3, "given"), (0.0, "given")}  # every candidate with both feed-forwards
     assert summary["goal_hold_safe_fraction"] == 1.0  # the goal is far from every block
     assert summary["config"]["planners"] == 2 and summary["config"]["iterations"] == 400
     versions = summary["versions"]
@@ -127,7 +130,9 @@ def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
     middle (corridor.widen), the flight keeping more than the planned margin."""
     narrow = SMALL_MAP.replace("3.2 2.5 0.6", "3.2 2.5 0.9").replace("1.5 2.2 3.2", "1.5 1.6 3.2")
     lines = []
-    config = mission.MissionConfig(planners=2, iterations=400)
+    # One feed-forward: no candidate passes every randomised trial at this door with the report's
+    # gains, and the fallback (the best fraction, fastest first) may pick another curve with it.
+    config = mission.MissionConfig(planners=2, iterations=400, feedforward_leads=(0.0,))
     result = mission.fly(parse_map(narrow), START, GOAL, seed=1, gains=Gains.report(),
                          config=config, progress=lines.append)  # fmt: skip
     assert result.success and not robot_touches_blocks(np.asarray(result.log.pos), narrow)
@@ -159,8 +164,9 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
     assert report.success and report.summary()["timing"] == "report"
     shapes = {c.trajectory.coeffs.shape for c in report.candidates}
     assert len(shapes) == 1 and {c.path for c in report.candidates} == {0}
-    d = [float(c.trajectory.duration) for c in report.candidates]
+    d = [float(c.trajectory.duration) for c in report.candidates if c.lead == 0.3]
     assert d == sorted(d, reverse=True)  # faster speed limits, shorter flights
+    assert d == [float(c.trajectory.duration) for c in report.candidates if c.lead == 0.0]
     optimal = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(),
                           config=mission.MissionConfig(planners=2, iterations=400))  # fmt: skip
     assert optimal.success
@@ -267,7 +273,10 @@ def test_flown_references_command_each_acceleration_the_lead_early():
     wp = np.array([[0, 0, 1], [1, 0.5, 1.2], [2, 0, 1.0], [3, 1, 1.5]], np.float32)
     traj = spline.cubic(wp, np.float32([1.0, 1.5, 0.8]))
     dt, lead = 0.01, 0.3
-    refs, steps = mission._references([traj], dt, 1.0, lead)
+    cand = mission.Candidate(trajectory=traj, waypoints=wp, path=0, path_length_m=4.0, v_max=2.0,
+                             a_max=2.0, blend=1.0)  # fmt: skip
+    refs, steps = mission._references([cand.__class__(**{**cand.__dict__, "lead": lead}), cand],
+                                      dt, 1.0)  # fmt: skip
     t = dt * np.arange(steps, dtype=np.float32)
     pos, vel, _, _ = spline.evaluate(traj, t)
     _, _, ahead, _ = spline.evaluate(traj, t + lead)
@@ -277,5 +286,30 @@ def test_flown_references_command_each_acceleration_the_lead_early():
     within = t + lead <= float(traj.duration) - dt  # one sample of rounding at the end
     np.testing.assert_allclose(refs.acc[0][within], np.asarray(ahead)[within], atol=1e-4)
     np.testing.assert_array_equal(refs.acc[0][t + lead > float(traj.duration) + dt], 0.0)
-    plain, _ = mission._references([traj], dt, 1.0, 0.0)
-    assert np.abs(np.asarray(plain.acc) - np.asarray(refs.acc)).max() > 0.1
+    _, _, acc, _ = spline.evaluate(traj, t)  # the second candidate: the course's feed-forward
+    np.testing.assert_allclose(refs.acc[1][moving], np.asarray(acc)[moving], atol=1e-5)
+    assert np.abs(np.asarray(refs.acc[1]) - np.asarray(refs.acc[0])).max() > 0.1
+
+
+def test_robust_re_flights_skip_twins_of_an_earlier_flight():
+    """Trials flying the same gains on the same trajectory (a speed limit the timing never
+    reached) map to the first of them in the order; other gains or another timing do not."""
+    from p2a_jax import spline
+
+    wp = np.array([[0, 0, 1], [1, 0.5, 1.2], [2, 0, 1.0]], np.float32)
+    same = spline.cubic(wp, np.float32([1.0, 1.5]))
+    other = spline.cubic(wp, np.float32([1.0, 1.4]))
+    cands = [mission.Candidate(trajectory=t, waypoints=wp, path=0, path_length_m=2.3, v_max=v,
+                               a_max=2.0, blend=1.0)
+             for t, v in ((same, 3.0), (same, 4.0), (other, 5.0))]  # fmt: skip
+
+    def trial(c, gains):
+        return mission.SpeedTrial(v_max=cands[c].v_max, duration_s=2.5, reached_goal=True,
+                                  collided=False, diverged=False, min_clearance_m=0.2,
+                                  tracking_rmse_m=0.01, max_tracking_error_m=0.02,
+                                  goal_time_s=2.5, safe=True, candidate=c, gains=gains)  # fmt: skip
+
+    trials = [trial(0, "given"), trial(1, "given"), trial(2, "given"), trial(1, "report")]
+    assert mission._first_twins([1, 0, 2, 3], trials, cands) == {1: 1, 0: 1, 2: 2, 3: 3}
+    led = dataclasses.replace(trials[1], lead=0.3)  # another feed-forward: another flight
+    assert mission._first_twins([0, 1, 2], [trials[0], trials[1], led], cands) == {0: 0, 1: 0, 2: 2}

@@ -43,7 +43,7 @@ def run(args) -> int:
     config = mission.MissionConfig(
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory, timing=args.timing,
-        time_budget_s=args.time_budget or None, feedforward_lead=args.lead,
+        time_budget_s=args.time_budget or None, feedforward_leads=tuple(args.lead),
     )  # fmt: skip
     say(
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
@@ -147,9 +147,10 @@ def add(sub) -> None:
         "times on the shortest path, stretched uniformly to each speed",
     )  # fmt: skip
     p.add_argument(
-        "--lead", type=float_in(0.0, 5.0), default=mission.MissionConfig.feedforward_lead,
-        metavar="S", help="acceleration feed-forward taken this far ahead on the reference, s "
-        "(the attitude loop realises it about 0.3 s late); 0: the course's feed-forward",
+        "--lead", type=float_in(0.0, 5.0), nargs="+",
+        default=list(mission.MissionConfig.feedforward_leads), metavar="S",
+        help="acceleration feed-forward leads every candidate is flown with, s (the attitude "
+        "loop realises a command about 0.3 s late); 0: the course's feed-forward",
     )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(
