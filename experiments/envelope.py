@@ -4,6 +4,7 @@ split of the envelope (tuning.envelope: 24 references from hover recoveries to 3
 
     .venv/bin/python experiments/envelope.py [--seeds 0 1 2 3 4] [--out results/envelope]
     .venv/bin/python experiments/envelope.py --no-tune     # the report's gains and the preset only
+    .venv/bin/python experiments/envelope.py --no-tune --lead 0      # the course's feed-forward
 
 Per seed: the envelope's train / validation / test splits are drawn from the seed; `p2a tune`'s
 pipeline (tuning.tune with TuneConfig()'s defaults) tunes on train and selects on validation; the
@@ -15,11 +16,17 @@ diverged and crashed flights, and of those the ones whose twin flight (same refe
 conditions) the report's gains survive; and the hover-recovery radius (14 directions). The
 Pareto front of accuracy against recovery radius comes from seed 0's refinement candidates (their
 integral gains scaled), the shipped preset marked.
+
+Every method flies with the acceleration feed-forward --lead s ahead (rollout.lead_feedforward;
+default tuning's, 0.3 s, as `p2a fly`'s lead candidates), tuning included; the baseline is the
+report's controller as the report flew it (its gains, the course's feed-forward), and the row
+"report, same lead" the report's gains with the same lead (the gains alone compared).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -30,7 +37,8 @@ from p2a_jax.cli import add_output_options, guarded, run_record
 from p2a_jax.errors import InputError
 from p2a_jax.tuning import envelope
 
-METHODS = ("report", "shipped preset", "gradient", "gradient + refinement", "random search")
+METHODS = ("report", "report, same lead", "shipped preset", "gradient", "gradient + refinement",
+           "random search")
 PARETO_TITLE = "the shipped preset with its integral gains scaled (seed 0's test split)"
 
 
@@ -71,6 +79,14 @@ def _print_rows(rows: dict) -> None:
               f"{r['recovery_m']:.2f} m", flush=True)  # fmt: skip
 
 
+def _feedforwards(config: tuning.TuneConfig, lead: float):
+    """(config flying the course's feed-forward: the baseline, config flying `lead`)."""
+    def with_lead(s):
+        return dataclasses.replace(config, flight=dataclasses.replace(config.flight,
+                                                                      feedforward_lead=s))
+    return with_lead(0.0), with_lead(lead)
+
+
 def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
     t0 = time.perf_counter()
     splits = ("test",) if args.no_tune else envelope.SPLITS
@@ -82,11 +98,21 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
         (len(test), args.conditions), test.num_samples,
     )  # fmt: skip
     report = control.Gains.report()
-    base = tuning.evaluate_gains(report, test, conds, config.flight, config.objective)
+    course, led = _feedforwards(config, args.lead)
+    base = tuning.evaluate_gains(report, test, conds, course.flight, config.objective)
     base_rmse = base.pos_rmse.mean(axis=1)
+
+    def score_all(gains: dict) -> dict:
+        """Every method with the lead; the report's gains as the report flew them, and with the
+        lead too when there is one."""
+        rows = {"report": _score(report, test, conds, base_rmse, course, base)}
+        if args.lead > 0:
+            rows["report, same lead"] = _score(report, test, conds, base_rmse, led, base)
+        rows.update({n: _score(g, test, conds, base_rmse, led, base) for n, g in gains.items()})
+        return rows
+
     if args.no_tune:
-        gains = {"report": report, "shipped preset": control.Gains.tuned(), **args.gains}
-        rows = {name: _score(g, test, conds, base_rmse, config, base) for name, g in gains.items()}
+        rows = score_all({"shipped preset": control.Gains.tuned(), **args.gains})
         _print_rows(rows)
         return {"seed": seed, "test_names": list(test.names), "test_speeds": list(test.speeds),
                 "rows": rows}  # fmt: skip
@@ -99,12 +125,10 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
         train, init, jax.random.fold_in(jax.random.key(seed), 7), config.flight,
         config.objective, tuning.RandomSearchConfig(budget=flights, conditions=1),
     )  # fmt: skip
-    gains = {
-        "report": report, "shipped preset": control.Gains.tuned(),
-        "gradient": tuned.gradient.gains, "gradient + refinement": tuned.gains,
-        "random search": search.gains,
-    }  # fmt: skip
-    rows = {name: _score(g, test, conds, base_rmse, config, base) for name, g in gains.items()}
+    rows = score_all({
+        "shipped preset": control.Gains.tuned(), "gradient": tuned.gradient.gains,
+        "gradient + refinement": tuned.gains, "random search": search.gains,
+    })  # fmt: skip
     rows["gradient"]["flights"] = flights
     rows["gradient + refinement"]["flights"] = flights + tuned.refined.flights
     rows["random search"]["flights"] = search.rollouts_used
@@ -124,7 +148,9 @@ def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
         jax.random.fold_in(jax.random.key(seed_result["seed"]), 99), config.flight,
         (len(test), args.conditions), test.num_samples,
     )  # fmt: skip
-    base = tuning.evaluate_gains(control.Gains.report(), test, conds).pos_rmse.mean(axis=1)
+    course, led = _feedforwards(config, args.lead)
+    base = tuning.evaluate_gains(control.Gains.report(), test, conds, course.flight,
+                                 config.objective).pos_rmse.mean(axis=1)  # fmt: skip
     shipped = control.Gains.tuned()
     points = []
     for ki in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0):
@@ -133,11 +159,11 @@ def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
         stack = tuning.refine_grid(shipped, refine)[0]
         like = shipped if isinstance(shipped, control.GainSchedule) else None
         g = tuning.gains_from_stack(stack, like)
-        r = _score(g, test, conds, base, config)
+        r = _score(g, test, conds, base, led)
         points.append({"label": f"ki x{ki:g}", "ki_factor": ki,
                        "median_ratio": r["median_ratio"], "recovery_m": r["recovery_m"],
                        "shipped": ki == 1.0})  # fmt: skip
-    r = _score(control.Gains.report(), test, conds, base, config)
+    r = _score(control.Gains.report(), test, conds, base, course)
     points.append({"label": "report", "ki_factor": None, "median_ratio": 1.0,
                    "recovery_m": r["recovery_m"], "shipped": False})  # fmt: skip
     return points
@@ -164,13 +190,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-tune", action="store_true",
                     help="score only the report's gains, the shipped preset and --gains (no "
                     "tuning, no random search, no Pareto front): re-checks gains in minutes")
+    ap.add_argument("--lead", type=float, default=tuning.FlightConfig.feedforward_lead,
+                    metavar="S", help="acceleration feed-forward lead of every method's flights, "
+                    "s (default: tuning's; the baseline keeps the course's; 0: the course's)")
     ap.add_argument("--gains", nargs="+", default=[], metavar="LABEL=FILE",
                     help="with --no-tune: gains files to score too (e.g. a p2a tune gains.json)")
     add_output_options(ap, "results/envelope")
     args = ap.parse_args(argv)
     args.gains = _gains_files(args.gains, args.no_tune)
     io.check_output_dir(args.out, args.overwrite)
-    config = tuning.TuneConfig(optimiser=tuning.OptimiserConfig(steps=args.steps))
+    config = tuning.TuneConfig(
+        flight=tuning.FlightConfig(feedforward_lead=args.lead),
+        optimiser=tuning.OptimiserConfig(steps=args.steps),
+    )
     t0 = time.perf_counter()
     seeds = [run_seed(seed, args, config) for seed in args.seeds]
     table = []

@@ -105,9 +105,9 @@ def test_track_disturbance_options_change_the_flight_as_stated(capsys, tmp_path)
     assert offset["start_offset_m"] == pytest.approx([0.3, -0.2, 0.1])
     assert heavy["mass_scale"] == 1.1 and gusty["gust_mean_n"] == [0.05, 0.0, 0.0]
     assert base["start_offset_m"] == [0, 0, 0] and base["mass_scale"] == 1.0
-    assert base["feedforward_lead_s"] == 0.0
-    led, p4 = fly("led", "--lead", "0.3")  # the line has no acceleration to lead
-    assert led["feedforward_lead_s"] == 0.3
+    assert base["feedforward_lead_s"] == 0.3  # tuning's, as p2a fly's lead candidates
+    course, p4 = fly("course", "--lead", "0")  # the line has no acceleration to lead
+    assert course["feedforward_lead_s"] == 0.0
     np.testing.assert_allclose(p4, p0, atol=1e-6)
     # A heavier vehicle on the nominal throttle model sags; a +x force pushes it along +x.
     assert p2[-1, 2] < p0[-1, 2] - 1e-3

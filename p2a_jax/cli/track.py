@@ -146,9 +146,10 @@ def add(sub) -> None:
         "0 0 0: none",
     )  # fmt: skip
     p.add_argument(
-        "--lead", type=float_in(0.0, 5.0), default=0.0, metavar="S",
-        help="acceleration feed-forward taken this far ahead on the reference, s (0: the "
-        "course's, as tuning flies; p2a fly uses 0.3)",
+        "--lead", type=float_in(0.0, 5.0), default=FlightConfig.feedforward_lead, metavar="S",
+        help="acceleration feed-forward taken this far ahead on the reference, s (default "
+        f"{FlightConfig.feedforward_lead:g}, as tuning and p2a fly's lead candidates fly; 0: the "
+        "course's, the report's controller)",
     )  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts")
     add_figure_options(p)

@@ -81,6 +81,7 @@ def run(args) -> int:
     start = time.perf_counter()
     variable, *knots = args.schedule
     config = tuning.TuneConfig(
+        flight=tuning.FlightConfig(feedforward_lead=args.lead),
         objective=tuning.ObjectiveConfig(
             horizon=args.horizon, window=args.window, gain_margin=args.gain_margin,
             baseline_weight=args.baseline_weight, constraint=args.constraint,
@@ -226,6 +227,12 @@ def add(sub) -> None:
     p.add_argument(
         "--no-refine", action="store_true",
         help="keep the gradient's gains (skip the structured refinement on validation)",
+    )  # fmt: skip
+    p.add_argument(
+        "--lead", type=float_in(0.0, 5.0), default=tuning.FlightConfig.feedforward_lead,
+        metavar="S", help="acceleration feed-forward lead of every tuning flight, s (default "
+        f"{tuning.FlightConfig.feedforward_lead:g}, as p2a fly's lead candidates; 0: the "
+        "course's feed-forward)",
     )  # fmt: skip
     p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
     p.add_argument(

@@ -36,6 +36,9 @@ class FlightConfig:
       wind_mean: N, half-range of the wind's mean force per axis.
       wind_sigma: N, the gusts' standard deviation per axis.
       wind_tau: s, the gusts' correlation time.
+      feedforward_lead: s, every flight's acceleration feed-forward is taken this far ahead on
+        its reference (rollout.lead_feedforward): the attitude loop's time constant, so the gains
+        are tuned for the feed-forward `p2a fly`'s lead candidates fly; 0: the course's.
     """
 
     dt: float = 0.01
@@ -46,14 +49,17 @@ class FlightConfig:
     wind_mean: float = 0.02
     wind_sigma: float = 0.02
     wind_tau: float = 1.0
+    feedforward_lead: float = 0.3
 
     def __post_init__(self):
         if not (self.dt > 0 and self.runaway_distance > 0 and self.wind_tau > 0):
             raise InputError("tuning: dt, runaway_distance and wind_tau must be positive")
-        ranges = (self.offset, self.mass_range, self.thrust_range, self.wind_mean, self.wind_sigma)
+        ranges = (self.offset, self.mass_range, self.thrust_range, self.wind_mean, self.wind_sigma,
+                  self.feedforward_lead)
         if not all(r >= 0 for r in ranges) or not (self.mass_range < 1 and self.thrust_range < 1):
             raise InputError(
-                "tuning: offset, wind and ranges must be >= 0, mass and thrust ranges below 1"
+                "tuning: offset, wind, ranges and feedforward_lead must be >= 0, mass and thrust "
+                "ranges below 1"
             )
 
 

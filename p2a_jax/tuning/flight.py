@@ -205,7 +205,7 @@ def make_flight(
     accumulator = _loss_accumulator(objective)
 
     def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:
-        ref = scenario.reference
+        ref = rollout.lead_feedforward(scenario.reference, config.feedforward_lead, config.dt)
         params = quad.QuadParams.tello(mass=cond.mass, thrust_scale=cond.thrust_scale)
         start = quad.rest_state(ref.pos[0] + scenario.start_offset + cond.offset)
         final, acc = rollout.run(

@@ -17,18 +17,23 @@ from p2a_jax import rollout as ro
 from p2a_jax.errors import InputError
 
 
-def test_flight_matches_rollout_evaluate(scenarios):
-    """One flight step for both: with every weight 1 the RMSEs and flags equal make_evaluate's."""
+@pytest.mark.parametrize("lead", [0.0, 0.2])
+def test_flight_matches_rollout_evaluate(scenarios, lead):
+    """One flight step for both: with every weight 1 the RMSEs and flags equal make_evaluate's,
+    on the reference with its acceleration feed-forward led as FlightConfig.feedforward_lead
+    says."""
     scen = jax.tree.map(lambda x: x[1], scenarios.scenarios)
     cond = offset_conditions(STEPS)
     gains = control.Gains.report()
-    mine = jax.jit(tuning.make_flight(FLIGHT, OBJECTIVE, STEPS, 0))(gains, scen, cond)
+    flight = dataclasses.replace(FLIGHT, feedforward_lead=lead)
+    mine = jax.jit(tuning.make_flight(flight, OBJECTIVE, STEPS, 0))(gains, scen, cond)
     rc = ro.RolloutConfig(steps=STEPS, runaway_distance=FLIGHT.runaway_distance)
     params = quad.QuadParams.tello(mass=0.088, thrust_scale=0.95)
     init = quad.rest_state(scen.reference.pos[0] + cond.offset)
     theirs = jax.jit(ro.make_evaluate(rc))(
-        gains, scen.reference, init, params, scen.world, cond.wind
-    )
+        gains, ro.lead_feedforward(scen.reference, lead, FLIGHT.dt), init, params, scen.world,
+        cond.wind,
+    )  # fmt: skip
     np.testing.assert_allclose(mine.pos_rmse, theirs.pos_rmse, rtol=1e-5)
     np.testing.assert_allclose(mine.vel_rmse, theirs.vel_rmse, rtol=1e-5)
     np.testing.assert_allclose(mine.max_pos_error, theirs.max_pos_error, rtol=1e-5)
@@ -107,6 +112,8 @@ def test_config_refuses_bad_settings():
         tuning.OptimiserConfig(method="sgd")
     with pytest.raises(InputError, match="ranges"):
         tuning.FlightConfig(mass_range=1.5)
+    with pytest.raises(InputError, match="feedforward_lead"):
+        tuning.FlightConfig(feedforward_lead=-0.1)
     with pytest.raises(InputError, match="margin"):
         tuning.RefineConfig(margin=-1.0)
 

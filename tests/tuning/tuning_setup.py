@@ -8,7 +8,10 @@ import jax.numpy as jnp
 from p2a_jax import tuning
 
 STEPS = 80
-FLIGHT = tuning.FlightConfig()
+# The course's feed-forward: the 0.8 s line starts with its acceleration, where a lead has no lag
+# to take back (docs/timing.md), and these tests are about the optimiser, not the feed-forward
+# (test_tuning_flight flies both).
+FLIGHT = tuning.FlightConfig(feedforward_lead=0.0)
 # Plain mean-RMSE tuning (no baseline constraint, selection on RMSE), the constraint and the
 # "ratio" selection are switched on where a test is about them.
 OBJECTIVE = tuning.ObjectiveConfig(
