@@ -694,12 +694,7 @@ def _references(cands, dt: float, settle: float):
     longest = max(float(t.duration) for t in trajectories)
     steps = step_bucket(int(math.ceil((longest + settle) / dt)))
     refs = _sample_references(stacked, np.float32(dt) * np.arange(steps, dtype=np.float32))
-    leads = np.asarray([c.lead for c in cands])
-    acc = refs.acc
-    for lead in set(leads.tolist()) - {0.0}:
-        led = ro.lead_feedforward(refs, lead, dt).acc
-        acc = jnp.where(jnp.asarray(leads == lead)[:, None, None], led, acc)
-    return dataclasses.replace(refs, acc=acc), steps
+    return ro.lead_feedforward(refs, [c.lead for c in cands], dt), steps
 
 
 def _hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -111,17 +110,21 @@ def lead_feedforward(reference: Reference, lead: float, dt: float) -> Reference:
 
     Args:
       reference: samples on the second-to-last axis ((..., T, 3) leaves), `dt` s apart.
-      lead: s, >= 0 (0: the course's feed-forward, the reference unchanged).
+      lead: s, >= 0 (0: the course's feed-forward, the reference unchanged); or one lead per
+        index of the leading axes (a batch of references, each with its own).
       dt: s, the sample spacing.
     """
-    if not (lead >= 0 and math.isfinite(lead)):
+    leads = np.asarray(lead, np.float64)
+    if not np.all(np.isfinite(leads) & (leads >= 0)):
         raise InputError(f"feed-forward lead {lead!r} s: give a finite lead >= 0 s")
-    k = int(round(lead / dt))
-    if k == 0:
+    k = np.rint(leads / dt).astype(np.int32)
+    if not k.any():
         return reference
-    acc = reference.acc
-    held = jnp.repeat(acc[..., -1:, :], min(k, acc.shape[-2]), axis=-2)
-    return dataclasses.replace(reference, acc=jnp.concatenate([acc[..., k:, :], held], axis=-2))
+    samples = reference.acc.shape[-2]
+    index = np.minimum(np.arange(samples) + k[..., None], samples - 1)
+    index = np.broadcast_to(index, reference.acc.shape[:-1])  # (..., T)
+    acc = jnp.take_along_axis(reference.acc, jnp.asarray(index)[..., None], axis=-2)
+    return dataclasses.replace(reference, acc=acc)
 
 
 def reference_from_course(course, dt: float = 0.01) -> Reference:

@@ -72,6 +72,9 @@ def test_lead_feedforward_shifts_the_acceleration_and_nothing_else():
     for name in ("pos", "vel", "yaw"):
         assert getattr(led, name) is getattr(ref, name)
     assert ro.lead_feedforward(ref, 0.0, 0.01) is ref
+    each = ro.lead_feedforward(ref, [0.07, 0.0], 0.01)  # one lead per reference
+    np.testing.assert_array_equal(each.acc[0], led.acc[0])
+    np.testing.assert_array_equal(each.acc[1], ref.acc[1])
     whole = ro.lead_feedforward(ref, 1.0, 0.01)  # past the end: the last sample throughout
     np.testing.assert_array_equal(whole.acc, np.repeat(ref.acc[:, -1:], 50, axis=1))
     for bad in (-0.1, math.inf, math.nan):
