@@ -2,7 +2,7 @@
 once per timing (optimal and the report's), side by side in one run.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
-        [--timings optimal report] [--leads S ...]
+        [--timings optimal report] [--leads S ...] [--no-flown-timing]
 
 Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
 collision-free, path length, flight time, its ratio to the point-mass reference time, the
@@ -22,6 +22,7 @@ from pathlib import Path
 
 from p2a_jax import builtin, io, mission
 from p2a_jax.cli import add_output_options, enable_compilation_cache, guarded, run_record
+from p2a_jax.flown_timing import FlownTimingConfig
 from p2a_jax.io import read_problems, resolve_gains
 
 COLUMNS = (
@@ -29,7 +30,7 @@ COLUMNS = (
     "flight_time_s", "time_ratio", "speedup_over_report", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "goal_hold_safe_fraction",
     "speed_limit_mps",
-    "candidate_path", "gains_flown", "feedforward_lead_s", "wall_s",
+    "candidate_path", "gains_flown", "feedforward_lead_s", "flown_timing_clearance_m", "wall_s",
 )  # fmt: skip
 
 
@@ -47,6 +48,8 @@ def main(argv=None):
     parser.add_argument("--leads", type=float, nargs="+",
                         default=list(mission.MissionConfig.feedforward_leads),
                         help="acceleration feed-forward leads, s (0: the course's)")
+    parser.add_argument("--no-flown-timing", dest="flown_timing", action="store_false",
+                        help="do not refine the kept flights' timing through the closed loop")
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -63,8 +66,9 @@ def main(argv=None):
         times = {}
         for timing in args.timings:
             config = mission.MissionConfig(planners=args.planners, iterations=args.iterations,
-                                           timing=timing,
-                                           feedforward_leads=tuple(args.leads))  # fmt: skip
+                                           timing=timing, feedforward_leads=tuple(args.leads),
+                                           flown_timing=FlownTimingConfig(
+                                               enabled=args.flown_timing))  # fmt: skip
             t0 = time.perf_counter()
             result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)
             s = result.summary()
@@ -88,7 +92,8 @@ def main(argv=None):
                 f"{row['goal_hold_safe_fraction'] or float('nan'):.2f}  "
                 f"v {row['speed_limit_mps']:g} m/s "
                 f"path {row['candidate_path']} {row['gains_flown']} lead "
-                f"{row['feedforward_lead_s']:g} s ({row['wall_s']:.0f} s)",
+                f"{row['feedforward_lead_s']:g} s flown {row['flown_timing_clearance_m']} "
+                f"({row['wall_s']:.0f} s)",
                 flush=True,
             )  # fmt: skip
     for timing in args.timings:
@@ -102,7 +107,8 @@ def main(argv=None):
             "gains": args.gains, "seed": args.seed, "rows": rows,
             **run_record(args, mission=mission.MissionConfig(
                 planners=args.planners, iterations=args.iterations,
-                feedforward_leads=tuple(args.leads))),
+                feedforward_leads=tuple(args.leads),
+                flown_timing=FlownTimingConfig(enabled=args.flown_timing))),
         })  # fmt: skip
         io.write_records(tmp / "table.csv", COLUMNS, rows)
     print(f"wrote {out}/table.csv")

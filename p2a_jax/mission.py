@@ -36,6 +36,7 @@ from p2a_jax import (
     broadphase,
     budget,
     corridor,
+    flown_timing,
     geometry,
     planning,
     robust,
@@ -47,6 +48,7 @@ from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.control import Gains, GainSchedule
 from p2a_jax.errors import InputError, PlanningFailed
+from p2a_jax.flown_timing import FlownTimingConfig
 from p2a_jax.timing import compile_cached, run_timed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, load_map, pad_blocks, pow2_bucket
 
@@ -108,6 +110,9 @@ class MissionConfig:
         a wall (map2) the course's feed-forward passes the randomised re-flights sooner.
       robust: the randomised re-flights a kept flight must pass (robust.RobustConfig; trials 0
         turns the check off).
+      flown_timing: optimal timing: the kept flight's durations are then refined through the
+        closed loop (flown_timing: its gains and lead, under randomised conditions of its own),
+        and the fastest refined timing that passes the same checks replaces it.
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
         until one passes every trial).
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
@@ -137,6 +142,7 @@ class MissionConfig:
     jerk_limit: float = 8.0
     feedforward_leads: tuple[float, ...] = (0.3, 0.0)
     robust: robust.RobustConfig = robust.RobustConfig()
+    flown_timing: FlownTimingConfig = FlownTimingConfig()
     robust_candidates: int = 8
     safety_clearance: float = 0.03
     max_tracking_error: float = 0.5
@@ -160,6 +166,8 @@ class Candidate:
         timing to pass the collision certificate, 0 for the report's timing.
       lead: s, the acceleration feed-forward's lead it is flown with (MissionConfig
         .feedforward_leads).
+      flown_clearance: m, for a timing refined through the closed loop (flown_timing), the
+        clearance threshold it was refined for; None otherwise.
     """
 
     trajectory: spline.Trajectory
@@ -170,6 +178,7 @@ class Candidate:
     a_max: float
     blend: float
     lead: float = 0.0
+    flown_clearance: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,6 +292,7 @@ class MissionResult:
             "reference_time_s": point_mass_time(float(self.plan.cost)),
             "timing": self.config.timing,
             "feedforward_lead_s": trial.lead,
+            "flown_timing_clearance_m": self.candidates[trial.candidate].flown_clearance,
             "robust_trials": self.config.robust.trials,
             "robust_safe_fraction": self.robust_safe_fraction,
             "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
@@ -528,6 +538,9 @@ def fly(
         refs, steps, start, flown_in, seed, config, timings, progress,
     )  # fmt: skip
     fractions.update({i: fractions[t] for i, t in twin.items() if t != i and t in fractions})
+    if config.timing == "optimal" and config.flown_timing.enabled and fractions.get(chosen) == 1:
+        chosen = _refine_kept(chosen, cands, trials, fractions, dict(gain_sets), start, flown_in,
+                              world, margin, plan_margin, seed, kind, config, timings, progress)
     trial = trials[chosen]
     cand = cands[trial.candidate]
     flown_gains = dict(gain_sets)[trial.gains]
@@ -855,6 +868,60 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
         + ("" if fractions[best] == 1.0 else " (NOT robust: no candidate passed every trial)")
     )
     return best, fractions, hold
+
+
+def _refine_kept(chosen, cands, trials, fractions, gain_sets, start, world, obstacles, margin,
+                 plan_margin, seed, kind, config, timings, progress) -> int:  # fmt: skip
+    """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
+    key), each certified curve flown as the candidates were and re-flown under the same trials
+    (`_robust_choice`); the fastest that passes them all and reaches the goal sooner is appended
+    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`."""
+    t0 = time.perf_counter()
+    trial, ft = trials[chosen], config.flown_timing
+    base, gains = cands[trial.candidate], gain_sets[trial.gains]
+    progress(
+        f"flown      the kept {trial.goal_time_s:.2f} s timing refined through the closed loop: "
+        f"{len(ft.clearances)} clearance thresholds x {ft.conditions} flights x {ft.steps} "
+        "steps ..."
+    )
+    refined = flown_timing.refine(
+        base.trajectory, base.waypoints, gains, start, world, obstacles, margin,
+        jax.random.fold_in(jax.random.key(seed), 23), method=kind, dt=config.dt, lead=base.lead,
+        disturbance=config.robust.disturbance, config=ft,
+    )  # fmt: skip
+    timings["flown_timing_optimise"] = time.perf_counter() - t0
+    if not refined:
+        progress("           no refined timing was faster and certified free")
+        return chosen
+    new = [dataclasses.replace(base, trajectory=r.trajectory, flown_clearance=r.clearance)
+           for r in refined]  # fmt: skip
+    quiet: dict[str, float] = {}
+    one = ro.stack_gains([gains])
+    flown, refs, steps = _fly_candidates(new, [(trial.gains, gains)], one, start, world,
+                                         plan_margin, config, quiet, _quiet)  # fmt: skip
+    sooner = [i for i, t in enumerate(flown) if t.safe and t.goal_time_s < trial.goal_time_s]
+    order = sorted(sooner, key=lambda i: flown[i].goal_time_s)
+    if order:
+        best, passed, _ = _robust_choice(order, flown, one, [trial.gains],
+                                         refs, steps, start, world, seed, config, quiet,
+                                         _quiet)  # fmt: skip
+    timings["flown_timing"] = time.perf_counter() - t0
+    if not order or passed[best] < 1.0:
+        progress(
+            f"           {len(new)} refined timing(s), {len(order)} faster and safe, none passing "
+            f"every trial; kept {trial.goal_time_s:.2f} s"
+        )
+        return chosen
+    offset_c, offset_t = len(cands), len(trials)
+    cands.extend(new)
+    trials.extend(dataclasses.replace(t, candidate=t.candidate + offset_c) for t in flown)
+    fractions.update({i + offset_t: f for i, f in passed.items()})
+    progress(
+        f"           kept {flown[best].goal_time_s:.2f} s (from {trial.goal_time_s:.2f} s), "
+        f"refined for {new[flown[best].candidate].flown_clearance:g} m clearance, "
+        f"{passed[best]:.0%} safe ({timings['flown_timing']:.1f} s)"
+    )
+    return best + offset_t
 
 
 def verify_flight(world: World, log: ro.FlightLog) -> bool:

@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "p2a_jax"
 CORE = [
     "world", "geometry", "rrt_star", "shorten", "planning", "spline", "quadrotor", "control",
     "numerics", "presets", "rollout", "sweep", "recovery", "mission", "time_allocation", "robust",
-    "broadphase", "distributed", "corridor", "approach",
+    "broadphase", "distributed", "corridor", "approach", "flown_timing",
 ]  # fmt: skip
 CORE_FILES = [PACKAGE / f"{name}.py" for name in CORE] + sorted((PACKAGE / "tuning").glob("*.py"))
 #: Modules a core module may not import.

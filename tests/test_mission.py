@@ -15,6 +15,7 @@ import pytest
 from p2a_jax import mission, timing
 from p2a_jax.cli import main
 from p2a_jax.control import Gains
+from p2a_jax.flown_timing import FlownTimingConfig
 from p2a_jax.io import read_course_csv
 from p2a_jax.world import ROBOT_HALF_EXTENTS, parse_map
 
@@ -27,13 +28,17 @@ block 2.8 1.5 0.0 3.2 2.5 0.6 200 0 0
 block 2.8 1.5 2.2 3.2 2.5 3.0 200 0 0
 """
 START, GOAL = (0.8, 0.8, 1.0), (5.2, 3.2, 1.8)
-SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report"]
+SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report", "--no-flown-timing"]
+# The closed-loop refinement of the kept flight has its own tests (test_flown_timing.py); here it
+# is off, so these missions share their compiled flights and stay quick.
+NO_FLOWN = FlownTimingConfig(enabled=False)
 
 SUMMARY_KEYS = {
     "map", "start", "goal", "seed", "success", "collision_free", "reached_goal", "path_length_m",
     "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "gains", "reference_time_s", "timing",
     "robust_trials", "robust_safe_fraction", "goal_hold_safe_fraction", "feedforward_lead_s",
+    "flown_timing_clearance_m",
 }  # fmt: skip
 
 
@@ -86,6 +91,9 @@ def test_fly_succeeds_and_writes_the_contract(flown):
     assert Gains.from_dict(summary["gains"]).to_dict() == Gains.report().to_dict()
     assert summary["timing"] == "optimal" and summary["robust_trials"] == 16
     assert summary["feedforward_lead_s"] in mission.MissionConfig.feedforward_leads == (0.3, 0.0)
+    # --no-flown-timing: recorded, and the kept flight is one of the timed candidates.
+    assert summary["config"]["flown_timing"]["enabled"] is False
+    assert summary["flown_timing_clearance_m"] is None and mission.FlownTimingConfig().enabled
     flown = {(t["lead"], t["gains"]) for t in summary["speed_trials"]}
     assert flown == {(0.3, "given"), (0.0, "given")}  # every candidate with both feed-forwards
     assert summary["goal_hold_safe_fraction"] == 1.0  # the goal is far from every block
@@ -132,7 +140,8 @@ def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
     lines = []
     # One feed-forward: no candidate passes every randomised trial at this door with the report's
     # gains, and the fallback (the best fraction, fastest first) may pick another curve with it.
-    config = mission.MissionConfig(planners=2, iterations=400, feedforward_leads=(0.0,))
+    config = mission.MissionConfig(planners=2, iterations=400, feedforward_leads=(0.0,),
+                                   flown_timing=NO_FLOWN)
     result = mission.fly(parse_map(narrow), START, GOAL, seed=1, gains=Gains.report(),
                          config=config, progress=lines.append)  # fmt: skip
     assert result.success and not robot_touches_blocks(np.asarray(result.log.pos), narrow)
@@ -143,7 +152,8 @@ def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
 
 
 def test_min_snap_mission_api(room):
-    config = mission.MissionConfig(planners=2, iterations=400, trajectory="min-snap")
+    config = mission.MissionConfig(planners=2, iterations=400, trajectory="min-snap",
+                                   flown_timing=NO_FLOWN)
     result = mission.fly(room, START, GOAL, seed=1, config=config)  # the preset and the report's
     assert result.success and result.trajectory_kind == "min_snap"
     assert result.trajectory.coeffs.shape[-1] == 8  # septic pieces
@@ -159,7 +169,8 @@ def test_min_snap_mission_api(room):
 def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
     """--timing report: the shortest path's curve at each speed (uniform stretches: one shape);
     the optimal timing's candidates include none slower than the report's fastest one."""
-    config = mission.MissionConfig(planners=2, iterations=400, timing="report")
+    config = mission.MissionConfig(planners=2, iterations=400, timing="report",
+                                   flown_timing=NO_FLOWN)
     report = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(), config=config)
     assert report.success and report.summary()["timing"] == "report"
     shapes = {c.trajectory.coeffs.shape for c in report.candidates}
@@ -168,7 +179,8 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
     assert d == sorted(d, reverse=True)  # faster speed limits, shorter flights
     assert d == [float(c.trajectory.duration) for c in report.candidates if c.lead == 0.0]
     optimal = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(),
-                          config=mission.MissionConfig(planners=2, iterations=400))  # fmt: skip
+                          config=mission.MissionConfig(planners=2, iterations=400,
+                                                       flown_timing=NO_FLOWN))  # fmt: skip
     assert optimal.success
     fastest = min(float(c.trajectory.duration) for c in optimal.candidates)
     assert fastest <= min(d) * (1 + 1e-6)
@@ -177,7 +189,7 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
 def test_maps_of_one_bucket_share_the_compiled_planner_and_flights(room):
     """The room and the room with one block listed twice (4 and 5 blocks: one bucket) plan and fly
     the same; the second mission compiles neither a planner nor a flight."""
-    config = mission.MissionConfig(planners=2, iterations=400)
+    config = mission.MissionConfig(planners=2, iterations=400, flown_timing=NO_FLOWN)
     first = mission.fly(room, START, GOAL, seed=2, gains=Gains.report(), config=config)
     twice = SMALL_MAP + SMALL_MAP.strip().splitlines()[-1] + "\n"
     before = {label: timing.compile_count(label) for label in ("planner", "flight")}

@@ -24,6 +24,7 @@ from p2a_jax.cli.common import (
     start_and_goal,
     versions,
 )
+from p2a_jax.flown_timing import FlownTimingConfig
 from p2a_jax.world import load_map
 
 
@@ -44,6 +45,7 @@ def run(args) -> int:
         planners=args.planners, iterations=args.iterations, margin=args.margin,
         trajectory=args.trajectory, timing=args.timing,
         time_budget_s=args.time_budget or None, feedforward_leads=tuple(args.lead),
+        flown_timing=FlownTimingConfig(enabled=args.flown_timing),
     )  # fmt: skip
     say(
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
@@ -151,6 +153,11 @@ def add(sub) -> None:
         default=list(mission.MissionConfig.feedforward_leads), metavar="S",
         help="acceleration feed-forward leads every candidate is flown with, s (the attitude "
         "loop realises a command about 0.3 s late); 0: the course's feed-forward",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-flown-timing", dest="flown_timing", action="store_false",
+        help="optimal timing: keep the kept flight's segment times as timed, without refining "
+        "them through the closed loop (about 30 s sooner on a 2-core CPU)",
     )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(

@@ -1,0 +1,152 @@
+"""flown_timing.py: the reference it flies (against spline.evaluate and rollout.lead_feedforward),
+the penalty's terms (zero exactly when every flight keeps within the thresholds), the optimiser
+against its closed form when nothing binds, `refine`'s guarantees (faster and certified, or
+nothing) and the mission stage (never slower; a replacement passed every trial)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import flown_timing as ft
+from p2a_jax import mission, spline
+from p2a_jax import rollout as ro
+from p2a_jax.control import Gains
+from p2a_jax.errors import InputError
+from p2a_jax.tuning import FlightConfig
+from p2a_jax.world import World, parse_map
+
+DT = 0.01
+WAYPOINTS = np.array([[1.0, 1.0, 1.0], [2.0, 1.5, 1.2], [3.0, 1.0, 1.4], [4.0, 1.5, 1.2]],
+                     np.float32)  # fmt: skip
+OPEN = parse_map("boundary -50 -50 -50 50 50 50\n")
+# The same path between two pillars: certification and the clearance terms have work to do.
+PILLARS = parse_map("boundary 0 0 0 5 3 3\nblock 2.4 2.0 0 2.6 3 3 0 0 0\n"
+                    "block 2.4 0 0 2.6 0.5 3 0 0 0\n")  # fmt: skip
+SMALL = ft.FlownTimingConfig(enabled=True, steps=12, learning_rate=0.05, conditions=2,
+                             clearances=(0.05, 0.1))  # fmt: skip
+
+
+def _padded(durations):
+    wp, mask = spline.pad_path(WAYPOINTS, 8)
+    d = np.zeros(8, np.float32)
+    d[: len(durations)] = durations
+    return jnp.asarray(wp), jnp.asarray(mask), jnp.asarray(d)
+
+
+def _trials(steps, count=2):
+    return ft.training_trials(jax.random.key(3), count, FlightConfig(offset=0.1), steps, DT)
+
+
+def _world(w: World) -> World:
+    return mission.flight_world(w)
+
+
+def test_reference_matches_the_missions_sampling_and_lead():
+    wp, mask, d = _padded([1.2, 1.0, 1.3])
+    traj = spline.cubic(wp, d, mask)
+    steps, lead = 512, 0.3
+    got = ft.reference_of(traj, steps, DT, lead)
+    times = DT * np.arange(steps, dtype=np.float32)
+    pos, vel, acc, _ = spline.evaluate(traj, times)
+    moving = (times <= float(traj.duration))[:, None]
+    plain = ro.make_reference(pos, jnp.where(moving, vel, 0.0), jnp.where(moving, acc, 0.0))
+    want = ro.lead_feedforward(plain, lead, DT)
+    np.testing.assert_allclose(got.pos, want.pos, atol=1e-6)
+    np.testing.assert_allclose(got.vel, want.vel, atol=1e-6)
+    np.testing.assert_allclose(got.acc, want.acc, atol=2e-4)
+
+
+def test_penalty_is_zero_exactly_when_every_flight_keeps_within_the_thresholds():
+    wp, mask, d = _padded([2.0, 2.0, 2.0])  # slow: a few cm of tracking error
+    traj = spline.cubic(wp, d, mask)
+    steps = ft.step_count(6.0, DT, 1.0)
+    trials, world = _trials(steps), _world(OPEN)
+    cspace = ft.configuration_space(OPEN, 0.1)
+    start = jnp.asarray(WAYPOINTS[0])
+
+    def p(tolerance, clearance):
+        config = ft.FlownTimingConfig(tracking_tolerance=tolerance)
+        return float(ft.penalty(traj, Gains.tuned(), start, trials, world, cspace, clearance, 0.1,
+                                steps=steps, dt=DT, lead=0.3, config=config))  # fmt: skip
+
+    assert p(1.0, 0.1) == 0.0  # 1 m tolerance, 50 m of room: nothing to pay
+    assert p(0.0, 0.1) > 0.0  # any tracking error counts
+    # A block across the path: the reference leaves the configuration space, which costs even
+    # where the flights are not asked for any clearance.
+    wall = parse_map("boundary 0 0 0 5 3 3\nblock 1.9 0 0 2.1 3 3 0 0 0\n")
+    loose = ft.FlownTimingConfig(tracking_tolerance=10.0)
+    assert float(ft.penalty(traj, Gains.tuned(), start, trials, _world(wall),
+                            ft.configuration_space(wall, 0.1), -10.0, 0.1, steps=steps, dt=DT,
+                            lead=0.3, config=loose)) > 0.0  # fmt: skip
+
+
+def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
+    """Zero penalty everywhere: only sum d is minimised, so each real segment ends on its bound
+    d0 / max_speedup (the closed form), padded segments stay 0."""
+    d0 = np.array([2.0, 2.0, 2.0], np.float32)
+    wp, mask, d = _padded(d0)
+    steps = ft.step_count(6.0, DT, 1.0)
+    config = ft.FlownTimingConfig(steps=12, learning_rate=0.05, tracking_tolerance=10.0,
+                                  max_speedup=1.25)  # fmt: skip
+    history, pen = ft.refine_durations(
+        wp, mask, d, Gains.tuned(), jnp.asarray(WAYPOINTS[0]), _trials(steps), _world(OPEN),
+        ft.configuration_space(OPEN, 0.1), 0.1, 0.0, method="cubic", steps=steps, dt=DT,
+        lead=0.3, config=config,
+    )  # fmt: skip
+    history = np.asarray(history)
+    assert np.all(np.asarray(pen) == 0.0)
+    np.testing.assert_allclose(history[0, :3], d0, rtol=1e-6)  # the first iterate is the start
+    np.testing.assert_allclose(history[-1, :3], d0 / 1.25, rtol=1e-5)
+    assert np.all(history[:, 3:] == 0.0)
+    assert np.all(np.diff(history[:, :3].sum(axis=1)) <= 1e-6)  # never slower on the way
+
+
+def test_refine_returns_only_faster_certified_timings():
+    wp, mask = spline.pad_path(WAYPOINTS, 3)
+    slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))
+    assert spline.certify(jax.device_get(slow), PILLARS, 0.1).all()
+    out = ft.refine(jax.device_get(slow), WAYPOINTS, Gains.tuned(), WAYPOINTS[0], _world(PILLARS),
+                    PILLARS, 0.1, jax.random.key(5), method="cubic", dt=DT, lead=0.3,
+                    disturbance=FlightConfig(offset=0.1), config=SMALL)  # fmt: skip
+    assert out, "a 6 s crawl between two pillars has a faster feasible timing"
+    totals = [float(np.sum(r.trajectory.durations)) for r in out]
+    assert totals == sorted(totals) and max(totals) < 6.0
+    for r in out:
+        assert r.trajectory.durations.shape == (3,)
+        assert spline.certify(r.trajectory, PILLARS, 0.1).all()
+        assert r.clearance in SMALL.clearances
+        # The same waypoints: the curve passes every one at its knot.
+        pos, *_ = spline.evaluate(r.trajectory, np.asarray(r.trajectory.knot_times))
+        np.testing.assert_allclose(pos, WAYPOINTS, atol=1e-4)
+
+
+@pytest.mark.parametrize("bad", [dict(steps=0), dict(clearances=()), dict(max_speedup=0.5),
+                                 dict(mode="sideways"), dict(learning_rate=0.0)])  # fmt: skip
+def test_bad_settings_are_refused(bad):
+    with pytest.raises(InputError):
+        ft.FlownTimingConfig(**bad)
+
+
+def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_path):
+    from tests.test_mission import GOAL, SMALL_MAP, START
+
+    room = tmp_path / "room.txt"
+    room.write_text(SMALL_MAP)
+    base = mission.MissionConfig(planners=2, iterations=400,
+                                 flown_timing=ft.FlownTimingConfig(enabled=False))
+    off = mission.fly(room, START, GOAL, seed=1, config=base)
+    on = mission.fly(room, START, GOAL, seed=1,
+                     config=mission.MissionConfig(planners=2, iterations=400,
+                                                  flown_timing=SMALL))  # fmt: skip
+    assert off.success and on.success
+    assert "flown_timing" in on.timings and "flown_timing" not in off.timings
+    assert on.summary()["flight_time_s"] <= off.summary()["flight_time_s"] + 1e-6
+    kept = on.candidates[on.trials[on.chosen].candidate]
+    if kept.flown_clearance is not None:  # replaced: sooner, and robust in every trial
+        assert on.robust_safe_fraction == 1.0
+        assert on.trials[on.chosen].goal_time_s < off.trials[off.chosen].goal_time_s
+        assert on.summary()["flown_timing_clearance_m"] == kept.flown_clearance
+        assert spline.certify(kept.trajectory, on.world, on.margin).all()
