@@ -259,12 +259,21 @@ def refine(traj: spline.Trajectory, waypoints, gains, start, flown_world: World,
     Args:
       traj: the candidate's Trajectory (its real segments); waypoints: (n + 1, 3) m, its path.
       gains: the gain set it is flown with; start: (3,) m.
-      flown_world: the World the flights are checked in; world: the obstacle World (certify).
+      flown_world: the World the flights are checked in (without a broad phase in reverse
+        mode); world: the obstacle World (certify).
       key: PRNG key of the objective's randomised conditions.
       disturbance: tuning.FlightConfig, the acceptance's disturbance model.
+
+    Raises:
+      InputError: an unknown method, or a flown_world with a broad phase in reverse mode.
     """
     if method not in spline.FITTERS:
         raise InputError(f"method {method!r}; use one of {sorted(spline.FITTERS)}")
+    if flown_world.grid is not None and config.mode == "reverse":
+        raise InputError(
+            "flown timing: reverse mode cannot differentiate a flight through a broad phase (its "
+            "query loop); pass the world without its grid, or mode='forward'"
+        )
     n = int(np.sum(np.asarray(traj.mask)))
     cap = max(8, 1 << (n - 1).bit_length())  # padded sizes: few shapes compile
     wp, mask = spline.pad_path(np.asarray(waypoints, np.float32), cap)

@@ -112,7 +112,8 @@ class MissionConfig:
         turns the check off).
       flown_timing: optimal timing: the kept flight's durations are then refined through the
         closed loop (flown_timing: its gains and lead, under randomised conditions of its own),
-        and the fastest refined timing that passes the same checks replaces it.
+        and the fastest refined timing that passes the same checks replaces it; skipped on maps
+        of broadphase.MIN_BLOCKS blocks or more (their flights' broad phase).
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
         until one passes every trial).
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
@@ -875,10 +876,17 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, start, world, obst
     """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
     key), each certified curve flown as the candidates were and re-flown under the same trials
     (`_robust_choice`); the fastest that passes them all and reaches the goal sooner is appended
-    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`."""
+    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`
+    (also on maps whose flights go through a broad phase: mission.flight_world)."""
     t0 = time.perf_counter()
     trial, ft = trials[chosen], config.flown_timing
     base, gains = cands[trial.candidate], gain_sets[trial.gains]
+    if world.grid is not None:
+        # A large map's flights go through its broad phase, whose query loop reverse mode
+        # cannot differentiate (and forward mode over its thousands of steps costs minutes).
+        progress(f"flown      skipped: a map of {obstacles.num_blocks} blocks flies through a "
+                 "broad phase, which the refinement cannot differentiate")  # fmt: skip
+        return chosen
     progress(
         f"flown      the kept {trial.goal_time_s:.2f} s timing refined through the closed loop: "
         f"{len(ft.clearances)} clearance thresholds x {ft.conditions} flights x {ft.steps} "
@@ -889,7 +897,7 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, start, world, obst
         jax.random.fold_in(jax.random.key(seed), 23), method=kind, dt=config.dt, lead=base.lead,
         disturbance=config.robust.disturbance, config=ft,
     )  # fmt: skip
-    timings["flown_timing_optimise"] = time.perf_counter() - t0
+    timings["flown_timing_optimise"] = timings["flown_timing"] = time.perf_counter() - t0
     if not refined:
         progress("           no refined timing was faster and certified free")
         return chosen

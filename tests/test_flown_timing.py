@@ -150,3 +150,18 @@ def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_
         assert on.trials[on.chosen].goal_time_s < off.trials[off.chosen].goal_time_s
         assert on.summary()["flown_timing_clearance_m"] == kept.flown_clearance
         assert spline.certify(kept.trajectory, on.world, on.margin).all()
+
+
+def test_a_world_with_a_broad_phase_is_refused_in_reverse_mode():
+    wp, mask = spline.pad_path(WAYPOINTS, 3)
+    slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))
+    # 200 small cubes in a far corner: a map the mission flies through a broad phase.
+    cubes = "".join(f"block {x} {y} 0 {x + 0.1} {y + 0.1} 0.1 0 0 0\n"
+                    for x in range(20, 40) for y in range(20, 30))  # fmt: skip
+    many = parse_map("boundary 0 0 0 40 30 3\n" + cubes)
+    gridded = mission.flight_world(many)
+    assert gridded.grid is not None
+    with pytest.raises(InputError, match="broad phase"):
+        ft.refine(jax.device_get(slow), WAYPOINTS, Gains.tuned(), WAYPOINTS[0], gridded, many,
+                  0.1, jax.random.key(5), method="cubic", dt=DT, lead=0.3,
+                  disturbance=FlightConfig(offset=0.1), config=SMALL)  # fmt: skip
