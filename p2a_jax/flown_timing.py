@@ -115,15 +115,12 @@ def _penalty_accumulator(tolerance, clearance_weight: float) -> ro.Accumulator:
 
 
 def reference_of(traj: spline.Trajectory, steps: int, dt: float, lead: float) -> ro.Reference:
-    """(steps,) samples of `traj` at t_k = k dt, holding its end at rest, the acceleration
-    feed-forward taken round(lead / dt) samples ahead (rollout.lead_feedforward's shift)."""
+    """(steps,) samples of `traj` at t_k = k dt as the mission flies it: its end held at rest,
+    the acceleration feed-forward `lead` s ahead (lead static)."""
     times = jnp.float32(dt) * jnp.arange(steps, dtype=jnp.float32)
-    pos, vel, _, _ = spline.evaluate(traj, times)
-    ahead = times + jnp.float32(dt * round(lead / dt))
-    _, _, acc, _ = spline.evaluate(traj, ahead)
-    moving = (times <= traj.duration)[:, None]
-    return ro.make_reference(pos, jnp.where(moving, vel, 0.0),
-                             jnp.where((ahead <= traj.duration)[:, None], acc, 0.0))  # fmt: skip
+    # rollout.lead_feedforward's shift, sampled at t_k + lead itself (traced through the fit).
+    ahead = ro.reference_from_spline(traj, times + jnp.float32(dt * round(lead / dt)))
+    return dataclasses.replace(ro.reference_from_spline(traj, times), acc=ahead.acc)
 
 
 def penalty(traj, gains, start, trials: robust.Trials, world: World, cspace: World, clearance,
@@ -275,7 +272,7 @@ def refine(traj: spline.Trajectory, waypoints, gains, start, flown_world: World,
             "query loop); pass the world without its grid, or mode='forward'"
         )
     n = int(np.sum(np.asarray(traj.mask)))
-    cap = max(8, 1 << (n - 1).bit_length())  # padded sizes: few shapes compile
+    cap = pow2_bucket(n, 8)  # padded sizes: few shapes compile
     wp, mask = spline.pad_path(np.asarray(waypoints, np.float32), cap)
     durations = np.zeros(cap, np.float32)
     durations[:n] = np.asarray(traj.durations)[:n]
@@ -288,7 +285,6 @@ def refine(traj: spline.Trajectory, waypoints, gains, start, flown_world: World,
                        configuration_space(world, margin), jnp.float32(margin),
                        jnp.asarray(config.clearances, jnp.float32))  # fmt: skip
     history, pen = np.asarray(history), np.asarray(pen)
-    fit = jax.jit(spline.FITTERS[method])
     kept = []
     for ds, ps, c in zip(history, pen, config.clearances, strict=True):
         # The fastest iterate whose training flights kept within the thresholds, or did no
@@ -300,10 +296,10 @@ def refine(traj: spline.Trajectory, waypoints, gains, start, flown_world: World,
         d = ds[best]
         if not float(d.sum()) < total0 * (1.0 - 1e-3):
             continue
-        curve = jax.device_get(fit(jnp.asarray(wp), jnp.asarray(d), jnp.asarray(mask)))
+        curve = jax.device_get(spline.FIT_JIT[method](jnp.asarray(wp), jnp.asarray(d),
+                                                      jnp.asarray(mask)))  # fmt: skip
         if not spline.certify(curve, world, margin)[:n].all():
             continue
-        trimmed = spline.Trajectory(coeffs=curve.coeffs[:n], durations=curve.durations[:n],
-                                    starts=curve.starts[:n], mask=curve.mask[:n])  # fmt: skip
-        kept.append(Refined(trajectory=trimmed, clearance=float(c), penalty=float(ps[best])))
+        kept.append(Refined(trajectory=spline.trim(curve, n), clearance=float(c),
+                            penalty=float(ps[best])))  # fmt: skip
     return sorted(kept, key=lambda r: float(np.sum(r.trajectory.durations)))

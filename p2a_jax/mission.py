@@ -540,8 +540,9 @@ def fly(
     )  # fmt: skip
     fractions.update({i: fractions[t] for i, t in twin.items() if t != i and t in fractions})
     if config.timing == "optimal" and config.flown_timing.enabled and fractions.get(chosen) == 1:
-        chosen = _refine_kept(chosen, cands, trials, fractions, dict(gain_sets), start, flown_in,
-                              world, margin, plan_margin, seed, kind, config, timings, progress)
+        chosen = _refine_kept(chosen, cands, trials, fractions, dict(gain_sets), hold, start,
+                              flown_in, world, margin, plan_margin, seed, kind, config, timings,
+                              progress)  # fmt: skip
     trial = trials[chosen]
     cand = cands[trial.candidate]
     flown_gains = dict(gain_sets)[trial.gains]
@@ -701,7 +702,7 @@ def _references(cands, dt: float, settle: float):
     (N,) axis, steps)."""
     trajectories = [c.trajectory for c in cands]
     cap = max(int(t.mask.shape[0]) for t in trajectories)
-    cap = max(8, 1 << (cap - 1).bit_length())  # padded sizes: few shapes compile
+    cap = pow2_bucket(cap, 8)  # padded sizes: few shapes compile
     stacked = jax.tree_util.tree_map(
         lambda *xs: np.stack(xs), *[_hold_padded(t, cap) for t in trajectories]
     )
@@ -728,12 +729,7 @@ def _hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:
 
 @jax.jit
 def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
-    def sample(tr):
-        pos, vel, acc_, _ = spline.evaluate(tr, times)
-        moving = (times <= tr.duration)[:, None]
-        return ro.make_reference(pos, jnp.where(moving, vel, 0.0), jnp.where(moving, acc_, 0.0))
-
-    return jax.vmap(sample)(stacked)
+    return jax.vmap(lambda tr: ro.reference_from_spline(tr, times))(stacked)
 
 
 def _first_twins(order, trials, cands) -> dict[int, int]:
@@ -802,13 +798,13 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
 
 
 def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start, world, seed,
-                   config, timings, progress):  # fmt: skip
+                   config, timings, progress, hold=None):  # fmt: skip
     """The first trial in `order` (fastest first) whose re-flights under config.robust's
     randomised conditions are all safe (robust.judged_fraction), checked config.robust_candidates
     at a time (one vmapped call each); when none is, the one with the largest safe fraction
     (fastest among equals). Returns (index, {trial index: safe fraction} of every trial re-flown,
     {gain label: the share of hovers at the goal that stayed clear}); (order[0], {}, {}) with
-    the check off."""
+    the check off. `hold`: those shares, when an earlier call at the same goal measured them."""
     rc = config.robust
     if rc.trials == 0:
         return order[0], {}, {}
@@ -835,14 +831,14 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
     # Can the goal be held in the gusts at all? Each gain set hovers there from rest under the
     # same conditions (one batch of the same shape: the same compiled flight).
     goal, calm_start = jnp.asarray(refs.pos[0, -1], jnp.float32), robust.without_offsets(draws)
-    hold = {}
-    for lo in range(0, len(gain_labels), chunk):
+    known, hold = hold is not None, dict(hold or {})
+    for lo in range(0, 0 if known else len(gain_labels), chunk):
         g = [(lo + k) % len(gain_labels) for k in range(chunk)]
         hover = flown(g, [0] * chunk, goal, calm_start, robust.hover_references)
         held = robust.safe_fraction(hover, np.full(chunk, rc.hold_s))
         hold.update({gain_labels[i]: float(f) for i, f in zip(g, held, strict=True)})
     for label, f in hold.items():
-        if f < 1.0:
+        if f < 1.0 and not known:
             progress(
                 f"robust     the goal cannot be held in the gusts with the {label} gains: hovering "
                 f"there touches a block in {round((1 - f) * rc.trials)}/{rc.trials} trials; their "
@@ -871,11 +867,12 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
     return best, fractions, hold
 
 
-def _refine_kept(chosen, cands, trials, fractions, gain_sets, start, world, obstacles, margin,
-                 plan_margin, seed, kind, config, timings, progress) -> int:  # fmt: skip
+def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world, obstacles,
+                 margin, plan_margin, seed, kind, config, timings, progress) -> int:  # fmt: skip
     """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
     key), each certified curve flown as the candidates were and re-flown under the same trials
-    (`_robust_choice`); the fastest that passes them all and reaches the goal sooner is appended
+    (`_robust_choice`, the goal-hold shares `hold` of the first check reused); the fastest that
+    passes them all and reaches the goal sooner is appended
     to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`
     (also on maps whose flights go through a broad phase: mission.flight_world)."""
     t0 = time.perf_counter()
@@ -910,9 +907,9 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, start, world, obst
     sooner = [i for i, t in enumerate(flown) if t.safe and t.goal_time_s < trial.goal_time_s]
     order = sorted(sooner, key=lambda i: flown[i].goal_time_s)
     if order:
-        best, passed, _ = _robust_choice(order, flown, one, [trial.gains],
-                                         refs, steps, start, world, seed, config, quiet,
-                                         _quiet)  # fmt: skip
+        best, passed, _ = _robust_choice(order, flown, one, [trial.gains], refs, steps, start,
+                                         world, seed, config, quiet, _quiet,
+                                         {trial.gains: hold[trial.gains]})  # fmt: skip
     timings["flown_timing"] = time.perf_counter() - t0
     if not order or passed[best] < 1.0:
         progress(

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax import broadphase, control
+from p2a_jax import broadphase, control, spline
 from p2a_jax import quadrotor as quad
 from p2a_jax.errors import InputError
 from p2a_jax.geometry import clearance, segments_free
@@ -94,6 +94,14 @@ def make_reference(pos, vel=None, acc=None, yaw=None) -> Reference:
         if yaw is None
         else jnp.asarray(yaw, jnp.float32),
     )
+
+
+def reference_from_spline(traj: spline.Trajectory, times) -> Reference:
+    """`traj` sampled at `times` (T,) s: position, velocity and acceleration, the end held at
+    rest once the trajectory has ended. Pure (vmap it over stacked trajectories)."""
+    pos, vel, acc, _ = spline.evaluate(traj, times)
+    moving = (jnp.asarray(times) <= traj.duration)[:, None]
+    return make_reference(pos, jnp.where(moving, vel, 0.0), jnp.where(moving, acc, 0.0))
 
 
 def lead_feedforward(reference: Reference, lead: float, dt: float) -> Reference:

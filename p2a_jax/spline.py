@@ -144,6 +144,14 @@ def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     )
 
 
+def trim(traj: Trajectory, num_segments: int) -> Trajectory:
+    """The first `num_segments` segments of `traj` (host side): a padded trajectory back to its
+    real segments, the inverse of pad_trajectory."""
+    n = num_segments
+    return Trajectory(coeffs=traj.coeffs[:n], durations=traj.durations[:n], starts=traj.starts[:n],
+                      mask=traj.mask[:n])  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- time allocation
 
 
@@ -497,6 +505,8 @@ def min_snap(waypoints, durations, mask=None, solver: str = "banded") -> Traject
 
 #: Fitting functions by name (`RefineConfig.method`).
 FITTERS = {"cubic": cubic, "min_snap": min_snap}
+#: The fitters jitted once, for host-side callers fitting one path at a time.
+FIT_JIT = {name: jax.jit(f) for name, f in FITTERS.items()}
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -828,9 +838,4 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
         samples_per_segment=config.limit_samples,
     )
     traj = scale_time(traj, factor)
-    n = path.shape[0] - 1
-    trimmed = Trajectory(
-        coeffs=traj.coeffs[:n], durations=traj.durations[:n], starts=traj.starts[:n],
-        mask=traj.mask[:n],
-    )
-    return Refined(trajectory=trimmed, waypoints=path)
+    return Refined(trajectory=trim(traj, path.shape[0] - 1), waypoints=path)

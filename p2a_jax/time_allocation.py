@@ -33,7 +33,7 @@ import optax
 
 from p2a_jax import spline
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.world import World
+from p2a_jax.world import World, pow2_bucket
 
 
 @jax.tree_util.register_dataclass
@@ -216,9 +216,6 @@ _optimise_batch = jax.jit(
 )
 
 
-_FIT_JIT = {name: jax.jit(f) for name, f in spline.FITTERS.items()}
-
-
 def _onto(wp, mask, report, optimised, lam, envelope, method: str, samples: int):
     """Durations blended in log space (lam of the optimised, 1 - lam of the report's), stretched
     onto the envelope (envelope_factor); zero on padded segments."""
@@ -300,7 +297,7 @@ def allocate(
         raise failures[0]
     kept = [r for r in refined if r is not None]
     longest = max(len(r.waypoints) - 1 for r in kept)
-    cap = max(8, 1 << (longest - 1).bit_length())  # padded sizes: few shapes compile
+    cap = pow2_bucket(longest, 8)  # padded sizes: few shapes compile
     jobs = []  # (waypoints, mask, start, envelope): per path, per envelope, two starts
     for r in kept:
         wp, mask = spline.pad_path(r.waypoints, cap)
@@ -359,19 +356,15 @@ def _certified(refined, wp, mask, report, optimised, world, margin, envelope, me
                 total = float(np.sum(d))
             if total >= report_total:
                 continue  # no faster than the report's timing
-            traj = _FIT_JIT[method](wp, jnp.asarray(d), mask)
+            traj = spline.FIT_JIT[method](wp, jnp.asarray(d), mask)
             if spline.certify(traj, world, margin)[:n].all():
                 chosen = (traj, lam)
                 break
         if chosen is not None:
             break
     if chosen is None:
-        chosen = (_FIT_JIT[method](wp, report, mask), 0.0)
-    traj, lam = jax.device_get(chosen[0]), chosen[1]
-    trimmed = spline.Trajectory(
-        coeffs=traj.coeffs[:n], durations=traj.durations[:n], starts=traj.starts[:n],
-        mask=traj.mask[:n],
-    )
+        chosen = (spline.FIT_JIT[method](wp, report, mask), 0.0)
+    trimmed, lam = spline.trim(jax.device_get(chosen[0]), n), chosen[1]
     return Timed(trajectory=trimmed, waypoints=np.asarray(refined.waypoints),
                  duration_s=float(np.sum(trimmed.durations)), report_duration_s=report_total,
                  blend=lam)  # fmt: skip
