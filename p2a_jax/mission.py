@@ -112,8 +112,7 @@ class MissionConfig:
         turns the check off).
       flown_timing: optimal timing: the kept flight's durations are then refined through the
         closed loop (flown_timing: its gains and lead, under randomised conditions of its own),
-        and the fastest refined timing that passes the same checks replaces it; skipped on maps
-        of broadphase.MIN_BLOCKS blocks or more (their flights' broad phase).
+        and the fastest refined timing that passes the same checks replaces it.
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
         until one passes every trial).
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
@@ -558,8 +557,10 @@ def fly(
     init = quad.rest_state(jnp.asarray(start, jnp.float32))
     fargs = (flown_gains, ref, init, quad.QuadParams.tello(), flown_in,
              jnp.zeros(3, jnp.float32))  # fmt: skip
-    compiled, compile_s = compile_cached(simulate, *fargs, compiler_options=ro.compiler_options(),
-                                         label="flight")  # fmt: skip
+    compiled, compile_s = compile_cached(
+        simulate, *fargs, compiler_options=ro.compiler_options(), label="flight",
+        static=("simulate", rollout_config),
+    )  # fmt: skip
     log, run_s = run_timed(compiled, *fargs)
     timings["flight_compile"], timings["flight"] = compile_s, run_s
     log = jax.device_get(log)
@@ -762,8 +763,10 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     progress(f"candidates flying {n // leads} candidates x {leads} feed-forward(s) x {g} gain "
              "set(s) at once ...")  # fmt: skip
     evaluate = _candidates_evaluator(rollout_config)
-    compiled, compile_s = compile_cached(evaluate, *args, compiler_options=ro.compiler_options(),
-                                         label="flight")  # fmt: skip
+    compiled, compile_s = compile_cached(
+        evaluate, *args, compiler_options=ro.compiler_options(), label="flight",
+        static=("candidates", rollout_config),
+    )  # fmt: skip
     batch, run_s = run_timed(compiled, *args)
     timings["candidates_compile"], timings["candidates"] = compile_s, run_s
     batch = jax.device_get(batch)
@@ -825,7 +828,7 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
         ref = reference(jax.tree_util.tree_map(lambda x: x[np.asarray(c)], refs))
         args = (gains, ref, starts_at, conditions, world)
         compiled, _ = compile_cached(fly, *args, compiler_options=ro.compiler_options(),
-                                     label="flight")  # fmt: skip
+                                     label="flight", static=("trials", rollout_config))  # fmt: skip
         return jax.device_get(compiled(*args))
 
     # Can the goal be held in the gusts at all? Each gain set hovers there from rest under the
@@ -873,24 +876,17 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world
     key), each certified curve flown as the candidates were and re-flown under the same trials
     (`_robust_choice`, the goal-hold shares `hold` of the first check reused); the fastest that
     passes them all and reaches the goal sooner is appended
-    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`
-    (also on maps whose flights go through a broad phase: mission.flight_world)."""
+    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`."""
     t0 = time.perf_counter()
     trial, ft = trials[chosen], config.flown_timing
     base, gains = cands[trial.candidate], gain_sets[trial.gains]
-    if world.grid is not None:
-        # A large map's flights go through its broad phase, whose query loop reverse mode
-        # cannot differentiate (and forward mode over its thousands of steps costs minutes).
-        progress(f"flown      skipped: a map of {obstacles.num_blocks} blocks flies through a "
-                 "broad phase, which the refinement cannot differentiate")  # fmt: skip
-        return chosen
     progress(
         f"flown      the kept {trial.goal_time_s:.2f} s timing refined through the closed loop: "
         f"{len(ft.clearances)} clearance thresholds x {ft.conditions} flights x {ft.steps} "
         "steps ..."
     )
     refined = flown_timing.refine(
-        base.trajectory, base.waypoints, gains, start, world, obstacles, margin,
+        base.trajectory, base.waypoints, gains, start, obstacles, margin,
         jax.random.fold_in(jax.random.key(seed), 23), method=kind, dt=config.dt, lead=base.lead,
         disturbance=config.robust.disturbance, config=ft,
     )  # fmt: skip

@@ -266,14 +266,17 @@ def solve(
         budget.check_planning(planners, config.num_slots - 1)
         round_key = key if round_ == 1 else jax.random.fold_in(key, round_ - 1)
         keys = jax.random.split(round_key, planners)
-        planner = _shared_planner(config, _planner_mesh(planners))
-        compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner")
+        mesh = _planner_mesh(planners)
+        planner = _shared_planner(config, mesh)
+        compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner",
+                                     static=None if mesh else config)  # fmt: skip
         many, r = run_timed(compiled, cspace, start, goal, keys)
         compile_s, run_s = compile_s + c, run_s + r
         solved = np.asarray(many.results.solved)
         if solved.any():
             shortener = _shared_shortener(shorten_config)
-            compiled, c = compile_cached(shortener, cspace, many, label="shortener")
+            compiled, c = compile_cached(shortener, cspace, many, label="shortener",
+                                         static=shorten_config)  # fmt: skip
             out, r = run_timed(compiled, cspace, many)
             compile_s, run_s = compile_s + c, run_s + r
             results = out.many.results

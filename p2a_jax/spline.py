@@ -714,6 +714,8 @@ def _with_refine_grid(world: World, margin: float, tolerance: float) -> World:
 
 
 _chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
+_segments_free_jit = jax.jit(geometry.segments_free)
+_max_second_derivative_jit = jax.jit(lambda traj: jnp.max(_second_derivative_bound(traj)))
 _limits_factor_jit = jax.jit(limits_factor, static_argnames=("samples_per_segment",))
 
 
@@ -724,7 +726,7 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     segments count as free. Durations change the shape of a fitted spline, so a re-timed curve
     needs this check again; a uniform `scale_time` does not. A `world.grid` (broadphase) that
     reaches the robot cuboid plus margin + delta speeds the check up on large maps."""
-    bound = float(jnp.max(_second_derivative_bound(traj)))
+    bound = float(_max_second_derivative_jit(traj))
     # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
     need = math.ceil(math.sqrt(bound / (8.0 * tolerance))) + 1
     samples = min(pow2_bucket(need, 16), 4096)
@@ -795,7 +797,11 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     world = _with_refine_grid(world, float(margin), config.tolerance)
 
     cspace = broadphase.attach(inflate(world, margin=margin), _grid_reaching(world, margin))
-    line_free = np.asarray(geometry.segments_free(path[:-1], path[1:], cspace))
+    # Padded to a power of two with zero-length segments at the goal: one compiled test serves
+    # paths of similar length.
+    m = path.shape[0] - 1
+    ends = np.concatenate([path, np.repeat(path[-1:], pow2_bucket(m, 8) - m, axis=0)])
+    line_free = np.asarray(_segments_free_jit(ends[:-1], ends[1:], cspace))[:m]
     if not line_free.all():
         i = int(np.argmin(line_free))
         raise PlanningFailed(

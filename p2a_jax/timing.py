@@ -7,17 +7,27 @@ import time
 
 import jax
 
+from p2a_jax import trace_cache
 
-def compile_timed(fn, *args, compiler_options=None, **kwargs):
+
+def compile_timed(fn, *args, compiler_options=None, cache_as=None, **kwargs):
     """Lower and compile `jax.jit(fn, compiler_options=compiler_options)` for these arguments
     (`compiler_options`: XLA options, e.g. rollout.compiler_options() for flights).
+
+    `cache_as`: (name, static) to keep the traced program on disk while trace_cache is enabled
+    (static: everything `fn` was built from; positional array arguments only), so a new process
+    does not trace it again; None traces it every time.
 
     Returns:
       (compiled, seconds): the compiled executable (call it with the same args) and the compile time
       (near zero when the persistent compilation cache already holds it).
     """
     start = time.perf_counter()
-    compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args, **kwargs).compile()
+    if cache_as is not None and not kwargs:
+        name, static = cache_as
+        compiled = trace_cache.compile_for(fn, args, name, static, compiler_options)
+    else:
+        compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args, **kwargs).compile()
     return compiled, time.perf_counter() - start
 
 
@@ -40,12 +50,14 @@ def _signature(args, kwargs):
     return tree, tuple(specs)
 
 
-def compile_cached(fn, *args, compiler_options=None, label: str = "other"):
+def compile_cached(fn, *args, compiler_options=None, label: str = "other", static=None):
     """compile_timed, but an executable already compiled in this process for the same `fn` (the
     same object: cache the factories' functions, e.g. with functools.lru_cache) and the same
     argument shapes is reused, with 0 s compile time. Callers that pad their inputs to shape
     buckets (world.pad_blocks) thereby compile once per bucket. `label` names the program in
-    `compile_count` (e.g. "planner").
+    `compile_count` (e.g. "planner"). `static`, when given, is everything `fn` was built from
+    (e.g. its factory's configuration): the traced program is then kept on disk under `label`
+    (compile_timed's cache_as).
 
     Returns:
       (compiled, seconds), as compile_timed.
@@ -55,7 +67,9 @@ def compile_cached(fn, *args, compiler_options=None, label: str = "other"):
     if key in _compiled:
         _compiled.move_to_end(key)
         return _compiled[key], 0.0
-    compiled, seconds = compile_timed(fn, *args, compiler_options=compiler_options)
+    cache_as = None if static is None else (label, static)
+    compiled, seconds = compile_timed(fn, *args, compiler_options=compiler_options,
+                                      cache_as=cache_as)  # fmt: skip
     _compiles[label] += 1
     _compiled[key] = compiled
     if len(_compiled) > CACHE_SIZE:

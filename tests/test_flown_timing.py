@@ -1,5 +1,6 @@
 """flown_timing.py: the reference it flies (against spline.evaluate and rollout.lead_feedforward),
-the penalty's terms (zero exactly when every flight keeps within the thresholds), the optimiser
+the penalty's terms (zero exactly when every flight keeps within the thresholds; blocks beyond
+reach change nothing), the optimiser
 against its closed form when nothing binds, `refine`'s guarantees (faster and certified, or
 nothing) and the mission stage (never slower; a replacement passed every trial)."""
 
@@ -40,8 +41,10 @@ def _trials(steps, count=2):
     return ft.training_trials(jax.random.key(3), count, FlightConfig(offset=0.1), steps, DT)
 
 
-def _world(w: World) -> World:
-    return mission.flight_world(w)
+def _refine(traj, world: World, config=SMALL):
+    return ft.refine(traj, WAYPOINTS, Gains.tuned(), WAYPOINTS[0], world, 0.1, jax.random.key(5),
+                     method="cubic", dt=DT, lead=0.3, disturbance=FlightConfig(offset=0.1),
+                     config=config)  # fmt: skip
 
 
 def test_reference_matches_the_missions_sampling_and_lead():
@@ -63,13 +66,13 @@ def test_penalty_is_zero_exactly_when_every_flight_keeps_within_the_thresholds()
     wp, mask, d = _padded([2.0, 2.0, 2.0])  # slow: a few cm of tracking error
     traj = spline.cubic(wp, d, mask)
     steps = ft.step_count(6.0, DT, 1.0)
-    trials, world = _trials(steps), _world(OPEN)
-    cspace = ft.configuration_space(OPEN, 0.1)
+    trials = _trials(steps)
+    robot, cspace = ft.configuration_space(OPEN, 0.0), ft.configuration_space(OPEN, 0.1)
     start = jnp.asarray(WAYPOINTS[0])
 
     def p(tolerance, clearance):
         config = ft.FlownTimingConfig(tracking_tolerance=tolerance)
-        return float(ft.penalty(traj, Gains.tuned(), start, trials, world, cspace, clearance, 0.1,
+        return float(ft.penalty(traj, Gains.tuned(), start, trials, robot, cspace, clearance, 0.1,
                                 steps=steps, dt=DT, lead=0.3, config=config))  # fmt: skip
 
     assert p(1.0, 0.1) == 0.0  # 1 m tolerance, 50 m of room: nothing to pay
@@ -78,7 +81,7 @@ def test_penalty_is_zero_exactly_when_every_flight_keeps_within_the_thresholds()
     # where the flights are not asked for any clearance.
     wall = parse_map("boundary 0 0 0 5 3 3\nblock 1.9 0 0 2.1 3 3 0 0 0\n")
     loose = ft.FlownTimingConfig(tracking_tolerance=10.0)
-    assert float(ft.penalty(traj, Gains.tuned(), start, trials, _world(wall),
+    assert float(ft.penalty(traj, Gains.tuned(), start, trials, ft.configuration_space(wall, 0.0),
                             ft.configuration_space(wall, 0.1), -10.0, 0.1, steps=steps, dt=DT,
                             lead=0.3, config=loose)) > 0.0  # fmt: skip
 
@@ -92,11 +95,12 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     config = ft.FlownTimingConfig(steps=12, learning_rate=0.05, tracking_tolerance=10.0,
                                   max_speedup=1.25)  # fmt: skip
     history, pen = ft.refine_durations(
-        wp, mask, d, Gains.tuned(), jnp.asarray(WAYPOINTS[0]), _trials(steps), _world(OPEN),
-        ft.configuration_space(OPEN, 0.1), 0.1, 0.0, method="cubic", steps=steps, dt=DT,
-        lead=0.3, config=config,
+        wp, mask, d, Gains.tuned(), jnp.asarray(WAYPOINTS[0]), _trials(steps),
+        ft.configuration_space(OPEN, 0.0), ft.configuration_space(OPEN, 0.1), 0.1, [0.0],
+        method="cubic", steps=steps, dt=DT, lead=0.3, config=config,
     )  # fmt: skip
-    history = np.asarray(history)
+    assert history.shape == (1, 12, 8) and pen.shape == (1, 12)
+    history = history[0]
     assert np.all(np.asarray(pen) == 0.0)
     np.testing.assert_allclose(history[0, :3], d0, rtol=1e-6)  # the first iterate is the start
     np.testing.assert_allclose(history[-1, :3], d0 / 1.25, rtol=1e-5)
@@ -108,9 +112,7 @@ def test_refine_returns_only_faster_certified_timings():
     wp, mask = spline.pad_path(WAYPOINTS, 3)
     slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))
     assert spline.certify(jax.device_get(slow), PILLARS, 0.1).all()
-    out = ft.refine(jax.device_get(slow), WAYPOINTS, Gains.tuned(), WAYPOINTS[0], _world(PILLARS),
-                    PILLARS, 0.1, jax.random.key(5), method="cubic", dt=DT, lead=0.3,
-                    disturbance=FlightConfig(offset=0.1), config=SMALL)  # fmt: skip
+    out = _refine(jax.device_get(slow), PILLARS)
     assert out, "a 6 s crawl between two pillars has a faster feasible timing"
     totals = [float(np.sum(r.trajectory.durations)) for r in out]
     assert totals == sorted(totals) and max(totals) < 6.0
@@ -124,7 +126,8 @@ def test_refine_returns_only_faster_certified_timings():
 
 
 @pytest.mark.parametrize("bad", [dict(steps=0), dict(clearances=()), dict(max_speedup=0.5),
-                                 dict(mode="sideways"), dict(learning_rate=0.0)])  # fmt: skip
+                                 dict(mode="sideways"), dict(learning_rate=0.0),
+                                 dict(reach=0.1)])  # fmt: skip
 def test_bad_settings_are_refused(bad):
     with pytest.raises(InputError):
         ft.FlownTimingConfig(**bad)
@@ -152,16 +155,49 @@ def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_
         assert spline.certify(kept.trajectory, on.world, on.margin).all()
 
 
-def test_a_world_with_a_broad_phase_is_refused_in_reverse_mode():
+def test_near_blocks_keeps_exactly_the_blocks_within_reach():
+    """Against a brute-force distance from each block to each point."""
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(0, 9, (40, 3))
+    blocks = np.concatenate([lo, lo + rng.uniform(0.1, 1.0, (40, 3))], axis=1)
+    text = "boundary 0 0 0 10 10 10\n" + "".join(
+        "block " + " ".join(f"{v:.3f}" for v in b) + " 0 0 0\n" for b in blocks
+    )
+    world = parse_map(text)
+    points = rng.uniform(0, 10, (25, 3)).astype(np.float32)
+    reach = 1.5
+    near = ft.near_blocks(world, points, reach)
+    b = np.asarray(world.blocks)
+    want = [i for i in range(len(b))
+            if min(np.linalg.norm(np.clip(q, b[i, :3], b[i, 3:]) - q) for q in points) <= reach]
+    np.testing.assert_array_equal(np.asarray(near.blocks), b[want])
+    np.testing.assert_array_equal(np.asarray(near.boundary), np.asarray(world.boundary))
+
+
+def test_blocks_beyond_reach_change_nothing_and_large_maps_refine():
+    """200 cubes far off the path (a map the mission flies through a broad phase) give the same
+    refined timings as the two pillars alone."""
     wp, mask = spline.pad_path(WAYPOINTS, 3)
-    slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))
-    # 200 small cubes in a far corner: a map the mission flies through a broad phase.
+    slow = jax.device_get(spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32),
+                                       jnp.asarray(mask)))  # fmt: skip
     cubes = "".join(f"block {x} {y} 0 {x + 0.1} {y + 0.1} 0.1 0 0 0\n"
                     for x in range(20, 40) for y in range(20, 30))  # fmt: skip
-    many = parse_map("boundary 0 0 0 40 30 3\n" + cubes)
-    gridded = mission.flight_world(many)
-    assert gridded.grid is not None
-    with pytest.raises(InputError, match="broad phase"):
-        ft.refine(jax.device_get(slow), WAYPOINTS, Gains.tuned(), WAYPOINTS[0], gridded, many,
-                  0.1, jax.random.key(5), method="cubic", dt=DT, lead=0.3,
-                  disturbance=FlightConfig(offset=0.1), config=SMALL)  # fmt: skip
+    text = "boundary 0 0 0 40 30 3\nblock 2.4 2.0 0 2.6 3 3 0 0 0\nblock 2.4 0 0 2.6 0.5 3 0 0 0\n"
+    many, few = parse_map(text + cubes), parse_map(text)
+    assert mission.flight_world(many).grid is not None
+    got, want = _refine(slow, many), _refine(slow, few)
+    assert got and len(got) == len(want)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.trajectory.durations, w.trajectory.durations)
+        assert g.clearance == w.clearance and g.penalty == w.penalty
+
+
+def test_picks_offers_the_fastest_feasible_iterate_and_its_back_offs():
+    config = ft.FlownTimingConfig(backoffs=(1 / 3, 2 / 3), feasible_penalty=1e-4)
+    totals = np.array([10.0, 9.5, 9.0, 8.5, 8.0, 7.0, 6.5])
+    pen = np.array([0.5, 0.4, 0.3, 0.2, 0.1, 0.6, 0.0])  # 7.0 s does worse than the start
+    # Feasible and faster: 9.5, 9.0, 8.5, 8.0, 6.5; the back-offs aim at 7.67 and 8.83 s.
+    assert ft.picks(totals, pen, 10.0, config) == [6, 4, 2]
+    assert ft.picks(totals, np.full(7, 1.0) + np.arange(7), 10.0, config) == []  # none feasible
+    assert ft.picks(np.full(3, 10.0), np.zeros(3), 10.0, config) == []  # none faster
+    assert ft.picks(totals, pen, 10.0, ft.FlownTimingConfig(backoffs=())) == [6]

@@ -19,7 +19,7 @@ import jaxlib
 import numpy as np
 
 import p2a_jax
-from p2a_jax import builtin, io
+from p2a_jax import builtin, io, trace_cache
 from p2a_jax.errors import InputError, P2AError
 
 EXIT_USAGE = 2
@@ -102,6 +102,8 @@ def enable_compilation_cache() -> Path | None:
     # compiling them again costs seconds in every fresh process.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    # and the traced programs whose tracing costs seconds (the refinement's differentiated step)
+    trace_cache.enable(folder / "traced")
     return folder
 
 

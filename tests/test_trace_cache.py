@@ -1,0 +1,92 @@
+"""trace_cache.py: a program exported once and loaded again gives the same results without
+tracing the function again; its key separates signatures and static settings; off, it is
+jax.jit."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax import trace_cache
+
+
+@pytest.fixture
+def folder(tmp_path):
+    trace_cache.enable(tmp_path / "traced")
+    yield tmp_path / "traced"
+    trace_cache.enable(None)
+
+
+def _counted():
+    traced = []
+
+    def fn(tree, x):
+        traced.append(x.shape)  # runs only while tracing
+        return {"sum": tree["a"] * x + tree["b"], "norm": jnp.sqrt(jnp.sum(x * x))}
+
+    return fn, traced
+
+
+def test_a_second_process_loads_the_program_instead_of_tracing(folder):
+    tree = {"a": jnp.float32(2.0), "b": jnp.arange(3, dtype=jnp.float32)}
+    x = jnp.asarray([1.0, -2.0, 0.5], jnp.float32)
+    fn, traced = _counted()
+    first = trace_cache.jit(fn, "demo")(tree, x)
+    assert len(traced) == 1 and len(list(folder.iterdir())) == 1
+    # A new jit object stands for a new process: the program comes from the file.
+    again = trace_cache.jit(fn, "demo")(tree, x)
+    assert len(traced) == 1
+    want = jax.jit(fn)(tree, x)
+    for got in (first, again):
+        assert set(got) == {"sum", "norm"}
+        np.testing.assert_array_equal(got["sum"], want["sum"])
+        np.testing.assert_array_equal(got["norm"], want["norm"])
+
+
+def test_other_shapes_and_static_settings_get_their_own_program(folder):
+    tree = {"a": jnp.float32(1.0), "b": jnp.float32(0.0)}
+    fn, traced = _counted()
+    trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
+    trace_cache.jit(fn, "demo")(tree, jnp.ones(4))
+    trace_cache.jit(fn, "demo", static=("other",))(tree, jnp.ones(4))
+    assert len(traced) == 3 and len(list(folder.iterdir())) == 3
+
+
+def test_an_unreadable_file_is_traced_again(folder):
+    tree = {"a": jnp.float32(1.0), "b": jnp.float32(0.0)}
+    fn, traced = _counted()
+    trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
+    (path,) = folder.iterdir()
+    path.write_bytes(b"not a program")
+    out = trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
+    assert len(traced) == 2 and float(out["norm"]) == pytest.approx(3**0.5)
+
+
+def test_off_it_is_plain_jit_and_writes_nothing(tmp_path):
+    assert trace_cache.enable(None) is None
+    fn, _ = _counted()
+    tree = {"a": jnp.float32(1.0), "b": jnp.float32(0.0)}
+    out = trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
+    assert float(out["norm"]) == pytest.approx(3**0.5) and not list(tmp_path.iterdir())
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    assert trace_cache.enable(blocked / "traced") is None  # cannot be made: off
+
+
+def test_compile_cached_keeps_a_program_with_its_static_settings(folder):
+    from p2a_jax import timing
+
+    fn, traced = _counted()
+    tree = {"a": jnp.float32(3.0), "b": jnp.ones(2, jnp.float32)}
+    x = jnp.asarray([0.5, 2.0], jnp.float32)
+    compiled, _ = timing.compile_cached(fn, tree, x, label="demo_cached", static=("v", 1))
+    assert [p.name.split("-")[0] for p in folder.iterdir()] == ["demo_cached"]
+    got, want = compiled(tree, x), jax.jit(fn)(tree, x)
+    np.testing.assert_array_equal(got["sum"], want["sum"])
+    np.testing.assert_array_equal(got["norm"], want["norm"])
+    # Without static settings nothing is kept (the function's closure might differ unseen).
+    tree3 = {"a": jnp.float32(3.0), "b": jnp.ones(3, jnp.float32)}
+    timing.compile_cached(fn, tree3, jnp.ones(3, jnp.float32), label="demo_plain")
+    assert len(list(folder.iterdir())) == 1
