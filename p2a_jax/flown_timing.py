@@ -131,7 +131,8 @@ def penalty(traj, gains, start, trials: robust.Trials, robot_space: World, cspac
     configuration space at `margin` m).
 
     The flights carry no collision test: their positions are stacked and measured after the
-    loop in one batched call, so the serial chain of steps stays short (its cost is per step)."""
+    loop, in one batched call, so no step of the long serial chain pays for it (and no broad
+    phase is differentiated)."""
     ref = reference_of(traj, steps, dt, lead)
     own = geometry.clearance(ref.pos, cspace)  # (H,) m beyond the margin
     inside = jax.nn.relu(-own)
