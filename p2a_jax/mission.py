@@ -875,8 +875,9 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world
     """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
     key), each certified curve flown as the candidates were and re-flown under the same trials
     (`_robust_choice`, the goal-hold shares `hold` of the first check reused); the fastest that
-    passes them all and reaches the goal sooner is appended
-    to `cands`, `trials` and `fractions` (in place) and its trial index returned, else `chosen`."""
+    passes them all and reaches the goal sooner is appended to `cands`, `trials` and `fractions`
+    (in place) and its trial index returned, else `chosen`. `world`: the flights' World,
+    `obstacles`: the map's (what the refinement measures and certifies against)."""
     t0 = time.perf_counter()
     trial, ft = trials[chosen], config.flown_timing
     base, gains = cands[trial.candidate], gain_sets[trial.gains]

@@ -269,7 +269,7 @@ def solve(
         mesh = _planner_mesh(planners)
         planner = _shared_planner(config, mesh)
         compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner",
-                                     static=None if mesh else config)  # fmt: skip
+                                     static=(config, repr(mesh)))  # fmt: skip
         many, r = run_timed(compiled, cspace, start, goal, keys)
         compile_s, run_s = compile_s + c, run_s + r
         solved = np.asarray(many.results.solved)

@@ -62,11 +62,6 @@ def _signature(leaves) -> tuple:
                                   for x in leaves))  # fmt: skip
 
 
-def active() -> bool:
-    """Whether `enable` has a folder (and `jit` / `compile_for` keep programs there)."""
-    return _folder is not None
-
-
 def jit(fn, name: str, static=None, compiler_options: dict | None = None):
     """`jax.jit(fn, compiler_options=compiler_options)` for calls with positional array-pytree
     arguments, traced once per argument signature across processes while `enable` has a folder.
@@ -83,21 +78,16 @@ def jit(fn, name: str, static=None, compiler_options: dict | None = None):
       A callable with fn's signature and results (the same program: the same results).
     """
     plain = jax.jit(fn, compiler_options=compiler_options)
-    loaded: dict = {}
+    compiled: dict = {}  # per argument signature
 
     def call(*args):
         if _folder is None:
             return plain(*args)
         leaves, tree = jax.tree_util.tree_flatten(args)
         key = (tree, _signature(leaves))
-        if key not in loaded:
-            kept = _load_or_export(fn, name, static, tree, leaves, compiler_options)
-            if kept is None:
-                loaded[key] = lambda *xs: plain(*jax.tree_util.tree_unflatten(tree, xs))
-            else:
-                run = jax.jit(kept[0].call, compiler_options=compiler_options)
-                loaded[key] = lambda *xs: jax.tree_util.tree_unflatten(kept[1], run(*xs))
-        return loaded[key](*leaves)
+        if key not in compiled:
+            compiled[key] = compile_for(fn, args, name, static, compiler_options)
+        return compiled[key](*args)
 
     return call
 
