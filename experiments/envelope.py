@@ -18,9 +18,11 @@ Pareto front of accuracy against recovery radius comes from seed 0's refinement 
 integral gains scaled), the shipped preset marked.
 
 Every method flies with the acceleration feed-forward --lead s ahead (rollout.lead_feedforward;
-default tuning's, 0.3 s, as `p2a fly`'s lead candidates), tuning included; the baseline is the
-report's controller as the report flew it (its gains, the course's feed-forward), and the row
-"report, same lead" the report's gains with the same lead (the gains alone compared).
+default tuning's, 0.3 s, as `p2a fly`'s lead candidates) and p2a's inner loop (the course's plus
+the hover-thrust estimate, control.InnerLoopParams.default()), tuning included; the baseline is
+the report's controller as the report flew it (its gains, the course's feed-forward and inner
+loop), and the row "report, same lead" the report's gains with the same lead and inner loop (the
+gains alone compared).
 """
 
 from __future__ import annotations
@@ -39,13 +41,16 @@ from p2a_jax.tuning import envelope
 
 METHODS = ("report", "report, same lead", "shipped preset", "gradient", "gradient + refinement",
            "random search")
+#: The report's controller's inner loop (p2a's adds the hover-thrust estimate).
+COURSE = control.InnerLoopParams.course()
 PARETO_TITLE = "the shipped preset with its integral gains scaled (seed 0's test split)"
 
 
-def _score(gains, test, conds, base_rmse, config, base_stats=None) -> dict:
+def _score(gains, test, conds, base_rmse, config, base_stats=None, inner=None) -> dict:
     """The targets' figures of one gain set on one test split (base_stats: the report's gains'
-    FlightStats on the same flights, to count the flights lost only by this gain set)."""
-    stats = tuning.evaluate_gains(gains, test, conds, config.flight, config.objective)
+    FlightStats on the same flights, to count the flights lost only by this gain set; inner: the
+    inner loop, default p2a's)."""
+    stats = tuning.evaluate_gains(gains, test, conds, config.flight, config.objective, inner)
     rmse = stats.pos_rmse.mean(axis=1)
     ratio = base_rmse / rmse
     speeds = np.asarray(test.speeds)
@@ -99,13 +104,13 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
     )  # fmt: skip
     report = control.Gains.report()
     course, led = _feedforwards(config, args.lead)
-    base = tuning.evaluate_gains(report, test, conds, course.flight, config.objective)
+    base = tuning.evaluate_gains(report, test, conds, course.flight, config.objective, COURSE)
     base_rmse = base.pos_rmse.mean(axis=1)
 
     def score_all(gains: dict) -> dict:
         """Every method with the lead; the report's gains as the report flew them, and with the
         lead too when there is one."""
-        rows = {"report": _score(report, test, conds, base_rmse, course, base)}
+        rows = {"report": _score(report, test, conds, base_rmse, course, base, COURSE)}
         if args.lead > 0:
             rows["report, same lead"] = _score(report, test, conds, base_rmse, led, base)
         rows.update({n: _score(g, test, conds, base_rmse, led, base) for n, g in gains.items()})
@@ -150,7 +155,7 @@ def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
     )  # fmt: skip
     course, led = _feedforwards(config, args.lead)
     base = tuning.evaluate_gains(control.Gains.report(), test, conds, course.flight,
-                                 config.objective).pos_rmse.mean(axis=1)  # fmt: skip
+                                 config.objective, COURSE).pos_rmse.mean(axis=1)  # fmt: skip
     shipped = control.Gains.tuned()
     points = []
     for ki in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0):
@@ -163,7 +168,7 @@ def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
         points.append({"label": f"ki x{ki:g}", "ki_factor": ki,
                        "median_ratio": r["median_ratio"], "recovery_m": r["recovery_m"],
                        "shipped": ki == 1.0})  # fmt: skip
-    r = _score(control.Gains.report(), test, conds, base, course)
+    r = _score(control.Gains.report(), test, conds, base, course, inner=COURSE)
     points.append({"label": "report", "ki_factor": None, "median_ratio": 1.0,
                    "recovery_m": r["recovery_m"], "shipped": False})  # fmt: skip
     return points

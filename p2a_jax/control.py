@@ -15,6 +15,20 @@ output clamped. As in the course, the derivative memory starts at zero (so a non
 gives a derivative kick) and the throttle uses the controller's nominal model: half command is
 hover (throttle = 0.5 |f| / g), whatever the true mass.
 
+Beyond the course (InnerLoopParams.default(), what p2a flies; `course()` turns them off): two
+estimates of how the vehicle differs from the model, learnt from the measured specific force (the
+velocity's change over a step plus gravity; `DisturbanceEstimate`).
+- Hover thrust, as PX4's hover thrust estimator: a vehicle heavier or weaker than the model
+  realises every commanded acceleration k times over (k its thrust-to-weight ratio over the
+  model's), vertical and horizontal alike; the z integrators take up the vertical sag, slowly,
+  and nothing takes up the horizontal shortfall in a turn. k is the measured force along the
+  thrust axis over the modelled thrust the last motor commands asked for; the throttle is divided
+  by it.
+- External force (a disturbance observer): the measured force across the thrust axis is what
+  thrust cannot make, the wind; it is subtracted from the acceleration set-point, so a steady
+  wind holds no offset.
+Both are first-order low-passes (time constants thrust_tau, force_tau; 0 turns one off).
+
 Quaternion convention and rotor order: see quadrotor.py. The 18 tunable gains (position and
 velocity loop, kp/ki/kd per axis) are `Gains`; everything else is `InnerLoopParams`. `step` is a
 pure function of one vehicle; it works under jit, vmap and grad (norms are safe at zero; the
@@ -328,6 +342,17 @@ def gains_from_dict(data, source: str = "gains"):
     return Gains.from_dict(data, source)
 
 
+#: s, the time constants of the hover-thrust and external-force estimates in
+#: `InnerLoopParams.default()`: long against a step's noise, short against a manoeuvre's 1-2 s.
+THRUST_TAU = 0.5
+FORCE_TAU = 0.5
+#: m/s^2, bound on each axis of the measured external force (a collision is not wind).
+FORCE_LIMIT = 5.0
+#: Bounds of the hover-thrust ratio (measured and estimated): the estimate never strays beyond
+#: what a vehicle could plausibly be, so a collision or a free fall cannot wreck it.
+THRUST_RATIO_RANGE = (0.5, 2.0)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class InnerLoopParams:
@@ -345,6 +370,10 @@ class InnerLoopParams:
       filter_tau: () s, time constant of every PID's derivative low-pass.
       gravity: () m/s^2, the controller's model of g.
       hover_throttle: () the command the controller assumes hovers (0.5).
+      thrust_tau: () s, time constant of the hover-thrust estimate (`DisturbanceEstimate`); 0
+        turns it off (the course's: the throttle always assumes the nominal vehicle).
+      force_tau: () s, time constant of the external-force estimate; 0 turns it off (the
+        course's).
     """
 
     vel_limit: jax.Array
@@ -359,9 +388,12 @@ class InnerLoopParams:
     filter_tau: jax.Array
     gravity: jax.Array
     hover_throttle: jax.Array
+    thrust_tau: jax.Array
+    force_tau: jax.Array
 
     @classmethod
     def course(cls) -> InnerLoopParams:
+        """The course's inner loop exactly (both estimates off)."""
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(
             vel_limit=f(10.0),
@@ -376,7 +408,16 @@ class InnerLoopParams:
             filter_tau=f(0.04),
             gravity=f(quad.GRAVITY),
             hover_throttle=f(0.5),
+            thrust_tau=f(0.0),
+            force_tau=f(0.0),
         )
+
+    @classmethod
+    def default(cls) -> InnerLoopParams:
+        """p2a's inner loop, what every flight flies unless told otherwise: the course's with both
+        estimates on (THRUST_TAU, FORCE_TAU)."""
+        return dataclasses.replace(cls.course(), thrust_tau=jnp.float32(THRUST_TAU),
+                                   force_tau=jnp.float32(FORCE_TAU))  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -402,17 +443,80 @@ class PIDState:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class DisturbanceEstimate:
+    """The estimates' memory: how much more specific thrust the vehicle makes than the
+    controller's nominal model (mass and rotor thrust are both off by up to +-10% in the
+    randomised conditions), and the external force the wind applies.
+
+    Attributes:
+      ratio: () realised / modelled specific thrust (1 = the nominal vehicle).
+      force: (3,) m/s^2, world frame, the external force per unit mass across the thrust axis
+        (wind), low-passed.
+      prev_vel: (3,) m/s, the velocity measured at the previous step.
+      prev_bz: (3,) its body z axis.
+      prev_thrust: () m/s^2, the modelled specific thrust the previous step's clipped motor
+        commands asked for (their mean / hover_throttle g).
+      valid: () float, 1 once prev_vel and prev_thrust hold a step's values.
+    """
+
+    ratio: jax.Array
+    force: jax.Array
+    prev_vel: jax.Array
+    prev_bz: jax.Array
+    prev_thrust: jax.Array
+    valid: jax.Array
+
+    @classmethod
+    def nominal(cls) -> DisturbanceEstimate:
+        z = jnp.zeros((), jnp.float32)
+        z3 = jnp.zeros(3, jnp.float32)
+        return cls(ratio=jnp.ones((), jnp.float32), force=z3, prev_vel=z3,
+                   prev_bz=jnp.array([0.0, 0.0, 1.0], jnp.float32), prev_thrust=z, valid=z)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class ControllerState:
-    """Memory of the cascade: position and velocity PIDs (world axes), body-rate PID (body axes)."""
+    """Memory of the cascade: position and velocity PIDs (world axes), body-rate PID (body axes)
+    and the disturbance estimates."""
 
     pos: PIDState
     vel: PIDState
     rate: PIDState
+    estimate: DisturbanceEstimate
 
     @classmethod
     def zeros(cls) -> ControllerState:
-        """The course's start: every error, derivative and integral zero."""
-        return cls(pos=PIDState.zeros(), vel=PIDState.zeros(), rate=PIDState.zeros())
+        """The course's start: every error, derivative and integral zero, the nominal vehicle, no
+        wind."""
+        return cls(pos=PIDState.zeros(), vel=PIDState.zeros(), rate=PIDState.zeros(),
+                   estimate=DisturbanceEstimate.nominal())  # fmt: skip
+
+
+def _update_estimate(est: DisturbanceEstimate, state, inner: InnerLoopParams,
+                     dt) -> DisturbanceEstimate:  # fmt: skip
+    """One update of both estimates from the specific force measured over the last step (the
+    velocity's change plus gravity): its part along the thrust axis over the modelled thrust
+    gives the ratio, its part across the axis the external force; each low-passed with its time
+    constant (0: held at its value)."""
+    g = inner.gravity
+    measured = (state.vel - est.prev_vel) * (1.0 / dt) + jnp.stack([0.0, 0.0, g])
+    # The thrust acted along the body z axis of the whole step: its mid-step direction.
+    axis = est.prev_bz + quad.quat_body_z(state.quat)
+    axis = axis / safe_norm(axis)
+    along = jnp.dot(axis, measured)
+    lo, hi = THRUST_RATIO_RANGE
+    # A near-zero thrust says nothing about the ratio (and would divide by ~0).
+    informative = est.valid * (est.prev_thrust > 0.25 * g)
+    ratio_now = clamp(along / at_least(est.prev_thrust, 0.25 * g), lo, hi)
+    gain = jnp.where(inner.thrust_tau > 0, dt / at_least(inner.thrust_tau, dt), 0.0)
+    ratio = est.ratio + informative * gain * (ratio_now - est.ratio)
+    # What thrust cannot explain: the external force across the thrust axis, per unit mass.
+    across = clamp(measured - along * axis, -FORCE_LIMIT, FORCE_LIMIT)
+    gain = jnp.where(inner.force_tau > 0, dt / at_least(inner.force_tau, dt), 0.0)
+    force = est.force + est.valid * gain * (across - est.force)
+    return dataclasses.replace(est, ratio=clamp(ratio, lo, hi).astype(est.ratio.dtype),
+                               force=force.astype(est.force.dtype))  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -517,10 +621,11 @@ def step(
     acc_sp = ref_acc + da
     # Specific thrust -> attitude set-point (tilt, then yaw) and collective throttle.
     g = inner.gravity
-    f = jnp.stack([acc_sp[0], acc_sp[1], acc_sp[2] + g])
+    est = _update_estimate(ctrl.estimate, state, inner, dt)
+    f = acc_sp - est.force + jnp.stack([0.0, 0.0, g])
     f_norm = safe_norm(f)
     q_sp = quad.quat_mul(tilt_quaternion(f * (1.0 / f_norm)), quad.quat_from_yaw(ref_yaw))
-    throttle = inner.hover_throttle * f_norm * (1.0 / g)
+    throttle = inner.hover_throttle * f_norm / (g * est.ratio)
     # Quaternion attitude P -> body-rate set-point.
     q_err = quad.quat_mul(quad.quat_conj(state.quat), q_sp)
     sign = jnp.where(q_err[0] >= 0.0, 1.0, -1.0)
@@ -535,6 +640,12 @@ def step(
     raw_u = mix(throttle, torque)
     motor_clipped = jnp.any((raw_u < 0.0) | (raw_u > 1.0))
     u = clamp(raw_u, 0.0, 1.0)
+    est = dataclasses.replace(
+        est, prev_vel=state.vel.astype(est.prev_vel.dtype),
+        prev_bz=quad.quat_body_z(state.quat).astype(est.prev_bz.dtype),
+        prev_thrust=(jnp.mean(u) * g / inner.hover_throttle).astype(est.prev_thrust.dtype),
+        valid=jnp.ones_like(est.valid),
+    )
     info = StepInfo(
         vel_clamped=vel_clamped,
         acc_clamped=acc_clamped,
@@ -544,4 +655,4 @@ def step(
         throttle=throttle,
         torque=torque,
     )
-    return u, ControllerState(pos=pos_mem, vel=vel_mem, rate=rate_mem), info
+    return u, ControllerState(pos=pos_mem, vel=vel_mem, rate=rate_mem, estimate=est), info

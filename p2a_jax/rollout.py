@@ -516,7 +516,7 @@ def run(
       world: the NON-inflated World (blocks and boundary), used when config.check_collisions;
         with a broad phase that reaches the robot cuboid (see the module doc) on large maps.
       wind: (3,) N constant or (steps, 3) N per step, world frame.
-      inner: control.InnerLoopParams, default the course's.
+      inner: control.InnerLoopParams, default InnerLoopParams.default() (course() for the course's).
       accumulator: the reduction to apply inside the scan; None stacks every StepRecord.
       extras: pytree of (steps, ...) arrays handed to the accumulator step by step (e.g. times,
         sample weights), or None.
@@ -531,7 +531,7 @@ def run(
             f"the reference has {reference.pos.shape[0]} samples; config.steps = {n} needs at "
             "least that many"
         )
-    inner = control.InnerLoopParams.course() if inner is None else inner
+    inner = control.InnerLoopParams.default() if inner is None else inner
     dtype = init_state.pos.dtype
     wind = jnp.asarray(wind, dtype)
     if wind.ndim == 1:
@@ -804,7 +804,7 @@ def fly_batch(
       world: the NON-inflated World to check collisions in; default `open_world(reference.pos)`
         (no blocks; with the default config nothing is checked and min_clearance is +inf).
       wind: (3,) N or (steps, 3) N, world frame; default none.
-      inner: control.InnerLoopParams; default the course's.
+      inner: control.InnerLoopParams; default InnerLoopParams.default().
 
     Returns:
       FlightMetrics with (B,) leaves: flight b flew gain set b (e.g. `.pos_rmse`, m).

@@ -109,10 +109,18 @@ def test_track_disturbance_options_change_the_flight_as_stated(capsys, tmp_path)
     course, p4 = fly("course", "--lead", "0")  # the line has no acceleration to lead
     assert course["feedforward_lead_s"] == 0.0
     np.testing.assert_allclose(p4, p0, atol=1e-6)
-    # A heavier vehicle on the nominal throttle model sags; a +x force pushes it along +x.
-    assert p2[-1, 2] < p0[-1, 2] - 1e-3
-    assert np.mean(p3[:, 0] - p0[:, 0]) > 1e-3
-    for bad in (["--mass-scale", "0"], ["--gust", "nan", "0", "0"], ["--lead", "-1"]):
+    # A heavier vehicle on the nominal throttle model sags, and a +x force pushes it along +x;
+    # the inner loop's estimates take most of both back.
+    heavy0, p5 = fly("heavy-course", "--mass-scale", "1.1", "--estimate-tau", "0")
+    gusty0, p6 = fly("gusty-course", "--gust", "0.05", "0", "0", "--seed", "3",
+                     "--estimate-tau", "0")  # fmt: skip
+    assert heavy0["estimate_tau_s"] == 0.0 and base["estimate_tau_s"] == 0.5
+    assert p5[-1, 2] < p0[-1, 2] - 1e-3
+    assert abs(p2[-1, 2] - p0[-1, 2]) < 0.5 * abs(p5[-1, 2] - p0[-1, 2])
+    assert np.mean(p6[:, 0] - p0[:, 0]) > 1e-3
+    assert abs(p3[-1, 0] - p0[-1, 0]) < 0.5 * abs(p6[-1, 0] - p0[-1, 0])
+    for bad in (["--mass-scale", "0"], ["--gust", "nan", "0", "0"], ["--lead", "-1"],
+                ["--estimate-tau", "-1"]):  # fmt: skip
         code, _, err = run(capsys, "track", str(ref), "--out", str(tmp_path / "x"), *bad)
         assert code == 2 and len(err.splitlines()) == 1
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -256,3 +257,77 @@ def test_schedules_scale_their_rows_and_refuse_bad_tables():
                                    ([0.0, 1.0], "yaw", "variable")]:  # fmt: skip
         with pytest.raises(InputError, match=words):
             control.GainSchedule.of(rows, knots, variable)
+
+
+# ----------------------------------------------------------------------------- hover thrust
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _hover(inner, mass, thrust_scale, steps, wind=ZERO3):
+    """Hold (0, 0, 1) from rest there with the report's gains (no integrators) for `steps` steps
+    of 0.01 s in a constant wind force (N): (final position error, m; the estimate the
+    controller ends with)."""
+    params = quad.QuadParams.tello(mass=mass, thrust_scale=thrust_scale)
+    gains, target = control.Gains.report(), jnp.array([0.0, 0.0, 1.0])
+
+    def body(carry, _):
+        state, ctrl = carry
+        u, ctrl, _ = control.step(gains, inner, ctrl, state, target, ZERO3, ZERO3, 0.0)
+        return (_rk4(state, u, params, wind, 0.01), ctrl), None
+
+    (state, ctrl), _ = jax.lax.scan(body, (_level(), control.ControllerState.zeros()), None,
+                                    length=steps)  # fmt: skip
+    return state.pos - target, ctrl.estimate
+
+
+@pytest.mark.parametrize("mass, thrust_scale", [(0.088, 0.9), (0.072, 1.1)])
+def test_the_hover_thrust_estimate_removes_the_model_errors_sag(mass, thrust_scale):
+    """A vehicle whose thrust-to-weight ratio is k times the model's: the course's loop sits where
+    the proportional terms make up the deficit, e = g (1/k - 1) / (kp_z kv_z) below (closed form,
+    the report's gains have no integrators); with the estimate the ratio is learnt and the sag
+    goes."""
+    k = thrust_scale * quad.TELLO_MASS / mass
+    error, est = _hover(control.InnerLoopParams.course(), mass, thrust_scale, 1500)
+    assert float(est.ratio) == 1.0
+    expected = -quad.GRAVITY * (1.0 / k - 1.0) / (1.5 * 2.0)
+    assert float(error[2]) == pytest.approx(expected, rel=0.01)
+    error, est = _hover(control.InnerLoopParams.default(), mass, thrust_scale, 1500)
+    assert float(est.ratio) == pytest.approx(k, rel=0.002)
+    assert abs(float(error[2])) < 0.01 * abs(expected)
+
+
+def test_the_force_estimate_removes_a_steady_winds_offset():
+    """A constant horizontal wind force F: the course's loop (no integrators in the report's
+    gains) holds F / m / (kp kv) downwind (closed form); the estimate learns F / m across the
+    thrust axis and the offset goes."""
+    wind = jnp.array([0.02, -0.01, 0.0])
+    error, est = _hover(control.InnerLoopParams.course(), quad.TELLO_MASS, 1.0, 1500, wind)
+    expected = np.asarray(wind[:2]) / quad.TELLO_MASS / (1.0 * 2.0)
+    np.testing.assert_allclose(np.asarray(error[:2]), expected, rtol=0.01)
+    np.testing.assert_array_equal(np.asarray(est.force), 0.0)
+    error, est = _hover(control.InnerLoopParams.default(), quad.TELLO_MASS, 1.0, 1500, wind)
+    np.testing.assert_allclose(np.asarray(est.force[:2]), np.asarray(wind[:2]) / quad.TELLO_MASS,
+                               rtol=0.01)  # fmt: skip
+    assert np.max(np.abs(np.asarray(error))) < 0.01 * np.max(np.abs(expected))
+
+
+def test_the_estimate_stays_nominal_on_the_nominal_vehicle():
+    error, est = _hover(control.InnerLoopParams.default(), quad.TELLO_MASS, 1.0, 300)
+    assert float(est.ratio) == pytest.approx(1.0, abs=1e-4)
+    assert np.max(np.abs(np.asarray(est.force))) < 1e-3
+    assert np.max(np.abs(np.asarray(error))) < 1e-4
+
+
+def test_the_gradient_through_the_estimate_is_finite():
+    inner = control.InnerLoopParams.default()
+    moving = _level(vel=(0.5, 0.0, -0.3))
+
+    def f(gains):
+        ctrl = control.ControllerState.zeros()
+        for _ in range(3):  # the estimate starts updating on the second step
+            u, ctrl, _ = control.step(gains, inner, ctrl, moving, moving.pos + 0.2, ZERO3, ZERO3,
+                                      0.0)  # fmt: skip
+        return jnp.sum(u) + ctrl.estimate.ratio + jnp.sum(ctrl.estimate.force)
+
+    grads = jax.jit(jax.grad(f))(control.Gains.tuned())
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from p2a_jax import budget, io, plotting
+from p2a_jax import budget, control, io, plotting
 from p2a_jax import quadrotor as quad
 from p2a_jax import rollout as ro
 from p2a_jax.cli.common import (
@@ -58,7 +59,9 @@ def run(args) -> int:
             f"           start offset {fmt_point(offset)} m, mass x{args.mass_scale:g}, gusts "
             f"around {fmt_point(args.gust)} N"
         )
-    flight_args = (gains, reference, init, params, world, wind)
+    tau = np.float32(args.estimate_tau)
+    inner = dataclasses.replace(control.InnerLoopParams.course(), thrust_tau=tau, force_tau=tau)
+    flight_args = (gains, reference, init, params, world, wind, inner)
     compiled, compile_s = compile_timed(
         ro.make_rollout(config), *flight_args, compiler_options=ro.compiler_options()
     )
@@ -83,6 +86,7 @@ def run(args) -> int:
         "mass_scale": args.mass_scale,
         "gust_mean_n": list(args.gust),
         "feedforward_lead_s": args.lead,
+        "estimate_tau_s": args.estimate_tau,
         "seed": args.seed,
         "gains": gains.to_dict(),
         "gains_source": args.gains,
@@ -150,6 +154,11 @@ def add(sub) -> None:
         help="acceleration feed-forward taken this far ahead on the reference, s (default "
         f"{FlightConfig.feedforward_lead:g}, as tuning and p2a fly's lead candidates fly; 0: the "
         "course's, the report's controller)",
+    )  # fmt: skip
+    p.add_argument(
+        "--estimate-tau", type=float_in(0.0, 100.0), default=control.THRUST_TAU, metavar="S",
+        help="time constant of the inner loop's hover-thrust and wind estimates, s (default "
+        f"{control.THRUST_TAU:g}, as p2a fly and tuning fly; 0: off, the course's inner loop)",
     )  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts")
     add_figure_options(p)

@@ -262,7 +262,7 @@ def optimise(
       key: PRNG key (training flights, validation conditions).
       flight, objective, config: the settings.
       validation: held-out scenarios (default: the training ones, over their whole length).
-      inner: control.InnerLoopParams (default the course's).
+      inner: control.InnerLoopParams (default InnerLoopParams.default()).
       conditions: L-BFGS only: (N, C) fixed conditions for the N training scenarios (default
         `default_lbfgs_conditions`).
       on_step: called after every step with (steps run, objective, latest validation score), for

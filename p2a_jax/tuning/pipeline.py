@@ -161,7 +161,7 @@ def tune(
         as it is, against the report's gains.
       seed: PRNG seed (training flights, validation and evaluation conditions).
       config: TuneConfig.
-      inner: control.InnerLoopParams (default the course's).
+      inner: control.InnerLoopParams (default InnerLoopParams.default()).
       progress: called with one line per stage.
       on_step: called after every optimiser step with (step, objective, validation RMSE).
 
