@@ -19,6 +19,7 @@ from p2a_jax import rollout as ro
 from p2a_jax.world import make_world
 
 DT, STEPS = 0.01, 500
+GUST_STEP = 150
 # A wall at y >= 1.5; candidate A ends 0.06 m from it (the robot's half width is 0.15 m),
 # candidate B flies away from it. Both start at START.
 WORLD = make_world([0, -2, 0, 4, 3, 3], [[0, 1.5, 0, 4, 2.5, 3]])
@@ -56,10 +57,12 @@ def _trial(candidate, goal_time):
     )  # fmt: skip
 
 
-def _gusty(n):
-    """n trials: n - 1 calm ones and one with a 0.04 N gust toward the wall."""
+def _gusty(n, force=0.04):
+    """n trials: n - 1 calm ones and one with a `force` N gust toward the wall from 1.5 s on (a
+    sudden one: the inner loop's force estimate takes a steady wind's offset away in about
+    0.5 s)."""
     params = jax.vmap(lambda m: quad.QuadParams.tello(mass=m))(jnp.full(n, quad.TELLO_MASS))
-    wind = jnp.zeros((n, STEPS, 3)).at[n - 1, :, 1].set(0.04)
+    wind = jnp.zeros((n, STEPS, 3)).at[n - 1, GUST_STEP:, 1].set(force)
     return robust.Trials(offset=jnp.zeros((n, 3)), params=params, wind=wind)
 
 
@@ -105,7 +108,7 @@ def test_a_goal_that_cannot_be_held_is_judged_until_the_flight_settles(monkeypat
     near = _line(START, [1.0, 1.29, 1.0])
     refs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), near)
     n = 4
-    trials = _gusty(n)
+    trials = _gusty(n, 0.1)
     chosen, fractions, hold, lines = _choose(
         monkeypatch, refs, [_trial(0, 2.0), _trial(1, 2.5)], trials, 2
     )

@@ -431,15 +431,17 @@ def test_divergence_is_flagged_and_nothing_becomes_nan(simulate):
 
 
 def test_constant_wind_gives_the_closed_form_steady_offset():
-    """With P-only position and velocity loops, a steady force F along x is balanced at
-    x - x_ref = F / (m kp kv) = 0.02 / (0.08 * 1 * 2) = 0.125 m."""
+    """With P-only position and velocity loops and the course's inner loop, a steady force F
+    along x is balanced at x - x_ref = F / (m kp kv) = 0.02 / (0.08 * 1 * 2) = 0.125 m; p2a's
+    inner loop (the default) learns the force and holds the reference."""
     steps = 800
     config = ro.RolloutConfig(steps=steps)
     ref = _hover_reference([0.0, 0.0, 1.0], steps)
-    m = jax.jit(ro.make_evaluate(config))(
-        _gains(), ref, quad.rest_state(ref.pos[0]), PARAMS, BIG, jnp.asarray([0.02, 0.0, 0.0])
-    )
+    evaluate = jax.jit(ro.make_evaluate(config))
+    args = (_gains(), ref, quad.rest_state(ref.pos[0]), PARAMS, BIG, jnp.asarray([0.02, 0.0, 0.0]))
+    m = evaluate(*args, control.InnerLoopParams.course())
     np.testing.assert_allclose(m.final_pos_error, 0.125, atol=1e-3)
+    assert float(evaluate(*args).final_pos_error) < 1e-3
 
 
 def test_gust_wind_has_the_requested_statistics():

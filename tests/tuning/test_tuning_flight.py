@@ -53,7 +53,7 @@ def test_gradient_matches_central_differences(scenarios):
     theta = tuning.params_from_gains(control.Gains.report(), 0.1)
     f = jax.jit(lambda t: loss(t, scenarios.scenarios, conds)[0])
     grad = np.asarray(jax.jit(jax.grad(f))(theta))
-    h = 1e-2
+    h = 3e-3  # the inner loop's estimates curve the objective: 1e-2 is outside the linear range
     for idx in [(0, 0), (0, 2), (2, 1), (3, 0), (3, 2), (4, 2)]:
         e = np.zeros((6, 3), np.float32)
         e[idx] = h

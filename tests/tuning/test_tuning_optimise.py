@@ -18,9 +18,13 @@ from p2a_jax.errors import InputError
 from p2a_jax.tuning.optimise import selection_score
 
 REPORT = control.Gains.report()
+COURSE = control.InnerLoopParams.course()
 
 
 def _optimise(scenarios, config=OPTIMISER, objective=OBJECTIVE, **kwargs):
+    """The optimiser's logic at small sizes, flown with the course's inner loop (whose short
+    flights the report's gains leave room to improve on; the estimates are tests/test_control's)."""
+    kwargs.setdefault("inner", COURSE)
     return tuning.optimise(
         scenarios, REPORT, jax.random.key(0), FLIGHT, objective, config, scenarios, **kwargs
     )
@@ -56,7 +60,7 @@ def test_early_stopping_keeps_the_best_validation_gains(scenarios, tuned):
     # The result hands later stages (refine) exactly these validation draws.
     for got, want in zip(jax.tree.leaves(tuned.val_draws), jax.tree.leaves(conds), strict=True):
         np.testing.assert_array_equal(got, want)
-    stats = tuning.evaluate_gains(tuned.gains, scenarios, conds, FLIGHT, OBJECTIVE)
+    stats = tuning.evaluate_gains(tuned.gains, scenarios, conds, FLIGHT, OBJECTIVE, COURSE)
     assert float(stats.pos_rmse.mean()) == pytest.approx(tuned.best_val_score, rel=1e-5)
     # With patience 1 and a learning rate that overshoots, the run stops one validation after
     # its best and still returns the best gains, not the last.
@@ -66,7 +70,7 @@ def test_early_stopping_keeps_the_best_validation_gains(scenarios, tuned):
     assert res.best_step == res.val_steps[j]
     if res.stopped_early:
         assert res.steps_run == res.val_steps[-1] and len(res.val_steps) == j + 2
-    stats = tuning.evaluate_gains(res.gains, scenarios, conds, FLIGHT, OBJECTIVE)
+    stats = tuning.evaluate_gains(res.gains, scenarios, conds, FLIGHT, OBJECTIVE, COURSE)
     assert float(stats.pos_rmse.mean()) == pytest.approx(res.best_val_score, rel=1e-5)
 
 
@@ -111,7 +115,8 @@ def test_lbfgs_descends_the_search_objective_and_counts_every_evaluation(scenari
     assert res.val_rollouts[-1] == res.rollouts_used
     # The line search only accepts decreases (Wolfe): the recorded objective falls monotonically,
     # and it is the search's own objective, re-scored independently.
-    scored = tuning.score_candidates(res.val_gains, scenarios, rs.conditions, FLIGHT, objective)
+    scored = tuning.score_candidates(res.val_gains, scenarios, rs.conditions, FLIGHT, objective,
+                                     COURSE)  # fmt: skip
     np.testing.assert_allclose(scored[:-1], res.loss, rtol=1e-4)
     assert np.all(np.diff(scored) <= 1e-6) and scored[-1] < scored[0]
     with pytest.raises(InputError, match="lbfgs"):
@@ -137,7 +142,7 @@ def test_ratio_selection_scores_log_ratios_plus_violations(scenarios):
     conds = tuning.validation_conditions(k_val, FLIGHT, cfg.val_conditions, scenarios)
 
     def per_reference(gains):
-        stats = tuning.evaluate_gains(gains, scenarios, conds, FLIGHT, OBJECTIVE)
+        stats = tuning.evaluate_gains(gains, scenarios, conds, FLIGHT, OBJECTIVE, COURSE)
         return np.asarray(stats.pos_rmse).mean(axis=1), np.asarray(stats.diverged).any(axis=1)
 
     base, _ = per_reference(REPORT)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -32,7 +31,10 @@ def test_cli_tune_writes_gains_history_and_plot(capsys, tmp_path):
         ".p2a-run.json", "gains.json", "tuning.json", "tuning.png"
     ]  # fmt: skip
     gains = io.load_gains(out / "gains.json")
-    assert bool(jnp.all(gains.stack() > 0))
+    # Every gain positive but the integral ones, which the refinement may zero (ki x0).
+    stack = np.asarray(gains.stack())
+    integral = [control.GAIN_NAMES.index(n) for n in ("pos_ki", "vel_ki")]
+    assert np.all(np.delete(stack, integral, axis=-2) > 0) and np.all(stack >= 0)
     summary = json.loads((out / "tuning.json").read_text())
     assert len(summary["loss_history"]) == 2 and summary["rollouts_used"] == 4
     assert set(summary["rmse"]["validation"]) == {"line", "mean"}
