@@ -342,10 +342,9 @@ def gains_from_dict(data, source: str = "gains"):
     return Gains.from_dict(data, source)
 
 
-#: s, the time constants of the hover-thrust and external-force estimates in
-#: `InnerLoopParams.default()`: long against a step's noise, short against a manoeuvre's 1-2 s.
-THRUST_TAU = 0.5
-FORCE_TAU = 0.5
+#: s, the time constant of both estimates in `InnerLoopParams.default()`: long against a step's
+#: noise, short against a manoeuvre's 1-2 s.
+ESTIMATE_TAU = 0.5
 #: m/s^2, bound on each axis of the measured external force (a collision is not wind).
 FORCE_LIMIT = 5.0
 #: Bounds of the hover-thrust ratio (measured and estimated): the estimate never strays beyond
@@ -415,9 +414,13 @@ class InnerLoopParams:
     @classmethod
     def default(cls) -> InnerLoopParams:
         """p2a's inner loop, what every flight flies unless told otherwise: the course's with both
-        estimates on (THRUST_TAU, FORCE_TAU)."""
-        return dataclasses.replace(cls.course(), thrust_tau=jnp.float32(THRUST_TAU),
-                                   force_tau=jnp.float32(FORCE_TAU))  # fmt: skip
+        estimates on (ESTIMATE_TAU)."""
+        return cls.course().estimating(ESTIMATE_TAU)
+
+    def estimating(self, tau) -> InnerLoopParams:
+        """These parameters with both estimates' time constants set to `tau` s (0: both off)."""
+        tau = jnp.float32(tau)
+        return dataclasses.replace(self, thrust_tau=tau, force_tau=tau)
 
 
 @jax.tree_util.register_dataclass
@@ -493,16 +496,16 @@ class ControllerState:
                    estimate=DisturbanceEstimate.nominal())  # fmt: skip
 
 
-def _update_estimate(est: DisturbanceEstimate, state, inner: InnerLoopParams,
+def _update_estimate(est: DisturbanceEstimate, vel, body_z, inner: InnerLoopParams,
                      dt) -> DisturbanceEstimate:  # fmt: skip
     """One update of both estimates from the specific force measured over the last step (the
-    velocity's change plus gravity): its part along the thrust axis over the modelled thrust
-    gives the ratio, its part across the axis the external force; each low-passed with its time
-    constant (0: held at its value)."""
+    velocity's change plus gravity; vel: (3,) m/s and body_z: (3,) now): its part along the
+    thrust axis over the modelled thrust gives the ratio, its part across the axis the external
+    force; each low-passed with its time constant (0: held at its value)."""
     g = inner.gravity
-    measured = (state.vel - est.prev_vel) * (1.0 / dt) + jnp.stack([0.0, 0.0, g])
+    measured = (vel - est.prev_vel) * (1.0 / dt) + jnp.stack([0.0, 0.0, g])
     # The thrust acted along the body z axis of the whole step: its mid-step direction.
-    axis = est.prev_bz + quad.quat_body_z(state.quat)
+    axis = est.prev_bz + body_z
     axis = axis / safe_norm(axis)
     along = jnp.dot(axis, measured)
     lo, hi = THRUST_RATIO_RANGE
@@ -621,7 +624,8 @@ def step(
     acc_sp = ref_acc + da
     # Specific thrust -> attitude set-point (tilt, then yaw) and collective throttle.
     g = inner.gravity
-    est = _update_estimate(ctrl.estimate, state, inner, dt)
+    body_z = quad.quat_body_z(state.quat)
+    est = _update_estimate(ctrl.estimate, state.vel, body_z, inner, dt)
     f = acc_sp - est.force + jnp.stack([0.0, 0.0, g])
     f_norm = safe_norm(f)
     q_sp = quad.quat_mul(tilt_quaternion(f * (1.0 / f_norm)), quad.quat_from_yaw(ref_yaw))
@@ -642,7 +646,7 @@ def step(
     u = clamp(raw_u, 0.0, 1.0)
     est = dataclasses.replace(
         est, prev_vel=state.vel.astype(est.prev_vel.dtype),
-        prev_bz=quad.quat_body_z(state.quat).astype(est.prev_bz.dtype),
+        prev_bz=body_z.astype(est.prev_bz.dtype),
         prev_thrust=(jnp.mean(u) * g / inner.hover_throttle).astype(est.prev_thrust.dtype),
         valid=jnp.ones_like(est.valid),
     )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -59,8 +58,7 @@ def run(args) -> int:
             f"           start offset {fmt_point(offset)} m, mass x{args.mass_scale:g}, gusts "
             f"around {fmt_point(args.gust)} N"
         )
-    tau = np.float32(args.estimate_tau)
-    inner = dataclasses.replace(control.InnerLoopParams.course(), thrust_tau=tau, force_tau=tau)
+    inner = control.InnerLoopParams.course().estimating(args.estimate_tau)
     flight_args = (gains, reference, init, params, world, wind, inner)
     compiled, compile_s = compile_timed(
         ro.make_rollout(config), *flight_args, compiler_options=ro.compiler_options()
@@ -156,9 +154,9 @@ def add(sub) -> None:
         "course's, the report's controller)",
     )  # fmt: skip
     p.add_argument(
-        "--estimate-tau", type=float_in(0.0, 100.0), default=control.THRUST_TAU, metavar="S",
+        "--estimate-tau", type=float_in(0.0, 100.0), default=control.ESTIMATE_TAU, metavar="S",
         help="time constant of the inner loop's hover-thrust and wind estimates, s (default "
-        f"{control.THRUST_TAU:g}, as p2a fly and tuning fly; 0: off, the course's inner loop)",
+        f"{control.ESTIMATE_TAU:g}, as p2a fly and tuning fly; 0: off, the course's inner loop)",
     )  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the gusts")
     add_figure_options(p)
