@@ -97,6 +97,7 @@ def _strictly_inside(points: jax.Array, boundary: jax.Array) -> jax.Array:
     return inside
 
 
+@jax.jit
 def points_free(points: jax.Array, world: World) -> jax.Array:
     """Which points lie in free space: strictly inside the boundary and outside every closed block.
 
@@ -146,6 +147,7 @@ def _axis_numerators(a, d, lo, hi):
     return enter, leave
 
 
+@jax.jit
 def segments_hit_blocks(a: jax.Array, b: jax.Array, blocks: jax.Array) -> jax.Array:
     """Pairwise exact segment-vs-closed-box test, unchunked.
 
@@ -184,6 +186,7 @@ def _slab(a, b, cols):
     return hit
 
 
+@jax.jit
 def segments_free(a: jax.Array, b: jax.Array, world: World) -> jax.Array:
     """Which segments a[n] -> b[n] lie wholly in free space, by an exact slab test (no sampling).
 
@@ -243,6 +246,7 @@ def _segment_passes(a, b, blocks, grid: Grid, pieces: tuple[int, ...]) -> jax.Ar
     return _redo(~fits, hit, rest, (a, b), _fallback_chunk(a.shape[0], width))
 
 
+@jax.jit
 def clearance(points: jax.Array, world: World) -> jax.Array:
     """Signed distance from each point to the nearest block surface or boundary face.
 

@@ -744,6 +744,21 @@ def _first_twins(order, trials, cands) -> dict[int, int]:
     return twin
 
 
+@functools.partial(jax.jit, static_argnames=("n", "g"))
+def _every_pairing(stacked, refs, n: int, g: int):
+    """Gain-set-major pairs of `g` stacked gain sets and `n` references: each gain set repeated
+    n times, the references tiled g times (leading axes (g * n,))."""
+    gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), stacked)
+    tiled = jax.tree_util.tree_map(lambda x: jnp.tile(x, (g,) + (1,) * (x.ndim - 1)), refs)
+    return gains, tiled
+
+
+@jax.jit
+def _take(trees, indices):
+    """Each pytree of `trees` at its own leading-axis `indices`, in one program."""
+    return tuple(jax.tree_util.tree_map(lambda x, i=i: x[i], t) for t, i in zip(trees, indices))
+
+
 def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config, timings,
                     progress):  # fmt: skip
     """Every candidate with every gain set (`stacked`: rollout.stack_gains of them), nominal
@@ -752,8 +767,7 @@ def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config
     refs, steps = _references(cands, config.dt, config.settle_time)
     n, g = len(cands), len(gain_sets)
     budget.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
-    gains = jax.tree_util.tree_map(lambda x: jnp.repeat(x, n, axis=0), stacked)
-    tiled = jax.tree_util.tree_map(lambda x: jnp.tile(x, (g,) + (1,) * (x.ndim - 1)), refs)
+    gains, tiled = _every_pairing(stacked, refs, n, g)
     rollout_config = ro.RolloutConfig(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
     )
@@ -824,8 +838,8 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
     t0 = time.perf_counter()
 
     def flown(g, c, starts_at, conditions, reference=lambda r: r):
-        gains = jax.tree_util.tree_map(lambda x: x[np.asarray(g)], stacked_gains)
-        ref = reference(jax.tree_util.tree_map(lambda x: x[np.asarray(c)], refs))
+        gains, ref = _take((stacked_gains, refs), (np.asarray(g), np.asarray(c)))
+        ref = reference(ref)
         args = (gains, ref, starts_at, conditions, world)
         compiled, _ = compile_cached(fly, *args, compiler_options=ro.compiler_options(),
                                      label="flight", static=("trials", rollout_config))  # fmt: skip

@@ -82,6 +82,7 @@ class Reference:
         return self.pos.shape[-2]
 
 
+@jax.jit
 def make_reference(pos, vel=None, acc=None, yaw=None) -> Reference:
     """A float32 Reference from (T, 3) arrays; missing vel / acc / yaw are zero."""
     pos = jnp.asarray(pos, jnp.float32)
@@ -96,6 +97,7 @@ def make_reference(pos, vel=None, acc=None, yaw=None) -> Reference:
     )
 
 
+@jax.jit
 def reference_from_spline(traj: spline.Trajectory, times) -> Reference:
     """`traj` sampled at `times` (T,) s: position, velocity and acceleration, the end held at
     rest once the trajectory has ended. Pure (vmap it over stacked trajectories)."""
@@ -131,8 +133,13 @@ def lead_feedforward(reference: Reference, lead: float, dt: float) -> Reference:
     samples = reference.acc.shape[-2]
     index = np.minimum(np.arange(samples) + k[..., None], samples - 1)
     index = np.broadcast_to(index, reference.acc.shape[:-1])  # (..., T)
-    acc = jnp.take_along_axis(reference.acc, jnp.asarray(index)[..., None], axis=-2)
-    return dataclasses.replace(reference, acc=acc)
+    return dataclasses.replace(reference, acc=_take_samples(reference.acc, index))
+
+
+@jax.jit
+def _take_samples(x, index):
+    """(..., T, 3) x at (..., T) sample indices along its second-to-last axis."""
+    return jnp.take_along_axis(x, index[..., None], axis=-2)
 
 
 def reference_from_course(course, dt: float = 0.01) -> Reference:
@@ -744,6 +751,12 @@ def stack_gains(gain_sets: Sequence) -> control.Gains | control.GainSchedule:
                 f"stack_gains: schedules of different (rows, variable) {sorted(kinds)} cannot fly "
                 "in one batch; fly each kind in its own call"
             )
+    return _stacked(sets)
+
+
+@jax.jit
+def _stacked(sets):
+    """A list of equal pytrees stacked leaf by leaf on a new leading axis, in one program."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *sets)
 
 

@@ -38,6 +38,7 @@ certified refinement), whose parts share the banded solvers and the evaluation k
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -86,12 +87,18 @@ class Trajectory:
     @property
     def duration(self) -> jax.Array:
         """() s, total time of the real segments."""
-        return jnp.sum(jnp.where(self.mask, self.durations, 0.0))
+        return _real_total(self.durations, self.mask)
 
     @property
     def knot_times(self) -> jax.Array:
         """(M + 1,) s, the time at each waypoint (padded knots at the end time)."""
         return jnp.concatenate([self.starts, self.duration[None]])
+
+
+@jax.jit
+def _real_total(durations, mask) -> jax.Array:
+    """() s, the sum of the real segments' durations (one program when called on the host)."""
+    return jnp.sum(jnp.where(mask, durations, 0.0))
 
 
 def _float(x) -> jax.Array:
@@ -129,6 +136,7 @@ def pad_path(waypoints, num_segments: int):
     return np.concatenate([waypoints, tail]), np.arange(num_segments) < n
 
 
+@functools.partial(jax.jit, static_argnames="num_segments")
 def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     """Pad a trajectory with segments that hold its last point, so trajectories of different
     lengths stack for vmap. Host-level (the output size is a Python int)."""
@@ -144,6 +152,7 @@ def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     )
 
 
+@functools.partial(jax.jit, static_argnames="num_segments")
 def trim(traj: Trajectory, num_segments: int) -> Trajectory:
     """The first `num_segments` segments of `traj` (host side): a padded trajectory back to its
     real segments, the inverse of pad_trajectory."""
@@ -155,12 +164,14 @@ def trim(traj: Trajectory, num_segments: int) -> Trajectory:
 # ----------------------------------------------------------------------------- time allocation
 
 
+@jax.jit
 def segment_lengths(waypoints) -> jax.Array:
     """(n + 1, 3) m -> (n,) m, the straight-line length of each path segment."""
     waypoints = _float(waypoints)
     return jnp.linalg.norm(waypoints[1:] - waypoints[:-1], axis=-1)
 
 
+@jax.jit
 def allocate_times_proportional(
     waypoints, speed, mask=None, min_duration: float = MIN_DURATION
 ) -> jax.Array:
@@ -195,6 +206,7 @@ def _trapezoid_time(s, total, v_max, a_max):
     return jnp.where(s <= ramp, accelerating, jnp.where(rest <= ramp, braking, cruising))
 
 
+@jax.jit
 def allocate_times_trapezoidal(
     waypoints, v_max, a_max, mask=None, min_duration: float = MIN_DURATION
 ) -> jax.Array:
@@ -545,6 +557,7 @@ def _locate(traj: Trajectory, t):
     return idx, s, dur
 
 
+@functools.partial(jax.jit, static_argnames="orders")
 def evaluate_derivatives(traj: Trajectory, t, orders: int = 4):
     """Position and time derivatives 1..orders-1 at times t.
 
@@ -562,6 +575,7 @@ def evaluate_derivatives(traj: Trajectory, t, orders: int = 4):
     return tuple(v * inv_t**k for k, v in enumerate(values))
 
 
+@jax.jit
 def evaluate(traj: Trajectory, t):
     """Sample the trajectory.
 
@@ -575,6 +589,7 @@ def evaluate(traj: Trajectory, t):
     return evaluate_derivatives(traj, t, 4)
 
 
+@functools.partial(jax.jit, static_argnames=("num", "order"))
 def sample_segments(traj: Trajectory, num: int, order: int = 0):
     """The `order`-th time derivative at `num` evenly spaced normalised times s = j / (num - 1) of
     every segment (both ends included).
@@ -593,6 +608,7 @@ def sample_segments(traj: Trajectory, num: int, order: int = 0):
 # ----------------------------------------------------------------------------- time scaling
 
 
+@jax.jit
 def scale_time(traj: Trajectory, factor) -> Trajectory:
     """Fly the same curve `factor` times slower: durations and start times times `factor`.
 

@@ -14,6 +14,7 @@ every planner and checker downstream works with points and segments only.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -293,6 +294,7 @@ def dump_map(world: World, comment: str | None = None) -> str:
 # ----------------------------------------------------------------------------- configuration space
 
 
+@jax.jit
 def inflate(world: World, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0) -> World:
     """The configuration space of an axis-aligned cuboid robot: a point there is free iff the robot
     centred on it is free in `world`.
@@ -314,6 +316,7 @@ def inflate(world: World, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0) 
     )
 
 
+@jax.jit
 def inflate_fraction(world: World, fraction: float = 0.1) -> World:
     """The report's configuration space: every block grown by `fraction` of its own length on each
     axis at each side, clamped to the boundary; the boundary is unchanged. Works under jit and vmap.
@@ -334,6 +337,7 @@ def pow2_bucket(n: int, least: int = 1) -> int:
     return max(least, 1 << max(0, (n - 1).bit_length()))
 
 
+@functools.partial(jax.jit, static_argnames="num")
 def pad_blocks(world: World, num: int) -> World:
     """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
     boundary, which no check inside the boundary ever touches: worlds of different block counts
