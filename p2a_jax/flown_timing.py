@@ -75,7 +75,10 @@ class FlownTimingConfig:
       feasible_penalty: an iterate counts as feasible on the training flights when its P is at
         most this or the start's (`picks`).
       mode: "forward" (forward-mode: one flight carries a tangent per segment) or "reverse"
-        (reverse mode through the rematerialised flight).
+        (reverse mode through the flight).
+      remat_steps: reverse mode keeps every step's intermediates for flights of up to this many
+        steps (faster; memory grows with steps x conditions x thresholds), and recomputes them in
+        the backward pass for longer ones.
     """
 
     enabled: bool = True
@@ -93,6 +96,7 @@ class FlownTimingConfig:
     backoffs: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
     reach: float = 2.0
     mode: str = "reverse"
+    remat_steps: int = 8192
     feasible_penalty: float = 1e-4
 
     def __post_init__(self):
@@ -140,7 +144,7 @@ def penalty(traj, gains, start, trials: robust.Trials, robot_space: World, cspac
     # no more than the reference keeps.
     threshold = jnp.minimum(clearance, jax.lax.stop_gradient(own) + margin)
     rc = ro.RolloutConfig(steps=steps, dt=dt, check_collisions=False,
-                          remat=config.mode == "reverse")  # fmt: skip
+                          remat=config.mode == "reverse" and steps > config.remat_steps)  # fmt: skip
 
     def one(offset, params, wind):
         _, records = ro.run(rc, gains, ref, quad.rest_state(start + offset), params, robot_space,
