@@ -30,9 +30,17 @@ from p2a_jax.timing import compile_cached, run_timed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
 
 
+#: Planners from which `solve` splits them over the devices (when there are several). Fewer plan
+#: about as fast on one device (the default 8 x 2000 iterations on the forest: 0.59 s against
+#: 0.5-0.75 s over 2 CPU devices), and a one-device planner's executable is kept on disk
+#: (trace_cache), which saves the sharded one's tracing (about 2 s) in every process.
+SHARD_PLANNERS = 16
+
+
 def _planner_mesh(planners: int):
-    """All devices when there are several and more than one planner, else None (one device)."""
-    return make_mesh() if planners > 1 and len(jax.devices()) > 1 else None
+    """All devices when there are several and at least SHARD_PLANNERS planners, else None (one
+    device)."""
+    return make_mesh() if planners >= SHARD_PLANNERS and len(jax.devices()) > 1 else None
 
 
 def _fmt_point(p) -> str:
@@ -268,8 +276,10 @@ def solve(
         keys = jax.random.split(round_key, planners)
         mesh = _planner_mesh(planners)
         planner = _shared_planner(config, mesh)
+        # A program over several devices is not kept on disk (trace_cache keeps single-device
+        # executables): the sharded planner is traced in each process.
         compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner",
-                                     static=(config, repr(mesh)))  # fmt: skip
+                                     static=config if mesh is None else None)  # fmt: skip
         many, r = run_timed(compiled, cspace, start, goal, keys)
         compile_s, run_s = compile_s + c, run_s + r
         solved = np.asarray(many.results.solved)
@@ -299,7 +309,7 @@ def solve(
     best = int(out.best)
     costs = np.asarray(out.costs, np.float64)
     order = [int(k) for k in np.argsort(costs, kind="stable") if np.isfinite(costs[k])]
-    pick = jax.tree_util.tree_map(lambda x: np.asarray(x[best]), results)
+    pick = jax.tree_util.tree_map(lambda x: np.asarray(x)[best], results)
     return Solution(
         path=_used(out.paths.points[best], out.paths.count[best]),
         cost=float(out.costs[best]),
