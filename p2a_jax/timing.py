@@ -14,7 +14,7 @@ def compile_timed(fn, *args, compiler_options=None, cache_as=None, **kwargs):
     """Lower and compile `jax.jit(fn, compiler_options=compiler_options)` for these arguments
     (`compiler_options`: XLA options, e.g. rollout.compiler_options() for flights).
 
-    `cache_as`: (name, static) to keep the compiled program on disk while trace_cache is enabled
+    `cache_as`: (name, static) to keep the traced program on disk while trace_cache is enabled
     (static: everything `fn` was built from; positional array arguments only), so a new process
     does not trace it again; None traces it every time.
 
@@ -56,7 +56,7 @@ def compile_cached(fn, *args, compiler_options=None, label: str = "other", stati
     argument shapes is reused, with 0 s compile time. Callers that pad their inputs to shape
     buckets (world.pad_blocks) thereby compile once per bucket. `label` names the program in
     `compile_count` (e.g. "planner"). `static`, when given, is everything `fn` was built from
-    (e.g. its factory's configuration): the compiled program is then kept on disk under `label`
+    (e.g. its factory's configuration): the traced program is then kept on disk under `label`
     (compile_timed's cache_as).
 
     Returns:

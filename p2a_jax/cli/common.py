@@ -102,8 +102,8 @@ def enable_compilation_cache() -> Path | None:
     # compiling them again costs seconds in every fresh process.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    # and the compiled programs whose tracing and lowering cost seconds (the refinement's step)
-    trace_cache.enable(folder / "compiled")
+    # and the traced programs whose tracing costs seconds (the refinement's differentiated step)
+    trace_cache.enable(folder / "traced")
     return folder
 
 
