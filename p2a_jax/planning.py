@@ -32,8 +32,9 @@ from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_b
 
 #: Planners from which `solve` splits them over the devices (when there are several). Fewer plan
 #: about as fast on one device (the default 8 x 2000 iterations on the forest: 0.59 s against
-#: 0.5-0.75 s over 2 CPU devices), and a one-device planner's executable is kept on disk
-#: (trace_cache), which saves the sharded one's tracing (about 2 s) in every process.
+#: 0.5-0.75 s over 2 CPU devices), and a one-device planner's traced program is kept on disk
+#: (trace_cache keeps single-device programs only), which saves the sharded one's tracing
+#: (about 2 s) in every process.
 SHARD_PLANNERS = 16
 
 
@@ -277,7 +278,7 @@ def solve(
         mesh = _planner_mesh(planners)
         planner = _shared_planner(config, mesh)
         # A program over several devices is not kept on disk (trace_cache keeps single-device
-        # executables): the sharded planner is traced in each process.
+        # programs): the sharded planner is traced in each process.
         compiled, c = compile_cached(planner, cspace, start, goal, keys, label="planner",
                                      static=config if mesh is None else None)  # fmt: skip
         many, r = run_timed(compiled, cspace, start, goal, keys)
