@@ -63,7 +63,9 @@ class FlownTimingConfig:
       conditions: C, flights per objective evaluation (the first nominal).
       tracking_tolerance: m, e_tol, position error beyond which the penalty starts.
       clearances: m, the ladder of c_min, robot-cuboid clearance below which the penalty starts:
-        one refined timing each.
+        one optimisation each (`refine` runs them in one vmapped call; the mission climbs the
+        ladder one threshold at a time, boldest first, and stops at the first whose timings
+        pass its acceptance).
       clearance_weight: w_clear, the clearance term's weight against the tracking term.
       weight_start, weight_end: the penalty weight w_k at the first and last step (geometric).
       max_speedup: a segment may become at most this many times shorter.

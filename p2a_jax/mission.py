@@ -887,57 +887,75 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
 def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world, obstacles,
                  margin, plan_margin, seed, kind, config, timings, progress) -> int:  # fmt: skip
     """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
-    key), each certified curve flown as the candidates were and re-flown under the same trials
-    (`_robust_choice`, the goal-hold shares `hold` of the first check reused); the fastest that
-    passes them all and reaches the goal sooner is appended to `cands`, `trials` and `fractions`
-    (in place) and its trial index returned, else `chosen`. `world`: the flights' World,
-    `obstacles`: the map's (what the refinement measures and certifies against)."""
+    key), one clearance threshold at a time, boldest first: each threshold's certified curves are
+    flown as the candidates were and re-flown under the same trials (`_robust_choice`, the
+    goal-hold shares `hold` of the first check reused), and the fastest that passes them all and
+    reaches the goal sooner is appended to `cands`, `trials` and `fractions` (in place) and its
+    trial index returned; the next threshold is tried only when none passes. Returns `chosen`
+    when no threshold gives one. `world`: the flights' World, `obstacles`: the map's (what the
+    refinement measures and certifies against)."""
     t0 = time.perf_counter()
     trial, ft = trials[chosen], config.flown_timing
     base, gains = cands[trial.candidate], gain_sets[trial.gains]
+    ladder = ", ".join(f"{c:g}" for c in ft.clearances)
     progress(
         f"flown      the kept {trial.goal_time_s:.2f} s timing refined through the closed loop: "
-        f"{len(ft.clearances)} clearance thresholds x {ft.conditions} flights x {ft.steps} "
-        "steps ..."
+        f"clearance {ladder} m in turn x {ft.conditions} flights x {ft.steps} steps ..."
     )
-    refined = flown_timing.refine(
-        base.trajectory, base.waypoints, gains, start, obstacles, margin,
-        jax.random.fold_in(jax.random.key(seed), 23), method=kind, dt=config.dt, lead=base.lead,
-        disturbance=config.robust.disturbance, config=ft,
-    )  # fmt: skip
-    timings["flown_timing_optimise"] = timings["flown_timing"] = time.perf_counter() - t0
-    if not refined:
-        progress("           no refined timing was faster and certified free")
-        return chosen
-    new = [dataclasses.replace(base, trajectory=r.trajectory, flown_clearance=r.clearance)
-           for r in refined]  # fmt: skip
-    quiet: dict[str, float] = {}
     one = ro.stack_gains([gains])
-    flown, refs, steps = _fly_candidates(new, [(trial.gains, gains)], one, start, world,
-                                         plan_margin, config, quiet, _quiet)  # fmt: skip
-    sooner = [i for i, t in enumerate(flown) if t.safe and t.goal_time_s < trial.goal_time_s]
-    order = sorted(sooner, key=lambda i: flown[i].goal_time_s)
-    if order:
+    tried, optimise_s, offered, faster = set(), 0.0, 0, 0
+    for clearance in ft.clearances:
+        t1 = time.perf_counter()
+        refined = flown_timing.refine(
+            base.trajectory, base.waypoints, gains, start, obstacles, margin,
+            jax.random.fold_in(jax.random.key(seed), 23), method=kind, dt=config.dt,
+            lead=base.lead, disturbance=config.robust.disturbance,
+            config=dataclasses.replace(ft, clearances=(clearance,)),
+        )  # fmt: skip
+        optimise_s += time.perf_counter() - t1
+        # A threshold that never binds gives the iterates of one tried already.
+        refined = [r for r in refined if np.asarray(r.trajectory.durations).tobytes() not in tried]
+        tried.update(np.asarray(r.trajectory.durations).tobytes() for r in refined)
+        if not refined:
+            continue
+        offered += len(refined)
+        new = [dataclasses.replace(base, trajectory=r.trajectory, flown_clearance=r.clearance)
+               for r in refined]  # fmt: skip
+        quiet: dict[str, float] = {}
+        flown, refs, steps = _fly_candidates(new, [(trial.gains, gains)], one, start, world,
+                                             plan_margin, config, quiet, _quiet)  # fmt: skip
+        sooner = [i for i, t in enumerate(flown) if t.safe and t.goal_time_s < trial.goal_time_s]
+        order = sorted(sooner, key=lambda i: flown[i].goal_time_s)
+        faster += len(order)
+        if not order:
+            continue
         best, passed, _ = _robust_choice(order, flown, one, [trial.gains], refs, steps, start,
                                          world, seed, config, quiet, _quiet,
                                          {trial.gains: hold[trial.gains]})  # fmt: skip
-    timings["flown_timing"] = time.perf_counter() - t0
-    if not order or passed[best] < 1.0:
+        if passed[best] < 1.0:
+            continue
+        timings["flown_timing_optimise"] = optimise_s
+        timings["flown_timing"] = time.perf_counter() - t0
+        offset_c, offset_t = len(cands), len(trials)
+        cands.extend(new)
+        trials.extend(dataclasses.replace(t, candidate=t.candidate + offset_c) for t in flown)
+        fractions.update({i + offset_t: f for i, f in passed.items()})
         progress(
-            f"           {len(new)} refined timing(s), {len(order)} faster and safe, none passing "
+            f"           kept {flown[best].goal_time_s:.2f} s (from {trial.goal_time_s:.2f} s), "
+            f"refined for {clearance:g} m clearance, {passed[best]:.0%} safe "
+            f"({timings['flown_timing']:.1f} s)"
+        )
+        return best + offset_t
+    timings["flown_timing_optimise"] = optimise_s
+    timings["flown_timing"] = time.perf_counter() - t0
+    if not offered:
+        progress("           no refined timing was faster and certified free")
+    else:
+        progress(
+            f"           {offered} refined timing(s), {faster} faster and safe, none passing "
             f"every trial; kept {trial.goal_time_s:.2f} s"
         )
-        return chosen
-    offset_c, offset_t = len(cands), len(trials)
-    cands.extend(new)
-    trials.extend(dataclasses.replace(t, candidate=t.candidate + offset_c) for t in flown)
-    fractions.update({i + offset_t: f for i, f in passed.items()})
-    progress(
-        f"           kept {flown[best].goal_time_s:.2f} s (from {trial.goal_time_s:.2f} s), "
-        f"refined for {new[flown[best].candidate].flown_clearance:g} m clearance, "
-        f"{passed[best]:.0%} safe ({timings['flown_timing']:.1f} s)"
-    )
-    return best + offset_t
+    return chosen
 
 
 def verify_flight(world: World, log: ro.FlightLog) -> bool:
