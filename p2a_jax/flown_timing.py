@@ -57,7 +57,7 @@ class FlownTimingConfig:
 
     Attributes:
       enabled: refine the mission's kept flight (`p2a fly --no-flown-timing` turns it off: it
-        costs about 13 s on the forest's 10 s flight on a 2-core CPU, docs/timing.md).
+        costs about 5 s on the forest's 10 s flight on a 2-core CPU, docs/timing.md).
       steps: Adam steps.
       learning_rate: Adam's step in log-duration units.
       conditions: C, flights per objective evaluation (the first nominal).
@@ -145,8 +145,8 @@ def penalty(traj, gains, start, trials: robust.Trials, robot_space: World, cspac
     # Where the reference itself has less room (near a start or goal), the flight is asked for
     # no more than the reference keeps.
     threshold = jnp.minimum(clearance, jax.lax.stop_gradient(own) + margin)
-    rc = ro.RolloutConfig(steps=steps, dt=dt, check_collisions=False,
-                          remat=config.mode == "reverse" and steps > config.remat_steps)  # fmt: skip
+    remat = config.mode == "reverse" and steps > config.remat_steps
+    rc = ro.RolloutConfig(steps=steps, dt=dt, check_collisions=False, remat=remat)
 
     def one(offset, params, wind):
         _, records = ro.run(rc, gains, ref, quad.rest_state(start + offset), params, robot_space,

@@ -756,7 +756,8 @@ def _every_pairing(stacked, refs, n: int, g: int):
 @jax.jit
 def _take(trees, indices):
     """Each pytree of `trees` at its own leading-axis `indices`, in one program."""
-    return tuple(jax.tree_util.tree_map(lambda x, i=i: x[i], t) for t, i in zip(trees, indices))
+    pairs = zip(trees, indices, strict=True)
+    return tuple(jax.tree_util.tree_map(lambda x, i=i: x[i], t) for t, i in pairs)
 
 
 def _fly_candidates(cands, gain_sets, stacked, start, world, plan_margin, config, timings,

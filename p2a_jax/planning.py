@@ -29,7 +29,6 @@ from p2a_jax.shorten import ShortenConfig
 from p2a_jax.timing import compile_cached, run_timed
 from p2a_jax.world import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
 
-
 #: Planners from which `solve` splits them over the devices (when there are several). Fewer plan
 #: about as fast on one device (the default 8 x 2000 iterations on the forest: 0.59 s against
 #: 0.5-0.75 s over 2 CPU devices), and a one-device planner's traced program is kept on disk

@@ -201,3 +201,26 @@ def test_picks_offers_the_fastest_feasible_iterate_and_its_back_offs():
     assert ft.picks(totals, np.full(7, 1.0) + np.arange(7), 10.0, config) == []  # none feasible
     assert ft.picks(np.full(3, 10.0), np.zeros(3), 10.0, config) == []  # none faster
     assert ft.picks(totals, pen, 10.0, ft.FlownTimingConfig(backoffs=())) == [6]
+
+
+def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
+    """Reverse mode stores each step's intermediates (flights up to remat_steps) or recomputes
+    them (remat_steps=0): the same gradient, so the same Adam step."""
+    wp, mask, d = _padded(np.array([0.6, 0.6, 0.6], np.float32))
+    steps = ft.step_count(1.8, DT, 1.0)
+    trials = _trials(steps)
+    robot, cspace = ft.configuration_space(PILLARS, 0.0), ft.configuration_space(PILLARS, 0.1)
+    outs = []
+    for remat_steps in (8192, 0):
+        config = ft.FlownTimingConfig(steps=2, tracking_tolerance=0.0, remat_steps=remat_steps)
+        theta, _, _ = ft._bounds(d, mask, config)
+        state = ft._adam(config).init(theta)
+        step = jax.jit(lambda *a, c=config: ft.refine_step(
+            *a, method="cubic", steps=steps, dt=DT, lead=0.3, config=c))  # fmt: skip
+        outs.append(step(theta, state, jnp.float32(30.0), wp, mask, d, Gains.tuned(),
+                         jnp.asarray(WAYPOINTS[0]), trials, robot, cspace, jnp.float32(0.1),
+                         jnp.float32(0.05)))  # fmt: skip
+    (kept, _, _, p_kept), (recomputed, _, _, p_recomputed) = outs
+    assert float(p_kept) > 0.0  # the tracking term binds: the gradient has work to do
+    np.testing.assert_allclose(kept, recomputed, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(p_kept, p_recomputed, rtol=1e-6)

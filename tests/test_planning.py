@@ -157,3 +157,15 @@ def test_maps_of_similar_block_counts_share_one_compiled_planner():
     before = timing.compile_count()
     sol = planning.solve(b, START, GOAL, jax.random.key(0), 2, SMALL)
     assert timing.compile_count() == before and sol.compile_time_s == 0.0
+
+
+def test_planners_are_split_over_devices_only_from_shard_planners_on(monkeypatch):
+    """Fewer planners than SHARD_PLANNERS stay on one device (their program is kept on disk);
+    from SHARD_PLANNERS on, with several devices, they are split over a mesh."""
+    mesh = object()
+    monkeypatch.setattr(planning, "make_mesh", lambda: mesh)
+    monkeypatch.setattr(planning.jax, "devices", lambda: ["cpu:0", "cpu:1"])
+    assert planning._planner_mesh(planning.SHARD_PLANNERS - 1) is None
+    assert planning._planner_mesh(planning.SHARD_PLANNERS) is mesh
+    monkeypatch.setattr(planning.jax, "devices", lambda: ["cpu:0"])
+    assert planning._planner_mesh(64) is None

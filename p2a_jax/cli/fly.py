@@ -157,7 +157,7 @@ def add(sub) -> None:
     p.add_argument(
         "--no-flown-timing", dest="flown_timing", action="store_false",
         help="optimal timing: keep the kept flight's segment times as timed, without refining "
-        "them through the closed loop (about 13 s sooner on the default forest, 2-core CPU)",
+        "them through the closed loop (about 5 s sooner on the default forest, 2-core CPU)",
     )  # fmt: skip
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(
