@@ -24,6 +24,8 @@ rounding can only turn a near miss within one ulp into a reported contact, never
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -316,6 +318,7 @@ def _distance_passes(points, blocks, grid: Grid, passes: tuple[bool, ...]) -> ja
     return _redo(~(near < room), near, rest, (points,), _fallback_chunk(points.shape[0], width))
 
 
+@functools.partial(jax.jit, static_argnames="num_samples")
 def free_volume_fraction(world: World, key: jax.Array, num_samples: int = 1 << 18) -> jax.Array:
     """Monte Carlo estimate of the fraction of the boundary box that is free, in [0, 1].
 

@@ -915,8 +915,9 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world
         )  # fmt: skip
         optimise_s += time.perf_counter() - t1
         # A threshold that never binds gives the iterates of one tried already.
-        refined = [r for r in refined if np.asarray(r.trajectory.durations).tobytes() not in tried]
-        tried.update(np.asarray(r.trajectory.durations).tobytes() for r in refined)
+        keys = [np.asarray(r.trajectory.durations).tobytes() for r in refined]
+        refined = [r for r, k in zip(refined, keys, strict=True) if k not in tried]
+        tried.update(keys)
         if not refined:
             continue
         offered += len(refined)

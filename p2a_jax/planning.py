@@ -84,14 +84,14 @@ class PlanBudget:
 
 #: Monte Carlo samples of the free-volume estimate behind the scaled iterations (+-0.4%).
 _VOLUME_SAMPLES = 1 << 14
-_free_fraction = jax.jit(geometry.free_volume_fraction, static_argnames="num_samples")
 
 
 def scaled_iterations(config: RRTStarConfig, cspace: World, plan_budget: PlanBudget) -> int:
     """The iterations per planner for this configuration space (see PlanBudget). Host side."""
     if not plan_budget.scale_to_map:
         return config.iterations
-    free = float(_free_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES))
+    fraction = geometry.free_volume_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES)
+    free = float(fraction)
     size = np.maximum(np.asarray(cspace.upper) - np.asarray(cspace.lower), 0.0)
     wanted = plan_budget.nodes_per_cell * free * float(np.prod(size)) / config.eta**3
     if wanted <= config.iterations:

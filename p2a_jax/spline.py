@@ -139,7 +139,7 @@ def pad_path(waypoints, num_segments: int):
 @functools.partial(jax.jit, static_argnames="num_segments")
 def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     """Pad a trajectory with segments that hold its last point, so trajectories of different
-    lengths stack for vmap. Host-level (the output size is a Python int)."""
+    lengths stack for vmap (num_segments static)."""
     extra = num_segments - traj.num_segments
     if extra < 0:
         raise InputError(f"trajectory has {traj.num_segments} segments > {num_segments}")
@@ -730,7 +730,6 @@ def _with_refine_grid(world: World, margin: float, tolerance: float) -> World:
 
 
 _chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
-_segments_free_jit = jax.jit(geometry.segments_free)
 _max_second_derivative_jit = jax.jit(lambda traj: jnp.max(_second_derivative_bound(traj)))
 _limits_factor_jit = jax.jit(limits_factor, static_argnames=("samples_per_segment",))
 
@@ -817,7 +816,7 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
     # paths of similar length.
     m = path.shape[0] - 1
     ends = np.concatenate([path, np.repeat(path[-1:], pow2_bucket(m, 8) - m, axis=0)])
-    line_free = np.asarray(_segments_free_jit(ends[:-1], ends[1:], cspace))[:m]
+    line_free = np.asarray(geometry.segments_free(ends[:-1], ends[1:], cspace))[:m]
     if not line_free.all():
         i = int(np.argmin(line_free))
         raise PlanningFailed(

@@ -24,7 +24,6 @@ from p2a_jax.world import MAX_COORDINATE, ROBOT_HALF_EXTENTS, dump_map, load_map
 #: The most trunks `make-forest` places.
 MAX_TREES = 100_000
 
-_free_volume_fraction = jax.jit(free_volume_fraction, static_argnames="num_samples")
 
 
 def check_map(args) -> int:
@@ -37,8 +36,8 @@ def check_map(args) -> int:
     cspace = broadphase.inflate(world, margin=args.margin)
     lo, hi = np.asarray(world.lower), np.asarray(world.upper)
     size = hi - lo
-    raw_free = float(_free_volume_fraction(world, jax.random.key(0)))
-    free = float(_free_volume_fraction(cspace, jax.random.key(0)))
+    raw_free = float(free_volume_fraction(world, jax.random.key(0)))
+    free = float(free_volume_fraction(cspace, jax.random.key(0)))
     say(f"map        {args.map}")
     spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
     say(f"boundary   {spans} m")
