@@ -9,8 +9,9 @@ collision-free, path length, flight time, its ratio to the point-mass reference 
 speed-up over the report's timing, tracking RMSE, largest error, least clearance, the robust
 re-flights' safe fraction, the share of hovers at the goal that stay clear in the gusts (below
 1: the re-flights were judged until they settled there), the chosen speed limit, path, gains and
-feed-forward lead, wall time) and prints the table. The persistent compilation cache is on, as in
-the CLI (wall_s includes whatever compiling the cache does not cover).
+feed-forward lead, the time stretch of a fast candidate slowed until it passed the re-flights,
+wall time) and prints the table. The persistent compilation cache is on, as in the CLI (wall_s
+includes whatever compiling the cache does not cover).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ COLUMNS = (
     "flight_time_s", "time_ratio", "speedup_over_report", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "robust_safe_fraction", "goal_hold_safe_fraction",
     "speed_limit_mps",
-    "candidate_path", "gains_flown", "feedforward_lead_s", "flown_timing_clearance_m", "wall_s",
+    "candidate_path", "gains_flown", "feedforward_lead_s", "timing_stretch",
+    "flown_timing_clearance_m", "wall_s",
 )  # fmt: skip
 
 
@@ -92,7 +94,8 @@ def main(argv=None):
                 f"{row['goal_hold_safe_fraction'] or float('nan'):.2f}  "
                 f"v {row['speed_limit_mps']:g} m/s "
                 f"path {row['candidate_path']} {row['gains_flown']} lead "
-                f"{row['feedforward_lead_s']:g} s flown {row['flown_timing_clearance_m']} "
+                f"{row['feedforward_lead_s']:g} s stretch {row['timing_stretch']:.3f} "
+                f"flown {row['flown_timing_clearance_m']} "
                 f"({row['wall_s']:.0f} s)",
                 flush=True,
             )  # fmt: skip

@@ -11,6 +11,10 @@ verify.
             the goal collision-free with the safety clearance and a bounded tracking error
          -> re-fly it under randomised conditions (robust.py; at a goal that cannot be held in the
             gusts, each re-flight judged until it settles there); keep the first safe in all
+         -> the fastest that failed a re-flight, flown slower in steps up to the kept one's time
+            (the same certified curve); the first of those safe in all, if any, is kept instead
+         -> optimal timing: the kept one's durations refined through the closed loop
+            (flown_timing), kept when a refined timing passes the same re-flights
          -> fly it (full log) -> verify the flown robot cuboid with the exact segment test
 
 `fly` is host-level (it validates, raises, times compilation apart from running and retries with a
@@ -115,6 +119,12 @@ class MissionConfig:
         and the fastest refined timing that passes the same checks replaces it.
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
         until one passes every trial).
+      stretches: optimal timing: when faster safe candidates failed the randomised re-flights,
+        the fastest robust_candidates // stretches of them are each flown `stretches` times
+        slower, in even steps up to the kept flight's time (the same certified curve, gentler:
+        spline.scale_time), and the fastest that passes every trial replaces the kept flight
+        (one more batch of re-flights; 0: off). The acceleration limits are a coarse ladder, so
+        the kept flight can be much slower than a fast one that failed one trial in sixteen.
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
       max_tracking_error: m, largest position error a flight may have to be chosen (clearance is
         what keeps a flight safe; this keeps it close to the plan it was verified on).
@@ -144,6 +154,7 @@ class MissionConfig:
     robust: robust.RobustConfig = robust.RobustConfig()
     flown_timing: FlownTimingConfig = FlownTimingConfig()
     robust_candidates: int = 8
+    stretches: int = 4
     safety_clearance: float = 0.03
     max_tracking_error: float = 0.5
     settle_time: float = 3.0
@@ -168,6 +179,9 @@ class Candidate:
         .feedforward_leads).
       flown_clearance: m, for a timing refined through the closed loop (flown_timing), the
         clearance threshold it was refined for; None otherwise.
+      stretch: how many times slower than as timed it is flown (spline.scale_time: the same
+        certified curve); above 1 for a fast candidate slowed until it passed the randomised
+        re-flights (MissionConfig.stretches).
     """
 
     trajectory: spline.Trajectory
@@ -179,6 +193,7 @@ class Candidate:
     blend: float
     lead: float = 0.0
     flown_clearance: float | None = None
+    stretch: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,6 +308,7 @@ class MissionResult:
             "timing": self.config.timing,
             "feedforward_lead_s": trial.lead,
             "flown_timing_clearance_m": self.candidates[trial.candidate].flown_clearance,
+            "timing_stretch": self.candidates[trial.candidate].stretch,
             "robust_trials": self.config.robust.trials,
             "robust_safe_fraction": self.robust_safe_fraction,
             "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
@@ -435,8 +451,8 @@ def fly(
         raise InputError(
             f"feed-forward leads {config.feedforward_leads!r} s: give one or more leads, 0 to 5 s"
         )
-    if config.candidate_paths < 1 or config.robust_candidates < 1:
-        raise InputError("candidate_paths and robust_candidates must be >= 1")
+    if config.candidate_paths < 1 or config.robust_candidates < 1 or config.stretches < 0:
+        raise InputError("candidate_paths and robust_candidates must be >= 1, stretches >= 0")
     kind = TRAJECTORIES[config.trajectory]
     if isinstance(map_or_world, World):
         world, map_name = map_or_world, "<world>"
@@ -537,6 +553,9 @@ def fly(
         [i for i in order if twin[i] == i], trials, stacked, [label for label, _ in gain_sets],
         refs, steps, start, flown_in, seed, config, timings, progress,
     )  # fmt: skip
+    if config.timing == "optimal" and config.stretches and fractions.get(chosen) == 1:
+        chosen = _stretch_failed(chosen, cands, trials, fractions, gain_sets, stacked, hold,
+                                 start, flown_in, plan_margin, seed, config, timings, progress)
     fractions.update({i: fractions[t] for i, t in twin.items() if t != i and t in fractions})
     if config.timing == "optimal" and config.flown_timing.enabled and fractions.get(chosen) == 1:
         chosen = _refine_kept(chosen, cands, trials, fractions, dict(gain_sets), hold, start,
@@ -734,12 +753,14 @@ def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
 
 
 def _first_twins(order, trials, cands) -> dict[int, int]:
-    """{trial index: the first trial in `order` flying the same gains on the same trajectory}."""
+    """{trial index: the first trial in `order` flying the same gains on the same trajectory, to
+    1e-4 m and s (speed limits the optimisation never reached give timings equal but for the
+    last bits)}."""
     first, twin = {}, {}
     for i in order:
         t = cands[trials[i].candidate].trajectory
-        key = (trials[i].gains, trials[i].lead, np.asarray(t.coeffs).tobytes(),
-               np.asarray(t.durations).tobytes())
+        key = (trials[i].gains, trials[i].lead, (np.round(np.asarray(t.coeffs), 4) + 0.0).tobytes(),
+               (np.round(np.asarray(t.durations), 4) + 0.0).tobytes())  # -0.0 as 0.0
         twin[i] = first.setdefault(key, i)
     return twin
 
@@ -885,6 +906,72 @@ def _robust_choice(order, trials, stacked_gains, gain_labels, refs, steps, start
     return best, fractions, hold
 
 
+def _adopt(new, flown, passed, best, cands, trials, fractions) -> int:
+    """Append candidates `new`, their trials `flown` (indexing `new`) and re-flights' safe
+    fractions `passed` (indexing `flown`) to `cands`, `trials` and `fractions` (in place).
+    Returns the index `best` of `flown` now has in `trials`."""
+    offset_c, offset_t = len(cands), len(trials)
+    cands.extend(new)
+    trials.extend(dataclasses.replace(t, candidate=t.candidate + offset_c) for t in flown)
+    fractions.update({i + offset_t: f for i, f in passed.items()})
+    return best + offset_t
+
+
+def _stretch_failed(chosen, cands, trials, fractions, gain_sets, stacked, hold, start, world,
+                    plan_margin, seed, config, timings, progress) -> int:  # fmt: skip
+    """The fastest safe candidates that failed the randomised re-flights (faster than the kept
+    `chosen`), robust_candidates // stretches of them, each flown config.stretches times slower
+    in even geometric steps up to the kept flight's goal time (spline.scale_time: the same
+    certified curve, every acceleration lower), with its own gains: nominal flights first, then
+    the same re-flights as `_robust_choice` (its goal-hold shares `hold` reused). The fastest
+    that passes them all and reaches the goal sooner than `chosen` is appended to `cands`,
+    `trials` and `fractions` (in place) and its trial index returned; otherwise `chosen`."""
+    kept, m = trials[chosen], config.stretches
+    failed = sorted(
+        (i for i, f in fractions.items() if f < 1.0 and trials[i].goal_time_s < kept.goal_time_s),
+        key=lambda i: trials[i].goal_time_s,
+    )[: max(config.robust_candidates // m, 1)]
+    if not failed:
+        return chosen
+    t0 = time.perf_counter()
+    new, labels = [], []
+    for i in failed:
+        c, ratio = cands[trials[i].candidate], kept.goal_time_s / trials[i].goal_time_s
+        for j in range(1, m + 1):
+            f = ratio ** (j / (m + 1))
+            new.append(dataclasses.replace(c, trajectory=spline.scale_time(c.trajectory, f),
+                                           stretch=c.stretch * f))  # fmt: skip
+            labels.append(trials[i].gains)
+    quiet: dict[str, float] = {}
+    flown, refs, steps = _fly_candidates(new, gain_sets, stacked, start, world, plan_margin,
+                                         config, quiet, _quiet)  # fmt: skip
+    n = len(new)
+    order = sorted(
+        (k for k, t in enumerate(flown)
+         if t.safe and t.gains == labels[k % n] and t.goal_time_s < kept.goal_time_s),
+        key=lambda k: flown[k].goal_time_s,
+    )  # fmt: skip
+    best, passed = None, {}
+    if order:
+        best, passed, _ = _robust_choice(order, flown, stacked, [g for g, _ in gain_sets], refs,
+                                         steps, start, world, seed, config, quiet, _quiet,
+                                         hold)  # fmt: skip
+    timings["stretch"] = time.perf_counter() - t0
+    if best is None or passed[best] < 1.0:
+        progress(
+            f"stretch    {len(failed)} faster candidate(s) failing a re-flight, each {m} times "
+            f"slower up to {kept.goal_time_s:.2f} s: none passing every trial "
+            f"({timings['stretch']:.1f} s)"
+        )
+        return chosen
+    progress(
+        f"stretch    kept {flown[best].goal_time_s:.2f} s (from {kept.goal_time_s:.2f} s): the "
+        f"{trials[failed[0]].goal_time_s:.2f} s candidate's curve flown "
+        f"{new[best % n].stretch:.3f}x slower, {passed[best]:.0%} safe ({timings['stretch']:.1f} s)"
+    )
+    return _adopt(new, flown, passed, best, cands, trials, fractions)
+
+
 def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world, obstacles,
                  margin, plan_margin, seed, kind, config, timings, progress) -> int:  # fmt: skip
     """The kept flight's timing refined through the closed loop (flown_timing.refine, from its own
@@ -938,16 +1025,12 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world
             continue
         timings["flown_timing_optimise"] = optimise_s
         timings["flown_timing"] = time.perf_counter() - t0
-        offset_c, offset_t = len(cands), len(trials)
-        cands.extend(new)
-        trials.extend(dataclasses.replace(t, candidate=t.candidate + offset_c) for t in flown)
-        fractions.update({i + offset_t: f for i, f in passed.items()})
         progress(
             f"           kept {flown[best].goal_time_s:.2f} s (from {trial.goal_time_s:.2f} s), "
             f"refined for {clearance:g} m clearance, {passed[best]:.0%} safe "
             f"({timings['flown_timing']:.1f} s)"
         )
-        return best + offset_t
+        return _adopt(new, flown, passed, best, cands, trials, fractions)
     timings["flown_timing_optimise"] = optimise_s
     timings["flown_timing"] = time.perf_counter() - t0
     if not offered:

@@ -38,7 +38,7 @@ SUMMARY_KEYS = {
     "planning_time_s", "trajectory_duration_s", "flight_time_s", "tracking_rmse_m",
     "max_tracking_error_m", "min_clearance_m", "gains", "reference_time_s", "timing",
     "robust_trials", "robust_safe_fraction", "goal_hold_safe_fraction", "feedforward_lead_s",
-    "flown_timing_clearance_m",
+    "flown_timing_clearance_m", "timing_stretch",
 }  # fmt: skip
 
 
@@ -322,6 +322,9 @@ def test_robust_re_flights_skip_twins_of_an_earlier_flight():
                                   goal_time_s=2.5, safe=True, candidate=c, gains=gains)  # fmt: skip
 
     trials = [trial(0, "given"), trial(1, "given"), trial(2, "given"), trial(1, "report")]
+    assert mission._first_twins([1, 0, 2, 3], trials, cands) == {1: 1, 0: 1, 2: 2, 3: 3}
+    # Equal but for the last bits (a limit that never bound, optimised apart): twins too.
+    cands[1] = dataclasses.replace(cands[1], trajectory=spline.scale_time(same, 1 + 3e-7))
     assert mission._first_twins([1, 0, 2, 3], trials, cands) == {1: 1, 0: 1, 2: 2, 3: 3}
     led = dataclasses.replace(trials[1], lead=0.3)  # another feed-forward: another flight
     assert mission._first_twins([0, 1, 2], [trials[0], trials[1], led], cands) == {0: 0, 1: 0, 2: 2}

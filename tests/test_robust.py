@@ -178,3 +178,55 @@ def test_hover_references_hold_the_last_sample():
     np.testing.assert_array_equal(hover.pos, np.broadcast_to(ref.pos[-1], hover.pos.shape))
     assert float(jnp.abs(hover.vel).max()) == 0.0 and float(jnp.abs(hover.acc).max()) == 0.0
     assert float(jnp.abs(robust.without_offsets(_gusty(3)).offset).max()) == 0.0
+
+
+def test_a_fast_candidate_failing_one_re_flight_is_stretched_until_it_passes():
+    """Constructed: a straight run at the wall, stopping 0.1 m from it. Timed 3 s it overshoots
+    into the wall under one of the 16 randomised conditions; timed 5 s it passes them all. The
+    mission flies the 3 s curve 4 times slower in even geometric steps up to the kept flight's
+    goal time and keeps the first whose re-flights all pass: faster than the kept one, the same
+    certified curve."""
+    from p2a_jax import spline
+
+    start = np.float32([1.0, -1.0, 1.0])
+
+    def run_at_wall(duration):
+        wp = np.float32([start, [1.0, 0.125, 1.0], [1.0, 1.25, 1.0]])
+        traj = spline.cubic(wp, np.float32([duration / 2, duration / 2]))
+        return mission.Candidate(trajectory=traj, waypoints=wp, path=0, path_length_m=2.25,
+                                 v_max=3.0, a_max=4.0, blend=1.0)  # fmt: skip
+
+    world, config = mission.flight_world(WORLD), mission.MissionConfig()
+    gain_sets = [("given", control.Gains.tuned())]
+
+    def quiet(*_):
+        pass
+
+    cands = [run_at_wall(3.0), run_at_wall(5.0)]
+    trials, refs, steps = mission._fly_candidates(cands, gain_sets, GAINS, start, world, 0.18,
+                                                  config, {}, quiet)  # fmt: skip
+    assert trials[0].safe and trials[1].safe  # both fine on the nominal vehicle
+    kept, fractions, hold = mission._robust_choice([0, 1], trials, GAINS, ["given"], refs, steps,
+                                                   start, world, 0, config, {}, quiet)  # fmt: skip
+    assert kept == 1 and fractions == {0: 15 / 16, 1: 1.0}
+    # Nothing faster failed: nothing to stretch.
+    assert mission._stretch_failed(1, cands, trials, {1: 1.0}, gain_sets, GAINS, hold, start,
+                                   world, 0.18, 0, config, {}, quiet) == 1  # fmt: skip
+    assert len(cands) == 2
+
+    lines = []
+    chosen = mission._stretch_failed(kept, cands, trials, fractions, gain_sets, GAINS, hold,
+                                     start, world, 0.18, 0, config, {}, lines.append)  # fmt: skip
+    ratio = trials[1].goal_time_s / trials[0].goal_time_s
+    stretched = {cands[trials[i].candidate].stretch: f for i, f in fractions.items() if i >= 2}
+    expected = [ratio ** (j / 5) for j in range(1, 5)]
+    np.testing.assert_allclose(sorted(stretched), expected, rtol=1e-6)
+    factor = cands[trials[chosen].candidate].stretch
+    assert fractions[chosen] == 1.0 and trials[chosen].goal_time_s < trials[1].goal_time_s
+    assert all(f < 1.0 for s, f in stretched.items() if s < factor)  # the first that passes
+    assert "stretch    kept" in lines[-1]
+    # The same curve, flown `factor` times slower.
+    t = np.linspace(0.0, 3.0, 31, dtype=np.float32)
+    fast = spline.evaluate(cands[0].trajectory, t)[0]
+    slow = spline.evaluate(cands[trials[chosen].candidate].trajectory, np.float32(factor) * t)[0]
+    np.testing.assert_allclose(slow, fast, atol=1e-5)
