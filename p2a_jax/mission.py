@@ -966,7 +966,7 @@ def _stretch_failed(chosen, cands, trials, fractions, gain_sets, stacked, hold, 
         return chosen
     progress(
         f"stretch    kept {flown[best].goal_time_s:.2f} s (from {kept.goal_time_s:.2f} s): the "
-        f"{trials[failed[0]].goal_time_s:.2f} s candidate's curve flown "
+        f"{trials[failed[best % n // m]].goal_time_s:.2f} s candidate's curve flown "
         f"{new[best % n].stretch:.3f}x slower, {passed[best]:.0%} safe ({timings['stretch']:.1f} s)"
     )
     return _adopt(new, flown, passed, best, cands, trials, fractions)
