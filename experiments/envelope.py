@@ -98,10 +98,7 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
     *trainval, test = envelope.envelope_sets(seed, splits=splits)
     train, val = trainval if trainval else (None, None)
     print(f"seed {seed}: envelope built in {time.perf_counter() - t0:.0f} s", flush=True)
-    conds = tuning.draw_conditions(
-        jax.random.fold_in(jax.random.key(seed), 99), config.flight,
-        (len(test), args.conditions), test.num_samples,
-    )  # fmt: skip
+    conds = envelope.held_out_conditions(seed, config.flight, test, args.conditions)
     report = control.Gains.report()
     course, led = _feedforwards(config, args.lead)
     base = tuning.evaluate_gains(report, test, conds, course.flight, config.objective, COURSE)
@@ -148,11 +145,9 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
 def pareto(seed_result: dict, args, config: tuning.TuneConfig) -> list[dict]:
     """(median ratio, recovery radius) of the shipped preset's integral gains scaled, with the
     report's and the shipped point, on seed 0's test split: the accuracy / recovery trade-off."""
-    _, _, test = envelope.envelope_sets(seed_result["seed"])
-    conds = tuning.draw_conditions(
-        jax.random.fold_in(jax.random.key(seed_result["seed"]), 99), config.flight,
-        (len(test), args.conditions), test.num_samples,
-    )  # fmt: skip
+    seed = seed_result["seed"]
+    _, _, test = envelope.envelope_sets(seed)
+    conds = envelope.held_out_conditions(seed, config.flight, test, args.conditions)
     course, led = _feedforwards(config, args.lead)
     base = tuning.evaluate_gains(control.Gains.report(), test, conds, course.flight,
                                  config.objective, COURSE).pos_rmse.mean(axis=1)  # fmt: skip

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 
 import jax
@@ -37,31 +38,40 @@ COLUMNS = ("seed", "reference", "speed_mps", "report_controller_rmse_m", "report
            "preset_rmse_m", "oracle_rmse_m", "preset_ratio", "oracle_ratio")  # fmt: skip
 
 
-def oracle_rmse(theta0, like, flight, scenarios, conditions, steps: int, learning_rate: float,
-                report=print) -> np.ndarray:  # fmt: skip
-    """(F,) m: each flight's least RMSE over `steps` Adam steps of its own gains (theta0: the
-    (R, 6, 3) log-gains every flight starts from, `like` the schedule they fill; scenarios and
-    conditions: F flights, flat)."""
+@functools.lru_cache(maxsize=4)
+def _adam_step(flight_config, objective, horizon: int, learning_rate: float):
+    """(adam, step): one Adam step of every flight's own log-gains on its own log(RMSE^2), jitted
+    once per setting (the flights and the schedule `like` are arguments, not constants)."""
     adam = optax.adam(learning_rate)
+    flight = tuning_flight.make_flight(flight_config, objective, horizon, 0)
 
-    def loss(theta, scenario, condition):
+    def loss(theta, like, scenario, condition):
         stats = flight(tuning_flight.gains_from_params(theta, like), scenario, condition)
         return jnp.log(stats.pos_rmse**2 + 1e-8), stats.pos_rmse
 
     @jax.jit
-    def step(theta, state):
-        grad_fn = jax.vmap(jax.value_and_grad(loss, has_aux=True))
-        (_, rmse), grad = grad_fn(theta, scenarios, conditions)
+    def step(theta, state, like, scenarios, conditions):
+        grad_fn = jax.vmap(jax.value_and_grad(loss, has_aux=True), in_axes=(0, None, 0, 0))
+        (_, rmse), grad = grad_fn(theta, like, scenarios, conditions)
         updates, state = jax.vmap(adam.update)(jnp.nan_to_num(grad), state, theta)
         return optax.apply_updates(theta, updates), state, rmse
 
+    return adam, step
+
+
+def oracle_rmse(theta0, like, flight_config, objective, scenarios, conditions, steps: int,
+                learning_rate: float, report=print) -> np.ndarray:  # fmt: skip
+    """(F,) m: each flight's least RMSE over `steps` Adam steps of its own gains (theta0: the
+    log-gains every flight starts from, (R, 6, 3) for the schedule `like` or (6, 3) with like
+    None; scenarios and conditions: F flights, flat, of objective.horizon steps)."""
+    adam, step = _adam_step(flight_config, objective, objective.horizon, learning_rate)
     count = jax.tree_util.tree_leaves(conditions)[0].shape[0]
     theta = jnp.broadcast_to(theta0, (count,) + theta0.shape)
     state = jax.vmap(adam.init)(theta)
     best = np.full(count, np.inf)
     t0 = time.perf_counter()
     for k in range(steps):
-        theta, state, rmse = step(theta, state)
+        theta, state, rmse = step(theta, state, like, scenarios, conditions)
         rmse = np.asarray(rmse)
         best = np.minimum(best, np.where(np.isfinite(rmse), rmse, np.inf))
         if k % 25 == 0 or k == steps - 1:
@@ -80,10 +90,7 @@ def _medians(ratio, gentle) -> dict:
 def run_seed(seed: int, args) -> tuple[dict, list[dict]]:
     config = tuning.TuneConfig()
     (test,) = envelope.envelope_sets(seed, splits=("test",))
-    conds = tuning.draw_conditions(
-        jax.random.fold_in(jax.random.key(seed), 99), config.flight,
-        (len(test), args.conditions), test.num_samples,
-    )  # fmt: skip
+    conds = envelope.held_out_conditions(seed, config.flight, test, args.conditions)
     objective = dataclasses.replace(config.objective, horizon=test.num_samples)
     course = dataclasses.replace(config.flight, feedforward_lead=0.0)
     preset, report = control.Gains.tuned(), control.Gains.report()
@@ -95,12 +102,11 @@ def run_seed(seed: int, args) -> tuple[dict, list[dict]]:
     base_course = rmse(report, course, control.InnerLoopParams.course())
     base = rmse(report, config.flight)
     shipped = rmse(preset, config.flight)
-    flight = tuning_flight.make_flight(config.flight, objective, test.num_samples, 0)
     scenarios, conditions = tuning_flight.flat_flights(test.scenarios, conds)
     print(f"seed {seed}: {len(test)} references x {args.conditions} conditions, each flight's "
           f"gains tuned on itself ({args.steps} Adam steps)", flush=True)  # fmt: skip
-    best = oracle_rmse(tuning_flight.params_from_gains(preset), preset, flight, scenarios,
-                       conditions, args.steps, args.learning_rate,
+    best = oracle_rmse(tuning_flight.params_from_gains(preset), preset, config.flight, objective,
+                       scenarios, conditions, args.steps, args.learning_rate,
                        lambda line: print(line, flush=True))  # fmt: skip
     oracle = best.reshape(len(test), args.conditions).mean(axis=1)
     speeds = np.asarray(test.speeds)

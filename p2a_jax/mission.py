@@ -917,6 +917,29 @@ def _adopt(new, flown, passed, best, cands, trials, fractions) -> int:
     return best + offset_t
 
 
+def _fly_and_accept(new, gain_sets, stacked, before_s, start, world, plan_margin, seed, config,
+                    hold, flies=lambda k, trial: True):  # fmt: skip
+    """Candidates `new` flown with every gain set of `gain_sets` (`stacked`) as `_fly_candidates`
+    flies them, then those safe that reach the goal sooner than `before_s` s (and that
+    `flies(index, trial)` keeps) re-flown under the acceptance trials, fastest first
+    (`_robust_choice`, the goal-hold shares `hold` reused). Returns (the trials flown, the index
+    of the fastest passing every re-flight or None, {index: safe fraction} of those re-flown,
+    how many were safe and sooner)."""
+    quiet: dict[str, float] = {}
+    flown, refs, steps = _fly_candidates(new, gain_sets, stacked, start, world, plan_margin,
+                                         config, quiet, _quiet)  # fmt: skip
+    order = sorted(
+        (k for k, t in enumerate(flown) if t.safe and t.goal_time_s < before_s and flies(k, t)),
+        key=lambda k: flown[k].goal_time_s,
+    )
+    if not order:
+        return flown, None, {}, 0
+    best, passed, _ = _robust_choice(order, flown, stacked, [g for g, _ in gain_sets], refs,
+                                     steps, start, world, seed, config, quiet, _quiet,
+                                     hold)  # fmt: skip
+    return flown, (best if passed[best] == 1.0 else None), passed, len(order)
+
+
 def _stretch_failed(chosen, cands, trials, fractions, gain_sets, stacked, hold, start, world,
                     plan_margin, seed, config, timings, progress) -> int:  # fmt: skip
     """The fastest safe candidates that failed the randomised re-flights (faster than the kept
@@ -942,22 +965,13 @@ def _stretch_failed(chosen, cands, trials, fractions, gain_sets, stacked, hold, 
             new.append(dataclasses.replace(c, trajectory=spline.scale_time(c.trajectory, f),
                                            stretch=c.stretch * f))  # fmt: skip
             labels.append(trials[i].gains)
-    quiet: dict[str, float] = {}
-    flown, refs, steps = _fly_candidates(new, gain_sets, stacked, start, world, plan_margin,
-                                         config, quiet, _quiet)  # fmt: skip
     n = len(new)
-    order = sorted(
-        (k for k, t in enumerate(flown)
-         if t.safe and t.gains == labels[k % n] and t.goal_time_s < kept.goal_time_s),
-        key=lambda k: flown[k].goal_time_s,
+    flown, best, passed, _ = _fly_and_accept(
+        new, gain_sets, stacked, kept.goal_time_s, start, world, plan_margin, seed, config, hold,
+        lambda k, t: t.gains == labels[k % n],  # each stretch with its source's gains
     )  # fmt: skip
-    best, passed = None, {}
-    if order:
-        best, passed, _ = _robust_choice(order, flown, stacked, [g for g, _ in gain_sets], refs,
-                                         steps, start, world, seed, config, quiet, _quiet,
-                                         hold)  # fmt: skip
     timings["stretch"] = time.perf_counter() - t0
-    if best is None or passed[best] < 1.0:
+    if best is None:
         progress(
             f"stretch    {len(failed)} faster candidate(s) failing a re-flight, each {m} times "
             f"slower up to {kept.goal_time_s:.2f} s: none passing every trial "
@@ -1010,18 +1024,12 @@ def _refine_kept(chosen, cands, trials, fractions, gain_sets, hold, start, world
         offered += len(refined)
         new = [dataclasses.replace(base, trajectory=r.trajectory, flown_clearance=r.clearance)
                for r in refined]  # fmt: skip
-        quiet: dict[str, float] = {}
-        flown, refs, steps = _fly_candidates(new, [(trial.gains, gains)], one, start, world,
-                                             plan_margin, config, quiet, _quiet)  # fmt: skip
-        sooner = [i for i, t in enumerate(flown) if t.safe and t.goal_time_s < trial.goal_time_s]
-        order = sorted(sooner, key=lambda i: flown[i].goal_time_s)
-        faster += len(order)
-        if not order:
-            continue
-        best, passed, _ = _robust_choice(order, flown, one, [trial.gains], refs, steps, start,
-                                         world, seed, config, quiet, _quiet,
-                                         {trial.gains: hold[trial.gains]})  # fmt: skip
-        if passed[best] < 1.0:
+        flown, best, passed, sooner = _fly_and_accept(
+            new, [(trial.gains, gains)], one, trial.goal_time_s, start, world, plan_margin, seed,
+            config, hold,
+        )  # fmt: skip
+        faster += sooner
+        if best is None:
             continue
         timings["flown_timing_optimise"] = optimise_s
         timings["flown_timing"] = time.perf_counter() - t0

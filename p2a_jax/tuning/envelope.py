@@ -32,6 +32,8 @@ from p2a_jax import builtin, geometry, spline
 from p2a_jax.errors import InputError
 from p2a_jax.maps import make_forest
 from p2a_jax.rollout import Reference, make_reference
+from p2a_jax.tuning.config import FlightConfig
+from p2a_jax.tuning.flight import Conditions, draw_conditions
 from p2a_jax.tuning.references import (
     DT,
     SETTLE_S,
@@ -383,3 +385,11 @@ def envelope_sets(
         stacked = stack_scenarios([(name, scen) for name, _, scen in items], steps)
         sets.append(stacked.with_speeds([speed for _, speed, _ in items]))
     return tuple(sets)
+
+
+def held_out_conditions(seed: int, flight: FlightConfig, test: ScenarioSet,
+                        count: int) -> Conditions:  # fmt: skip
+    """The randomised conditions every benchmark flies the seed's test split under: (N, count) of
+    them for its N references, drawn from the seed's own key (the same in every experiment)."""
+    key = jax.random.fold_in(jax.random.key(seed), 99)
+    return draw_conditions(key, flight, (len(test), count), test.num_samples)

@@ -99,3 +99,19 @@ def test_a_map_with_no_room_is_refused():
     full = wd.make_world([0, 0, 0, 2, 2, 2], [[0, 0, 0, 2, 2, 2]])
     with pytest.raises(InputError, match="envelope reference"):
         envelope._map_waypoints(jax.random.key(0), full, 1.0, 3, 0.35)
+
+
+def test_held_out_conditions_are_the_seeds_own_draw(scenarios):
+    """Every benchmark flies a seed's test split under the same conditions: (N, count), drawn from
+    the seed alone."""
+    from p2a_jax import tuning
+
+    flight = tuning.FlightConfig()
+    a = envelope.held_out_conditions(3, flight, scenarios, 5)
+    b = envelope.held_out_conditions(3, flight, scenarios, 5)
+    c = envelope.held_out_conditions(4, flight, scenarios, 5)
+    assert a.mass.shape == (len(scenarios), 5)
+    assert a.wind.shape == (len(scenarios), 5, scenarios.num_samples, 3)
+    np.testing.assert_array_equal(a.mass, b.mass)
+    np.testing.assert_array_equal(a.wind, b.wind)
+    assert not np.allclose(a.mass, c.mass)

@@ -28,14 +28,13 @@ def test_each_flights_bound_starts_at_its_gains_and_only_improves(scenarios):
                          offset_conditions(STEPS, (-0.1, 0.12, 0.0)))  # fmt: skip
     per_reference = jax.tree.map(lambda x: jnp.stack([x, x]), conds)  # (2 references, 2)
     flat_scen, flat_conds = tuning.flat_flights(scenarios.scenarios, per_reference)
-    flight = tuning.make_flight(FLIGHT, OBJECTIVE, STEPS, 0)
     gains = control.Gains.tuned().row(0)  # the preset's stiff row: no zero gain (log-gains)
     start = tuning.evaluate_gains(gains, scenarios, per_reference, FLIGHT, OBJECTIVE)
     theta0 = tuning.params_from_gains(gains)
-    lines = []
-    one = oracle.oracle_rmse(theta0, None, flight, flat_scen, flat_conds, 1, 0.05, lines.append)
+    lines, setting = [], (FLIGHT, OBJECTIVE)  # OBJECTIVE.horizon == STEPS
+    one = oracle.oracle_rmse(theta0, None, *setting, flat_scen, flat_conds, 1, 0.05, lines.append)
     np.testing.assert_allclose(one, np.asarray(start.pos_rmse).reshape(-1), rtol=1e-5)
-    best = oracle.oracle_rmse(theta0, None, flight, flat_scen, flat_conds, 8, 0.05, lines.append)
+    best = oracle.oracle_rmse(theta0, None, *setting, flat_scen, flat_conds, 8, 0.05, lines.append)
     assert np.all(best <= one * (1 + 1e-6))
     assert np.all(best < 0.99 * one)  # each flight's own gradient helps it
     assert "mean best RMSE" in lines[-1]
