@@ -2,7 +2,7 @@
 once per timing (optimal and the report's), side by side in one run.
 
     python experiments/fly_all.py [--out results/fly_all] [--gains tuned|report|FILE] [--seed 0]
-        [--timings optimal report] [--leads S ...] [--no-refine]
+        [--timings optimal report] [--leads S ...] [--no-refine] [--no-tune] [--no-refine-gains]
 
 Writes OUT/table.csv and OUT/summary.json (one row per problem and timing: success,
 collision-free, path length, flight time, its ratio to the point-mass reference time, the
@@ -45,6 +45,7 @@ COLUMNS = (
     "speed_limit_mps",
     "candidate_path",
     "gains_flown",
+    "gain_tuning_s",
     "feedforward_lead_s",
     "duration_stretch",
     "refined_clearance_m",
@@ -80,6 +81,18 @@ def main(argv=None):
     parser.add_argument(
         "--no-flown-timing", dest="refine", action="store_false", help=argparse.SUPPRESS
     )
+    parser.add_argument(
+        "--no-tune",
+        dest="tune",
+        action="store_false",
+        help="do not tune the kept flights' gains on their own splines",
+    )
+    parser.add_argument(
+        "--no-refine-gains",
+        dest="refine_gains",
+        action="store_false",
+        help="refine the kept flights' timing only, not their gains with it",
+    )
     parser.add_argument("--planners", type=int, default=mission.MissionConfig.planners)
     parser.add_argument("--iterations", type=int, default=mission.MissionConfig.iterations)
     args = parser.parse_args(argv)
@@ -100,7 +113,8 @@ def main(argv=None):
                 iterations=args.iterations,
                 timing=timing,
                 feedforward_leads=tuple(args.leads),
-                refine=mission.RefineConfig(enabled=args.refine),
+                refine=mission.RefineConfig(enabled=args.refine, gains=args.refine_gains),
+                tune_gains=args.tune,
             )
             t0 = time.perf_counter()
             result = mission.fly(p.map_path, p.start, p.goal, args.seed, gains, config)

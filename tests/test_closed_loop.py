@@ -6,6 +6,7 @@ nothing) and the mission stage (never slower; a replacement passed every trial).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -121,12 +122,20 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     wp, mask, d = _padded(d0)
     steps = ft.step_count(6.0, DT, 1.0)
     config = ft.RefineConfig(
-        steps=12, learning_rate=0.05, tracking_tolerance=10.0, max_speedup=1.25, clearances=(0.0,)
+        steps=12,
+        learning_rate=0.05,
+        tracking_tolerance=10.0,
+        max_speedup=1.25,
+        clearances=(0.0,),
+        gains=False,
     )
-    history, pen = ft.refine_durations(
+    history, gains, pen = ft.refine_durations(
         ft.Retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
     )
     assert history.shape == (1, 12, 8) and pen.shape == (1, 12)
+    # Nothing binds: the gains have no gradient and stay where they started.
+    assert gains.shape == (1, 12) + np.shape(Gains.tuned().stack())
+    np.testing.assert_allclose(np.exp(gains[0, -1]), Gains.tuned().stack(), rtol=1e-6)
     history = history[0]
     assert np.all(np.asarray(pen) == 0.0)
     np.testing.assert_allclose(history[0, :3], d0, rtol=1e-6)  # the first iterate is the start
@@ -161,6 +170,8 @@ def test_refine_returns_only_faster_certified_timings():
         dict(mode="sideways"),
         dict(learning_rate=0.0),
         dict(reach=0.1),
+        dict(gain_range=0.5),
+        dict(gain_learning_rate=0.0),
     ],
 )
 def test_bad_settings_are_refused(bad):
@@ -185,7 +196,9 @@ def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_
 
     room = tmp_path / "room.txt"
     room.write_text(SMALL_MAP)
-    base = mission.MissionConfig(planners=2, iterations=400, refine=ft.RefineConfig(enabled=False))
+    base = mission.MissionConfig(
+        planners=2, iterations=400, refine=ft.RefineConfig(enabled=False), tune_gains=False
+    )
     said = {"off": [], "on": []}
     off = mission.fly(room, START, GOAL, seed=1, config=base, progress=said["off"].append)
     on = mission.fly(
@@ -193,7 +206,7 @@ def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_
         START,
         GOAL,
         seed=1,
-        config=mission.MissionConfig(planners=2, iterations=400, refine=SMALL),
+        config=mission.MissionConfig(planners=2, iterations=400, refine=SMALL, tune_gains=False),
         progress=said["on"].append,
     )
     assert off.success and on.success
@@ -279,11 +292,39 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
     outs = []
     for remat_steps in (8192, 0):
         config = ft.RefineConfig(steps=2, tracking_tolerance=0.0, remat_steps=remat_steps)
-        theta, _, _ = ft._bounds(d, mask, config)
-        state = ft._adam(config).init(theta)
+        params = ft.start_params(problem, config)
+        state = ft._adam(config).init(params)
         step = jax.jit(functools.partial(ft.refine_step, settings=_settings(steps, config)))
-        outs.append(step(theta, state, jnp.float32(30.0), jnp.float32(0.05), problem))
-    (kept, _, _, p_kept), (recomputed, _, _, p_recomputed) = outs
+        outs.append(
+            step(params, state, jnp.float32(30.0), jnp.float32(0.05), jnp.bool_(True), problem)
+        )
+    (kept, _, _, _, p_kept), (recomputed, _, _, _, p_recomputed) = outs
     assert float(p_kept) > 0.0  # the tracking term binds: the gradient has work to do
-    np.testing.assert_allclose(kept, recomputed, rtol=1e-6, atol=1e-7)
+    for name in ("durations", "gains"):
+        np.testing.assert_allclose(kept[name], recomputed[name], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(p_kept, p_recomputed, rtol=1e-6)
+
+
+def test_the_joint_search_moves_the_gains_within_their_range_beside_a_durations_only_one():
+    """A timing too fast for the gains: the tracking term binds. With RefineConfig.gains each
+    threshold has two searches in one call: durations only (the gains the start's at every
+    iterate, the same durations as a call without the joint search) and joint (the gains move,
+    each within gain_range of its start, the box of the search)."""
+    wp, mask, d = _padded(np.array([0.6, 0.6, 0.6], np.float32))
+    steps = ft.step_count(1.8, DT, 1.0)
+    config = ft.RefineConfig(
+        steps=6, tracking_tolerance=0.0, clearances=(0.05,), gains=True, gain_learning_rate=0.2
+    )
+    assert ft.searches(config) == ((0.05, False), (0.05, True))
+    problem = ft.Retiming(wp, mask, d, _flights(steps, PILLARS))
+    durations, log_gains, pen = ft.refine_durations(problem, _settings(steps, config))
+    alone, _, _ = ft.refine_durations(
+        problem, _settings(steps, dataclasses.replace(config, gains=False))
+    )
+    start = np.log(Gains.tuned().stack())
+    moved = np.abs(log_gains - start)
+    assert float(pen[1, 0]) > 0.0
+    np.testing.assert_allclose(moved[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(durations[0], alone[0], rtol=1e-5)
+    assert moved[1, -1].max() > 0.1  # Adam's steps of 0.2 moved them
+    assert moved[1].max() <= np.log(config.gain_range) + 1e-5

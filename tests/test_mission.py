@@ -32,9 +32,10 @@ block 2.8 1.5 0.0 3.2 2.5 0.6 200 0 0
 block 2.8 1.5 2.2 3.2 2.5 3.0 200 0 0
 """
 START, GOAL = (0.8, 0.8, 1.0), (5.2, 3.2, 1.8)
-SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report", "--no-refine"]
-# The closed-loop refinement of the kept flight has its own tests (test_closed_loop.py); here it
-# is off, so these missions share their compiled flights and stay quick.
+SMALL = ["--planners", "2", "--iterations", "400", "--gains", "report", "--no-refine", "--no-tune"]
+# The closed-loop refinement and the per-flight tuning of the kept flight have their own tests
+# (test_closed_loop.py, test_retune.py); here they are off, so these missions share their
+# compiled flights and stay quick.
 NO_REFINE = mission.RefineConfig(enabled=False)
 
 SUMMARY_KEYS = {
@@ -173,7 +174,7 @@ def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
     # One feed-forward: no candidate passes every randomised trial at this door with the report's
     # gains, and the fallback (the best fraction, fastest first) may pick another curve with it.
     config = mission.MissionConfig(
-        planners=2, iterations=400, feedforward_leads=(0.0,), refine=NO_REFINE
+        planners=2, iterations=400, feedforward_leads=(0.0,), refine=NO_REFINE, tune_gains=False
     )
     result = mission.fly(
         parse_map(narrow),
@@ -193,7 +194,7 @@ def test_a_path_through_a_narrow_door_is_widened_into_its_middle():
 
 def test_min_snap_mission_api(room):
     config = mission.MissionConfig(
-        planners=2, iterations=400, trajectory="min-snap", refine=NO_REFINE
+        planners=2, iterations=400, trajectory="min-snap", refine=NO_REFINE, tune_gains=False
     )
     result = mission.fly(room, START, GOAL, seed=1, config=config)  # the preset and the report's
     assert result.success and result.trajectory_kind == "min_snap"
@@ -210,7 +211,9 @@ def test_min_snap_mission_api(room):
 def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
     """--timing report: the shortest path's curve at each speed (uniform stretches: one shape);
     the optimal timing's candidates include none slower than the report's fastest one."""
-    config = mission.MissionConfig(planners=2, iterations=400, timing="report", refine=NO_REFINE)
+    config = mission.MissionConfig(
+        planners=2, iterations=400, timing="report", refine=NO_REFINE, tune_gains=False
+    )
     report = mission.fly(room, START, GOAL, seed=1, gains=Gains.report(), config=config)
     assert report.success and report.summary()["timing"] == "report"
     shapes = {c.trajectory.coeffs.shape for c in report.candidates}
@@ -224,7 +227,9 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
         GOAL,
         seed=1,
         gains=Gains.report(),
-        config=mission.MissionConfig(planners=2, iterations=400, refine=NO_REFINE),
+        config=mission.MissionConfig(
+            planners=2, iterations=400, refine=NO_REFINE, tune_gains=False
+        ),
     )
     assert optimal.success
     fastest = min(float(c.trajectory.duration) for c in optimal.candidates)
@@ -234,7 +239,7 @@ def test_report_timing_stretches_one_curve_and_optimal_is_not_slower(room):
 def test_maps_of_one_bucket_share_the_compiled_planner_and_flights(room):
     """The room and the room with one block listed twice (4 and 5 blocks: one bucket) plan and fly
     the same; the second mission compiles neither a planner nor a flight."""
-    config = mission.MissionConfig(planners=2, iterations=400, refine=NO_REFINE)
+    config = mission.MissionConfig(planners=2, iterations=400, refine=NO_REFINE, tune_gains=False)
     first = mission.fly(room, START, GOAL, seed=2, gains=Gains.report(), config=config)
     twice = SMALL_MAP + SMALL_MAP.strip().splitlines()[-1] + "\n"
     before = {label: walltime.compile_count(label) for label in ("planner", "flight")}
@@ -320,6 +325,7 @@ def test_fly_all_experiment_at_small_size(room, tmp_path):
                 "400",
                 "--timings",
                 "report",
+                "--no-tune",
                 "--out",
                 str(tmp_path / "out"),
             ]
@@ -427,6 +433,10 @@ def test_no_refine_and_its_hidden_old_name():
     )
     assert fly.parse_args([]).refine is True
     assert fly.parse_args(["--no-refine"]).refine is False
+    defaults = fly.parse_args([])
+    assert defaults.tune is True and defaults.refine_gains is True
+    assert fly.parse_args(["--no-tune"]).tune is False
+    assert fly.parse_args(["--no-refine-gains"]).refine_gains is False
     assert fly.parse_args(["--no-flown-timing"]).refine is False
     text = fly.format_help()
     assert "--no-refine" in text and "--no-flown-timing" not in text

@@ -83,7 +83,8 @@ def _config(args) -> mission.MissionConfig:
         timing=args.timing,
         time_budget_s=args.time_budget or None,
         feedforward_leads=tuple(args.lead),
-        refine=mission.RefineConfig(enabled=args.refine),
+        refine=mission.RefineConfig(enabled=args.refine, gains=args.refine_gains),
+        tune_gains=args.tune,
     )
 
 
@@ -224,6 +225,20 @@ def add(sub) -> None:
         "them through the closed loop (about 5 s sooner on the default forest, 2-core CPU)",
     )
     p.add_argument("--no-flown-timing", dest="refine", action="store_false", help=SUPPRESS)
+    p.add_argument(
+        "--no-tune",
+        dest="tune",
+        action="store_false",
+        help="fly the kept flight with the gains it was chosen with, without tuning them on its "
+        "own spline (tuning.tune_on_reference)",
+    )
+    p.add_argument(
+        "--no-refine-gains",
+        dest="refine_gains",
+        action="store_false",
+        help="refine only the kept flight's segment times through the closed loop, not its gains "
+        "with them",
+    )
     p.add_argument("--planners", type=int_at_least(1), default=8, help="RRT* planners run at once")
     p.add_argument(
         "--iterations",

@@ -81,8 +81,8 @@ def robust_choice(
     randomised conditions are all safe (robust.judged_fraction), checked config.robust_candidates
     at a time (one vmapped call each); when none is, the one with the largest safe fraction
     (fastest among equals). With the check off: order[0], nothing re-flown. `hold`: the goal-hold
-    shares, when an earlier call at the same goal measured them (else measured here, one hover
-    per gain set)."""
+    shares an earlier call at the same goal measured (the rest are measured here, one hover
+    per gain set not in it)."""
     config, trials = setup.config, flown.pool.trials
     rc = config.robust
     if rc.trials == 0:
@@ -123,14 +123,17 @@ def robust_choice(
         jnp.asarray(flown.refs.pos[0, -1], jnp.float32),
         robust.without_offsets(draws),
     )
-    labels, known, hold = setup.labels, hold is not None, dict(hold or {})
-    for lo in range(0, 0 if known else len(labels), chunk):
-        g = [(lo + k) % len(labels) for k in range(chunk)]
+    labels, hold = setup.labels, dict(hold or {})
+    missing = [i for i, label in enumerate(labels) if label not in hold]
+    measured = {}
+    for lo in range(0, len(missing), chunk):
+        g = [missing[(lo + k) % len(missing)] for k in range(chunk)]
         hover = flown_under(g, [0] * chunk, goal, calm_start, robust.hover_references)
         held = robust.safe_fraction(hover, np.full(chunk, rc.hold_s))
-        hold.update({labels[i]: float(f) for i, f in zip(g, held, strict=True)})
-    for label, f in hold.items():
-        if f < 1.0 and not known:
+        measured.update({labels[i]: float(f) for i, f in zip(g, held, strict=True)})
+    hold.update(measured)
+    for label, f in measured.items():
+        if f < 1.0:
             progress(
                 f"robust     the goal cannot be held in the gusts with the {label} gains: hovering "
                 f"there touches a block in {round((1 - f) * rc.trials)}/{rc.trials} trials; their "

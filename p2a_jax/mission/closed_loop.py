@@ -27,6 +27,13 @@ The flights carry no collision test: their positions are measured after the loop
 batched call, against the blocks within `reach` of the start's reference (a map of any size
 costs what that neighbourhood costs; spline.certify checks every block).
 
+With RefineConfig.gains a second search per threshold optimises the log-gains g of the flights
+(every row of a schedule) jointly with theta: the same L, now L(theta, g), its gradient with
+respect to both from the same reverse pass, g kept within a factor `gain_range` of its start. A
+gain set made for this spline and this timing can let a sooner timing keep its tracking and
+clearance; the durations-only search beside it (the same vmapped call) keeps what the kept gains
+alone allow on offer, so the joint search can only add faster candidates.
+
 A ladder of thresholds c_min (one optimisation each, one vmapped call) gives durations from bold to
 cautious. `refine` offers, per threshold, the fastest iterate whose training flights did no worse
 than the start's and back-offs between it and the start, where spline.certify proves them
@@ -53,6 +60,7 @@ from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.disturbance import FlightConfig
 from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory import spline
+from p2a_jax.tuning.flight import gains_from_params, params_from_gains
 from p2a_jax.world import broadphase, geometry
 from p2a_jax.world.model import World, inflate, pad_blocks, pow2_bucket
 
@@ -82,6 +90,10 @@ class RefineConfig:
       reach: m, the penalty measures the blocks within this of the start's reference only.
       feasible_penalty: an iterate counts as feasible on the training flights when its P is at
         most this or the start's (`picks`).
+      gains: besides each threshold's durations-only search, run one that refines the flights'
+        gains jointly with the durations (its iterates offered with their own gains).
+      gain_learning_rate: Adam's step in log-gain units.
+      gain_range: every gain stays within this factor of its start (either way).
       mode: "forward" (forward-mode: one flight carries a tangent per segment) or "reverse"
         (reverse mode through the flight).
       remat_steps: reverse mode keeps every step's intermediates for flights of up to this many
@@ -106,6 +118,9 @@ class RefineConfig:
     mode: str = "reverse"
     remat_steps: int = 8192
     feasible_penalty: float = 1e-4
+    gains: bool = True
+    gain_learning_rate: float = 0.02
+    gain_range: float = 1.5
 
     def __post_init__(self):
         if self.steps < 1 or self.conditions < 1 or not self.clearances:
@@ -120,6 +135,8 @@ class RefineConfig:
             raise InputError("refine: tolerance, clearance_weight and hold_s must be >= 0")
         if not all(0 < f < 1 for f in self.backoffs):
             raise InputError("refine: every back-off fraction must be in (0, 1)")
+        if not (self.gain_learning_rate > 0 and self.gain_range >= 1):
+            raise InputError("refine: gain_learning_rate must be positive, gain_range >= 1")
         if not self.reach > max(self.clearances):
             raise InputError("refine: reach must exceed every clearance threshold")
 
@@ -243,50 +260,85 @@ def _bounds(durations, mask, config: RefineConfig):
 
 
 def _adam(config: RefineConfig) -> optax.GradientTransformation:
-    return optax.adam(config.learning_rate, b1=0.7, b2=0.9)
+    """Adam on {"durations": theta, "gains": g}, each with its own step."""
+    return optax.multi_transform(
+        {
+            "durations": optax.adam(config.learning_rate, b1=0.7, b2=0.9),
+            "gains": optax.adam(config.gain_learning_rate, b1=0.7, b2=0.9),
+        },
+        {"durations": "durations", "gains": "gains"},
+    )
 
 
-def refine_step(theta, opt_state, weight, clearance, problem: Retiming, settings: RefineSettings):
+def searches(config: RefineConfig) -> tuple[tuple[float, bool], ...]:
+    """The (clearance threshold m, joint) pair of every search `refine_durations` runs: one
+    durations-only search per threshold, then, with config.gains, one joint search per
+    threshold."""
+    modes = (False, True) if config.gains else (False,)
+    return tuple((c, joint) for joint in modes for c in config.clearances)
+
+
+def start_params(problem: Retiming, config: RefineConfig) -> dict:
+    """The search's start: {"durations": theta0 (M,) log s, "gains": g0, the flights' log-gains
+    ((6, 3) or a schedule's (R, 6, 3), tuning.flight.params_from_gains)}."""
+    theta0, _, _ = _bounds(problem.durations, problem.mask, config)
+    return {"durations": theta0, "gains": params_from_gains(problem.flights.gains)}
+
+
+def refine_step(
+    params, opt_state, weight, clearance, joint, problem: Retiming, settings: RefineSettings
+):
     """One Adam step on L of the module docstring, for one clearance threshold.
 
     Pure and jit-able (settings static); refine_durations vmaps it over thresholds and calls it
     settings.config.steps times.
 
     Args:
-      theta: (M,) log s, the current log durations; opt_state: its Adam state.
+      params: {"durations": (M,) log s, "gains": log-gains}, the current iterate (start_params);
+        opt_state: its Adam state.
       weight: () the penalty weight w_k of this step.
       clearance: () m, c_min.
-      problem: Retiming, the spline and the flights that judge it.
+      joint: () bool, whether the gains move too (else they stay the start's).
+      problem: Retiming, the spline and the flights that judge it (their gains the start's).
       settings: RefineSettings.
 
     Returns:
-      (theta, opt_state) after the step, and the durations (M,) s (zero on padded segments) and
-      P () at the iterate before it.
+      (params, opt_state) after the step, and the durations (M,) s (zero on padded segments),
+      the log-gains and P () at the iterate before it.
     """
     fit, config = spline.FITTERS[settings.method], settings.config
-    mask, durations = problem.mask, problem.durations
+    mask, durations, flights = problem.mask, problem.durations, problem.flights
     _, lo, hi = _bounds(durations, mask, config)
+    g0 = params_from_gains(flights.gains)
+    span = math.log(config.gain_range)
     total0 = jnp.sum(jnp.where(mask, durations, 0.0))
 
-    def objective(theta):
-        d = jnp.where(mask, jnp.exp(theta), 0.0)
-        p = penalty(fit(problem.waypoints, d, mask), problem.flights, clearance, settings)
+    def objective(params):
+        d = jnp.where(mask, jnp.exp(params["durations"]), 0.0)
+        gains = gains_from_params(params["gains"], flights.gains)
+        flown = dataclasses.replace(flights, gains=gains)
+        p = penalty(fit(problem.waypoints, d, mask), flown, clearance, settings)
         return jnp.sum(d) / total0 + weight * p, (d, p)
 
     differentiate = jax.jacfwd if config.mode == "forward" else jax.grad
-    grad, (d, p) = differentiate(objective, has_aux=True)(theta)
-    grad = jnp.where(mask, jnp.nan_to_num(grad), 0.0)
-    updates, opt_state = _adam(config).update(grad, opt_state, theta)
-    theta = jnp.clip(optax.apply_updates(theta, updates), lo, hi)
-    return theta, opt_state, d, p
+    grad, (d, p) = differentiate(objective, has_aux=True)(params)
+    grad = jax.tree_util.tree_map(jnp.nan_to_num, grad)
+    grad["durations"] = jnp.where(mask, grad["durations"], 0.0)
+    updates, opt_state = _adam(config).update(grad, opt_state, params)
+    stepped = optax.apply_updates(params, updates)
+    new = {
+        "durations": jnp.clip(stepped["durations"], lo, hi),
+        "gains": jnp.where(joint, jnp.clip(stepped["gains"], g0 - span, g0 + span), g0),
+    }
+    return new, opt_state, d, params["gains"], p
 
 
 @functools.lru_cache(maxsize=8)
 def _step_batch(settings: RefineSettings):
-    """refine_step jitted and vmapped over clearance thresholds (theta, its state and c_min)."""
+    """refine_step jitted and vmapped over searches (params, their state, c_min and joint)."""
     run = functools.partial(refine_step, settings=settings)
     return trace_cache.jit(
-        jax.vmap(run, in_axes=(0, 0, None, 0, None)),
+        jax.vmap(run, in_axes=(0, 0, None, 0, 0, None)),
         "refine_step",
         static=settings,
         compiler_options=ro.compiler_options(),
@@ -294,31 +346,38 @@ def _step_batch(settings: RefineSettings):
 
 
 def refine_durations(problem: Retiming, settings: RefineSettings):
-    """Durations of the spline through problem.waypoints minimising L of the module docstring,
-    one optimisation per clearance threshold of settings.config.clearances (K of them, each at
-    most the reference's own robot clearance at each step).
+    """Durations (and, in the joint searches, gains) of the spline through problem.waypoints
+    minimising L of the module docstring: one optimisation per search of `searches(config)` (K of
+    them; each threshold at most the reference's own robot clearance at each step).
 
     Host side: config.steps calls of one compiled step (refine_step vmapped over the thresholds),
     so one Adam step is what compiles (and what a new process traces).
 
     Returns:
       (K, config.steps, M) s, the durations before each Adam step's update (zero on padded
-      segments), and (K, config.steps) P at each (numpy).
+      segments); (K, config.steps, ...) the log-gains there (Gains.stack layout); and
+      (K, config.steps) P at each (numpy).
     """
     config = settings.config
-    clearances = jnp.atleast_1d(jnp.asarray(config.clearances, jnp.float32))
+    pairs = searches(config)
+    clearances = jnp.asarray([c for c, _ in pairs], jnp.float32)
+    joint = jnp.asarray([j for _, j in pairs])
     step = _step_batch(settings)
-    theta0, _, _ = _bounds(jnp.asarray(problem.durations), jnp.asarray(problem.mask), config)
-    theta = jnp.broadcast_to(theta0, clearances.shape + theta0.shape)
-    state = jax.vmap(_adam(config).init)(theta)
+    start = start_params(problem, config)
+    params = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, clearances.shape + x.shape), start
+    )
+    state = jax.vmap(_adam(config).init)(params)
     ratio = config.weight_end / config.weight_start
-    history, penalties = [], []
+    history, gains, penalties = [], [], []
     for k in range(config.steps):
         weight = jnp.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
-        theta, state, d, p = step(theta, state, weight, clearances, problem)
+        params, state, d, g, p = step(params, state, weight, clearances, joint, problem)
         history.append(d)
+        gains.append(g)
         penalties.append(p)
-    return np.stack(jax.device_get(history), axis=1), np.stack(jax.device_get(penalties), axis=1)
+    stack = lambda xs: np.stack(jax.device_get(xs), axis=1)  # noqa: E731
+    return stack(history), stack(gains), stack(penalties)
 
 
 def configuration_space(world: World, margin: float) -> World:
@@ -377,11 +436,16 @@ class Refined:
         certified free at the mission's margin.
       clearance: m, the c_min it was refined for.
       penalty: P at that iterate.
+      gains: the gains of that iterate (RefineProblem.gains itself from a durations-only
+        search).
+      joint: whether it comes from a joint search (its gains refined).
     """
 
     trajectory: spline.Trajectory
     clearance: float
     penalty: float
+    gains: Any
+    joint: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -445,29 +509,39 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
         cspace=configuration_space(near, problem.margin),
         margin=jnp.float32(problem.margin),
     )
-    history, pen = refine_durations(
+    history, log_gains, pen = refine_durations(
         Retiming(jnp.asarray(wp), jnp.asarray(mask), jnp.asarray(durations), flights),
         RefineSettings(
             method=method, steps=steps, dt=float(dt), lead=float(problem.lead), config=config
         ),
     )
     kept, seen = [], set()
-    for ds, ps, c in zip(history, pen, config.clearances, strict=True):
+    for ds, gs, ps, (c, joint) in zip(history, log_gains, pen, searches(config), strict=True):
         for i in picks(ds.sum(axis=1), ps, total0, config):
             d = ds[i]
-            if d.tobytes() in seen:  # thresholds that never bound give the same iterates
+            tag = d.tobytes() + gs[i].tobytes()
+            if tag in seen:  # thresholds that never bound give the same iterates
                 continue
-            seen.add(d.tobytes())
+            seen.add(tag)
             curve = jax.device_get(
                 spline.FIT_JIT[method](jnp.asarray(wp), jnp.asarray(d), jnp.asarray(mask))
             )
             if spline.certify(curve, world, problem.margin)[:n].all():
                 kept.append(
                     Refined(
-                        trajectory=spline.trim(curve, n), clearance=float(c), penalty=float(ps[i])
+                        trajectory=spline.trim(curve, n),
+                        clearance=float(c),
+                        penalty=float(ps[i]),
+                        gains=_host_gains(gs[i], problem.gains) if joint else problem.gains,
+                        joint=joint,
                     )
                 )
     return sorted(kept, key=lambda r: float(np.sum(r.trajectory.durations)))
+
+
+def _host_gains(log_gains, start):
+    """An iterate's gains, shaped like `start`."""
+    return gains_from_params(jnp.asarray(log_gains), start)
 
 
 def picks(totals, penalties, total0: float, config: RefineConfig) -> list[int]:

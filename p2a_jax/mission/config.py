@@ -8,6 +8,7 @@ import dataclasses
 from p2a_jax.errors import InputError
 from p2a_jax.flight import robust
 from p2a_jax.mission.closed_loop import RefineConfig
+from p2a_jax.tuning.per_flight import PerFlightConfig
 
 #: --trajectory's names -> spline.FITTERS' methods.
 TRAJECTORIES = {"cubic": "cubic", "min-snap": "min_snap", "min_snap": "min_snap"}
@@ -69,9 +70,15 @@ class MissionConfig:
         a wall (map2) the course's feed-forward passes the randomised re-flights sooner.
       robust: the randomised re-flights a kept flight must pass (robust.RobustConfig; trials 0
         turns the check off).
-      refine: optimal timing: the kept flight's durations are then refined through the closed
-        loop (closed_loop.RefineConfig: its gains and lead, under randomised conditions of its
-        own), and the fastest refined timing that passes the same checks replaces it.
+      refine: optimal timing: the kept flight's durations and gains are then refined jointly
+        through the closed loop (closed_loop.RefineConfig: from its gains and with its lead, under
+        randomised conditions of its own), and the fastest refined flight that passes the same
+        checks replaces it.
+      tune_gains: tune the kept flight's gains on its own spline
+        (tuning.tune_on_reference, from the kept gains, in the map) before its timing is
+        refined; the tuned gains replace the kept ones when they pass the same checks.
+      tuning: the per-flight tuning's search and acceptance (tuning.PerFlightConfig; the tuned
+        gains must fly the held-out conditions 2% closer than the kept ones).
       robust_candidates: safe candidates re-flown at once (fastest first, batch after batch
         until one passes every trial).
       stretches: optimal timing: when faster safe candidates failed the randomised re-flights,
@@ -108,6 +115,8 @@ class MissionConfig:
     feedforward_leads: tuple[float, ...] = (0.3, 0.0)
     robust: robust.RobustConfig = robust.RobustConfig()
     refine: RefineConfig = RefineConfig()
+    tune_gains: bool = True
+    tuning: PerFlightConfig = PerFlightConfig(min_improvement=0.02)
     robust_candidates: int = 8
     stretches: int = 4
     safety_clearance: float = 0.03

@@ -3,8 +3,8 @@
     stretch  the fastest that failed a re-flight, flown slower in steps up to the kept one's time
              (the same certified curve); the first of those safe in all, if any, is kept instead
     twins    the re-flights' safe fractions given to the twins of the flights re-flown
-    refine   the kept one's durations refined through the closed loop (closed_loop.refine), kept
-             when a refined timing passes the same re-flights
+    refine   the kept one's durations and gains refined jointly through the closed loop
+             (closed_loop.refine), kept when a refined timing passes the same re-flights
 
 Each stage takes the Choice so far and returns a new one (a new pool when it adds flights; the
 input's pool is never edited), its own seconds in wall_times.
@@ -34,11 +34,15 @@ class Accepted:
       pool: the new candidates, their trials and the safe fractions of those re-flown.
       best: index into pool.trials of the fastest passing every re-flight, or None.
       sooner: how many were safe and sooner than the flight to beat.
+      hold: the goal-hold shares, those of gain sets new to the re-flights added.
+      gain_sets: {label: gains} of every gain set flown.
     """
 
     pool: CandidatePool
     best: int | None
     sooner: int
+    hold: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    gain_sets: Mapping[str, object] = dataclasses.field(default_factory=dict)
 
 
 def fly_and_accept(
@@ -58,11 +62,13 @@ def fly_and_accept(
         (k for k, t in enumerate(trials) if t.safe and t.goal_time_s < before_s and flies(k, t)),
         key=lambda k: trials[k].goal_time_s,
     )
+    flown_gains = dict(setup.gain_sets)
     if not order:
-        return Accepted(flown.pool, None, 0)
+        return Accepted(flown.pool, None, 0, dict(hold), flown_gains)
     pick = robust_choice(setup, flown, order, quiet, hold)
     best = pick.index if pick.fractions[pick.index] == 1.0 else None
-    return Accepted(dataclasses.replace(flown.pool, fractions=pick.fractions), best, len(order))
+    pool = dataclasses.replace(flown.pool, fractions=pick.fractions)
+    return Accepted(pool, best, len(order), {**hold, **pick.hold}, flown_gains)
 
 
 def stretch(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
@@ -122,7 +128,7 @@ def stretch(setup: FlightSetup, choice: Choice, progress: Callable[[str], None])
         f"candidate's curve flown {new[best % n].stretch:.3f}x slower, "
         f"{accepted.pool.fractions[best]:.0%} safe ({seconds:.1f} s)"
     )
-    return _adopted(choice, accepted, {"stretch": seconds})
+    return adopted(choice, accepted, {"stretch": seconds})
 
 
 def with_twins(choice: Choice) -> Choice:
@@ -136,7 +142,8 @@ def with_twins(choice: Choice) -> Choice:
 def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
     """The kept flight's timing refined through the closed loop (closed_loop.refine, from its own
     key), one clearance threshold at a time, boldest first: each threshold's certified curves are
-    flown as the candidates were, with the kept flight's gains, and re-flown under the same
+    flown as the candidates were, each with its own gains (the kept flight's for a durations-only
+    search, its refined ones for a joint search: closed_loop.searches), and re-flown under the same
     trials (choice.robust_choice, the robust choice's goal-hold shares reused); the fastest that
     passes them all and reaches the goal sooner is kept (a new pool with its flights added). The
     next threshold is tried only when none passes. Runs with optimal timing, MissionConfig.refine
@@ -146,13 +153,13 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         return dataclasses.replace(choice, wall_times={})
     t0 = time.perf_counter()
     trial, rc, base = choice.trial, config.refine, choice.candidate
-    gains = setup.gains(trial.gains)
+    gains = choice.gains(setup)
     ladder = ", ".join(f"{c:g}" for c in rc.clearances)
+    what = "timing and gains" if rc.gains else "timing"
     progress(
-        f"refine     the kept {trial.goal_time_s:.2f} s timing refined through the closed loop: "
+        f"refine     the kept {trial.goal_time_s:.2f} s {what} refined through the closed loop: "
         f"clearance {ladder} m in turn x {rc.conditions} flights x {rc.steps} steps ..."
     )
-    one = setup.with_gains([(trial.gains, gains)])
     problem = closed_loop.RefineProblem(
         trajectory=base.trajectory,
         waypoints=base.waypoints,
@@ -172,17 +179,13 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         refined = closed_loop.refine(problem, dataclasses.replace(rc, clearances=(clearance,)))
         optimise_s += time.perf_counter() - t1
         # A threshold that never binds gives the iterates of one tried already.
-        keys = [np.asarray(r.trajectory.durations).tobytes() for r in refined]
+        keys = [_identity(r) for r in refined]
         refined = [r for r, k in zip(refined, keys, strict=True) if k not in tried]
         tried.update(keys)
         if not refined:
             continue
         offered += len(refined)
-        new = [
-            dataclasses.replace(base, trajectory=r.trajectory, refined_clearance=r.clearance)
-            for r in refined
-        ]
-        accepted = fly_and_accept(one, new, trial.goal_time_s, choice.hold)
+        accepted = _fly_refined(setup, choice, refined, len(tried))
         faster += accepted.sooner
         if accepted.best is None:
             continue
@@ -192,7 +195,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
             f"{trial.goal_time_s:.2f} s), refined for {clearance:g} m clearance, "
             f"{accepted.pool.fractions[accepted.best]:.0%} safe ({seconds['refine']:.1f} s)"
         )
-        return _adopted(choice, accepted, seconds)
+        return adopted(choice, accepted, seconds)
     seconds = {"refine_optimise": optimise_s, "refine": time.perf_counter() - t0}
     if not offered:
         progress("           no refined timing was faster and certified free")
@@ -204,7 +207,44 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     return dataclasses.replace(choice, wall_times=seconds)
 
 
-def _adopted(choice: Choice, accepted: Accepted, wall_times) -> Choice:
-    """`choice` keeping accepted's best flight: a new pool with accepted's flights appended."""
+def _identity(r: closed_loop.Refined) -> bytes:
+    """What tells refined flights apart: the durations, and a joint search's gains."""
+    gains = np.asarray(r.gains.stack()).tobytes() if r.joint else b""
+    return np.asarray(r.trajectory.durations).tobytes() + gains
+
+
+def _fly_refined(setup: FlightSetup, choice: Choice, refined, count: int) -> Accepted:
+    """The refined timings, each flown with its own gains: the kept ones for a durations-only
+    search's, its refined gains for a joint search's (labelled "<kept label>, refined <i>", i
+    counting every iterate tried so far); accepted as fly_and_accept does."""
+    trial, base = choice.trial, choice.candidate
+    new = [
+        dataclasses.replace(base, trajectory=r.trajectory, refined_clearance=r.clearance)
+        for r in refined
+    ]
+    first = count - len(refined) + 1
+    labels = [
+        f"{trial.gains}, refined {first + i}" if r.joint else trial.gains
+        for i, r in enumerate(refined)
+    ]
+    sets = {trial.gains: choice.gains(setup)}
+    sets.update({label: r.gains for label, r in zip(labels, refined, strict=True) if r.joint})
+    each = setup.with_gains(sets.items())
+    n = len(new)
+    return fly_and_accept(
+        each, new, trial.goal_time_s, choice.hold, lambda k, t: t.gains == labels[k % n]
+    )
+
+
+def adopted(choice: Choice, accepted: Accepted, wall_times) -> Choice:
+    """`choice` keeping accepted's best flight: a new pool with accepted's flights appended, the
+    gain sets they flew and their goal-hold shares known."""
     pool, chosen = choice.pool.adopt(accepted.pool, accepted.best)
-    return dataclasses.replace(choice, pool=pool, chosen=chosen, wall_times=wall_times)
+    return dataclasses.replace(
+        choice,
+        pool=pool,
+        chosen=chosen,
+        wall_times=wall_times,
+        hold={**choice.hold, **accepted.hold},
+        gain_sets={**choice.gain_sets, **accepted.gain_sets},
+    )

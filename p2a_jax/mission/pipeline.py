@@ -15,9 +15,13 @@ stages.py).
     robust choice      re-flown under randomised conditions (robust.py; at a goal that cannot be
                        held in the gusts, each re-flight judged until it settles there); keep the
                        first safe in all (choice.py)
-    stretch, refine    the fastest that failed a re-flight flown slower up to the kept one's time;
-                       the kept one's durations refined through the closed loop (closed_loop.py);
-                       each kept when it passes the same re-flights (improve.py)
+    stretch            the fastest that failed a re-flight flown slower up to the kept one's time
+                       (improve.py)
+    tune               the kept one's gains tuned on its own spline (retune.py,
+                       tuning.per_flight)
+    refine             its durations and gains refined jointly through the closed loop
+                       (closed_loop.py); each kept when it passes the same re-flights
+                       (improve.py)
     final flight       fly it (full log) -> verify the flown robot cuboid with the exact segment
                        test (verify.py)
 
@@ -35,7 +39,7 @@ import jax
 import numpy as np
 
 from p2a_jax.flight.control import Gains
-from p2a_jax.mission import candidates, choice, flights, improve, planner, verify
+from p2a_jax.mission import candidates, choice, flights, improve, planner, retune, verify
 from p2a_jax.mission.config import MissionConfig
 from p2a_jax.mission.results import MissionResult
 from p2a_jax.mission.stages import no_steps, quiet
@@ -78,9 +82,10 @@ def fly(
     chosen = choice.choose(setup, flown, progress)
     stretched = improve.stretch(setup, chosen, progress)
     twinned = improve.with_twins(stretched)
-    refined = improve.refine(setup, twinned, progress)
+    tuned = retune.tune(setup, twinned, progress)
+    refined = improve.refine(setup, tuned, progress)
     final = verify.final_flight(setup, refined, progress)
-    stages = (planned, timed, flown, chosen, stretched, twinned, refined, final)
+    stages = (planned, timed, flown, chosen, stretched, twinned, tuned, refined, final)
     wall_times = {k: s for stage in stages for k, s in stage.wall_times.items()}
     kept = refined.candidate
     return MissionResult(
@@ -100,7 +105,7 @@ def fly(
         log=final.log,
         metrics=final.metrics,
         verified_collision_free=final.verified,
-        gains=setup.gains(refined.trial.gains),
+        gains=refined.gains(setup),
         wall_times=wall_times,
         config=config,
         candidates=list(refined.pool.candidates),

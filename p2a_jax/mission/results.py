@@ -53,8 +53,10 @@ class Candidate:
 @dataclasses.dataclass(frozen=True)
 class SpeedTrial:
     """One candidate flown with one gain set in the batch. Times in s, distances in m; candidate
-    indexes MissionResult.candidates, gains is "given" (fly's gains) or "report", lead (s) is the
-    candidate's acceleration feed-forward lead."""
+    indexes MissionResult.candidates, gains is the gain set's label: "given" (fly's gains),
+    "report", or one a later stage made ("given, tuned": tuned on the kept spline; "given, tuned,
+    refined 3": refined jointly with a timing); lead (s) is the candidate's acceleration
+    feed-forward lead."""
 
     v_max: float
     duration_s: float
@@ -168,6 +170,7 @@ class MissionResult:
             "goal_hold_safe_fraction": self.goal_hold_fractions.get(trial.gains),
             "candidate_path": trial.path,
             "gains_flown": trial.gains,
+            "gain_tuning_s": self.wall_times.get("tune"),
             "raw_path_length_m": float(self.plan.raw_cost),
             "planning_time_s": float(self.plan.planning_time_s),
             "trajectory_duration_s": float(self.trajectory.duration),

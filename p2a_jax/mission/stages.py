@@ -5,7 +5,8 @@ builds the mission's record.
 
     Problem --plan--> Planned --candidates--> Timed
     FlightSetup + Timed's pool --fly candidates--> Flown --robust choice--> Choice
-    Choice --stretch--> Choice --twins--> Choice --refine--> Choice --final flight--> FinalFlight
+    Choice --stretch--> Choice --twins--> Choice --tune--> Choice --refine--> Choice
+        --final flight--> FinalFlight
 """
 
 from __future__ import annotations
@@ -202,8 +203,10 @@ class Choice:
         stayed clear} (empty when the robust check is off).
       twins: {trial index: the first trial flying the same gains on the same trajectory} over
         the safe trials of the first batch (flights.first_twins).
-      wall_times: the seconds of the stage that returned it (robust, stretch, refine_optimise
-        and refine; empty for a stage that did not run).
+      wall_times: the seconds of the stage that returned it (robust, stretch, tune,
+        refine_optimise and refine; empty for a stage that did not run).
+      gain_sets: {label: gains} of the gain sets later stages made (tuned on the kept spline,
+        refined with its timing), beside the FlightSetup's.
     """
 
     pool: CandidatePool
@@ -211,6 +214,12 @@ class Choice:
     hold: Mapping[str, float]
     twins: Mapping[int, int]
     wall_times: WallTimes
+    gain_sets: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def gains(self, setup: FlightSetup, label: str | None = None):
+        """The gains flown under `label` (default the kept flight's): a stage's, else setup's."""
+        label = self.trial.gains if label is None else label
+        return self.gain_sets[label] if label in self.gain_sets else setup.gains(label)
 
     @property
     def trial(self) -> SpeedTrial:

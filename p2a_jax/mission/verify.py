@@ -34,7 +34,7 @@ def final_flight(
     simulate = _simulator(rollout_config)
     init = quad.rest_state(jnp.asarray(setup.start, jnp.float32))
     fargs = (
-        setup.gains(choice.trial.gains),
+        choice.gains(setup),
         ref,
         init,
         quad.QuadParams.tello(),

@@ -6,6 +6,7 @@ import collections
 import time
 
 import jax
+import numpy as np
 
 from p2a_jax.runtime import trace_cache
 
@@ -46,7 +47,10 @@ def _signature(args, kwargs):
         if isinstance(x, (bool, int, float, complex)):
             specs.append((type(x),))  # a Python scalar traces weakly typed, whatever its value
         else:
-            specs.append((x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding))
+            # A numpy array is placed on the default device, as an array without sharding.
+            sharding = getattr(x, "sharding", None)
+            dtype = x.dtype if hasattr(x, "dtype") else np.result_type(x)
+            specs.append((np.shape(x), dtype, getattr(x, "weak_type", False), sharding))
     return tree, tuple(specs)
 
 

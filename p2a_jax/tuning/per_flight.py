@@ -51,6 +51,9 @@ class PerFlightConfig:
         multiple of it).
       val_every, patience, val_conditions: the search's validation (OptimiserConfig).
       held_out: conditions of the acceptance test, drawn from a key the search never sees.
+      min_improvement: the share by which the tuned gains' mean held-out RMSE must be lower than
+        every start's to be accepted (0: no higher; a caller for whom a change of gains has a
+        cost, the mission, asks for more).
     """
 
     steps: int = 40
@@ -61,11 +64,14 @@ class PerFlightConfig:
     patience: int = 3
     val_conditions: int = 16
     held_out: int = 32
+    min_improvement: float = 0.0
 
     def __post_init__(self):
         for name in ("steps", "batch", "window", "val_every", "val_conditions", "held_out"):
             if getattr(self, name) < 1:
                 raise InputError(f"per-flight tuning: {name} must be >= 1")
+        if not 0 <= self.min_improvement < 1:
+            raise InputError("per-flight tuning: min_improvement must be in [0, 1)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,11 +95,12 @@ class GainCandidate:
     crashes: int
     steps_run: int = 0
 
-    def no_worse_than(self, other: GainCandidate) -> bool:
-        """As few crashes, and a mean and a tail RMSE as low, as `other`'s."""
+    def no_worse_than(self, other: GainCandidate, improvement: float = 0.0) -> bool:
+        """As few crashes, a tail RMSE as low, and a mean RMSE at most (1 - improvement) times
+        `other`'s."""
         return (
             self.crashes <= other.crashes
-            and self.held_out_rmse <= other.held_out_rmse
+            and self.held_out_rmse <= (1.0 - improvement) * other.held_out_rmse
             and self.tail_rmse <= other.tail_rmse
         )
 
@@ -167,15 +174,17 @@ def tail_mean(values: np.ndarray, share: float = 0.25) -> float:
     return float(np.sort(values)[-count:].mean())
 
 
-def accept(starts: list[GainCandidate], tuned: list[GainCandidate]) -> GainCandidate:
+def accept(
+    starts: list[GainCandidate], tuned: list[GainCandidate], improvement: float = 0.0
+) -> GainCandidate:
     """The kept candidate: the best tuned one (fewest crashes, then the lowest mean RMSE) if it
-    is no worse than every start on every count (crashes, mean and tail RMSE); otherwise the
-    best start by the same order."""
+    is no worse than every start on every count (crashes, mean and tail RMSE; its mean lower by
+    the share `improvement`); otherwise the best start by the same order."""
     order = lambda c: (c.crashes, c.held_out_rmse)  # noqa: E731
     best_start = min(starts, key=order)
     if tuned:
         best = min(tuned, key=order)
-        if all(best.no_worse_than(c) for c in starts):
+        if all(best.no_worse_than(c, improvement) for c in starts):
             return best
     return best_start
 
@@ -251,7 +260,7 @@ def tune_on_reference(
             f"tune       from the {name}: {result.steps_run} steps, held-out RMSE "
             f"{tuned[-1].held_out_rmse:.3f} m"
         )
-    kept = accept(judged_starts, tuned)
+    kept = accept(judged_starts, tuned, config.min_improvement)
     source = kept.name if kept.name in starts else "tuned"
     starts_line = ", ".join(f"{c.name} {c.held_out_rmse:.3f} m" for c in judged_starts)
     progress(f"gains      {kept.name} kept ({starts_line} on the held-out conditions)")
