@@ -86,6 +86,16 @@ def test_where_every_start_crashes_the_fewest_crashes_win_then_the_lower_error()
     )
 
 
+@pytest.mark.parametrize("mean, kept", [(0.04901, "preset"), (0.0489, "tuned from preset")])
+def test_a_required_improvement_is_a_share_of_every_starts_mean(mean, kept):
+    """min_improvement 2%: 0.04901 m (1.98% below the preset's 0.05 m) is refused, 0.0489 m
+    (2.2% below) kept; without the requirement both are kept."""
+    starts = [_candidate("preset", 0.05, 0.06), _candidate("report", 0.10, 0.12)]
+    tuned = [_candidate("tuned from preset", mean, 0.059)]
+    assert per_flight.accept(starts, tuned, improvement=0.02).name == kept
+    assert per_flight.accept(starts, tuned).name == "tuned from preset"
+
+
 def test_plain_gains_shaped_like_a_schedule_fly_as_themselves():
     reference = hover_reference()
     scenarios = per_flight._scenario_set(reference, None, SMALL.window)
