@@ -21,6 +21,8 @@ from p2a_jax.flight.control import Gains
 from p2a_jax.mission import closed_loop as ft
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning import FlightConfig
+from p2a_jax.tuning.flight import params_from_gains
+from p2a_jax.tuning.per_flight import shaped_like
 from p2a_jax.world.mapfile import parse_map
 from p2a_jax.world.model import World
 
@@ -77,6 +79,12 @@ def _flights(steps, world: World, margin=0.1):
     )
 
 
+def _retiming(wp, mask, d, flights):
+    """The re-timing of (wp, mask, d) judged by `flights`, its joint searches starting from their
+    gains."""
+    return ft.Retiming(wp, mask, d, flights, params_from_gains(flights.gains))
+
+
 def _settings(steps, config):
     return ft.RefineSettings(method="cubic", steps=steps, dt=DT, lead=0.3, config=config)
 
@@ -130,7 +138,7 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
         gains=False,
     )
     history, gains, pen = ft.refine_durations(
-        ft.Retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
+        _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
     )
     assert history.shape == (1, 12, 8) and pen.shape == (1, 12)
     # Nothing binds: the gains have no gradient and stay where they started.
@@ -288,15 +296,23 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
     them (remat_steps=0): the same gradient, so the same Adam step."""
     wp, mask, d = _padded(np.array([0.6, 0.6, 0.6], np.float32))
     steps = ft.step_count(1.8, DT, 1.0)
-    problem = ft.Retiming(wp, mask, d, _flights(steps, PILLARS))
+    problem = _retiming(wp, mask, d, _flights(steps, PILLARS))
     outs = []
     for remat_steps in (8192, 0):
         config = ft.RefineConfig(steps=2, tracking_tolerance=0.0, remat_steps=remat_steps)
-        params = ft.start_params(problem, config)
+        params = ft.start_params(problem, config, joint=True)
         state = ft._adam(config).init(params)
         step = jax.jit(functools.partial(ft.refine_step, settings=_settings(steps, config)))
         outs.append(
-            step(params, state, jnp.float32(30.0), jnp.float32(0.05), jnp.bool_(True), problem)
+            step(
+                params,
+                state,
+                jnp.float32(30.0),
+                jnp.float32(0.05),
+                jnp.bool_(True),
+                params["gains"],
+                problem,
+            )
         )
     (kept, _, _, _, p_kept), (recomputed, _, _, _, p_recomputed) = outs
     assert float(p_kept) > 0.0  # the tracking term binds: the gradient has work to do
@@ -316,7 +332,7 @@ def test_the_joint_search_moves_the_gains_within_their_range_beside_a_durations_
         steps=6, tracking_tolerance=0.0, clearances=(0.05,), gains=True, gain_learning_rate=0.2
     )
     assert ft.searches(config) == ((0.05, False), (0.05, True))
-    problem = ft.Retiming(wp, mask, d, _flights(steps, PILLARS))
+    problem = _retiming(wp, mask, d, _flights(steps, PILLARS))
     durations, log_gains, pen = ft.refine_durations(problem, _settings(steps, config))
     alone, _, _ = ft.refine_durations(
         problem, _settings(steps, dataclasses.replace(config, gains=False))
@@ -328,3 +344,11 @@ def test_the_joint_search_moves_the_gains_within_their_range_beside_a_durations_
     np.testing.assert_allclose(durations[0], alone[0], rtol=1e-5)
     assert moved[1, -1].max() > 0.1  # Adam's steps of 0.2 moved them
     assert moved[1].max() <= np.log(config.gain_range) + 1e-5
+    # The joint search starts from (and stays within gain_range of) Retiming.joint_start: here
+    # the report's gains in the preset's schedule shape; the durations-only one keeps the preset.
+    report = np.asarray(params_from_gains(shaped_like(Gains.report(), Gains.tuned())))
+    other = dataclasses.replace(problem, joint_start=report)
+    _, from_report, _ = ft.refine_durations(other, _settings(steps, config))
+    np.testing.assert_allclose(from_report[0], log_gains[0], atol=1e-6)
+    np.testing.assert_allclose(from_report[1, 0], report, atol=1e-6)
+    assert np.abs(from_report[1] - report).max() <= np.log(config.gain_range) + 1e-5

@@ -1,6 +1,6 @@
-"""retune.py, the mission's per-flight tuning stage: tuned gains that pass replace the kept ones
-and are what the final flight flies (the same flight flown again with them gives the same log);
-an acceptance nothing can pass leaves the kept gains; the stage's wall time is recorded."""
+"""retune.py, the mission's per-flight tuning stages: whatever gains are kept are what the final
+flight flies (the same flight flown again with them gives the same log); an acceptance nothing
+can pass leaves the kept gains and flies no tuned flight; the stages' wall times are recorded."""
 
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def test_the_final_flight_flies_the_kept_gains(tuned):
         jnp.zeros(3, jnp.float32),
     )
     np.testing.assert_allclose(np.asarray(log.pos), result.log.pos, atol=1e-5)
-    if trial.gains.endswith(", tuned"):
+    if ", tuned" in trial.gains:
         assert not np.allclose(result.gains.stack(), Gains.tuned().stack())
 
 
@@ -79,4 +79,5 @@ def test_an_acceptance_nothing_passes_keeps_the_gains(tuned):
     result, lines = _fly(strict)
     assert result.trials[result.chosen].gains == "given"
     np.testing.assert_array_equal(result.gains.stack(), Gains.tuned().stack())
-    assert any("kept the given gains" in line for line in lines)
+    assert any("none better on the held-out conditions" in line for line in lines)
+    assert "tune_flights" not in result.wall_times

@@ -175,13 +175,16 @@ class Retiming:
       mask: (M,) bool, real segments.
       durations: (M,) s, the start (a certified timing, zero on padded segments): it sets T_0
         and the box on theta.
-      flights: Flights.
+      flights: Flights (their gains: where the durations-only searches keep them).
+      joint_start: the log-gains the joint searches start from and stay within gain_range of
+        (tuning.flight.params_from_gains layout: (6, 3), or a schedule's (R, 6, 3)).
     """
 
     waypoints: jax.Array
     mask: jax.Array
     durations: jax.Array
     flights: Flights
+    joint_start: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,15 +281,23 @@ def searches(config: RefineConfig) -> tuple[tuple[float, bool], ...]:
     return tuple((c, joint) for joint in modes for c in config.clearances)
 
 
-def start_params(problem: Retiming, config: RefineConfig) -> dict:
-    """The search's start: {"durations": theta0 (M,) log s, "gains": g0, the flights' log-gains
-    ((6, 3) or a schedule's (R, 6, 3), tuning.flight.params_from_gains)}."""
+def start_params(problem: Retiming, config: RefineConfig, joint: bool) -> dict:
+    """A search's start: {"durations": theta0 (M,) log s, "gains": the flights' log-gains, or
+    for a joint search problem.joint_start}."""
     theta0, _, _ = _bounds(problem.durations, problem.mask, config)
-    return {"durations": theta0, "gains": params_from_gains(problem.flights.gains)}
+    gains = problem.joint_start if joint else params_from_gains(problem.flights.gains)
+    return {"durations": theta0, "gains": jnp.asarray(gains, jnp.float32)}
 
 
 def refine_step(
-    params, opt_state, weight, clearance, joint, problem: Retiming, settings: RefineSettings
+    params,
+    opt_state,
+    weight,
+    clearance,
+    joint,
+    gains_start,
+    problem: Retiming,
+    settings: RefineSettings,
 ):
     """One Adam step on L of the module docstring, for one clearance threshold.
 
@@ -298,7 +309,8 @@ def refine_step(
         opt_state: its Adam state.
       weight: () the penalty weight w_k of this step.
       clearance: () m, c_min.
-      joint: () bool, whether the gains move too (else they stay the start's).
+      joint: () bool, whether the gains move too (else they stay `gains_start`).
+      gains_start: the search's starting log-gains (start_params), the centre of their box.
       problem: Retiming, the spline and the flights that judge it (their gains the start's).
       settings: RefineSettings.
 
@@ -309,7 +321,7 @@ def refine_step(
     fit, config = spline.FITTERS[settings.method], settings.config
     mask, durations, flights = problem.mask, problem.durations, problem.flights
     _, lo, hi = _bounds(durations, mask, config)
-    g0 = params_from_gains(flights.gains)
+    g0 = gains_start
     span = math.log(config.gain_range)
     total0 = jnp.sum(jnp.where(mask, durations, 0.0))
 
@@ -335,10 +347,11 @@ def refine_step(
 
 @functools.lru_cache(maxsize=8)
 def _step_batch(settings: RefineSettings):
-    """refine_step jitted and vmapped over searches (params, their state, c_min and joint)."""
+    """refine_step jitted and vmapped over searches (params, their state, c_min, joint and the
+    starting gains)."""
     run = functools.partial(refine_step, settings=settings)
     return trace_cache.jit(
-        jax.vmap(run, in_axes=(0, 0, None, 0, 0, None)),
+        jax.vmap(run, in_axes=(0, 0, None, 0, 0, 0, None)),
         "refine_step",
         static=settings,
         compiler_options=ro.compiler_options(),
@@ -363,16 +376,17 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     clearances = jnp.asarray([c for c, _ in pairs], jnp.float32)
     joint = jnp.asarray([j for _, j in pairs])
     step = _step_batch(settings)
-    start = start_params(problem, config)
-    params = jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, clearances.shape + x.shape), start
-    )
+    starts = [start_params(problem, config, j) for _, j in pairs]
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    gains_start = params["gains"]
     state = jax.vmap(_adam(config).init)(params)
     ratio = config.weight_end / config.weight_start
     history, gains, penalties = [], [], []
     for k in range(config.steps):
         weight = jnp.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
-        params, state, d, g, p = step(params, state, weight, clearances, joint, problem)
+        params, state, d, g, p = step(
+            params, state, weight, clearances, joint, gains_start, problem
+        )
         history.append(d)
         gains.append(g)
         penalties.append(p)
@@ -465,6 +479,8 @@ class RefineProblem:
       dt: s, control period.
       lead: s, the acceleration feed-forward's lead it is flown with.
       disturbance: disturbance.FlightConfig, the acceptance's disturbance model.
+      joint_gains: where the joint searches start (e.g. gains tuned on this spline: the
+        mission's tune stage); None: `gains`.
     """
 
     trajectory: spline.Trajectory
@@ -478,6 +494,7 @@ class RefineProblem:
     dt: float
     lead: float
     disturbance: FlightConfig
+    joint_gains: Any = None
 
 
 def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> list[Refined]:
@@ -510,7 +527,15 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
         margin=jnp.float32(problem.margin),
     )
     history, log_gains, pen = refine_durations(
-        Retiming(jnp.asarray(wp), jnp.asarray(mask), jnp.asarray(durations), flights),
+        Retiming(
+            jnp.asarray(wp),
+            jnp.asarray(mask),
+            jnp.asarray(durations),
+            flights,
+            params_from_gains(
+                problem.gains if problem.joint_gains is None else problem.joint_gains
+            ),
+        ),
         RefineSettings(
             method=method, steps=steps, dt=float(dt), lead=float(problem.lead), config=config
         ),

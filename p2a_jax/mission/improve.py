@@ -143,7 +143,8 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     """The kept flight's timing refined through the closed loop (closed_loop.refine, from its own
     key), one clearance threshold at a time, boldest first: each threshold's certified curves are
     flown as the candidates were, each with its own gains (the kept flight's for a durations-only
-    search, its refined ones for a joint search: closed_loop.searches), and re-flown under the same
+    search, its refined ones for a joint search: closed_loop.searches, which starts from the
+    gains the tune stage made for this spline when it made some), and re-flown under the same
     trials (choice.robust_choice, the robust choice's goal-hold shares reused); the fastest that
     passes them all and reaches the goal sooner is kept (a new pool with its flights added). The
     next threshold is tried only when none passes. Runs with optimal timing, MissionConfig.refine
@@ -172,6 +173,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         dt=config.dt,
         lead=base.lead,
         disturbance=config.robust.disturbance,
+        joint_gains=None if choice.tuned is None else choice.gain_sets[choice.tuned],
     )
     tried, optimise_s, offered, faster = set(), 0.0, 0, 0
     for clearance in rc.clearances:
@@ -215,17 +217,17 @@ def _identity(r: closed_loop.Refined) -> bytes:
 
 def _fly_refined(setup: FlightSetup, choice: Choice, refined, count: int) -> Accepted:
     """The refined timings, each flown with its own gains: the kept ones for a durations-only
-    search's, its refined gains for a joint search's (labelled "<kept label>, refined <i>", i
-    counting every iterate tried so far); accepted as fly_and_accept does."""
+    search's, its refined gains for a joint search's (labelled "<start label>, refined <i>", the
+    start the tuned gains when there are some, i counting every iterate tried so far); accepted
+    as fly_and_accept does."""
     trial, base = choice.trial, choice.candidate
     new = [
         dataclasses.replace(base, trajectory=r.trajectory, refined_clearance=r.clearance)
         for r in refined
     ]
-    first = count - len(refined) + 1
+    first, origin = count - len(refined) + 1, choice.tuned or trial.gains
     labels = [
-        f"{trial.gains}, refined {first + i}" if r.joint else trial.gains
-        for i, r in enumerate(refined)
+        f"{origin}, refined {first + i}" if r.joint else trial.gains for i, r in enumerate(refined)
     ]
     sets = {trial.gains: choice.gains(setup)}
     sets.update({label: r.gains for label, r in zip(labels, refined, strict=True) if r.joint})

@@ -17,11 +17,12 @@ stages.py).
                        first safe in all (choice.py)
     stretch            the fastest that failed a re-flight flown slower up to the kept one's time
                        (improve.py)
-    tune               the kept one's gains tuned on its own spline (retune.py,
-                       tuning.per_flight)
-    refine             its durations and gains refined jointly through the closed loop
-                       (closed_loop.py); each kept when it passes the same re-flights
-                       (improve.py)
+    tune               gains tuned on the kept one's own spline (retune.py, tuning.per_flight)
+    refine             its durations refined through the closed loop, alone with its gains and
+                       jointly with the tuned gains (closed_loop.py); kept when it passes the
+                       same re-flights (improve.py)
+    fly tuned          the kept one flown with the tuned gains, kept when it passes the same
+                       re-flights no later (retune.py)
     final flight       fly it (full log) -> verify the flown robot cuboid with the exact segment
                        test (verify.py)
 
@@ -84,10 +85,10 @@ def fly(
     twinned = improve.with_twins(stretched)
     tuned = retune.tune(setup, twinned, progress)
     refined = improve.refine(setup, tuned, progress)
-    final = verify.final_flight(setup, refined, progress)
-    stages = (planned, timed, flown, chosen, stretched, twinned, tuned, refined, final)
+    kept = retune.fly_tuned(setup, refined, progress)
+    final = verify.final_flight(setup, kept, progress)
+    stages = (planned, timed, flown, chosen, stretched, twinned, tuned, refined, kept, final)
     wall_times = {k: s for stage in stages for k, s in stage.wall_times.items()}
-    kept = refined.candidate
     return MissionResult(
         map=problem.map_name,
         start=problem.start,
@@ -97,18 +98,18 @@ def fly(
         cspace=inflate(problem.world, margin=planned.margin),
         margin=planned.margin,
         plan=planned.plan,
-        waypoints=np.asarray(kept.waypoints),
-        trajectory=jax.device_get(kept.trajectory),
+        waypoints=np.asarray(kept.candidate.waypoints),
+        trajectory=jax.device_get(kept.candidate.trajectory),
         trajectory_kind=problem.kind,
-        trials=list(refined.pool.trials),
-        chosen=refined.chosen,
+        trials=list(kept.pool.trials),
+        chosen=kept.chosen,
         log=final.log,
         metrics=final.metrics,
         verified_collision_free=final.verified,
-        gains=refined.gains(setup),
+        gains=kept.gains(setup),
         wall_times=wall_times,
         config=config,
-        candidates=list(refined.pool.candidates),
-        robust_fractions=dict(refined.pool.fractions),
-        goal_hold_fractions=dict(refined.hold),
+        candidates=list(kept.pool.candidates),
+        robust_fractions=dict(kept.pool.fractions),
+        goal_hold_fractions=dict(kept.hold),
     )

@@ -1,16 +1,19 @@
-"""The kept flight's gains tuned on its own spline (tuning.per_flight), before its timing is
-refined: the spline is known before the flight, so the gains can be made for it.
+"""The kept flight's gains tuned on its own spline (tuning.per_flight): the spline is known
+before the flight, so the gains can be made for it.
 
-    tune   the kept candidate's reference (its trajectory at the control period, the settle
-           hover after it) tuned by tuning.tune_on_reference from the kept gains, in the map, under
-           the re-flights' disturbance model and the candidate's feed-forward lead; the tuned
-           gains replace the kept ones when they hold up on the tuning's held-out conditions and
-           the kept candidate flown with them passes the same randomised re-flights and reaches
-           the goal no later (better tracking that costs flight time is not kept: the flight
-           time is what the mission minimises)
+    tune        the kept candidate's reference (its trajectory at the control period, the settle
+                hover after it) tuned by tuning.tune_on_reference from the kept gains, in the
+                map, under the re-flights' disturbance model and the candidate's feed-forward
+                lead; gains that fly the held-out conditions closer (PerFlightConfig's
+                acceptance) are kept on the Choice (Choice.tuned) for the joint refinement to
+                start from
+    fly tuned   after the refinement, the kept candidate flown with those gains: they replace
+                the kept ones when it passes the same randomised re-flights and reaches the goal
+                no later (better tracking that costs flight time is not kept: the flight time
+                is what the mission minimises)
 
-The stage takes the Choice so far and returns a new one (the input's pool is never edited), its
-seconds in wall_times["tune"].
+Each stage takes the Choice so far and returns a new one (the input's pool is never edited), its
+seconds in wall_times ("tune", "tune_flights").
 """
 
 from __future__ import annotations
@@ -31,9 +34,9 @@ from p2a_jax.world.model import inflate
 
 
 def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
-    """The kept flight flown with gains tuned on its own spline, when they pass (module
-    docstring); otherwise the same choice. Runs with MissionConfig.tune_gains and a kept flight
-    that passed every re-flight."""
+    """The choice with gains tuned on the kept spline in Choice.tuned when the tuning accepted
+    them (module docstring); otherwise the same choice. Runs with MissionConfig.tune_gains and a
+    kept flight that passed every re-flight."""
     config = setup.config
     if not (config.tune_gains and choice.robust):
         return dataclasses.replace(choice, wall_times={})
@@ -42,17 +45,6 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
     # The reference without the lead: the tuning's flights apply it (FlightConfig).
     refs, _ = references([dataclasses.replace(candidate, lead=0.0)], config.dt, config.settle_time)
     reference = jax.tree_util.tree_map(lambda x: x[0], refs)
-    # As the re-flights do, a start offset never puts the robot into a block (near one, the
-    # offsets shrink to 90% of the start's room).
-    start = jnp.asarray(setup.start, jnp.float32)[None]
-    room = 0.9 * float(geometry.clearance(start, inflate(setup.flown_in))[0])
-    disturbance = config.robust.disturbance
-    flight = dataclasses.replace(
-        disturbance,
-        dt=config.dt,
-        feedforward_lead=candidate.lead,
-        offset=min(disturbance.offset, max(room, 0.0)),
-    )
     progress(
         f"tune       the {trial.gains} gains on the kept {trial.goal_time_s:.2f} s spline, "
         f"{config.tuning.steps} steps x {config.tuning.batch} flights ..."
@@ -61,36 +53,61 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
         reference,
         jax.random.fold_in(jax.random.key(setup.seed), 29),
         world=setup.world,
-        flight=flight,
+        flight=_tuning_flight(setup, candidate.lead),
         config=config.tuning,
         starts={trial.gains: choice.gains(setup)},
     )
-    rmse = result.held_out_rmse()
+    seconds = time.perf_counter() - t0
+    rmse = ", ".join(f"{k} {v:.3f} m" for k, v in result.held_out_rmse().items() if v is not None)
     if result.source != "tuned":
-        seconds = time.perf_counter() - t0
-        progress(
-            f"           kept the {trial.gains} gains: the tuned ones did no better on the "
-            f"held-out conditions ({_rmse_line(rmse)}; {seconds:.1f} s)"
-        )
+        progress(f"           none better on the held-out conditions ({rmse}; {seconds:.1f} s)")
         return dataclasses.replace(choice, wall_times={"tune": seconds})
     label = f"{trial.gains}, tuned"
-    one = setup.with_gains([(label, result.gains)])
-    accepted = fly_and_accept(one, [candidate], trial.goal_time_s + 1e-6, choice.hold)
+    progress(f"           tuned gains kept for the refinement ({rmse}; {seconds:.1f} s)")
+    return dataclasses.replace(
+        choice,
+        gain_sets={**choice.gain_sets, label: result.gains},
+        tuned=label,
+        wall_times={"tune": seconds},
+    )
+
+
+def fly_tuned(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
+    """The kept candidate flown with the tuned gains (Choice.tuned), kept when it passes every
+    re-flight and reaches the goal no later; otherwise the same choice. Runs when the tune
+    stage made gains and the kept flight does not already fly gains refined from them."""
+    if choice.tuned is None or choice.trial.gains.startswith(choice.tuned):
+        return dataclasses.replace(choice, wall_times={})
+    t0 = time.perf_counter()
+    trial, label = choice.trial, choice.tuned
+    one = setup.with_gains([(label, choice.gain_sets[label])])
+    accepted = fly_and_accept(one, [choice.candidate], trial.goal_time_s + 1e-6, choice.hold)
     seconds = time.perf_counter() - t0
     if accepted.best is None:
         progress(
-            f"           tuned gains ({_rmse_line(rmse)}) did not pass every re-flight; kept the "
-            f"{trial.gains} gains ({seconds:.1f} s)"
+            f"           the tuned gains on the kept {trial.goal_time_s:.2f} s flight: not sooner "
+            f"or not safe in every re-flight; kept the {trial.gains} gains ({seconds:.1f} s)"
         )
-        return dataclasses.replace(choice, wall_times={"tune": seconds})
+        return dataclasses.replace(choice, wall_times={"tune_flights": seconds})
     flown = accepted.pool.trials[accepted.best]
     progress(
-        f"           kept the tuned gains: held-out {_rmse_line(rmse)}, {flown.goal_time_s:.2f} s "
-        f"to the goal, RMSE {flown.tracking_rmse_m:.3f} m (was {trial.tracking_rmse_m:.3f} m; "
-        f"{seconds:.1f} s)"
+        f"           kept the tuned gains: {flown.goal_time_s:.2f} s to the goal, RMSE "
+        f"{flown.tracking_rmse_m:.3f} m (was {trial.tracking_rmse_m:.3f} m; {seconds:.1f} s)"
     )
-    return adopted(choice, accepted, {"tune": seconds})
+    return adopted(choice, accepted, {"tune_flights": seconds})
 
 
-def _rmse_line(rmse: dict) -> str:
-    return ", ".join(f"{name} {value:.3f} m" for name, value in rmse.items() if value is not None)
+def _tuning_flight(setup: FlightSetup, lead: float):
+    """The tuning's FlightConfig: the re-flights' disturbance model at the mission's control
+    period and the candidate's lead, its start offsets shrunk near a block as the re-flights'
+    are (to 90% of the start's room)."""
+    config = setup.config
+    start = jnp.asarray(setup.start, jnp.float32)[None]
+    room = 0.9 * float(geometry.clearance(start, inflate(setup.flown_in))[0])
+    disturbance = config.robust.disturbance
+    return dataclasses.replace(
+        disturbance,
+        dt=config.dt,
+        feedforward_lead=lead,
+        offset=min(disturbance.offset, max(room, 0.0)),
+    )

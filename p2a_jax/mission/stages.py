@@ -6,7 +6,7 @@ builds the mission's record.
     Problem --plan--> Planned --candidates--> Timed
     FlightSetup + Timed's pool --fly candidates--> Flown --robust choice--> Choice
     Choice --stretch--> Choice --twins--> Choice --tune--> Choice --refine--> Choice
-        --final flight--> FinalFlight
+        --fly tuned--> Choice --final flight--> FinalFlight
 """
 
 from __future__ import annotations
@@ -207,6 +207,8 @@ class Choice:
         refine_optimise and refine; empty for a stage that did not run).
       gain_sets: {label: gains} of the gain sets later stages made (tuned on the kept spline,
         refined with its timing), beside the FlightSetup's.
+      tuned: the label in gain_sets of the gains the tune stage made for the kept spline (the
+        joint refinement's start; flown on the kept candidate after it), or None.
     """
 
     pool: CandidatePool
@@ -215,6 +217,7 @@ class Choice:
     twins: Mapping[int, int]
     wall_times: WallTimes
     gain_sets: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    tuned: str | None = None
 
     def gains(self, setup: FlightSetup, label: str | None = None):
         """The gains flown under `label` (default the kept flight's): a stage's, else setup's."""
