@@ -46,8 +46,8 @@ from p2a_jax.flight.control import GAIN_NAMES
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
 from p2a_jax.parallel import distributed, launcher
+from p2a_jax.planning.endpoints import check_endpoints, planner_ends
 from p2a_jax.planning.rrt_star import RRTStarConfig
-from p2a_jax.planning.solver import check_endpoints
 from p2a_jax.runtime import resources
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import inflate
@@ -245,11 +245,25 @@ def _prepare_seeds(args) -> dict:
             "start lower"
         )
     resources.check_planning(min(args.chunk, args.seeds), args.iterations)
-    check_endpoints(world, start, goal, margin=args.margin)
+    check_endpoints(world, start, goal)
+    # The end-point rule of p2a plan and p2a fly: planners run between approach points where an
+    # end point has less room than the margin, and the approaches count in every path's length.
+    ends = planner_ends(world, start, goal, args.margin)
+    a, b = (np.asarray(start), np.asarray(goal)) if ends is None else ends
+    approach_m = float(np.linalg.norm(a - np.asarray(start)) + np.linalg.norm(np.asarray(goal) - b))
     cspace = inflate(world, margin=args.margin)
     seeds = args.seed + np.arange(args.seeds, dtype=np.uint64)
     digest = _digest(_settings(args), cspace.boundary, cspace.blocks, start, goal)
-    return dict(world=world, cspace=cspace, start=start, goal=goal, seeds=seeds, digest=digest)
+    return dict(
+        world=world,
+        cspace=cspace,
+        start=start,
+        goal=goal,
+        ends=(a, b),
+        approach_m=approach_m,
+        seeds=seeds,
+        digest=digest,
+    )
 
 
 def _run_seeds(args, job) -> int:
@@ -261,13 +275,13 @@ def _run_seeds(args, job) -> int:
             f"{jax.process_count()} process(es), {jax.device_count()} device(s) ..."
         )
     t0 = time.perf_counter()
-    plan = distributed.seed_planner(job["cspace"], job["start"], job["goal"], config, args.chunk)
+    plan = distributed.seed_planner(job["cspace"], *job["ends"], config, args.chunk)
     runs = distributed.process_map(plan, job["seeds"].astype(np.uint32))
     wall = time.perf_counter() - t0
     if not _lead():
         return 0
     ok = np.asarray(runs.solved, bool)
-    cost = np.asarray(runs.cost, np.float64)
+    cost = np.asarray(runs.cost, np.float64) + job["approach_m"]
     rows = [
         {
             "seed": int(s),

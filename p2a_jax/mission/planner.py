@@ -8,23 +8,20 @@ The planner keeps margin + path_clearance from the blocks; the spline then only 
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax import planning
-from p2a_jax.errors import PlanningFailed
+from p2a_jax.errors import InfeasibleProblem, PlanningFailed
 from p2a_jax.flight.control import Gains
 from p2a_jax.mission.config import MissionConfig, checked
 from p2a_jax.mission.stages import Planned, Problem
-from p2a_jax.planning import approach, rrt_star
-from p2a_jax.world import geometry
+from p2a_jax.planning import endpoints, rrt_star
 from p2a_jax.world.mapfile import load_map
-from p2a_jax.world.model import World, inflate
+from p2a_jax.world.model import World
 
 
 def problem(
@@ -137,50 +134,21 @@ def _solve(problem: Problem, ends, planner_margin: float, last: bool, progress):
 def end_point_room(world: World, start, goal) -> float:
     """m: 90% of the robot's clearance at the start or goal, whichever is less (a margin larger
     than that would put an end point out of the planner's free space)."""
-    ends = jnp.asarray(np.stack([start, goal]), jnp.float32)
-    return 0.9 * float(jnp.min(geometry.clearance(ends, inflate(world))))
+    return min(endpoints.end_room(world, start), endpoints.end_room(world, goal))
 
 
 def plan_ends(world: World, start, goal, full: float, room: float, enabled: bool):
     """(planner start, planner goal) with `full` margin: an end point with less room than `full`
-    replaced by its approach point (approach.approach_point, the segment keeping `room`); None
-    when both end points have the room, approaches are off, or one has no approach point."""
+    replaced by its approach point (endpoints.approach_ends, the segment keeping `room`); None
+    when both end points have the room, approaches are off, or one has no approach point (the
+    whole path then keeps `room`)."""
     if not enabled or room >= full:
         return None
-    ends = []
-    for point in (start, goal):
-        own = end_point_room(world, point, point)
-        p = point if own >= full else approach.approach_point(world, point, full, room)
-        if p is None:
-            return None
-        ends.append(np.asarray(p, np.float64))
-    return tuple(ends)
+    try:
+        return endpoints.approach_ends(world, start, goal, full, room=room)
+    except InfeasibleProblem:
+        return None
 
 
-def with_ends(plan: planning.Solution, start, goal) -> planning.Solution:
-    """`plan` (between approach points) with the start and goal added at its ends (paths and
-    lengths), so every later stage flies from the real start to the real goal."""
-    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
-
-    def ends(path):
-        path = np.asarray(path, np.float64)
-        head = [] if np.allclose(path[0], start) else [start]
-        tail = [] if np.allclose(path[-1], goal) else [goal]
-        return np.concatenate([np.reshape(head, (-1, 3)), path, np.reshape(tail, (-1, 3))])
-
-    extra = path_length(ends(plan.path)) - path_length(plan.path)
-    return dataclasses.replace(
-        plan,
-        path=ends(plan.path),
-        raw_path=ends(plan.raw_path),
-        paths=[ends(p) for p in plan.paths],
-        cost=plan.cost + extra,
-        raw_cost=plan.raw_cost + extra,
-        costs=plan.costs + extra,
-        raw_costs=plan.raw_costs + extra,
-    )
-
-
-def path_length(path) -> float:
-    """m, the length of a (N, 3) polyline."""
-    return float(np.linalg.norm(np.diff(np.asarray(path, np.float64), axis=0), axis=1).sum())
+with_ends = endpoints.with_ends
+path_length = endpoints.path_length

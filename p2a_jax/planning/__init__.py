@@ -11,10 +11,13 @@ planning budget, behind one front door, `solve`.
     shorten       shortcutting and taut-path shortening of planned paths
     approach      straight approaches to end points that have less room than the margin
     corridor      the free corridor around a path (widening a path planned at a lowered margin)
-    endpoints     check_endpoints: a start or goal the robot cannot be at, refused with the fix
+    endpoints     check_endpoints: a start or goal the robot cannot be at, refused with the fix;
+                  planner_ends: the end-point rule (an approach where an end point has less
+                  room than the margin) every planning command shares
     solver        solve, PlanBudget, Solution
 """
 
+from p2a_jax.planning.endpoints import planner_ends, with_ends
 from p2a_jax.planning.solver import (
     SHARD_PLANNERS,
     PlanBudget,
@@ -29,6 +32,8 @@ __all__ = [
     "PlanBudget",
     "Solution",
     "check_endpoints",
+    "planner_ends",
     "scaled_iterations",
     "solve",
+    "with_ends",
 ]

@@ -6,8 +6,8 @@ end point with less room than m would otherwise force the whole path down to tha
 course's map2 the goal is 5 cm from the boundary, and every corner of the path then hugs the
 blocks). `approach_point` finds the nearest point that has the full margin and that a straight
 segment from the end point reaches, at a glancing angle to the wall, while keeping the end
-point's own room; mission.fly plans between the approach points and adds the two short segments
-at the ends.
+point's own room; planning.solve (and mission.fly) plan between the approach points and add the
+two short segments at the ends (endpoints.approach_ends, endpoints.with_ends).
 
 Host-level functions (one batched exact test of a few thousand candidates each); the tests are
 the planner's own (geometry.points_free / segments_free on the inflated world).
@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.world import geometry
-from p2a_jax.world.model import World, inflate
+from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate
 
 #: Rays searched from the end point (a Fibonacci lattice on the sphere).
 DIRECTIONS = 256
@@ -47,6 +47,7 @@ def approach_point(
     directions: int = DIRECTIONS,
     steps: int = STEPS,
     max_cos: float = 0.5,
+    half_extents=ROBOT_HALF_EXTENTS,
 ) -> np.ndarray | None:
     """The nearest point with `margin` of clearance that a straight segment from `point` keeping
     `room` of clearance reaches at a glancing angle, or None when there is none within
@@ -67,6 +68,7 @@ def approach_point(
       max_distance: m, the farthest approach considered.
       directions, steps: the candidate rays and distances per ray.
       max_cos: the largest |cos| between a preferred ray and the wall's normal.
+      half_extents: (3,) m, the robot's half size.
 
     Returns:
       (3,) m, or None.
@@ -76,15 +78,15 @@ def approach_point(
     dist = np.repeat(max_distance * np.arange(1, steps + 1) / steps, directions)
     ray = np.tile(sphere_directions(directions), (steps, 1))
     cands = point[None] + dist[:, None] * ray
-    at_margin = inflate(world, margin=margin)
+    at_margin = inflate(world, half_extents, margin)
     ends = jnp.asarray(cands, jnp.float32)
     starts = jnp.broadcast_to(jnp.asarray(point, jnp.float32), ends.shape)
     ok = np.asarray(geometry.points_free(ends, at_margin)) & np.asarray(
-        geometry.segments_free(starts, ends, inflate(world, margin=room))
+        geometry.segments_free(starts, ends, inflate(world, half_extents, room))
     )
     if not ok.any():
         return None
-    cos = np.abs(ray @ _wall_normal(world, point))
+    cos = np.abs(ray @ _wall_normal(inflate(world, half_extents), point))
     glancing = ok & (cos <= max_cos)
     if glancing.any():
         pick = glancing & np.isclose(dist, dist[glancing].min())
@@ -94,11 +96,11 @@ def approach_point(
     return cands[idx[np.argmin(cos[idx])]]
 
 
-def _wall_normal(world: World, point, h: float = 1e-3) -> np.ndarray:
-    """(3,) the unit gradient of the robot's clearance at `point` (away from the nearest wall),
-    by central differences."""
+def _wall_normal(cspace: World, point, h: float = 1e-3) -> np.ndarray:
+    """(3,) the unit gradient of the clearance in `cspace` (the robot's configuration space) at
+    `point` (away from the nearest wall), by central differences."""
     offsets = np.concatenate([np.eye(3), -np.eye(3)]) * h
-    c = np.asarray(geometry.clearance(jnp.asarray(point + offsets, jnp.float32), inflate(world)))
+    c = np.asarray(geometry.clearance(jnp.asarray(point + offsets, jnp.float32), cspace))
     g = (c[:3] - c[3:]) / (2 * h)
     n = np.linalg.norm(g)
     return g / n if n > 0 else np.array([0.0, 0.0, 1.0])

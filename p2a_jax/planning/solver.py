@@ -24,7 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import PlanningFailed
-from p2a_jax.planning.endpoints import SAME_POINT, check_endpoints, format_point
+from p2a_jax.planning.endpoints import (
+    SAME_POINT,
+    check_endpoints,
+    format_point,
+    planner_ends,
+    with_ends,
+)
 from p2a_jax.planning.rrt_star import RRTStarConfig, make_planner, make_shortener
 from p2a_jax.planning.rrt_tree import Solved, Tree
 from p2a_jax.planning.shorten import ShortenConfig
@@ -347,6 +353,11 @@ def solve(
 ) -> Solution:
     """Plan for the robot cuboid: validate, run `planners` RRT* planners, shorten, keep the best.
 
+    A start or goal that the robot fits at but that is closer to a block than `margin` is left by
+    a short straight approach (endpoints.planner_ends: 90% of its own room kept), the planners
+    run between the approach points at `margin`, and the returned paths start and end at the real
+    start and goal (endpoints.with_ends).
+
     Host side, not jit-able: it validates the input and raises, and times compilation apart from
     planning (`rrt_star.make_solver` is the pure, jit-able core).
 
@@ -359,16 +370,28 @@ def solve(
       plan_budget: iterations scaled to the map and further rounds (PlanBudget).
 
     Raises:
-      InfeasibleProblem: start or goal not in free space.
+      InfeasibleProblem: start or goal not in free space for the robot, or closer to a block
+        than the margin with no approach point.
       PlanningFailed: no round found a path.
     """
-    check_endpoints(world, start, goal, half_extents, margin)
+    check_endpoints(world, start, goal, half_extents)
     began = time.perf_counter()
+    # A start or goal already free at the margin (e.g. the mission's own approach points) is
+    # planned from as it is.
+    ends = planner_ends(world, start, goal, margin, half_extents)
     cspace = _configuration_space(world, half_extents, margin, config, shorten_config.clearance)
     config = _with_iterations(config, scaled_iterations(config, cspace, plan_budget))
-    start = jnp.asarray(start, jnp.float32)
-    goal = jnp.asarray(goal, jnp.float32)
+    a, b = (start, goal) if ends is None else ends
     found = _plan_rounds(
-        cspace, start, goal, key, planners, config, shorten_config, plan_budget, began
+        cspace,
+        jnp.asarray(a, jnp.float32),
+        jnp.asarray(b, jnp.float32),
+        key,
+        planners,
+        config,
+        shorten_config,
+        plan_budget,
+        began,
     )
-    return _solution(found, began)
+    solution = _solution(found, began)
+    return solution if ends is None else with_ends(solution, start, goal)
