@@ -28,15 +28,31 @@ GOAL = jnp.array([11.0, 5.0, 2.0], jnp.float32)
 SMALL = R.RRTStarConfig(iterations=600)
 
 
-def test_enclosed_goal_raises_planning_failed():
-    # The goal sits in a sealed box of walls inside the room.
+def test_enclosed_goal_is_refused_before_sampling():
+    # The goal sits in a sealed box of walls inside the room: the enclosure test proves it.
     walls = [
         [7, 1, 0, 11, 5, 0.2], [7, 1, 3.8, 11, 5, 4], [7, 1, 0, 7.2, 5, 4],
         [10.8, 1, 0, 11, 5, 4], [7, 1, 0, 11, 1.2, 4], [7, 4.8, 0, 11, 5, 4],
     ]  # fmt: skip
     world = make_world([0, 0, 0, 12, 6, 4], walls)
-    with pytest.raises(PlanningFailed, match="more iterations"):
+    with pytest.raises(InfeasibleProblem, match=r"goal \(9, 3, 2\) is enclosed"):
         planning.solve(world, [1, 3, 2], [9, 3, 2], jax.random.key(0), 2, SMALL)
+
+
+@pytest.mark.parametrize(
+    "spent, last, budget, more",
+    [
+        (40.0, 3.0, 60.0, 4000),  # 40 + 4 x 3 = 52 s: within the budget, twice the iterations
+        (50.0, 3.0, 60.0, None),  # 50 + 12 = 62 s would end past it
+        (1.0, 0.1, None, None),  # no time budget: one round
+    ],
+)
+def test_a_further_round_starts_only_when_it_is_expected_to_end_within_the_budget(
+    spent, last, budget, more
+):
+    plan_budget = planning.PlanBudget(time_budget_s=budget)
+    config = R.RRTStarConfig(iterations=2000)
+    assert planning._next_round_iterations(config, plan_budget, spent, last) == more
 
 
 @pytest.mark.parametrize(

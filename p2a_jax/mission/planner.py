@@ -20,6 +20,7 @@ from p2a_jax.flight.control import Gains
 from p2a_jax.mission.config import MissionConfig, checked
 from p2a_jax.mission.stages import Planned, Problem
 from p2a_jax.planning import endpoints, rrt_star
+from p2a_jax.planning.enclosure import enclosure
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import World
 
@@ -59,9 +60,13 @@ def plan(problem: Problem, progress: Callable[[str], None]) -> Planned:
     margin, its half, then 0; further rounds of iterations only at the last).
 
     Raises:
+      InfeasibleProblem: the start or goal is enclosed even at margin 0 (enclosure.enclosure).
       PlanningFailed: no path at the smallest margin within the time budget.
     """
     config, world, start, goal = problem.config, problem.world, problem.start, problem.goal
+    closed = enclosure(world, start, goal, 0.0)
+    if closed is not None:  # closed off even at margin 0: no margin of the ladder can help
+        raise InfeasibleProblem(closed.message())
     room = end_point_room(world, start, goal)
     tries = [config.margin, config.margin / 2, 0.0] if config.margin > 0 else [0.0]
     for i, wanted in enumerate(tries):

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax.errors import PlanningFailed
+from p2a_jax.errors import InfeasibleProblem, PlanningFailed
+from p2a_jax.planning.enclosure import enclosure
 from p2a_jax.planning.endpoints import (
     SAME_POINT,
     check_endpoints,
@@ -84,8 +85,9 @@ class PlanBudget:
     Attributes:
       scale_to_map: raise the iterations to what the map's free volume asks for.
       nodes_per_cell: iterations per eta^3 of free configuration space.
-      time_budget_s: s, wall time (compilation included) after which no further round starts;
-        None: one round.
+      time_budget_s: s, planning wall time (compilation not counted) that no further round may
+        be expected to run past (a round of twice the iterations is taken to run ROUND_GROWTH
+        times as long as the one before); None: one round.
       max_iterations: the most iterations per planner any round gets.
     """
 
@@ -236,15 +238,23 @@ def _run_shortener(cspace: World, many, shorten_config: ShortenConfig):
     return out, compile_s, run_s
 
 
-def _next_round_iterations(config: RRTStarConfig, plan_budget: PlanBudget, elapsed: float):
+#: How much longer than the round before a round of twice the iterations is taken to run: each
+#: iteration's near-neighbour search grows with the tree, so the work grows about as its square.
+ROUND_GROWTH = 4.0
+
+
+def _next_round_iterations(
+    config: RRTStarConfig, plan_budget: PlanBudget, spent: float, last_round: float
+):
     """The iterations per planner of a further round after one that found no path, or None when
-    the budget allows none (no time budget, the time spent, or no more iterations allowed)."""
+    the budget allows none: no time budget, no more iterations allowed, or a round of twice the
+    iterations (expected to run ROUND_GROWTH x `last_round` s) would end past the budget, `spent`
+    s of it gone (compilation not counted: the budget is the planning's)."""
     more = min(2 * config.iterations, plan_budget.max_iterations)
-    if (
-        plan_budget.time_budget_s is None
-        or elapsed >= plan_budget.time_budget_s
-        or (more <= config.iterations)
-    ):
+    budget = plan_budget.time_budget_s
+    if budget is None or more <= config.iterations:
+        return None
+    if spent + ROUND_GROWTH * last_round > budget:
         return None
     return more
 
@@ -302,7 +312,7 @@ def _plan_rounds(
             out, c, r = _run_shortener(cspace, many, shorten_config)
             return _Found(out, solved, config.iterations, round_, compile_s + c, run_s + r)
         elapsed = time.perf_counter() - began
-        more = _next_round_iterations(config, plan_budget, elapsed)
+        more = _next_round_iterations(config, plan_budget, elapsed - compile_s, r)
         if more is None:
             raise _no_path(start, goal, planners, config, plan_budget, round_, elapsed)
         config = _with_iterations(config, more)
@@ -339,6 +349,21 @@ def _solution(found: _Found, began: float) -> Solution:
     )
 
 
+def _refuse_enclosed(world: World, start, goal, margin: float, half_extents) -> None:
+    """Raise when enclosure.enclosure proves no path joins start and goal at `margin`:
+    InfeasibleProblem when even margin 0 is closed off, else PlanningFailed (a smaller margin
+    may open it)."""
+    closed = enclosure(world, start, goal, margin, half_extents)
+    if closed is None:
+        return
+    if margin > 0:
+        at_zero = enclosure(world, start, goal, 0.0, half_extents)
+        if at_zero is None:
+            raise PlanningFailed(closed.message() + " (a smaller --margin may open it)")
+        closed = at_zero
+    raise InfeasibleProblem(closed.message())
+
+
 def solve(
     world: World,
     start,
@@ -369,19 +394,24 @@ def solve(
       config: the planners' settings; `plan_budget` may raise their iterations.
       plan_budget: iterations scaled to the map and further rounds (PlanBudget).
 
+    Before any sampling, enclosure.enclosure tests whether free space joins the two at all (a
+    proof when it says no, in milliseconds on the course maps).
+
     Raises:
       InfeasibleProblem: start or goal not in free space for the robot, or closer to a block
         than the margin with no approach point.
-      PlanningFailed: no round found a path.
+      PlanningFailed: the start or goal is enclosed at this margin (its message names it and
+        the region), or no round found a path within the budget.
     """
     check_endpoints(world, start, goal, half_extents)
     began = time.perf_counter()
     # A start or goal already free at the margin (e.g. the mission's own approach points) is
     # planned from as it is.
     ends = planner_ends(world, start, goal, margin, half_extents)
+    a, b = (start, goal) if ends is None else ends
+    _refuse_enclosed(world, a, b, margin, half_extents)
     cspace = _configuration_space(world, half_extents, margin, config, shorten_config.clearance)
     config = _with_iterations(config, scaled_iterations(config, cspace, plan_budget))
-    a, b = (start, goal) if ends is None else ends
     found = _plan_rounds(
         cspace,
         jnp.asarray(a, jnp.float32),
