@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: fly test lint clean bpy-env install-check
+.PHONY: fly test lint clean bpy-env install-check render
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -45,3 +45,12 @@ bpy-env: .venv-bpy/bin/python
 .venv-bpy/bin/python:
 	$(PYTHON) -m venv .venv-bpy
 	.venv-bpy/bin/python -m pip install --quiet bpy
+
+# A still of the default flight, rendered with Blender's bpy (Workbench, 1280 x 720): the scene of
+# runs/default is written first when it has none.
+render: .venv-bpy/bin/python runs/default/scene_blender.py
+	cd runs/default && ../../.venv-bpy/bin/python scene_blender.py --render blender.png
+	@echo "render: runs/default/blender.png"
+
+runs/default/scene_blender.py: $(STAMP)
+	$(VENV)/bin/p2a fly --blender --out runs/default

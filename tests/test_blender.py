@@ -71,3 +71,43 @@ def test_script_builds_the_scene_in_blender(script, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "p2a scene: 5 blocks, 40 keyframes" in done.stdout
     assert blend.stat().st_size > 10_000
+
+
+def _hsv(rgb) -> np.ndarray:
+    import matplotlib.colors
+
+    return matplotlib.colors.rgb_to_hsv(np.clip(np.asarray(rgb, np.float64), 0, 1))
+
+
+@pytest.mark.parametrize("camera", ["oblique", "top"])
+def test_a_rendered_still_shows_the_map_in_its_colours(script, tmp_path, camera):
+    """A small still of each camera: not blank (its pixels vary), and the map's two block colours
+    there, the path's red too: pixels of each colour's hue (within 10 degrees) and at least half
+    its saturation (the studio light shades a face's brightness and lifts its grey, not its
+    hue)."""
+    python = _bpy_python()
+    if python is None:
+        pytest.skip("no Python with bpy (make bpy-env, or set P2A_BPY_PYTHON)")
+    import matplotlib.image
+
+    world, source = script
+    path = tmp_path / "scene_blender.py"
+    path.write_text(source)
+    still = tmp_path / "still.png"
+    argv = ["--render", str(still), "--camera", camera, "--resolution", "320", "180"]
+    done = subprocess.run(
+        [python, str(path), *argv], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    image = matplotlib.image.imread(still)[..., :3]
+    assert image.shape == (180, 320, 3)
+    assert image.std() > 0.05
+    pixels = _hsv(image).reshape(-1, 3)
+    colours = {tuple(c) for c in np.asarray(world.colors).tolist()} | {(230.0, 13.0, 13.0)}
+    for rgb in colours:
+        hue, sat, _ = _hsv(np.asarray(rgb) / 255)
+        turn = np.abs(pixels[:, 0] - hue)
+        saturated = (pixels[:, 1] >= 0.5 * sat) & (pixels[:, 1] <= 1.5 * sat + 0.05)
+        near = (np.minimum(turn, 1 - turn) < 10 / 360) & saturated
+        near &= pixels[:, 2] > 0.15
+        assert near.sum() >= 5, (rgb, camera)

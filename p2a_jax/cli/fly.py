@@ -174,8 +174,8 @@ def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
         script = blender.scene_script(
             result.world,
             result.cspace,
-            plan.path,
-            _tree_edges(plan.tree),
+            result.waypoints,
+            _tree_edges(plan.tree) if args.blender_tree else None,
             log.pos[::stride],
             log.quat[::stride],
             fps=25,
@@ -256,7 +256,17 @@ def add(sub) -> None:
     p.add_argument(
         "--video", action="store_true", help="also write flight.mp4 (a GIF without ffmpeg)"
     )
-    p.add_argument("--blender", action="store_true", help="also write scene_blender.py")
+    p.add_argument(
+        "--blender",
+        action="store_true",
+        help="also write scene_blender.py, a Blender scene of the map and the flight (run it with "
+        "Blender or bpy; --render FILE renders a still: make render)",
+    )
+    p.add_argument(
+        "--blender-tree",
+        action="store_true",
+        help="with --blender: draw the explored RRT* tree too (thin lines)",
+    )
     add_figure_options(p)
     add_time_budget_option(p)
     add_output_options(p, "runs/fly")
