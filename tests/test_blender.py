@@ -82,9 +82,9 @@ def _hsv(rgb) -> np.ndarray:
 @pytest.mark.parametrize("camera", ["oblique", "top"])
 def test_a_rendered_still_shows_the_map_in_its_colours(script, tmp_path, camera):
     """A small still of each camera: not blank (its pixels vary), and the map's two block colours
-    there, the path's red too: pixels of each colour's hue (within 10 degrees) and at least half
-    its saturation (the studio light shades a face's brightness and lifts its grey, not its
-    hue)."""
+    there, the path's red too: pixels of each colour's hue (within 10 degrees) and of half to 1.5
+    times its saturation (the studio light shades a face's brightness and lifts its grey, not its
+    hue; the band keeps the saturated red path from passing for the pale red pillar)."""
     python = _bpy_python()
     if python is None:
         pytest.skip("no Python with bpy (make bpy-env, or set P2A_BPY_PYTHON)")

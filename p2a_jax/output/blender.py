@@ -34,6 +34,7 @@ _TEMPLATE = r'''"""Blender scene written by p2a-jax (`p2a fly --blender`). Run w
 import itertools
 import json
 import math
+import os
 import sys
 
 import bpy
@@ -262,7 +263,7 @@ def options_of(argv):
     }:
         engine = "BLENDER_EEVEE"
     return {
-        "save": value("--save", None),
+        "save": None if value("--save", None) is None else os.path.abspath(value("--save", None)),
         "render": value("--render", None),
         "camera": value("--camera", "oblique"),
         "engine": engine,
@@ -278,7 +279,7 @@ def main(argv):
     if options["save"]:
         bpy.ops.wm.save_as_mainfile(filepath=options["save"])
     if options["render"]:
-        scene.render.filepath = options["render"]
+        scene.render.filepath = os.path.abspath(options["render"])  # Blender's own base else
         bpy.ops.render.render(write_still=True)
     print(f"p2a scene: {len(DATA['blocks'])} blocks, {len(DATA['flown'])} keyframes")
 
