@@ -17,72 +17,66 @@ differentiates):
 
 from __future__ import annotations
 
+import importlib
 from importlib.metadata import PackageNotFoundError, version
-
-from p2a_jax.flight.control import Gains, InnerLoopParams
-from p2a_jax.flight.rollout import (
-    FlightLog,
-    FlightMetrics,
-    Reference,
-    RolloutConfig,
-    fly_batch,
-    make_evaluate,
-    make_reference,
-    make_rollout,
-    stack_gains,
-)
-from p2a_jax.mission.pipeline import MissionConfig, MissionResult, fly
-from p2a_jax.output.io import read_reference
-from p2a_jax.parallel.sweep import sharded_map, sweep_gains
-from p2a_jax.planning.rrt_star import RRTStarConfig, make_planner, make_solver
-from p2a_jax.planning.solver import solve
-from p2a_jax.trajectory.spline import Trajectory, cubic, evaluate, min_snap
-from p2a_jax.trajectory.spline import refine as refine_trajectory
-from p2a_jax.tuning import TuneConfig, TuneResult, tune, tune_on_reference
-from p2a_jax.world.forest import make_forest
-from p2a_jax.world.mapfile import load_map, parse_map
-from p2a_jax.world.model import World, inflate
 
 try:
     __version__ = version("p2a-jax")
 except PackageNotFoundError:  # imported from a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
-__all__ = [
-    "FlightLog",
-    "FlightMetrics",
-    "Gains",
-    "InnerLoopParams",
-    "MissionConfig",
-    "MissionResult",
-    "RRTStarConfig",
-    "Reference",
-    "RolloutConfig",
-    "Trajectory",
-    "TuneConfig",
-    "TuneResult",
-    "World",
-    "__version__",
-    "cubic",
-    "evaluate",
-    "fly",
-    "fly_batch",
-    "inflate",
-    "load_map",
-    "make_evaluate",
-    "make_forest",
-    "make_planner",
-    "make_reference",
-    "make_rollout",
-    "make_solver",
-    "min_snap",
-    "parse_map",
-    "read_reference",
-    "refine_trajectory",
-    "sharded_map",
-    "solve",
-    "stack_gains",
-    "sweep_gains",
-    "tune",
-    "tune_on_reference",
-]
+#: The public API: name -> (module, attribute). Loaded on first use (PEP 562), so that
+#: `import p2a_jax` (and the command line's --help, --version and `maps`) does not import JAX.
+_API = {
+    "Gains": ("p2a_jax.flight.control", "Gains"),
+    "InnerLoopParams": ("p2a_jax.flight.control", "InnerLoopParams"),
+    "FlightLog": ("p2a_jax.flight.rollout", "FlightLog"),
+    "FlightMetrics": ("p2a_jax.flight.rollout", "FlightMetrics"),
+    "Reference": ("p2a_jax.flight.rollout", "Reference"),
+    "RolloutConfig": ("p2a_jax.flight.rollout", "RolloutConfig"),
+    "fly_batch": ("p2a_jax.flight.rollout", "fly_batch"),
+    "make_evaluate": ("p2a_jax.flight.rollout", "make_evaluate"),
+    "make_reference": ("p2a_jax.flight.rollout", "make_reference"),
+    "make_rollout": ("p2a_jax.flight.rollout", "make_rollout"),
+    "stack_gains": ("p2a_jax.flight.rollout", "stack_gains"),
+    "MissionConfig": ("p2a_jax.mission.pipeline", "MissionConfig"),
+    "MissionResult": ("p2a_jax.mission.pipeline", "MissionResult"),
+    "fly": ("p2a_jax.mission.pipeline", "fly"),
+    "read_reference": ("p2a_jax.output.io", "read_reference"),
+    "sharded_map": ("p2a_jax.parallel.sweep", "sharded_map"),
+    "sweep_gains": ("p2a_jax.parallel.sweep", "sweep_gains"),
+    "RRTStarConfig": ("p2a_jax.planning.rrt_star", "RRTStarConfig"),
+    "make_planner": ("p2a_jax.planning.rrt_star", "make_planner"),
+    "make_solver": ("p2a_jax.planning.rrt_star", "make_solver"),
+    "solve": ("p2a_jax.planning.solver", "solve"),
+    "Trajectory": ("p2a_jax.trajectory.spline", "Trajectory"),
+    "cubic": ("p2a_jax.trajectory.spline", "cubic"),
+    "evaluate": ("p2a_jax.trajectory.spline", "evaluate"),
+    "min_snap": ("p2a_jax.trajectory.spline", "min_snap"),
+    "refine_trajectory": ("p2a_jax.trajectory.spline", "refine"),
+    "TuneConfig": ("p2a_jax.tuning", "TuneConfig"),
+    "TuneResult": ("p2a_jax.tuning", "TuneResult"),
+    "tune": ("p2a_jax.tuning", "tune"),
+    "tune_on_reference": ("p2a_jax.tuning", "tune_on_reference"),
+    "make_forest": ("p2a_jax.world.forest", "make_forest"),
+    "load_map": ("p2a_jax.world.mapfile", "load_map"),
+    "parse_map": ("p2a_jax.world.mapfile", "parse_map"),
+    "World": ("p2a_jax.world.model", "World"),
+    "inflate": ("p2a_jax.world.model", "inflate"),
+}
+
+__all__ = sorted([*_API, "__version__"])
+
+
+def __getattr__(name: str):
+    """The public API's names, imported when first asked for (then kept in the module)."""
+    if name not in _API:
+        raise AttributeError(f"module 'p2a_jax' has no attribute {name!r}")
+    module, attribute = _API[name]
+    value = getattr(importlib.import_module(module), attribute)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_API])

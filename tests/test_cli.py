@@ -5,14 +5,17 @@ mistakes give one stderr line and exit status 2."""
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
 
-from p2a_jax.cli import build_parser, common, main
+from p2a_jax.cli import build_parser, common, light, main
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
+from p2a_jax.world import builtin
 from p2a_jax.world.forest import make_forest
 from p2a_jax.world.mapfile import load_map
 
@@ -248,3 +251,40 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
         bar.line("plan       ...")
         bar(0, 2)
     assert capsys.readouterr().err == ""
+
+
+# ----------------------------------------------------------------------------- the fast start
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["maps"], []])
+def test_the_light_answers_import_no_numeric_code(argv):
+    """--version, --help, `maps` and a missing command are answered before JAX, numpy's heavy
+    users or matplotlib load (a fresh interpreter; what it imported is the check)."""
+    code = (
+        "import sys\n"
+        "from p2a_jax.cli import main\n"
+        "try:\n"
+        f"    main({argv!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = [m for m in ('jax', 'jaxlib', 'matplotlib', 'optax', 'p2a_jax.world.model')"
+        " if m in sys.modules]\n"
+        "print('HEAVY', heavy)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "HEAVY []" in done.stdout, done.stdout + done.stderr
+
+
+def test_the_light_parser_gives_the_full_parsers_top_level_help():
+    assert light.top_parser().format_help() == build_parser().format_help()
+
+
+def test_maps_lists_what_the_map_reader_reads(capsys):
+    assert light.list_maps() == 0
+    lines = capsys.readouterr().out.splitlines()
+    for name, line in zip(builtin.map_names(), lines, strict=False):
+        world = load_map(builtin.map_path(name))
+        size = np.asarray(world.upper) - np.asarray(world.lower)
+        assert line.startswith(f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, ")
+        assert f"{world.num_blocks:3d} blocks" in line
+    assert len(lines) == len(builtin.map_names()) + 1

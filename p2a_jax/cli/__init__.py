@@ -8,61 +8,32 @@ p2a sweep seeds MAP  RRT* over many seeds; p2a sweep gains REF: a grid of gains 
 p2a check-map FILE   summarise a map or report its first error
 p2a make-forest      write a random forest map
 p2a maps             list the built-in maps
+
+`main` (cli/start.py) answers --help, --version and `maps` without importing JAX; the rest of
+this API is loaded when first used.
 """
 
 from __future__ import annotations
 
-import matplotlib
+import importlib
 
-matplotlib.use("Agg")  # files only, never a window: before any command module imports pyplot
+from p2a_jax.cli.start import main as main
 
-from p2a_jax import __version__
-from p2a_jax.cli import common, fly, maps, plan, sweep, track, tune
-from p2a_jax.cli.common import (
-    Parser,
-    add_output_options,
-    add_quiet_option,
-    enable_compilation_cache,
-    guarded,
-    input_paths,
-    run_record,
-)
-from p2a_jax.output.io import check_output_dir
-from p2a_jax.runtime.devices import use_all_cores
+_LAZY = {
+    "build_parser": "p2a_jax.cli.app",
+    "add_output_options": "p2a_jax.cli.common",
+    "enable_compilation_cache": "p2a_jax.cli.common",
+    "guarded": "p2a_jax.cli.common",
+    "run_record": "p2a_jax.cli.common",
+}
 
-__all__ = [
-    "add_output_options",
-    "build_parser",
-    "enable_compilation_cache",
-    "guarded",
-    "main",
-    "run_record",
-]
+__all__ = sorted([*_LAZY, "main"])
 
 
-def build_parser() -> Parser:
-    parser = Parser(prog="p2a", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"p2a {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for command in (fly, plan, track, tune, sweep, maps):
-        command.add(sub)
-    for name, command_parser in sub.choices.items():
-        if name != "maps":  # a listing only: nothing to keep quiet
-            add_quiet_option(command_parser)
-    return parser
-
-
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    common.QUIET = getattr(args, "quiet", False)
-    # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
-    use_all_cores()
-
-    def run():
-        enable_compilation_cache()
-        if getattr(args, "writes", None) == "folder":
-            # Refuse an output folder before any planning or flying, not after it.
-            check_output_dir(args.out, args.overwrite, input_paths(args))
-        return args.func(args)
-
-    return guarded(f"p2a {args.command}", run)
+def __getattr__(name: str):
+    """The command line's helpers, imported when first asked for."""
+    if name not in _LAZY:
+        raise AttributeError(f"module 'p2a_jax.cli' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value

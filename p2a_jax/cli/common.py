@@ -8,7 +8,6 @@ import argparse
 import math
 import os
 import platform
-import signal
 import subprocess
 import sys
 import threading
@@ -19,12 +18,13 @@ import jaxlib
 import numpy as np
 
 import p2a_jax
-from p2a_jax.errors import InputError, P2AError
+from p2a_jax.cli.guard import Terminated, guarded  # noqa: F401 (re-exported)
+from p2a_jax.cli.parser import EXIT_USAGE, HelpFormatter, Parser  # noqa: F401 (re-exported)
+from p2a_jax.errors import InputError
 from p2a_jax.output import io
 from p2a_jax.runtime import trace_cache
 from p2a_jax.world import builtin
 
-EXIT_USAGE = 2
 #: The largest seed: jax.random.key takes a 32-bit unsigned integer.
 MAX_SEED = 2**32 - 1
 #: s, the longest control period: the PIDs' derivative low-pass (tau 0.04 s, forward Euler) is
@@ -52,43 +52,6 @@ FLIGHT_CSV_HEADER = (
 )
 #: The name `p2a track` takes for the course's reference trajectory (MP.csv).
 COURSE_HELIX = "course-helix"
-
-
-class HelpFormatter(argparse.HelpFormatter):
-    """Help that shows every option's default (unless the text already says it, or there is
-    none: None, False, a suppressed one)."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        default = action.default
-        if "(default" in text or any(default is v for v in (None, False, argparse.SUPPRESS)):
-            return text
-        if isinstance(default, (list, tuple)):
-            default = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
-        elif isinstance(default, float):
-            default = f"{default:g}"
-        return f"{text} (default {str(default).replace('%', '%%')})"
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse that reports a usage mistake on one line (and exit status 2) and shows the
-    defaults in its help."""
-
-    def __init__(self, *args, **kwargs):
-        kwargs.setdefault("formatter_class", HelpFormatter)
-        super().__init__(*args, **kwargs)
-
-    def error(self, message):
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread like KeyboardInterrupt, so every open run folder is
-    cleaned up on the way out."""
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated
 
 
 def enable_compilation_cache() -> Path | None:
@@ -415,41 +378,6 @@ def add_quiet_option(p) -> None:
         action="store_true",
         help="print nothing but errors and warnings (results are still written)",
     )
-
-
-def guarded(name: str, fn) -> int:
-    """Call `fn()` under the rules every command and experiment follows: an error the user caused
-    (P2AError) prints one line on stderr and gives exit status 2; Ctrl-C gives 130 and SIGTERM 143,
-    each after the open run folders were cleaned up (the exception unwinds through them); a closed
-    output pipe ends the command quietly with 141. An int returned by `fn` is the exit status;
-    anything else counts as 0."""
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
-    try:
-        code = fn()
-        return code if isinstance(code, int) and not isinstance(code, bool) else 0
-    except P2AError as e:
-        print(f"{name}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"{name}: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print(f"{name}: terminated", file=sys.stderr)
-        return 143
-    except BrokenPipeError:
-        # The reader went away (`p2a check-map m.txt | head`): stop quietly, as Unix tools do,
-        # and keep Python from reporting the same error again when it flushes stdout at exit.
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-            os.close(devnull)
-        except (OSError, ValueError):  # stdout is not a file (captured, replaced)
-            pass
-        return 141
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def start_and_goal(args, map_path: Path):

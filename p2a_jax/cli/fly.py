@@ -26,6 +26,7 @@ from p2a_jax.cli.common import (
     start_and_goal,
     versions,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.output import blender, io, plotting
 from p2a_jax.trajectory import spline
 from p2a_jax.world.mapfile import load_map
@@ -184,9 +185,7 @@ def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
 
 
 def add(sub) -> None:
-    p = sub.add_parser(
-        "fly", help="plan, smooth, fly and verify (the main job); no arguments: the default map"
-    )
+    p = sub.add_parser("fly", help=COMMANDS["fly"])
     p.add_argument(
         "map", nargs="?", help="map file or built-in map name (default: the project's forest)"
     )

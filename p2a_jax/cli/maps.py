@@ -1,4 +1,4 @@
-"""`p2a check-map`, `p2a make-forest` and `p2a maps`: map files in and out."""
+"""`p2a check-map` and `p2a make-forest`: map files in and out (`p2a maps` is cli/light.py's)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 import jax
 import numpy as np
 
+from p2a_jax.cli import light
 from p2a_jax.cli.common import (
     float_in,
     int_at_least,
@@ -15,9 +16,10 @@ from p2a_jax.cli.common import (
     say,
     seed_type,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
-from p2a_jax.world import broadphase, builtin
+from p2a_jax.world import broadphase
 from p2a_jax.world.forest import make_forest
 from p2a_jax.world.geometry import free_volume_fraction
 from p2a_jax.world.mapfile import dump_map, load_map
@@ -73,23 +75,8 @@ def forest(args) -> int:
     return 0
 
 
-def list_maps(args) -> int:
-    problems = {p.map_path.stem: p for p in io.read_problems(builtin.problems_path())}
-    for name in builtin.map_names():
-        world = load_map(builtin.map_path(name))
-        size = np.asarray(world.upper) - np.asarray(world.lower)
-        p = problems.get(name)
-        problem = "" if p is None else f"  problem {tuple(p.start)} -> {tuple(p.goal)}"
-        print(
-            f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, {world.num_blocks:3d} "
-            f"blocks{problem}"
-        )
-    print(f"(files in {builtin.maps_folder()}; use a name wherever a map file is asked for)")
-    return 0
-
-
 def add(sub) -> None:
-    p = sub.add_parser("check-map", help="summarise a map file or report its first error")
+    p = sub.add_parser("check-map", help=COMMANDS["check-map"])
     p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
     p.add_argument(
         "--margin",
@@ -99,7 +86,7 @@ def add(sub) -> None:
     )
     p.set_defaults(func=check_map)
 
-    p = sub.add_parser("make-forest", help="write a deterministic random forest map")
+    p = sub.add_parser("make-forest", help=COMMANDS["make-forest"])
     p.add_argument("--seed", type=seed_type, default=0, help="forest seed, 0 ... 2^32-1")
     p.add_argument(
         "--size",
@@ -114,5 +101,5 @@ def add(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing file at --out")
     p.set_defaults(func=forest)
 
-    p = sub.add_parser("maps", help="list the built-in maps and their problems")
-    p.set_defaults(func=list_maps)
+    p = sub.add_parser("maps", help=COMMANDS["maps"])
+    p.set_defaults(func=light.list_maps)

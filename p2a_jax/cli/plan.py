@@ -20,6 +20,7 @@ from p2a_jax.cli.common import (
     say,
     start_and_goal,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io, plotting
 from p2a_jax.planning.rrt_star import RRTStarConfig
@@ -96,7 +97,7 @@ def run(args) -> int:
 
 
 def add(sub) -> None:
-    p = sub.add_parser("plan", help="plan a collision-free path with batched RRT* + shortening")
+    p = sub.add_parser("plan", help=COMMANDS["plan"])
     p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
     add_problem_options(p)
     p.add_argument(

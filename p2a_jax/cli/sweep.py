@@ -40,6 +40,7 @@ from p2a_jax.cli.common import (
     say,
     start_and_goal,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.errors import InputError
 from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.control import GAIN_NAMES
@@ -483,7 +484,7 @@ def _add_common(p) -> None:
 def add(sub) -> None:
     top = sub.add_parser(
         "sweep",
-        help="sweep planner seeds or a gain grid, on one or many processes / machines",
+        help=COMMANDS["sweep"],
         description="Sweep planner seeds or a gain grid, on one process, several local processes "
         "or several machines, with the same results.",
     )

@@ -25,6 +25,7 @@ from p2a_jax.cli.common import (
     say,
     seed_type,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.flight import control, disturbance
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
@@ -178,9 +179,7 @@ def run(args) -> int:
 
 
 def add(sub) -> None:
-    p = sub.add_parser(
-        "track", help="fly a course-format reference CSV from rest with the cascaded PID"
-    )
+    p = sub.add_parser("track", help=COMMANDS["track"])
     p.add_argument(
         "ref",
         help=f"reference CSV (course 9-row format, 0.05 s spacing), or {COURSE_HELIX} "

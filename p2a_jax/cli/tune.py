@@ -24,6 +24,7 @@ from p2a_jax.cli.common import (
     seed_type,
     versions,
 )
+from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control
 from p2a_jax.flight import rollout as ro
@@ -176,9 +177,7 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The `p2a tune` subcommand on `sub` (argparse subparsers), its options in groups."""
-    p = sub.add_parser(
-        "tune", help="tune the 18 PID gains by gradient descent through the simulator (optax)"
-    )
+    p = sub.add_parser("tune", help=COMMANDS["tune"])
     _add_reference_options(p)
     _add_optimiser_options(p)
     _add_objective_options(p)

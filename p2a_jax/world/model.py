@@ -1,6 +1,6 @@
 """The map: a boundary box and axis-aligned block obstacles, and its configuration space.
 
-The map text format (the course's; parsed by `mapfile`):
+The map text format (the course's; parsed by `maptext`, made a World by `mapfile`):
 
     # comment lines and blank lines are ignored; numbers are whitespace separated, metres, z up
     boundary xmin ymin zmin xmax ymax zmax            (exactly one, anywhere in the file)
@@ -20,12 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-#: Half extents of the course robot, an axis-aligned 0.3 x 0.3 x 0.5 m cuboid: (3,) m.
-ROBOT_HALF_EXTENTS = (0.15, 0.15, 0.25)
-#: Colour of a block written without one: (3,) 0-255.
-DEFAULT_COLOR = (128.0, 128.0, 128.0)
-#: m, the largest coordinate a map may hold: float32 still resolves 1 cm out there.
-MAX_COORDINATE = 1e5
+# Re-exported: the map format's fixed numbers live where the command line can read them cheaply.
+from p2a_jax.world.constants import DEFAULT_COLOR as DEFAULT_COLOR
+from p2a_jax.world.constants import MAX_COORDINATE as MAX_COORDINATE
+from p2a_jax.world.constants import ROBOT_HALF_EXTENTS as ROBOT_HALF_EXTENTS
 
 
 @jax.tree_util.register_dataclass
