@@ -28,7 +28,8 @@ from p2a_jax import mission
 from p2a_jax.cli import main
 from p2a_jax.trajectory import spline
 from p2a_jax.world import broadphase, geometry
-from p2a_jax.world.mapfile import _parse_checked as parse_checked
+from p2a_jax.world.maptext import _parse_checked as parse_checked
+from p2a_jax.world.maptext import parse_map_data
 from p2a_jax.world.mapfile import dump_map, load_map, parse_map
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, inflate, make_world, pad_blocks
 
@@ -248,7 +249,7 @@ def test_fast_parser_equals_the_line_by_line_one():
         lines.append(f"block {nums}{color}" + "  # c" * (i % 5 == 0))
     lines.insert(7, "\t  ")
     text = "\n".join(lines) + "\n"
-    fast, checked = parse_map(text), parse_checked(text, "<string>")
+    fast, checked = parse_map_data(text), parse_checked(text, "<string>")
     for field in ("boundary", "blocks", "colors"):
         np.testing.assert_array_equal(getattr(fast, field), getattr(checked, field))
     # an error anywhere still comes from the checked parser, with its line
