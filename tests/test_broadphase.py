@@ -28,9 +28,9 @@ from p2a_jax import mission
 from p2a_jax.cli import main
 from p2a_jax.trajectory import spline
 from p2a_jax.world import broadphase, geometry
+from p2a_jax.world.mapfile import dump_map, load_map, parse_map
 from p2a_jax.world.maptext import _parse_checked as parse_checked
 from p2a_jax.world.maptext import parse_map_data
-from p2a_jax.world.mapfile import dump_map, load_map, parse_map
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, inflate, make_world, pad_blocks
 
 SIZE = 16.0
