@@ -1,0 +1,104 @@
+"""Wall time of the commands a user runs, each against a baseline measured in the same run.
+
+    .venv/bin/python experiments/bench_commands.py [--repeats 3] [--skip-fly]
+        [--out results/bench_commands]
+
+Each command runs as a fresh process (as a user runs it), `--repeats` times after one warm-up
+run that fills the compilation and trace caches (the first, cold, time is reported too); the
+median is kept. The baselines: `python -c pass` (the interpreter's start) and `python -c "import
+jax"` (what any command that computes pays first). For `p2a plan` and `p2a fly` the stages'
+seconds come from their own records (path.json, summary.json's wall_times_s), so the time
+outside the stages (imports, compile-cache loads, figures, writing) is their difference from the
+wall time.
+
+Writes OUT/summary.json and prints one line per command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from p2a_jax.cli import add_output_options, guarded, run_record
+from p2a_jax.output import io
+
+P2A = str(Path(sys.executable).parent / "p2a")
+
+
+def timed(argv: list[str], cwd: Path) -> float:
+    """s, the wall time of one run of `argv` (it must succeed)."""
+    t0 = time.perf_counter()
+    done = subprocess.run(argv, cwd=cwd, capture_output=True, text=True)
+    seconds = time.perf_counter() - t0
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed: {done.stderr.strip()[-500:]}")
+    return seconds
+
+
+def measure(name: str, argv: list[str], repeats: int, cwd: Path, record=None) -> dict:
+    """{name, cold_s, warm_s (median), runs, and `record()`'s stages of the last run}."""
+    cold = timed(argv, cwd)
+    runs = [timed(argv, cwd) for _ in range(repeats)]
+    row = {"command": name, "cold_s": cold, "warm_s": statistics.median(runs), "runs": runs}
+    if record is not None:
+        row["stages_s"] = record()
+        row["outside_stages_s"] = row["warm_s"] - sum(row["stages_s"].values())
+    print(
+        f"{name:28s} warm {row['warm_s']:7.2f} s (first run {cold:.2f} s)"
+        + ("" if record is None else f", outside the stages {row['outside_stages_s']:.2f} s"),
+        flush=True,
+    )
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-fly", action="store_true", help="leave out p2a fly (the slow one)")
+    add_output_options(ap, "results/bench_commands")
+    args = ap.parse_args(argv)
+    io.check_output_dir(args.out, args.overwrite)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = Path(tmp)
+        python = sys.executable
+        rows.append(measure("python -c pass", [python, "-c", "pass"], args.repeats, cwd))
+        rows.append(measure("python -c 'import jax'", [python, "-c", "import jax"], 3, cwd))
+        for name, extra in (("--version", ["--version"]), ("--help", ["--help"])):
+            rows.append(measure(f"p2a {name}", [P2A, *extra], args.repeats, cwd))
+        rows.append(measure("p2a maps", [P2A, "maps"], args.repeats, cwd))
+        rows.append(measure("p2a check-map forest", [P2A, "check-map", "forest"], 3, cwd))
+        plan = cwd / "plan"
+
+        def plan_stages():
+            data = json.loads((plan / "path.json").read_text())
+            return {"plan_compile": data["compile_time_s"], "plan": data["planning_time_s"]}
+
+        argv = [P2A, "plan", "forest", "--out", str(plan), "-q"]
+        rows.append(measure("p2a plan forest", argv, args.repeats, cwd, plan_stages))
+        if not args.skip_fly:
+            fly = cwd / "fly"
+
+            def fly_stages():
+                return json.loads((fly / "summary.json").read_text())["wall_times_s"]
+
+            argv = [P2A, "fly", "--out", str(fly), "-q"]
+            rows.append(measure("p2a fly", argv, args.repeats, cwd, fly_stages))
+            argv = [*argv, "--no-tune", "--no-refine-gains"]
+            rows.append(measure("p2a fly --no-tune ...", argv, args.repeats, cwd, fly_stages))
+    base = {r["command"]: r["warm_s"] for r in rows}
+    for r in rows:
+        r["over_import_jax"] = r["warm_s"] / base["python -c 'import jax'"]
+    with io.output_dir(args.out, args.overwrite, "experiments/bench_commands.py") as out:
+        io.write_json(out / "summary.json", {"rows": rows, **run_record(args)})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(guarded("experiments/bench_commands.py", main))
