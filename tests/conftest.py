@@ -19,6 +19,73 @@ _cache.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
+#: The end-to-end runs (missions, commands that fly, notebooks, processes) and the tests that
+#: compile for longest (about 2 s or more each on the 2-core CPU), by file or by test: `make test`
+#: runs them, `make test-fast` (pytest -m "not slow", the edit-test loop) leaves them out.
+SLOW = (
+    "test_mission.py",
+    "test_retune.py",
+    "test_notebooks.py",
+    "test_distributed.py",
+    "test_flight_rules.py",
+    "test_robust.py::test_a_fast_candidate_failing_one_re_flight_is_stretched_until_it_passes",
+    "test_robust.py::test_a_goal_that_cannot_be_held_is_judged_until_the_flight_settles",
+    "test_closed_loop.py::test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial",
+    "test_closed_loop.py::test_the_joint_search_moves_the_gains_within_their_range_beside",
+    "test_closed_loop.py::test_keeping_or_recomputing_the_flights_intermediates_gives_the_same",
+    "test_closed_loop.py::test_refine_returns_only_faster_certified_timings",
+    "test_closed_loop.py::test_with_nothing_binding_every_segment_reaches_the_speed_up_bound",
+    "test_closed_loop.py::test_penalty_is_zero_exactly_when_every_flight_keeps_within",
+    "test_endpoints.py::test_plan_fly_and_sweep_accept_the_start_and_start_there",
+    "test_cli.py::test_track_disturbance_options_change_the_flight_as_stated",
+    "test_cli_safety.py::test_a_run_folder_is_replaced_with_the_umask_and_a_marker",
+    "test_cli_safety.py::test_sigterm_while_writing_figures_keeps_the_old_result",
+    "test_rollout.py::test_window_truncates_the_gradient_and_keeps_the_flight",
+    "test_rollout.py::test_fly_batch_is_differentiable_in_the_gains",
+    "test_rollout.py::test_compiler_options_change_speed_not_results",
+    "test_rollout.py::test_gradient_matches_central_differences_in_float64",
+    "test_sweep.py::test_sharded_equals_unsharded_on_four_devices",
+    "test_rrt_star.py::test_planners_sharded_over_two_devices_equal_one_device",
+    "test_planning.py::test_rounds_double_the_iterations_until_solved",
+    "test_broadphase.py::test_grid_matches_the_exact_references",
+    "test_broadphase.py::test_benchmark_runs_at_small_size",
+    "test_blender.py",
+    "tuning/test_tuning_pipeline.py",
+    "tuning/test_gain_oracle.py",
+    "tuning/test_per_flight.py::test_tuning_lowers_a_poor_starts_error_on_fresh_conditions",
+    "tuning/test_tuning_optimise.py",
+    "tuning/test_gain_refine.py",
+    "tuning/test_tuning_flight.py::test_gradient_matches_central_differences",
+    "tuning/test_tuning_flight.py::test_gain_margin_flies_every_other_flight_with_higher_gains",
+    "tuning/test_per_flight.py::test_plain_gains_shaped_like_a_schedule_fly_as_themselves",
+    "tuning/test_tuning_search.py::test_random_search_is_the_best_of_its_candidates",
+    "tuning/test_envelope.py::test_splits_are_disjoint_seeded_and_hovers_start_at_their_offsets",
+    "test_spline.py::test_refine_leaves_no_collision_and_respects_limits",
+    "test_closed_loop.py::test_blocks_beyond_reach_change_nothing_and_large_maps_refine",
+    "test_durations.py::test_the_pure_optimiser_is_scale_free_and_meets_the_envelope",
+    "test_rrt_star.py::test_course_problems_solved_near_the_taut_optimum",
+    "test_sweep.py::test_table_rows_are_the_flights_they_name",
+    "test_cli.py::test_quiet_prints_nothing_and_figures_take_format_and_dpi",
+    "test_cli_safety.py::test_overwrite_replaces_a_foreign_folder",
+    "test_cli_safety.py::test_an_existing_file_is_refused_and_replaced_only_with_overwrite",
+    "test_maps.py::test_project_problems_are_solvable",
+    "test_devices.py",
+    "test_rollout.py::test_vmapped_rollout_equals_a_loop_of_single_rollouts",
+    "test_rrt_star.py::test_plan_many_equals_per_key_plan",
+    "tuning/test_tuning_flight.py::test_the_loss_flies_the_baseline_on_the_same_flights",
+    "test_broadphase.py::test_hundred_thousand_blocks",
+)
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        test = item.nodeid.removeprefix("tests/")
+        if any(
+            test == s or test.startswith((s + "::", s + "[")) or test.startswith(s) for s in SLOW
+        ):
+            item.add_marker(pytest.mark.slow)
+
+
 REPO = Path(__file__).resolve().parent.parent
 PROJECT_MAPS = REPO / "maps"
 #: The course's sample problems (facts of the course), as the package ships them.
