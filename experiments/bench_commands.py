@@ -48,7 +48,9 @@ def measure(name: str, argv: list[str], repeats: int, cwd: Path, record=None) ->
     row = {"command": name, "cold_s": cold, "warm_s": statistics.median(runs), "runs": runs}
     if record is not None:
         row["stages_s"] = record()
-        row["outside_stages_s"] = row["warm_s"] - sum(row["stages_s"].values())
+        # refine_optimise is a part of refine (the refinement's optimisation alone).
+        parts = {k: v for k, v in row["stages_s"].items() if k != "refine_optimise"}
+        row["outside_stages_s"] = row["warm_s"] - sum(parts.values())
     print(
         f"{name:28s} warm {row['warm_s']:7.2f} s (first run {cold:.2f} s)"
         + ("" if record is None else f", outside the stages {row['outside_stages_s']:.2f} s"),
