@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from p2a_jax.mission import planner
-from p2a_jax.planning import approach
+from p2a_jax.planning import approach, endpoints
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, make_world
 
 HALF = np.asarray(ROBOT_HALF_EXTENTS)
@@ -64,7 +64,7 @@ def test_mission_plans_between_approach_points_and_adds_the_end_points():
     # A plan between the approach points gets the real end points at its ends, lengths added.
     inner = np.stack([ends[0], (ends[0] + ends[1]) / 2, ends[1]])
     plan = _solution(inner)
-    whole = planner.with_ends(plan, start, goal)
+    whole = endpoints.with_ends(plan, start, goal)
     np.testing.assert_allclose(whole.path[[0, -1]], [start, goal])
     assert len(whole.path) == 4 and len(whole.paths[0]) == 4
     extra = np.linalg.norm(goal - ends[1])

@@ -53,22 +53,24 @@ def test_script_compiles_and_embeds_the_scene(script):
     assert "primitive_cube_add" in source and "camera_top" in source and "camera_oblique" in source
 
 
-def test_script_builds_the_scene_in_blender(script, tmp_path):
+def _run_scene(source: str, folder, *argv) -> subprocess.CompletedProcess:
+    """The scene script `source` run with a Python that has bpy (the test skipped without one),
+    in `folder`, with `argv`; it must succeed."""
     python = _bpy_python()
     if python is None:
         pytest.skip("no Python with bpy (make bpy-env, or set P2A_BPY_PYTHON)")
-    _, source = script
-    path = tmp_path / "scene_blender.py"
+    path = folder / "scene_blender.py"
     path.write_text(source)
-    blend = tmp_path / "scene.blend"
     done = subprocess.run(
-        [python, str(path), "--save", str(blend)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
+        [python, str(path), *argv], capture_output=True, text=True, timeout=300, cwd=folder
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    return done
+
+
+def test_script_builds_the_scene_in_blender(script, tmp_path):
+    blend = tmp_path / "scene.blend"
+    done = _run_scene(script[1], tmp_path, "--save", str(blend))
     assert "p2a scene: 5 blocks, 40 keyframes" in done.stdout
     assert blend.stat().st_size > 10_000
 
@@ -85,20 +87,13 @@ def test_a_rendered_still_shows_the_map_in_its_colours(script, tmp_path, camera)
     there, the path's red too: pixels of each colour's hue (within 10 degrees) and of half to 1.5
     times its saturation (the studio light shades a face's brightness and lifts its grey, not its
     hue; the band keeps the saturated red path from passing for the pale red pillar)."""
-    python = _bpy_python()
-    if python is None:
-        pytest.skip("no Python with bpy (make bpy-env, or set P2A_BPY_PYTHON)")
     import matplotlib.image
 
     world, source = script
-    path = tmp_path / "scene_blender.py"
-    path.write_text(source)
     still = tmp_path / "still.png"
-    argv = ["--render", str(still), "--camera", camera, "--resolution", "320", "180"]
-    done = subprocess.run(
-        [python, str(path), *argv], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    _run_scene(
+        source, tmp_path, "--render", str(still), "--camera", camera, "--resolution", "320", "180"
     )
-    assert done.returncode == 0, done.stderr[-2000:]
     image = matplotlib.image.imread(still)[..., :3]
     assert image.shape == (180, 320, 3)
     assert image.std() > 0.05

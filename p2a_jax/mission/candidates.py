@@ -18,10 +18,10 @@ import jax
 import numpy as np
 
 from p2a_jax import planning
-from p2a_jax.mission.planner import path_length
 from p2a_jax.mission.results import Candidate
 from p2a_jax.mission.stages import CandidatePool, Planned, Problem, Timed
 from p2a_jax.planning import corridor
+from p2a_jax.planning.endpoints import path_length
 from p2a_jax.trajectory import durations, spline
 from p2a_jax.world.model import inflate
 

@@ -557,14 +557,14 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
                         trajectory=spline.trim(curve, n),
                         clearance=float(c),
                         penalty=float(ps[i]),
-                        gains=_host_gains(gs[i], problem.gains) if joint else problem.gains,
+                        gains=_iterate_gains(gs[i], problem.gains) if joint else problem.gains,
                         joint=joint,
                     )
                 )
     return sorted(kept, key=lambda r: float(np.sum(r.trajectory.durations)))
 
 
-def _host_gains(log_gains, start):
+def _iterate_gains(log_gains, start):
     """An iterate's gains, shaped like `start`."""
     return gains_from_params(jnp.asarray(log_gains), start)
 

@@ -116,8 +116,8 @@ def _solve(problem: Problem, ends, planner_margin: float, last: bool, progress):
         ""
         if ends is None
         else (
-            f" between approach points {path_length(np.stack([start, ends[0]])):.2f} m and "
-            f"{path_length(np.stack([ends[1], goal])):.2f} m out from the start and goal"
+            f" between approach points {np.linalg.norm(ends[0] - start):.2f} m and "
+            f"{np.linalg.norm(goal - ends[1]):.2f} m out from the start and goal"
         )
     )
     progress(
@@ -133,7 +133,7 @@ def _solve(problem: Problem, ends, planner_margin: float, last: bool, progress):
         margin=planner_margin,
         plan_budget=planning.PlanBudget(time_budget_s=config.time_budget_s if last else None),
     )
-    return solution if ends is None else with_ends(solution, start, goal)
+    return solution if ends is None else endpoints.with_ends(solution, start, goal)
 
 
 def end_point_room(world: World, start, goal) -> float:
@@ -153,7 +153,3 @@ def plan_ends(world: World, start, goal, full: float, room: float, enabled: bool
         return endpoints.approach_ends(world, start, goal, full, room=room)
     except InfeasibleProblem:
         return None
-
-
-with_ends = endpoints.with_ends
-path_length = endpoints.path_length

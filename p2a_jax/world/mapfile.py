@@ -23,17 +23,8 @@ def _world(data: MapData) -> World:
 
 
 def parse_map(text: str, name: str = "<string>") -> World:
-    """Parse the course's map text into a World (maptext.parse_map_data).
-
-    Args:
-      text: the file's contents.
-      name: what to call the source in error messages (usually the file path).
-
-    Raises:
-      MapError: naming `name:line` and what to change, for a missing or duplicate boundary,
-        a wrong count of numbers, a non-numeric, NaN or infinite value, min >= max on an axis,
-        a colour outside 0-255, an unknown keyword or a file with no map in it.
-    """
+    """Parse the course's map text into a World: maptext.parse_map_data (its arguments, and the
+    MapError it raises naming `name:line` and what to change), float32 arrays."""
     return _world(parse_map_data(text, name))
 
 
