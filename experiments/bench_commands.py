@@ -48,8 +48,15 @@ def measure(name: str, argv: list[str], repeats: int, cwd: Path, record=None) ->
     row = {"command": name, "cold_s": cold, "warm_s": statistics.median(runs), "runs": runs}
     if record is not None:
         row["stages_s"] = record()
-        # refine_optimise is a part of refine (the refinement's optimisation alone).
-        parts = {k: v for k, v in row["stages_s"].items() if k != "refine_optimise"}
+        # refine_optimise is a part of refine (the refinement's optimisation alone); tune and
+        # refine run at the same time, tune_and_refine is the pair's wall time.
+        overlapping = {"refine_optimise", "tune", "refine"}
+        stages = row["stages_s"]
+        parts = {
+            k: v
+            for k, v in stages.items()
+            if "tune_and_refine" not in stages or k not in overlapping
+        }
         row["outside_stages_s"] = row["warm_s"] - sum(parts.values())
     print(
         f"{name:28s} warm {row['warm_s']:7.2f} s (first run {cold:.2f} s)"

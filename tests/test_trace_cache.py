@@ -101,3 +101,36 @@ def test_the_digest_covers_every_subpackage(tmp_path):
     module.write_text("X = 2\n")
     trace_cache.source_digest.cache_clear()
     assert trace_cache.source_digest(tmp_path) != before
+
+
+def test_persistent_jit_keeps_each_static_value_apart_and_defers_inside_a_trace(folder):
+    traced = []
+
+    def scaled(x, factor, power=2):
+        traced.append((factor, power))  # runs only while tracing
+        return factor * x**power
+
+    fast = trace_cache.persistent_jit(scaled, "scaled", static_argnames=("power",))
+    x = jnp.arange(3, dtype=jnp.float32)
+    np.testing.assert_allclose(fast(x, 2.0), 2.0 * x**2)
+    np.testing.assert_allclose(fast(x, 2.0, power=3), 2.0 * x**3)
+    np.testing.assert_allclose(fast(x, 2.0, 3), 2.0 * x**3)  # static given by position
+    assert len(list(folder.iterdir())) == 2  # one program per static value
+    # A new wrapper stands for a new process: both programs come from their files.
+    again = trace_cache.persistent_jit(scaled, "scaled", static_argnames=("power",))
+    count = len(traced)
+    np.testing.assert_allclose(again(x, 5.0, power=3), 5.0 * x**3)
+    assert len(traced) == count
+    # Inside another trace it is jax.jit's: grad and vmap see through it.
+    grad = jax.grad(lambda f: jnp.sum(fast(x, f, power=2)))(1.0)
+    assert float(grad) == pytest.approx(float(jnp.sum(x**2)))
+
+
+def test_fingerprint_sees_the_values_a_closure_holds():
+    a = {"gains": jnp.ones(3), "name": "report"}
+    same = {"gains": np.ones(3, np.float32), "name": "report"}
+    assert trace_cache.fingerprint(a, 1) == trace_cache.fingerprint(same, 1)
+    assert trace_cache.fingerprint(a, 1) != trace_cache.fingerprint(a, 2)
+    other = {"gains": jnp.asarray([1.0, 1.0, 1.5]), "name": "report"}
+    assert trace_cache.fingerprint(a) != trace_cache.fingerprint(other)
+    assert trace_cache.fingerprint(jax.random.key(0)) != trace_cache.fingerprint(jax.random.key(1))

@@ -22,7 +22,7 @@ from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.control import Gains
 from p2a_jax.mission.results import Candidate, SpeedTrial
 from p2a_jax.mission.stages import CandidatePool, FlightSetup, Flown, Planned, Problem
-from p2a_jax.runtime import resources
+from p2a_jax.runtime import resources, trace_cache
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.trajectory import spline
 from p2a_jax.world import broadphase
@@ -206,9 +206,11 @@ def hold_padded(traj: spline.Trajectory, cap: int) -> spline.Trajectory:
     )
 
 
-@jax.jit
-def _sample_references(stacked: spline.Trajectory, times) -> ro.Reference:
+def _references_at(stacked: spline.Trajectory, times) -> ro.Reference:
     return jax.vmap(lambda tr: ro.reference_from_spline(tr, times))(stacked)
+
+
+_sample_references = trace_cache.persistent_jit(_references_at, "sample_references")
 
 
 @functools.lru_cache(maxsize=16)

@@ -141,10 +141,12 @@ def with_twins(choice: Choice) -> Choice:
 
 def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
     """The kept flight's timing refined through the closed loop (closed_loop.refine, from its own
-    key), one clearance threshold at a time, boldest first: each threshold's certified curves are
+    key: every threshold's searches in one call), then flown one clearance threshold at a time,
+    boldest first: each threshold's certified curves are
     flown as the candidates were, each with its own gains (the kept flight's for a durations-only
-    search, its refined ones for a joint search: closed_loop.searches, which starts from the
-    gains the tune stage made for this spline when it made some), and re-flown under the same
+    search, its refined ones for a joint search: closed_loop.searches, which starts from
+    Choice.tuned's gains when the choice has some, else from the kept ones), and re-flown under
+    the same
     trials (choice.robust_choice, the robust choice's goal-hold shares reused); the fastest that
     passes them all and reaches the goal sooner is kept (a new pool with its flights added). The
     next threshold is tried only when none passes. Runs with optimal timing, MissionConfig.refine
@@ -175,11 +177,14 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         disturbance=config.robust.disturbance,
         joint_gains=None if choice.tuned is None else choice.gain_sets[choice.tuned],
     )
-    tried, optimise_s, offered, faster = set(), 0.0, 0, 0
+    # Every threshold's searches run in one vmapped call (one serial chain of Adam steps for the
+    # whole ladder); their picks are flown one threshold at a time, boldest first.
+    t1 = time.perf_counter()
+    every = closed_loop.refine(problem, rc)
+    optimise_s = time.perf_counter() - t1
+    tried, offered, faster = set(), 0, 0
     for clearance in rc.clearances:
-        t1 = time.perf_counter()
-        refined = closed_loop.refine(problem, dataclasses.replace(rc, clearances=(clearance,)))
-        optimise_s += time.perf_counter() - t1
+        refined = [r for r in every if r.clearance == clearance]
         # A threshold that never binds gives the iterates of one tried already.
         keys = [_identity(r) for r in refined]
         refined = [r for r, k in zip(refined, keys, strict=True) if k not in tried]

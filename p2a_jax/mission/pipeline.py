@@ -43,7 +43,7 @@ from p2a_jax.flight.control import Gains
 from p2a_jax.mission import candidates, choice, flights, improve, planner, retune, verify
 from p2a_jax.mission.config import MissionConfig
 from p2a_jax.mission.results import MissionResult
-from p2a_jax.mission.stages import no_steps, quiet
+from p2a_jax.mission.stages import concurrently, no_steps, quiet
 from p2a_jax.world.model import World, inflate
 
 __all__ = ["MissionConfig", "MissionResult", "fly"]
@@ -83,12 +83,18 @@ def fly(
     chosen = choice.choose(setup, flown, progress)
     stretched = improve.stretch(setup, chosen, progress)
     twinned = improve.with_twins(stretched)
-    tuned = retune.tune(setup, twinned, progress)
-    refined = improve.refine(setup, tuned, progress)
-    kept = retune.fly_tuned(setup, refined, progress)
+    (tuned, refined), both_s = concurrently(
+        [
+            lambda say: retune.tune(setup, twinned, say),
+            lambda say: improve.refine(setup, twinned, say),
+        ],
+        progress,
+    )
+    kept = retune.fly_tuned(setup, retune.with_tuned(refined, tuned), progress)
     final = verify.final_flight(setup, kept, progress)
     stages = (planned, timed, flown, chosen, stretched, twinned, tuned, refined, kept, final)
     wall_times = {k: s for stage in stages for k, s in stage.wall_times.items()}
+    wall_times["tune_and_refine"] = both_s  # they overlap: this is their wall time together
     return MissionResult(
         map=problem.map_name,
         start=problem.start,

@@ -5,8 +5,9 @@ before the flight, so the gains can be made for it.
                 hover after it) tuned by tuning.tune_on_reference from the kept gains, in the
                 map, under the re-flights' disturbance model and the candidate's feed-forward
                 lead; gains that fly the held-out conditions closer (PerFlightConfig's
-                acceptance) are kept on the Choice (Choice.tuned) for the joint refinement to
-                start from
+                acceptance) are kept on the Choice (Choice.tuned); the mission runs it beside
+                the refinement (both start from the same Choice) and hands them on with
+                `with_tuned`
     fly tuned   after the refinement, the kept candidate flown with those gains: they replace
                 the kept ones when it passes the same randomised re-flights and reaches the goal
                 no later (better tracking that costs flight time is not kept: the flight time
@@ -70,6 +71,15 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
         tuned=label,
         wall_times={"tune": seconds},
     )
+
+
+def with_tuned(choice: Choice, tuned: Choice) -> Choice:
+    """`choice` (the refinement's) carrying the gains the tune stage made (`tuned`, run from the
+    same Choice beside it): Choice.tuned and its gain set, for fly_tuned."""
+    if tuned.tuned is None:
+        return choice
+    sets = {**choice.gain_sets, tuned.tuned: tuned.gain_sets[tuned.tuned]}
+    return dataclasses.replace(choice, tuned=tuned.tuned, gain_sets=sets)
 
 
 def fly_tuned(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:

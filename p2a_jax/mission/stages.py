@@ -5,14 +5,20 @@ builds the mission's record.
 
     Problem --plan--> Planned --candidates--> Timed
     FlightSetup + Timed's pool --fly candidates--> Flown --robust choice--> Choice
-    Choice --stretch--> Choice --twins--> Choice --tune--> Choice --refine--> Choice
+    Choice --stretch--> Choice --twins--> Choice --(tune | refine)--> Choice
         --fly tuned--> Choice --final flight--> FinalFlight
+
+tune and refine both start from the twins' Choice and run at the same time (`concurrently`): each
+is a serial chain of small compiled steps that keeps one core busy, so on a machine with two or
+more cores the pair takes about as long as the longer one.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -34,6 +40,30 @@ def quiet(_: str) -> None:
 
 def no_steps(stage: str, done: int, total: int) -> None:
     """An on_step callback that says nothing."""
+
+
+def concurrently(stages, progress: Callable[[str], None]) -> tuple[list, float]:
+    """Run `stages` (each a function of a progress callback) in threads of their own (XLA runs
+    a compiled call without holding the GIL), each one's progress lines held back and passed on
+    in `stages`' order as soon as that stage and every one before it have ended, so they read as
+    if run one after the other.
+
+    Returns:
+      (results in `stages`' order, wall-clock seconds of the whole). The first exception raised
+      by a stage (in `stages`' order) is raised again once all have ended.
+    """
+    t0 = time.perf_counter()
+    lines = [[] for _ in stages]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(stages)) as pool:
+        futures = [
+            pool.submit(stage, held.append) for stage, held in zip(stages, lines, strict=True)
+        ]
+        for future, held in zip(futures, lines, strict=True):
+            concurrent.futures.wait([future])
+            for line in held:
+                progress(line)
+        results = [future.result() for future in futures]
+    return results, time.perf_counter() - t0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import inspect
 import os
 import pickle
 from pathlib import Path
 
 import jax
 import jaxlib
+import numpy as np
 from jax import export
 
 _folder: Path | None = None
@@ -55,6 +57,24 @@ def source_digest(root: Path = PACKAGE_ROOT) -> str:
         digest.update(str(path.relative_to(root)).encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()
+
+
+def fingerprint(*objs) -> str:
+    """A digest of the values in `objs` (pytrees: every array leaf's dtype, shape and bytes, every
+    other leaf's repr, and the tree structure): the `static` of a function whose closure holds
+    arrays (baseline gains, a box constraint), which its argument signature cannot see."""
+    leaves, tree = jax.tree_util.tree_flatten(objs)
+    digest = hashlib.sha256(str(tree).encode())
+    for x in leaves:
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+            a = np.asarray(x)
+            digest.update(f"{a.dtype}{a.shape}".encode())
+            digest.update(a.tobytes())
+        else:
+            digest.update(repr(x).encode())
+    return digest.hexdigest()[:20]
 
 
 def _signature(leaves) -> tuple:
@@ -92,6 +112,53 @@ def jit(fn, name: str, static=None, compiler_options: dict | None = None):
         if key not in compiled:
             compiled[key] = compile_for(fn, args, name, static, compiler_options)
         return compiled[key](*args)
+
+    return call
+
+
+def persistent_jit(
+    fn, name: str, *, static_argnums=(), static_argnames=(), compiler_options: dict | None = None
+):
+    """`jax.jit(fn, static_argnums=..., static_argnames=...)` for a module-level pure function
+    (nothing but its arguments and the package's source decides its program), traced once per
+    static values and argument signature across processes while `enable` has a folder.
+
+    A call from inside another trace (an argument is a tracer) is jax.jit's, so the function can
+    be used under jit, vmap and grad as before.
+    """
+    plain = jax.jit(
+        fn,
+        static_argnums=static_argnums,
+        static_argnames=static_argnames,
+        compiler_options=compiler_options,
+    )
+    signature = inspect.signature(fn)
+    params = list(signature.parameters)
+    static_names = {params[i] for i in static_argnums} | set(static_argnames)
+    programs: dict = {}
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        leaves = jax.tree_util.tree_leaves((args, kwargs))
+        if _folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return plain(*args, **kwargs)
+        # Keyed by parameter names, so a static argument given by position or by name finds
+        # the same program (its inputs: the other arguments in parameter order).
+        bound = signature.bind(*args, **kwargs).arguments
+        statics = tuple((n, v) for n, v in bound.items() if n in static_names)
+        dynamic = tuple(n for n in bound if n not in static_names)
+        key = (statics, dynamic)
+        if key not in programs:
+
+            def positional(*xs, form=(len(args), tuple(kwargs))):
+                values = {**dict(zip(dynamic, xs, strict=True)), **dict(statics)}
+                count, named = form
+                return fn(
+                    *(values[params[i]] for i in range(count)), **{k: values[k] for k in named}
+                )
+
+            programs[key] = jit(positional, name, static=key, compiler_options=compiler_options)
+        return programs[key](*(bound[n] for n in dynamic))
 
     return call
 

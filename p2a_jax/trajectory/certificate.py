@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory.piecewise import Trajectory, derivative_matrix, sample_segments
 from p2a_jax.world import broadphase, geometry
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
@@ -62,7 +63,9 @@ def with_refine_grid(world: World, margin: float, tolerance: float) -> World:
     return broadphase.with_grid(broadphase.attach(world, None), reach=reach)
 
 
-_chords_free_jit = jax.jit(_chords_free, static_argnames=("samples",))
+_chords_free_jit = trace_cache.persistent_jit(
+    _chords_free, "chords_free", static_argnames=("samples",)
+)
 _max_second_derivative_jit = jax.jit(lambda traj: jnp.max(_second_derivative_bound(traj)))
 
 

@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from p2a_jax.errors import InputError, PlanningFailed
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory import allocation, certificate, fitting, piecewise, spline
 from p2a_jax.world.model import World, pow2_bucket
 
@@ -212,8 +213,10 @@ class Timed:
     blend: float
 
 
-_optimise_batch = jax.jit(
-    jax.vmap(optimise_durations, in_axes=(0, 0, 0, None, 0, None)), static_argnums=(3, 5)
+_optimise_batch = trace_cache.persistent_jit(
+    jax.vmap(optimise_durations, in_axes=(0, 0, 0, None, 0, None)),
+    "optimise_durations",
+    static_argnums=(3, 5),
 )
 
 
@@ -227,7 +230,7 @@ def _onto(wp, mask, report, optimised, lam, envelope, method: str, samples: int)
     return d * envelope_factor(_fit(method)(wp, d, mask), envelope, samples)
 
 
-_onto_jit = jax.jit(_onto, static_argnames=("method", "samples"))
+_onto_jit = trace_cache.persistent_jit(_onto, "onto", static_argnames=("method", "samples"))
 
 
 def _stack_envelopes(envelopes) -> Envelope:

@@ -16,11 +16,11 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError, PlanningFailed
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory.allocation import (
     MIN_DURATION,
     allocate_times_proportional,
@@ -122,10 +122,14 @@ def _fit_for_refine(waypoints, mask, v_max, a_max, method: str, allocation: str)
     return FITTERS[method](waypoints, durations, mask)
 
 
-_fit_for_refine_jit = jax.jit(_fit_for_refine, static_argnames=("method", "allocation"))
+_fit_for_refine_jit = trace_cache.persistent_jit(
+    _fit_for_refine, "fit_for_refine", static_argnames=("method", "allocation")
+)
 
 
-_limits_factor_jit = jax.jit(limits_factor, static_argnames=("samples_per_segment",))
+_limits_factor_jit = trace_cache.persistent_jit(
+    limits_factor, "limits_factor", static_argnames=("samples_per_segment",)
+)
 
 
 def _clean_path(waypoints) -> np.ndarray:

@@ -26,6 +26,7 @@ from p2a_jax.flight import control, rollout
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
 from p2a_jax.numerics import safe_sqrt, sum_sq3
+from p2a_jax.runtime import trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig
 from p2a_jax.tuning.references import Scenario, ScenarioSet
 
@@ -304,7 +305,9 @@ def make_evaluator(config: FlightConfig, objective: ObjectiveConfig, steps: int)
 @functools.lru_cache(maxsize=8)
 def _jitted_evaluator(config: FlightConfig, objective: ObjectiveConfig, steps: int):
     fn = make_evaluator(config, objective, steps)
-    return jax.jit(fn, compiler_options=rollout.compiler_options())
+    # Built from these settings alone: trace_cache keeps its traced program across processes.
+    static = trace_cache.fingerprint(config, objective, steps)
+    return trace_cache.jit(fn, "evaluate", static, rollout.compiler_options())
 
 
 def evaluate_gains(

@@ -26,9 +26,10 @@ import optax
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
 from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
-from p2a_jax.runtime import resources
+from p2a_jax.runtime import resources, trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig
 from p2a_jax.tuning.flight import (
+    evaluate_gains,
     flat_flights,
     gains_from_params,
     make_batch_loss,
@@ -64,6 +65,8 @@ class Method(NamedTuple):
       initial_evaluations: evaluations made before the first step (L-BFGS: the start point).
       rescale: (state, factor) -> state with the step size multiplied by `factor`, or None when
         the method has no step size to change (rollback is then unavailable).
+      static: what `step` is built from besides its arguments (a trace_cache.fingerprint of its
+        settings and the arrays its closure holds), so its traced program can be kept on disk.
     """
 
     init: Callable[[jax.Array], Any]
@@ -72,6 +75,7 @@ class Method(NamedTuple):
     flights_per_evaluation: int
     initial_evaluations: int = 0
     rescale: Callable[[Any, float], Any] | None = None
+    static: str | None = None
 
 
 def adam(
@@ -112,8 +116,17 @@ def adam(
     def rescale(state, factor):
         return optax.tree_utils.tree_set(state, step_size=jnp.asarray(factor, jnp.float32))
 
+    static = trace_cache.fingerprint(
+        "adam", flight, objective, config, inner, like, baseline, upper, n
+    )
     return Method(
-        opt.init, step, train.scenarios, config.batch, 0, rescale if config.rollback else None
+        opt.init,
+        step,
+        train.scenarios,
+        config.batch,
+        0,
+        rescale if config.rollback else None,
+        static,
     )
 
 
@@ -154,7 +167,8 @@ def lbfgs(
         return project(optax.apply_updates(theta, updates), upper), state, info
 
     flights = int(jax.tree_util.tree_leaves(flat_conds)[0].shape[0])
-    return Method(opt.init, step, (flat_scen, flat_conds), flights, 1)
+    static = trace_cache.fingerprint("lbfgs", flight, objective, inner, like, baseline, upper)
+    return Method(opt.init, step, (flat_scen, flat_conds), flights, 1, static=static)
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -352,8 +366,8 @@ def _validation_score(
     evaluate = make_evaluator(flight, objective, validation.num_samples)
     base_rmse = None
     if config.select == "ratio":
-        fly = jax.jit(evaluate, compiler_options=rollout.compiler_options())
-        base_rmse = jnp.mean(fly(baseline, validation.scenarios, val_conds, inner).pos_rmse, 1)
+        stats = evaluate_gains(baseline, validation, val_conds, flight, objective, inner)
+        base_rmse = jnp.mean(jnp.asarray(stats.pos_rmse), 1)
 
     def val_score_fn(theta, scenarios, conds):
         gains = gains_from_params(theta, init_gains)
@@ -362,6 +376,9 @@ def _validation_score(
             return jnp.mean(stats.pos_rmse)
         return selection_score(stats, base_rmse)
 
+    val_score_fn.static = trace_cache.fingerprint(
+        "validation", flight, objective, validation.num_samples, init_gains, base_rmse, inner
+    )
     return val_score_fn
 
 
@@ -369,22 +386,27 @@ def _compile(method: Method, val_score_fn, theta, state, key, validation, val_co
     """(step, score): `method.step` compiled ahead of time for the shapes of theta (6, 3),
     `state`, one step's `key` and `method.data`, and the validation score of theta (-> float) on
     the validation flights (`validation` under `val_conds`), compiled the same way."""
-    options = rollout.compiler_options()
-    step_c = (
-        jax.jit(method.step, compiler_options=options)
-        .lower(theta, state, key, method.data)
-        .compile()
+    # Kept on disk by trace_cache (when enabled) under what each is built from, so a new process
+    # runs them without tracing them again.
+    step_c = _compiled(
+        method.step, (theta, state, key, method.data), "optimise_step", method.static
     )
-    val_c = (
-        jax.jit(val_score_fn, compiler_options=options)
-        .lower(theta, validation.scenarios, val_conds)
-        .compile()
-    )
+    val_args = (theta, validation.scenarios, val_conds)
+    val_c = _compiled(val_score_fn, val_args, "validation", val_score_fn.static)
 
     def score(th) -> float:
         return float(val_c(th, validation.scenarios, val_conds))
 
     return step_c, score
+
+
+def _compiled(fn, args, name: str, static: str | None):
+    """fn compiled for `args` with the flights' compiler options: through trace_cache when
+    `static` says what fn is built from, else traced here."""
+    options = rollout.compiler_options()
+    if static is None:
+        return jax.jit(fn, compiler_options=options).lower(*args).compile()
+    return trace_cache.compile_for(fn, args, name, static, options)
 
 
 class _Best(NamedTuple):
