@@ -25,10 +25,9 @@ from test_geometry import (  # the exact references and their strategies
 )
 
 from p2a_jax import mission
-from p2a_jax.cli import main
 from p2a_jax.trajectory import spline
 from p2a_jax.world import broadphase, geometry
-from p2a_jax.world.mapfile import dump_map, load_map, parse_map
+from p2a_jax.world.mapfile import load_map, parse_map
 from p2a_jax.world.maptext import _parse_checked as parse_checked
 from p2a_jax.world.maptext import parse_map_data
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, inflate, make_world, pad_blocks
@@ -228,16 +227,16 @@ def test_inflate_reuses_a_grid_that_reaches_and_stays_exact(thousand):
     assert broadphase.attach(plain, None).grid is None and inflate(cspace).grid is None
 
 
-def test_check_map_prints_what_brute_force_printed(capsys, tmp_path, monkeypatch):
+def test_the_free_volume_estimate_is_the_same_through_a_grid(monkeypatch):
     rng = np.random.default_rng(7)
-    path = tmp_path / "boxes.txt"
-    path.write_text(dump_map(make_world([0, 0, 0, 40, 40, 10], grid_blocks(rng, 2000, 40, 12))))
-    assert main(["check-map", str(path)]) == 0
-    with_grid = capsys.readouterr().out
-    monkeypatch.setattr(broadphase, "MIN_BLOCKS", 10**9)  # no grid anywhere: brute force
-    assert main(["check-map", str(path)]) == 0
-    assert capsys.readouterr().out == with_grid
-    assert "blocks     2000" in with_grid
+    world = make_world([0, 0, 0, 40, 40, 10], grid_blocks(rng, 2000, 40, 12))
+    grown = np.asarray(ROBOT_HALF_EXTENTS) + 0.15
+    cspace = broadphase.inflate(broadphase.with_grid(world, reach=grown), margin=0.15)
+    assert cspace.grid is not None
+    key = jax.random.key(0)
+    with_grid = float(geometry.free_volume_fraction(cspace, key, 1 << 14))
+    plain = float(geometry.free_volume_fraction(inflate(world, margin=0.15), key, 1 << 14))
+    assert with_grid == plain
 
 
 def test_fast_parser_equals_the_line_by_line_one():

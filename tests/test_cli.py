@@ -256,10 +256,14 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
 # ----------------------------------------------------------------------------- the fast start
 
 
-@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["maps"], []])
+@pytest.mark.parametrize(
+    "argv",
+    [["--version"], ["--help"], ["maps"], [], ["check-map", "map1"], ["check-map", "nothere"]],
+)
 def test_the_light_answers_import_no_numeric_code(argv):
-    """--version, --help, `maps` and a missing command are answered before JAX, numpy's heavy
-    users or matplotlib load (a fresh interpreter; what it imported is the check)."""
+    """--version, --help, `maps`, `check-map` (a map or an error) and a missing command are
+    answered before JAX, numpy's heavy users or matplotlib load (a fresh interpreter; what it
+    imported is the check)."""
     code = (
         "import sys\n"
         "from p2a_jax.cli import main\n"

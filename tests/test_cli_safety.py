@@ -273,8 +273,9 @@ def test_a_bad_cache_location_warns_and_runs(capsys, tmp_path, monkeypatch, read
         (tmp_path / "home").mkdir()
         monkeypatch.setenv("HOME", str(read_only(tmp_path / "home")))
     before = snapshot(tmp_path)
-    code, out, err = run(capsys, "check-map", WINDOW)
-    assert code == 0 and "blocks     5" in out
+    # make-forest: the cheapest command that loads the numeric code (check-map answers without)
+    code, out, err = run(capsys, "make-forest", "--trees", "3")
+    assert code == 0 and out.count("\nblock ") >= 3
     assert len(err.splitlines()) == 1 and "compilation cache off" in err
     assert snapshot(tmp_path) == before
 

@@ -28,7 +28,8 @@ def build_parser() -> Parser:
     for command in (fly, plan, track, tune, sweep, maps):
         command.add(sub)
     for name, command_parser in sub.choices.items():
-        if name != "maps":  # a listing only: nothing to keep quiet
+        # maps is a listing only; check-map's parser (cli/light.py's) has its own --quiet.
+        if name not in ("maps", "check-map"):
             add_quiet_option(command_parser)
     return parser
 

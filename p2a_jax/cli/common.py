@@ -5,7 +5,6 @@ runs a command (or an experiment) under the rules for user errors and signals.""
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import platform
 import subprocess
@@ -19,7 +18,17 @@ import numpy as np
 
 import p2a_jax
 from p2a_jax.cli.guard import Terminated, guarded  # noqa: F401 (re-exported)
-from p2a_jax.cli.parser import EXIT_USAGE, HelpFormatter, Parser  # noqa: F401 (re-exported)
+from p2a_jax.cli.parser import (  # noqa: F401 (re-exported)
+    EXIT_USAGE,
+    HelpFormatter,
+    Parser,
+    add_quiet_option,
+    finite_float,
+    float_in,
+    non_negative,
+    positive,
+    resolve_map,
+)
 from p2a_jax.errors import InputError
 from p2a_jax.output import io
 from p2a_jax.runtime import trace_cache
@@ -157,31 +166,6 @@ def int_at_least(low: int, high: int | None = None):
     return parse
 
 
-def float_in(low: float | None = None, high: float | None = None, open_low: bool = False):
-    """A finite float with low <= x (low < x when open_low) and x <= high."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text} must be a finite number")
-        if low is not None and (value <= low if open_low else value < low):
-            raise argparse.ArgumentTypeError(f"{text} must be {'>' if open_low else '>='} {low:g}")
-        if high is not None and value > high:
-            raise argparse.ArgumentTypeError(f"{text} must be <= {high:g}")
-        return value
-
-    parse.__name__ = "number"
-    return parse
-
-
-finite_float = float_in()
-non_negative = float_in(0.0)
-positive = float_in(0.0, open_low=True)
-
-
 def point(values) -> tuple[float, float, float]:
     return tuple(float(v) for v in values)
 
@@ -191,17 +175,6 @@ def fmt_point(p) -> str:
 
 
 # ----------------------------------------------------------------------------- inputs
-
-
-def resolve_map(text: str | None) -> Path:
-    """A map named on the command line: a file, or the name of a built-in map (`p2a maps`);
-    None is the default map."""
-    if text is None:
-        return builtin.map_path(builtin.DEFAULT_MAP)
-    path = Path(text)
-    if not path.exists() and builtin.map_path(text) is not None:
-        return builtin.map_path(text)
-    return path
 
 
 def resolve_reference(text: str) -> Path:
@@ -369,15 +342,6 @@ class StepProgress:
         self._stop_ticking()
         if self.bar:
             self.bar.close()
-
-
-def add_quiet_option(p) -> None:
-    p.add_argument(
-        "-q",
-        "--quiet",
-        action="store_true",
-        help="print nothing but errors and warnings (results are still written)",
-    )
 
 
 def start_and_goal(args, map_path: Path):

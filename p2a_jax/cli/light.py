@@ -1,13 +1,18 @@
 """The answers `p2a` gives before any numeric code loads (cli/start.py): the top-level parser
-(--help, --version) and `p2a maps`, importing neither JAX nor the package's numeric core."""
+(--help, --version), `p2a maps` and `p2a check-map`, importing neither JAX nor the package's
+numeric core (maps parse with world.maptext, free volumes come from world.volume)."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from p2a_jax import __version__
-from p2a_jax.cli.parser import COMMANDS, Parser
+from p2a_jax.cli.parser import COMMANDS, Parser, add_quiet_option, non_negative, resolve_map
 from p2a_jax.world import builtin
-from p2a_jax.world.maptext import parse_map_data
+from p2a_jax.world.constants import PLANNING_MARGIN, ROBOT_HALF_EXTENTS
+from p2a_jax.world.maptext import parse_map_data, read_map_text
 from p2a_jax.world.problems import parse_problems
+from p2a_jax.world.volume import free_fraction
 
 #: The `p2a` parser's description.
 DESCRIPTION = (
@@ -24,14 +29,66 @@ def top_parser() -> Parser:
     parser.add_argument("--version", action="version", version=f"p2a {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name, text in COMMANDS.items():
-        sub.add_parser(name, help=text)
+        if name == "check-map":
+            add_check_map(sub)
+        else:
+            sub.add_parser(name, help=text).set_defaults(func=list_maps)
     return parser
 
 
 def answers(argv: list[str]) -> bool:
-    """Whether the light path answers `argv` on its own (no command, a top-level flag, or
-    `p2a maps` without options)."""
-    return not argv or argv[0] in TOP_FLAGS or argv == ["maps"]
+    """Whether the light path answers `argv` on its own (no command, a top-level flag, `p2a maps`
+    without options, or `p2a check-map`)."""
+    return not argv or argv[0] in TOP_FLAGS or argv == ["maps"] or argv[0] == "check-map"
+
+
+def add_check_map(sub) -> None:
+    """`p2a check-map`'s parser (the full parser registers this one too)."""
+    p = sub.add_parser("check-map", help=COMMANDS["check-map"])
+    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
+    p.add_argument(
+        "--margin",
+        type=non_negative,
+        default=PLANNING_MARGIN,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )
+    add_quiet_option(p)
+    p.set_defaults(func=check_map)
+
+
+def check_map(args) -> int:
+    """`p2a check-map`: the map's boundary, size, block count and free volume (point robot and
+    the robot cuboid's configuration space at --margin), or its first error (MapError)."""
+    path = resolve_map(args.map)
+    data = parse_map_data(read_map_text(path), str(path))
+    lo, hi = data.boundary[:3], data.boundary[3:]
+    size = hi - lo
+    grow = np.asarray(ROBOT_HALF_EXTENTS) + args.margin
+    raw_free = free_fraction(data.boundary, data.blocks)
+    spans = "  ".join(f"{a} [{lo[k]:g}, {hi[k]:g}]" for k, a in enumerate("xyz"))
+    lines = [
+        f"map        {args.map}",
+        f"boundary   {spans} m",
+        f"size       {size[0]:g} x {size[1]:g} x {size[2]:g} m = {np.prod(size):g} m^3",
+        f"blocks     {len(data.blocks)}",
+        f"free       {100 * raw_free:.1f}% of the boundary box (point robot)",
+    ]
+    room = size - 2 * grow
+    if np.any(room <= 0):
+        axis = "xyz"[int(np.argmin(room))]
+        lines.append(
+            f"c-space    no room for the 0.3 x 0.3 x 0.5 m robot in {axis} at margin "
+            f"{args.margin:g} m"
+        )
+    else:
+        free = free_fraction(data.boundary, data.blocks, grow)
+        lines.append(
+            f"c-space    {100 * free:.1f}% free for the 0.3 x 0.3 x 0.5 m robot"
+            f" (margin {args.margin:g} m, Monte Carlo +-0.1%)"
+        )
+    if not args.quiet:
+        print("\n".join(lines), flush=True)
+    return 0
 
 
 def list_maps(args=None) -> int:

@@ -4,6 +4,10 @@
 from __future__ import annotations
 
 import argparse
+import math
+from pathlib import Path
+
+from p2a_jax.world import builtin
 
 #: The exit status of a usage mistake or an error the user caused.
 EXIT_USAGE = 2
@@ -48,3 +52,48 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def float_in(low: float | None = None, high: float | None = None, open_low: bool = False):
+    """A finite float with low <= x (low < x when open_low) and x <= high."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text} must be a finite number")
+        if low is not None and (value <= low if open_low else value < low):
+            raise argparse.ArgumentTypeError(f"{text} must be {'>' if open_low else '>='} {low:g}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{text} must be <= {high:g}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+finite_float = float_in()
+non_negative = float_in(0.0)
+positive = float_in(0.0, open_low=True)
+
+
+def resolve_map(text: str | None) -> Path:
+    """A map named on the command line: a file, or the name of a built-in map (`p2a maps`);
+    None is the default map."""
+    if text is None:
+        return builtin.map_path(builtin.DEFAULT_MAP)
+    path = Path(text)
+    if not path.exists() and builtin.map_path(text) is not None:
+        return builtin.map_path(text)
+    return path
+
+
+def add_quiet_option(p) -> None:
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="print nothing but errors and warnings (results are still written)",
+    )

@@ -9,6 +9,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import robust
 from p2a_jax.mission.closed_loop import RefineConfig
 from p2a_jax.tuning.per_flight import PerFlightConfig
+from p2a_jax.world.constants import PLANNING_MARGIN
 
 #: --trajectory's names -> spline.FITTERS' methods.
 TRAJECTORIES = {"cubic": "cubic", "min-snap": "min_snap", "min_snap": "min_snap"}
@@ -98,7 +99,7 @@ class MissionConfig:
     planners: int = 8
     iterations: int = 2000
     time_budget_s: float | None = 60.0
-    margin: float = 0.15
+    margin: float = PLANNING_MARGIN
     path_clearance: float = 0.03
     approaches: bool = True
     widen: bool = True

@@ -94,7 +94,8 @@ def fly(
     final = verify.final_flight(setup, kept, progress)
     stages = (planned, timed, flown, chosen, stretched, twinned, tuned, refined, kept, final)
     wall_times = {k: s for stage in stages for k, s in stage.wall_times.items()}
-    wall_times["tune_and_refine"] = both_s  # they overlap: this is their wall time together
+    if tuned.wall_times and refined.wall_times:  # both ran, at once: their wall time together
+        wall_times["tune_and_refine"] = both_s
     return MissionResult(
         map=problem.map_name,
         start=problem.start,

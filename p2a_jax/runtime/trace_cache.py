@@ -149,10 +149,10 @@ def persistent_jit(
         dynamic = tuple(n for n in bound if n not in static_names)
         key = (statics, dynamic)
         if key not in programs:
+            count, named = len(args), tuple(kwargs)  # this call's form, for tracing it
 
-            def positional(*xs, form=(len(args), tuple(kwargs))):
+            def positional(*xs):
                 values = {**dict(zip(dynamic, xs, strict=True)), **dict(statics)}
-                count, named = form
                 return fn(
                     *(values[params[i]] for i in range(count)), **{k: values[k] for k in named}
                 )

@@ -7,3 +7,6 @@ ROBOT_HALF_EXTENTS = (0.15, 0.15, 0.25)
 DEFAULT_COLOR = (128.0, 128.0, 128.0)
 #: m, the largest coordinate a map may hold: float32 still resolves 1 cm out there.
 MAX_COORDINATE = 1e5
+#: m, the clearance p2a plans and checks by default beyond the robot cuboid (MissionConfig.margin,
+#: every command's --margin).
+PLANNING_MARGIN = 0.15

@@ -13,8 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from p2a_jax.errors import MapError
-from p2a_jax.world.maptext import MapData, parse_map_data
+from p2a_jax.world.maptext import MapData, parse_map_data, read_map_text
 from p2a_jax.world.model import World, make_world
 
 
@@ -34,22 +33,7 @@ def load_map(path: str | Path) -> World:
     Raises:
       MapError: if the file cannot be read, is not UTF-8 text, or does not parse.
     """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise MapError(str(path), None, "no such file; check the path") from None
-    except IsADirectoryError:
-        raise MapError(str(path), None, "is a directory; give a map file") from None
-    except OSError as e:
-        raise MapError(str(path), None, f"cannot read ({e.strerror})") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        line = data[: e.start].count(b"\n") + 1
-        raise MapError(
-            str(path), line, "bytes that are not UTF-8 text; a map is a text file"
-        ) from None
+    text = read_map_text(path)
     return parse_map(text, str(path))
 
 

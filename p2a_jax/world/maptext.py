@@ -10,6 +10,7 @@ loads. `mapfile` reads map files and makes Worlds of the arrays.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -196,3 +197,28 @@ def _parse_checked(text: str, name: str) -> MapData:
         np.asarray(blocks, np.float64).reshape(-1, 6),
         np.asarray(colors, np.float64).reshape(-1, 3),
     )
+
+
+def read_map_text(path) -> str:
+    """A map file's text.
+
+    Raises:
+      MapError: if the file cannot be read or is not UTF-8 text.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MapError(str(path), None, "no such file; check the path") from None
+    except IsADirectoryError:
+        raise MapError(str(path), None, "is a directory; give a map file") from None
+    except OSError as e:
+        raise MapError(str(path), None, f"cannot read ({e.strerror})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise MapError(
+            str(path), line, "bytes that are not UTF-8 text; a map is a text file"
+        ) from None
+    return text
