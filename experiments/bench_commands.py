@@ -50,12 +50,12 @@ def measure(name: str, argv: list[str], repeats: int, cwd: Path, record=None) ->
         row["stages_s"] = record()
         # refine_optimise is a part of refine (the refinement's optimisation alone); tune and
         # refine run at the same time, tune_and_refine is the pair's wall time.
-        overlapping = {"refine_optimise", "tune", "refine"}
         stages = row["stages_s"]
+        together = "tune_and_refine" in stages
         parts = {
             k: v
             for k, v in stages.items()
-            if "tune_and_refine" not in stages or k not in overlapping
+            if k != "refine_optimise" and not (together and k in ("tune", "refine"))
         }
         row["outside_stages_s"] = row["warm_s"] - sum(parts.values())
     print(

@@ -7,7 +7,7 @@
 A subpackage may import its own modules and any layer below it, never one above or beside it.
 The core (everything but output/ and cli/) imports no I/O, plotting or progress-bar module,
 prints nothing, opens no file and imports nothing inside a function; files are read and written
-by output/ (and world.mapfile.load_map reads the map it parses, runtime.trace_cache keeps its
+by output/ (and world.maptext.read_map_text reads a map file, runtime.trace_cache keeps its
 compiled programs on disk).
 
 The checkers read each module's syntax tree; further tests inject each kind of violation into a
@@ -73,7 +73,7 @@ FILE_MODULES = ("shutil", "tempfile")
 #: The functions (None: all) of a core module that may touch files: the map reader, the compile
 #: cache that keeps its programs on disk, and the memory probe that reads /proc and the cgroup.
 FILE_ALLOWED = {
-    "world.mapfile": {"load_map"},
+    "world.maptext": {"read_map_text"},
     "runtime.trace_cache": None,
     "runtime.resources": {"available_bytes"},
 }
@@ -289,11 +289,12 @@ def test_allowances_name_their_functions():
     assert side_effects(devices + "\n\ndef later():\n    import jax\n", "runtime.devices")
 
 
-def test_only_load_map_reads_files_in_the_map_reader():
-    source = MODULES["p2a_jax.world.mapfile"].read_text()
-    assert "read_bytes" in source and side_effects(source, "world.mapfile") == []
-    moved = source.replace("def load_map(", "def read_any(")
-    assert any("read_bytes" in v for v in side_effects(moved, "world.mapfile"))
+def test_only_read_map_text_reads_files_in_the_map_parser():
+    source = MODULES["p2a_jax.world.maptext"].read_text()
+    assert "read_bytes" in source and side_effects(source, "world.maptext") == []
+    moved = source.replace("def read_map_text(", "def read_any(")
+    assert any("read_bytes" in v for v in side_effects(moved, "world.maptext"))
+    assert side_effects(MODULES["p2a_jax.world.mapfile"].read_text(), "world.mapfile") == []
 
 
 UPWARD = {

@@ -64,7 +64,7 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
         progress(f"           none better on the held-out conditions ({rmse}; {seconds:.1f} s)")
         return dataclasses.replace(choice, wall_times={"tune": seconds})
     label = f"{trial.gains}, tuned"
-    progress(f"           tuned gains kept for the refinement ({rmse}; {seconds:.1f} s)")
+    progress(f"           tuned gains kept, to fly after the refinement ({rmse}; {seconds:.1f} s)")
     return dataclasses.replace(
         choice,
         gain_sets={**choice.gain_sets, label: result.gains},
