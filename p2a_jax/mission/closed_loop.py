@@ -71,7 +71,7 @@ class RefineConfig:
 
     Attributes:
       enabled: refine the mission's kept flight (`p2a fly --no-refine` turns it off: it
-        costs about 5 s on the forest's 10 s flight on a 2-core CPU, docs/timing.md).
+        is the longest stage of a warm `p2a fly` on the default forest: docs/results.md).
       steps: Adam steps.
       learning_rate: Adam's step in log-duration units.
       conditions: C, flights per objective evaluation (the first nominal).

@@ -17,7 +17,6 @@ import time
 from collections.abc import Callable, Mapping
 
 import jax
-import numpy as np
 
 from p2a_jax.mission import closed_loop
 from p2a_jax.mission.choice import robust_choice
@@ -141,16 +140,16 @@ def with_twins(choice: Choice) -> Choice:
 
 def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
     """The kept flight's timing refined through the closed loop (closed_loop.refine, from its own
-    key: every threshold's searches in one call), then flown one clearance threshold at a time,
-    boldest first: each threshold's certified curves are
-    flown as the candidates were, each with its own gains (the kept flight's for a durations-only
-    search, its refined ones for a joint search: closed_loop.searches, which starts from
-    Choice.tuned's gains when the choice has some, else from the kept ones), and re-flown under
-    the same
-    trials (choice.robust_choice, the robust choice's goal-hold shares reused); the fastest that
-    passes them all and reaches the goal sooner is kept (a new pool with its flights added). The
-    next threshold is tried only when none passes. Runs with optimal timing, MissionConfig.refine
-    enabled and a kept flight that passed every re-flight."""
+    key: every threshold's searches in one call, iterates that repeat across them offered once),
+    then flown one clearance threshold at a time, boldest first: each threshold's certified
+    curves are flown as the candidates were, each with its own gains (the kept flight's for a
+    durations-only search, its refined ones for a joint search: closed_loop.searches, which
+    starts from Choice.tuned's gains when the choice has some, else from the kept ones), and
+    re-flown under the same trials (choice.robust_choice, the robust choice's goal-hold shares
+    reused); the fastest that passes them all and reaches the goal sooner is kept (a new pool
+    with its flights added). The next threshold is tried only when none passes. Runs with
+    optimal timing, MissionConfig.refine enabled and a kept flight that passed every
+    re-flight."""
     config = setup.config
     if not (config.timing == "optimal" and config.refine.enabled and choice.robust):
         return dataclasses.replace(choice, wall_times={})
@@ -161,7 +160,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     what = "timing and gains" if rc.gains else "timing"
     progress(
         f"refine     the kept {trial.goal_time_s:.2f} s {what} refined through the closed loop: "
-        f"clearance {ladder} m in turn x {rc.conditions} flights x {rc.steps} steps ..."
+        f"clearance {ladder} m x {rc.conditions} flights x {rc.steps} steps ..."
     )
     problem = closed_loop.RefineProblem(
         trajectory=base.trajectory,
@@ -182,17 +181,13 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     t1 = time.perf_counter()
     every = closed_loop.refine(problem, rc)
     optimise_s = time.perf_counter() - t1
-    tried, offered, faster = set(), 0, 0
+    offered, faster = 0, 0
     for clearance in rc.clearances:
         refined = [r for r in every if r.clearance == clearance]
-        # A threshold that never binds gives the iterates of one tried already.
-        keys = [_identity(r) for r in refined]
-        refined = [r for r, k in zip(refined, keys, strict=True) if k not in tried]
-        tried.update(keys)
-        if not refined:
+        if not refined:  # none faster and certified, or all repeats of a bolder threshold's
             continue
         offered += len(refined)
-        accepted = _fly_refined(setup, choice, refined, len(tried))
+        accepted = _fly_refined(setup, choice, refined, offered)
         faster += accepted.sooner
         if accepted.best is None:
             continue
@@ -212,12 +207,6 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
             f"every trial; kept {trial.goal_time_s:.2f} s"
         )
     return dataclasses.replace(choice, wall_times=seconds)
-
-
-def _identity(r: closed_loop.Refined) -> bytes:
-    """What tells refined flights apart: the durations, and a joint search's gains."""
-    gains = np.asarray(r.gains.stack()).tobytes() if r.joint else b""
-    return np.asarray(r.trajectory.durations).tobytes() + gains
 
 
 def _fly_refined(setup: FlightSetup, choice: Choice, refined, count: int) -> Accepted:

@@ -17,10 +17,10 @@ stages.py).
                        first safe in all (choice.py)
     stretch            the fastest that failed a re-flight flown slower up to the kept one's time
                        (improve.py)
-    tune               gains tuned on the kept one's own spline (retune.py, tuning.per_flight)
-    refine             its durations refined through the closed loop, alone with its gains and
-                       jointly with the tuned gains (closed_loop.py); kept when it passes the
-                       same re-flights (improve.py)
+    tune | refine      at the same time (stages.concurrently): gains tuned on the kept one's own
+                       spline (retune.py, tuning.per_flight), and its durations refined through
+                       the closed loop, alone with its gains and jointly with them
+                       (closed_loop.py), kept when it passes the same re-flights (improve.py)
     fly tuned          the kept one flown with the tuned gains, kept when it passes the same
                        re-flights no later (retune.py)
     final flight       fly it (full log) -> verify the flown robot cuboid with the exact segment

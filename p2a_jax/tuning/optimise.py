@@ -307,14 +307,14 @@ def optimise(
         train, key, flight, objective, config, inner, init_gains, baseline, upper, conditions
     )
     val_conds = validation_draws(key, flight, config, validation)
-    val_score_fn = _validation_score(
+    val_score = _validation_score(
         validation, val_conds, flight, objective, config, inner, init_gains, baseline
     )
     theta = project(params_from_gains(init_gains, config.zero_gain), upper)
     state = method.init(theta)
     keys = jax.random.split(training_key(key), config.steps)
     t0 = time.perf_counter()
-    step_c, score = _compile(method, val_score_fn, theta, state, keys[0], validation, val_conds)
+    step_c, score = _compile(method, val_score, theta, state, keys[0], validation, val_conds)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     theta, best, trace = _search(
@@ -358,11 +358,12 @@ def _make_method(
 
 def _validation_score(
     validation, val_conds, flight, objective, config, inner, init_gains, baseline
-) -> Callable[[jax.Array, Any, Conditions], jax.Array]:
-    """The pure validation score (theta (6, 3), scenarios (N, ...), conditions (N, C)) -> (): the
-    mean position RMSE (m) of the gains theta parametrises (like `init_gains`), or for
-    config.select "ratio" the `selection_score` against `baseline`'s RMSE on `validation` under
-    `val_conds` (flown here, once)."""
+) -> tuple[Callable[[jax.Array, Any, Conditions], jax.Array], str]:
+    """(score, static): the pure validation score (theta (6, 3), scenarios (N, ...), conditions
+    (N, C)) -> (), the mean position RMSE (m) of the gains theta parametrises (like
+    `init_gains`), or for config.select "ratio" the `selection_score` against `baseline`'s RMSE
+    on `validation` under `val_conds` (flown here, once); and the trace_cache.fingerprint of what
+    the score is built from (its settings, `init_gains`, that baseline RMSE)."""
     evaluate = make_evaluator(flight, objective, validation.num_samples)
     base_rmse = None
     if config.select == "ratio":
@@ -376,23 +377,25 @@ def _validation_score(
             return jnp.mean(stats.pos_rmse)
         return selection_score(stats, base_rmse)
 
-    val_score_fn.static = trace_cache.fingerprint(
+    static = trace_cache.fingerprint(
         "validation", flight, objective, validation.num_samples, init_gains, base_rmse, inner
     )
-    return val_score_fn
+    return val_score_fn, static
 
 
-def _compile(method: Method, val_score_fn, theta, state, key, validation, val_conds):
+def _compile(method: Method, val_score, theta, state, key, validation, val_conds):
     """(step, score): `method.step` compiled ahead of time for the shapes of theta (6, 3),
     `state`, one step's `key` and `method.data`, and the validation score of theta (-> float) on
-    the validation flights (`validation` under `val_conds`), compiled the same way."""
+    the validation flights (`validation` under `val_conds`; `val_score`: `_validation_score`'s
+    pair), compiled the same way."""
     # Kept on disk by trace_cache (when enabled) under what each is built from, so a new process
     # runs them without tracing them again.
     step_c = _compiled(
         method.step, (theta, state, key, method.data), "optimise_step", method.static
     )
     val_args = (theta, validation.scenarios, val_conds)
-    val_c = _compiled(val_score_fn, val_args, "validation", val_score_fn.static)
+    val_fn, val_static = val_score
+    val_c = _compiled(val_fn, val_args, "validation", val_static)
 
     def score(th) -> float:
         return float(val_c(th, validation.scenarios, val_conds))
