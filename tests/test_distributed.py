@@ -26,7 +26,7 @@ from p2a_jax.parallel import distributed
 
 TIMEOUT = 300
 #: map4 at a 0.05 m margin: 3 of seeds 0 ... 7 solve within 250 iterations (both outcomes appear).
-SEEDS = ["map4", "--iterations", "250", "--margin", "0.05"]
+SEEDS = ["map4", "--iterations", "80", "--margin", "0.05"]
 
 
 def _p2a(*argv, cwd=None):
@@ -109,7 +109,7 @@ def test_two_processes_give_the_rows_of_one(tmp_path):
     summary = io.read_json(tmp_path / "two" / "summary.json")
     assert summary["processes"] == 2 and summary["seeds"] == 7
     assert summary["solved"] == sum(r["solved"] == "1" for r in b)
-    assert summary["planner_iterations_per_s"] > 0 and summary["config"]["iterations"] == 250
+    assert summary["planner_iterations_per_s"] > 0 and summary["config"]["iterations"] == 80
 
 
 def test_gain_sweep_rows_are_the_flights_they_name(tmp_path, course_helix_csv):

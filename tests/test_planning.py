@@ -125,9 +125,9 @@ def test_solution_reports_every_planners_raw_and_shortened_cost(solution):
 
 
 def test_iterations_scale_with_the_free_volume():
-    """One iteration per eta^3 of free space, rounded up to a bucket; a small map keeps the
-    configured count; scale_to_map=False keeps it anywhere."""
-    config = R.RRTStarConfig(iterations=500, eta=1.5)
+    """Edges of at most eta (connect=False): one iteration per eta^3 of free space, rounded up to a
+    bucket; a small map keeps the configured count; scale_to_map=False keeps it anywhere."""
+    config = R.RRTStarConfig(iterations=500, eta=1.5, connect=False)
     big = make_world([0, 0, 0, 60, 60, 8], [])
     cspace = inflate(big)  # 59.7 x 59.7 x 7.5 m, all free
     wanted = 59.7 * 59.7 * 7.5 / 1.5**3
@@ -141,6 +141,21 @@ def test_iterations_scale_with_the_free_volume():
     assert planning.scaled_iterations(config, cspace, off) == 500
     capped = planning.PlanBudget(max_iterations=4096)
     assert planning.scaled_iterations(config, cspace, capped) == 4096
+
+
+def test_connecting_planners_scale_with_the_blocks_up_to_the_volume():
+    """With connect: nodes_per_block x the real block count, capped by the volume's count."""
+    config = R.RRTStarConfig(iterations=500, eta=1.5)
+    cspace = inflate(make_world([0, 0, 0, 60, 60, 8], []))
+    volume = 59.7 * 59.7 * 7.5 / 1.5**3
+    budget = planning.PlanBudget()
+    assert planning.scaled_iterations(config, cspace, budget, blocks=0) == 500
+    assert planning.scaled_iterations(config, cspace, budget, blocks=50) == 500  # 400 wanted
+    n = planning.scaled_iterations(config, cspace, budget, blocks=300)  # 2400 wanted
+    assert n == planning.broadphase.bucket(2400) and 2400 <= n < volume
+    assert (
+        volume <= planning.scaled_iterations(config, cspace, budget, blocks=10_000) <= 1.34 * volume
+    )
 
 
 def test_rounds_double_the_iterations_until_solved():

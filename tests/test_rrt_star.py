@@ -76,19 +76,74 @@ def many(planner):
     return jax.device_get(planner(CSPACE, START, GOAL, keys))
 
 
-def test_tree_edges_free_and_short(many):
-    res = many.results
-    for k in range(K):
-        pos, parent, valid = res.tree.positions[k], res.tree.parent[k], res.tree.valid[k]
+def check_tree(res, k, cspace, longest=np.inf):
+    """Planner k's tree is a tree over its first num_nodes slots, every node free, every edge free
+    by the float64 reference and at most `longest` m; returns the edge lengths."""
+    pos, parent, valid = res.tree.positions[k], res.tree.parent[k], res.tree.valid[k]
+    n = int(res.num_nodes[k])
+    assert valid[:n].all() and not valid[n:].any()
+    assert parent[0] == -1 and np.all(parent[1:n] >= 0) and np.all(parent[n:] == -1)
+    lengths = []
+    for i in range(1, n):
+        j = parent[i]
+        lengths.append(float(np.linalg.norm(pos[i] - pos[j])))
+        assert lengths[-1] <= longest * (1 + 1e-6)
+        assert ref_segment_free(pos[j], pos[i], cspace), f"planner {k} edge {j}->{i}"
+    # SampleFree and steering keep every node in free space.
+    assert all(ref_segment_free(p, p, cspace) for p in pos[:n])
+    return np.array(lengths)
+
+
+def test_tree_edges_free(many):
+    longest = [check_tree(many.results, k, CSPACE).max() for k in range(K)]
+    # `connect` joins free samples whole: open space is crossed in edges longer than the step.
+    assert max(longest) > 2 * CONFIG.eta
+
+
+# The report's planner (connect=False) on the same room and on an open one of the same shapes (one
+# compilation): every edge at most eta, so even a free straight line takes ceil(d / eta) edges.
+REPORT = R.RRTStarConfig(iterations=120, connect=False, growth_stages=1)
+OPEN = make_world([0, 0, 0, 12, 6, 4], [[11.5, 0.0, 0.0, 12.0, 0.5, 0.5]] * 3)
+
+
+@pytest.fixture(scope="module")
+def report_planner():
+    return jax.jit(R.make_planner(REPORT))
+
+
+def test_report_planner_edges_at_most_eta(report_planner):
+    keys = jax.random.split(jax.random.key(1), 2)
+    res = jax.device_get(report_planner(CSPACE, START, GOAL, keys)).results
+    for k in range(2):
+        assert check_tree(res, k, CSPACE, longest=REPORT.eta).size > 0
+        pos, parent, cost = res.tree.positions[k], res.tree.parent[k], res.tree.cost[k]
         n = int(res.num_nodes[k])
-        assert valid[:n].all() and not valid[n:].any()
-        assert parent[0] == -1 and np.all(parent[1:n] >= 0) and np.all(parent[n:] == -1)
-        for i in range(1, n):
-            j = parent[i]
-            assert np.linalg.norm(pos[i] - pos[j]) <= CONFIG.eta * (1 + 1e-6)
-            assert ref_segment_free(pos[j], pos[i], CSPACE), f"planner {k} edge {j}->{i}"
-        # SampleFree and steering keep every node in free space.
-        assert all(ref_segment_free(p, p, CSPACE) for p in pos[:n])
+        ref = np.array([chain_length(pos, parent, i) for i in range(n)])
+        np.testing.assert_allclose(cost[:n], ref, rtol=2e-6, atol=2e-5)
+
+
+def test_connect_crosses_an_open_room_in_one_edge(planner, report_planner):
+    """Start and goal see each other: with `connect` the root's goal edge solves before the first
+    sample (iteration 0) at the straight line's length; the report's planner needs a chain of eta
+    steps."""
+    cspace = inflate(OPEN)
+    keys = jax.random.split(jax.random.key(2), K)
+    d = float(np.linalg.norm(GOAL - START))
+    res = jax.device_get(planner(cspace, START, GOAL, keys)).results
+    assert res.solved.all() and np.all(res.first_solution_iteration == 0)
+    np.testing.assert_allclose(res.cost, d, rtol=1e-6)
+    # (Informed samples then fall on the line itself; a chain of them may tie with the edge.)
+    for k in range(K):
+        path = used(jax.tree_util.tree_map(lambda x, k=k: x[k], res.path))
+        np.testing.assert_allclose(
+            np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), d, rtol=1e-6
+        )
+    report = jax.device_get(report_planner(cspace, START, GOAL, keys[:2])).results
+    assert report.solved.any()
+    for k in range(2):
+        if report.solved[k]:
+            assert int(report.path.count[k]) - 1 >= math.ceil(d / REPORT.eta)
+            assert float(report.cost[k]) >= d * (1 - 1e-6)
 
 
 def test_costs_equal_parent_chain_lengths(many):
@@ -109,7 +164,6 @@ def test_path_endpoints_cost_and_goal_edge(many):
         np.testing.assert_array_equal(path[0], START)
         np.testing.assert_array_equal(path[-1], GOAL)
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        assert np.all(seg <= CONFIG.eta * (1 + 1e-6))
         assert all(ref_segment_free(p, q, CSPACE) for p, q in zip(path[:-1], path[1:], strict=True))
         assert float(res.cost[k]) == pytest.approx(seg.sum(), rel=2e-6)
         # The best of the tree's goal connections, found by brute force.

@@ -106,8 +106,8 @@ def add(sub) -> None:
     p.add_argument(
         "--iterations",
         type=int_at_least(1),
-        default=2000,
-        help="iterations per planner (more where the map's free volume asks for more)",
+        default=MissionConfig.iterations,
+        help="iterations per planner (more on large maps with many blocks)",
     )
     p.add_argument(
         "--margin",

@@ -97,7 +97,7 @@ class MissionConfig:
     """
 
     planners: int = 8
-    iterations: int = 2000
+    iterations: int = 500
     time_budget_s: float | None = 60.0
     margin: float = PLANNING_MARGIN
     path_clearance: float = 0.03

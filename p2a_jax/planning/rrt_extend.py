@@ -2,7 +2,10 @@
 the planners): `draws` (the iteration's uniforms) -> `propose` (sample, nearest node, steer, near
 ball) -> `near_in_ball` (the K nearest in the ball) -> `extend` (choose parent, add the node,
 rewire) -> `record` (first solution, checkpoint costs). Edges are checked exactly
-(`geometry.segments_free`, no sampling along them), at most `eta` long, L2 cost.
+(`geometry.segments_free`, no sampling along them), L2 cost. Steering takes a step of at most
+`eta` towards the sample, or with `connect` goes the whole way when that segment is free (so a tree
+crosses open space in one edge instead of gap / eta), and choose-parent and rewiring then reach
+`rewire_reach` x eta.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ class Proposal(NamedTuple):
     sampled: jax.Array  # () bool, a free sample was drawn
     nearest: jax.Array  # () int32
     gap: jax.Array  # () m, |x_rand - x_nearest|
+    direct: jax.Array  # () bool, x_new is the sample itself, more than eta away, its edge free
     d2_new: jax.Array  # (n,) m^2, squared distances of the slots to x_new
     in_ball: jax.Array  # (n,) bool, valid slots within the near radius of x_new
 
@@ -92,10 +96,17 @@ def propose(st: PlannerStatic, prob: Problem, u, s: LoopState) -> Proposal:
     x_near = s.pos[:, nearest]
     gap = jnp.sqrt(d2[nearest])
     x_new = x_near + (x_rand - x_near) * jnp.minimum(1.0, st.eta / jnp.maximum(gap, 1e-12))
-    radius = near_radius(s.num_nodes + 1, prob.gamma, st.eta)
+    direct = jnp.bool_(False)
+    if st.connect:
+        # One exact check of the whole segment, however long (the broad phase cuts a long one
+        # into pieces); a blocked one falls back to the eta step.
+        direct = (gap > st.eta) & geometry.segments_free(x_near[None], x_rand[None], prob.world)[0]
+        x_new = jnp.where(direct, x_rand, x_new)
+    radius = near_radius(s.num_nodes + 1, prob.gamma, st.reach)
     d2_new = sum_sq3(s.pos - x_new[:, None])
-    in_ball = valid & (d2_new <= radius * radius)
-    return Proposal(x_new, sampled, nearest, gap, d2_new, in_ball)
+    # A sample reached directly lies beyond every ball: its K nearest nodes stand in for it.
+    in_ball = valid & ((d2_new <= radius * radius) | direct)
+    return Proposal(x_new, sampled, nearest, gap, direct, d2_new, in_ball)
 
 
 def near_in_ball(st: PlannerStatic, p: Proposal):
@@ -119,19 +130,20 @@ def extend(st: PlannerStatic, prob: Problem, s: LoopState, p: Proposal, near, ne
     near_children = s.children[near]
     near_goal_edge = s.goal_edge[near]
     # One exact check for every candidate edge and the goal edge. An edge that is never used (a
-    # padding candidate of a ball with fewer than K nodes, or one longer than eta: a goal edge,
-    # or a padding slot that still holds the start far away) is replaced by x_new -> x_new:
-    # every checked segment then fits one broad-phase row (no fallback for long segments in
-    # every iteration on large maps).
+    # padding candidate of a ball with fewer than K nodes, one longer than the reach, a goal edge
+    # longer than eta) is replaced by x_new -> x_new, so a segment runs past one broad-phase row
+    # only when it is a real candidate. A sample reached directly takes its K nearest at any
+    # length; the nearest's edge was checked in `propose`.
     cand_len = jnp.sqrt(p.d2_new[cand])
-    usable = cand_ok & (cand_len <= st.eta)
+    usable = cand_ok & ((cand_len <= st.reach) | p.direct)
+    known_free = jnp.concatenate([jnp.zeros(near.shape, bool), p.direct[None]])
     d_goal = norm(goal - x_new)
     goal_end = jnp.where(d_goal <= st.eta, goal, x_new)
     cand_end = jnp.where(usable[:, None], s.pos[:, cand].T, x_new[None, :])
     ends_a = jnp.concatenate([cand_end, goal_end[None, :]])
     ends_b = jnp.broadcast_to(x_new[None, :], ends_a.shape)
     free = geometry.segments_free(ends_a, ends_b, prob.world)
-    cand_free = free[:-1] & usable
+    cand_free = (free[:-1] & usable) | known_free
 
     # Choose parent.
     via = jnp.where(cand_free, cand_cost + cand_len, jnp.inf)

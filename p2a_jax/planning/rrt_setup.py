@@ -39,6 +39,8 @@ class PlannerStatic:
     goal_bias: float
     informed: bool
     eta: float  # m
+    connect: bool  # steer the whole way to the sample when that segment is free
+    reach: float  # m, cap on the near radius and on choose-parent / rewire edges
     checkpoints: tuple[int, ...]  # 1-based iterations whose best cost is recorded
     iterations: int
     stop_when_solved: bool

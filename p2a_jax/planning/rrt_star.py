@@ -1,8 +1,11 @@
 """Batched RRT* in R^3 with informed sampling; `make_solver` adds path shortening (`shorten`).
 
-The planner is the report's (course_stack.md): RRT* with L2 edge cost, edges at most `eta` (1.5 m),
-near radius min(gamma (log n / n)^(1/3), eta), choose-parent and rewire, and exact segment checks
-(`geometry.segments_free`, no sampling along edges). Everything runs in one compiled loop over a
+The planner is the report's (course_stack.md) with one change of steering: RRT* with L2 edge cost,
+steps of `eta` (1.5 m), near radius min(gamma (log n / n)^(1/3), cap), choose-parent and rewire,
+and exact segment checks (`geometry.segments_free`, no sampling along edges). By default
+(`connect`) a sample whose segment from its nearest node is free is joined whole, however long,
+and the near radius is capped at `rewire_reach` x eta; `connect=False` is the report's planner
+(every edge at most eta, cap eta). Everything runs in one compiled loop over a
 fixed-capacity tree (masks, no ragged arrays), so `plan_many` runs many planners at once.
 
 Conventions: every `world` argument is a configuration space (`world.inflate(...)`): the planner
@@ -94,7 +97,15 @@ class RRTStarConfig:
     Attributes:
       iterations: sampling iterations per planner.
       capacity: tree slots (nodes incl. the start); None means iterations + 1 (never full).
-      eta: m, the longest edge (steering distance), and the cap on the near radius.
+      eta: m, the steering step; with `connect` False also the longest edge and the cap on the
+        near radius (the report's RRT*).
+      connect: steer the whole way to the sample (and join the start to the goal) when that
+        segment is free, however long, a step of eta towards it otherwise; a sample so reached
+        takes its K nearest nodes as the near set, and the near radius is capped at
+        `rewire_reach` x eta. On a large open map a tree then crosses the space in a few edges
+        instead of one per eta, and rewiring straightens it over several metres.
+      rewire_reach: with `connect`, the cap on the near radius (and on every choose-parent and
+        rewire edge of a sample not reached directly), in units of eta.
       gamma: m, near-radius constant; None means `rewire_factor` times the Karaman-Frazzoli bound
         (2 (1 + 1/d) mu(X_free) / zeta_d)^(1/d), with mu(X_free) estimated by Monte Carlo on the
         configuration space (`volume_samples` points).
@@ -115,9 +126,11 @@ class RRTStarConfig:
         of the loop body. 1 allocates every slot from the start. The result is the same.
     """
 
-    iterations: int = 2000
+    iterations: int = 500
     capacity: int | None = None
     eta: float = 1.5
+    connect: bool = True
+    rewire_reach: float = 4.0
     gamma: float | None = None
     rewire_factor: float = 1.1
     goal_bias: float = 0.05
@@ -128,6 +141,12 @@ class RRTStarConfig:
     stop_when_solved: bool = False
     volume_samples: int = 1 << 14
     growth_stages: int = 4
+
+    @property
+    def reach(self) -> float:
+        """m, the near radius's cap: the longest choose-parent or rewire edge of a sample not
+        reached directly."""
+        return float(self.eta) * (self.rewire_reach if self.connect else 1.0)
 
     @property
     def num_slots(self) -> int:
@@ -146,6 +165,8 @@ def _static(config: RRTStarConfig) -> PlannerStatic:
         goal_bias=config.goal_bias,
         informed=config.informed,
         eta=float(config.eta),
+        connect=config.connect,
+        reach=config.reach,
         checkpoints=tuple(config.checkpoints or (config.iterations,)),
         iterations=config.iterations,
         stop_when_solved=config.stop_when_solved,

@@ -3,8 +3,9 @@ the loop's state of a tree (`LoopState`: fixed capacity, masks, no ragged arrays
 growth, and reading the result and path out of it (`finish`, `extract_path`).
 
 Tree invariants (checked by the tests against a Python walk of the parent chain): node 0 is the
-start, `parent[i] < 0` only for the root and unused slots, every edge parent -> child is free and at
-most `eta` long, and `cost[i]` equals the length of i's parent chain after every iteration.
+start, `parent[i] < 0` only for the root and unused slots, every edge parent -> child is free (and
+at most `eta` long when the planner does not `connect`), and `cost[i]` equals the length of i's
+parent chain after every iteration.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ class Tree:
       parent: (N,) int32 index of each node's parent; -1 for the root and unused slots.
       cost: (N,) m, length of the parent chain from the start; inf in unused slots.
       valid: (N,) bool, which slots hold nodes.
-      goal_edge: (N,) m, length of the node's free edge to the goal (<= eta), inf where none.
+      goal_edge: (N,) m, length of the node's free edge to the goal (<= eta; the root's at
+        any length with `connect`), inf where none.
     """
 
     positions: jax.Array
@@ -121,7 +123,7 @@ def init_state(st: PlannerStatic, n: int, prob: Problem, key) -> LoopState:
     start, goal = prob.start, prob.goal
     d_goal = norm(goal - start)
     root_goal = geometry.segments_free(start[None, :], goal[None, :], prob.world)[0]
-    goal_edge0 = jnp.where(root_goal & (d_goal <= st.eta), d_goal, jnp.inf)
+    goal_edge0 = jnp.where(root_goal & (st.connect | (d_goal <= st.eta)), d_goal, jnp.inf)
     inf = jnp.float32(jnp.inf)
     return LoopState(
         pos=jnp.broadcast_to(start[:, None], (DIM, n)),

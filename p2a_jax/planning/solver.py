@@ -75,16 +75,21 @@ _shared_shortener = functools.lru_cache(maxsize=16)(make_shortener)
 class PlanBudget:
     """How much planning a problem gets beyond the RRTStarConfig it comes with.
 
-    A tree needs about one node per eta^3 of free space to reach across it (edges are at most
-    eta long), so a fixed iteration count that suits a 20 x 5 x 6 m course map cannot cross a
-    60 x 60 x 8 m room. With `scale_to_map` the iterations grow to `nodes_per_cell` x the free
-    volume / eta^3 (rounded up to a shape bucket, so similar maps share one compiled planner);
-    course maps keep the configured count. When the first round finds no path and time is left,
-    further rounds run with twice the iterations and fresh planners.
+    A tree whose edges are at most eta long needs about one node per eta^3 of free space to reach
+    across it, so a fixed iteration count that suits a 20 x 5 x 6 m course map cannot cross a
+    60 x 60 x 8 m room. A planner that `connect`s crosses open space in single edges: its nodes go
+    to getting around the obstacles, a few per block. With `scale_to_map` the iterations grow to
+    `nodes_per_cell` x the free volume / eta^3, with `connect` at most `nodes_per_block` x the
+    blocks (rounded up to a shape bucket, so similar maps share one compiled planner); small maps
+    keep the configured count. When the first round finds no path and time is left, further
+    rounds run with twice the iterations and fresh planners.
 
     Attributes:
-      scale_to_map: raise the iterations to what the map's free volume asks for.
+      scale_to_map: raise the iterations to what the map asks for.
       nodes_per_cell: iterations per eta^3 of free configuration space.
+      nodes_per_block: with `connect`, iterations per block, the cap on the volume's count (8: the
+        2000-pillar room keeps its volume's 6144 iterations, a forest of 79 trees gets 768, a map
+        of a few walls the configured count).
       time_budget_s: s, planning wall time (compilation not counted) that no further round may
         be expected to run past (a round of twice the iterations is taken to run ROUND_GROWTH
         times as long as the one before); None: one round.
@@ -93,6 +98,7 @@ class PlanBudget:
 
     scale_to_map: bool = True
     nodes_per_cell: float = 1.0
+    nodes_per_block: float = 8.0
     time_budget_s: float | None = None
     max_iterations: int = 1 << 15
 
@@ -101,14 +107,20 @@ class PlanBudget:
 _VOLUME_SAMPLES = 1 << 14
 
 
-def scaled_iterations(config: RRTStarConfig, cspace: World, plan_budget: PlanBudget) -> int:
-    """The iterations per planner for this configuration space (see PlanBudget). Host side."""
+def scaled_iterations(
+    config: RRTStarConfig, cspace: World, plan_budget: PlanBudget, blocks: int | None = None
+) -> int:
+    """The iterations per planner for this configuration space (see PlanBudget); `blocks`: the
+    map's real block count (cspace's may be padded), None: cspace's. Host side."""
     if not plan_budget.scale_to_map:
         return config.iterations
     fraction = geometry.free_volume_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES)
     free = float(fraction)
     size = np.maximum(np.asarray(cspace.upper) - np.asarray(cspace.lower), 0.0)
     wanted = plan_budget.nodes_per_cell * free * float(np.prod(size)) / config.eta**3
+    if config.connect:
+        blocks = cspace.num_blocks if blocks is None else blocks
+        wanted = min(wanted, plan_budget.nodes_per_block * blocks)
     if wanted <= config.iterations:
         return config.iterations
     return min(
@@ -178,8 +190,9 @@ def _configuration_space(
     padded to a power of two (at least 8), inflated by half_extents + margin, with a broad phase
     on large maps."""
     # A broad phase on large maps (none below broadphase.MIN_BLOCKS blocks: course maps compile
-    # and run as before): cells >= 1.05 eta keep every tree edge in one grid row, and its reach
-    # covers the shortening's clearance world.
+    # and run as before): cells >= 1.05 x the planner's reach keep every choose-parent and rewire
+    # edge in one grid row (a longer `connect` edge is cut into pieces), and its reach covers the
+    # shortening's clearance world.
     # Blocks padded to a power of two (at least 8): one compiled planner per bucket, e.g. two for
     # any number of forests of 20-40 blocks. Whether a grid pays is the real count's question.
     padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
@@ -188,7 +201,7 @@ def _configuration_space(
         padded,
         half_extents,
         margin,
-        min_cell=1.05 * config.eta,
+        min_cell=1.05 * config.reach,
         extra_reach=clearance,
         min_blocks=padded.num_blocks + 1 if few else broadphase.MIN_BLOCKS,
     )
@@ -411,7 +424,8 @@ def solve(
     a, b = (start, goal) if ends is None else ends
     _refuse_enclosed(world, a, b, margin, half_extents)
     cspace = _configuration_space(world, half_extents, margin, config, shorten_config.clearance)
-    config = _with_iterations(config, scaled_iterations(config, cspace, plan_budget))
+    iterations = scaled_iterations(config, cspace, plan_budget, world.num_blocks)
+    config = _with_iterations(config, iterations)
     found = _plan_rounds(
         cspace,
         jnp.asarray(a, jnp.float32),
