@@ -17,13 +17,19 @@ $(STAMP): $(PY) pyproject.toml
 fly: $(STAMP)
 	$(VENV)/bin/p2a fly --out runs/default
 
+# Test files run on TEST_JOBS worker processes (pytest-xdist), a file's tests on one worker so
+# its compiled fixtures are shared; most of a test's time is a single-threaded compile, so two
+# workers on two cores take about half the time of one. TEST_JOBS=0 runs in this process.
+TEST_JOBS ?= 2
+XDIST := $(if $(filter 0,$(TEST_JOBS)),-p no:xdist,-n $(TEST_JOBS) --dist loadfile)
+
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest $(XDIST)
 
 # The edit-test loop: every module's unit tests, without the end-to-end runs and the longest
 # compiles (tests/conftest.py's SLOW).
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest $(XDIST) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check p2a_jax tests experiments

@@ -1,7 +1,9 @@
 """Batched JAX RRT* side by side with OMPL on the course problems.
 
-Both planners work in the same configuration space (the robot cuboid inflation), with edges at most
-1.5 m and an exact segment validator (OMPL: a float64 slab test in a Python MotionValidator).
+Both planners work in the same configuration space (the robot cuboid inflation) with an exact
+segment validator (OMPL: a float64 slab test in a Python MotionValidator) and a range of 1.5 m;
+the JAX planners steer as `p2a plan` does (`--steering connect`: a sample in sight joins whole),
+or with `--steering report` as the report and OMPL (every edge at most 1.5 m).
 
 Per problem, medians over seeds:
   first_ms     time to the first solution (JAX: one planner, loop stopped at the first solution;
@@ -19,7 +21,7 @@ Batched runs (first_batch, cost@t, plan, vps_batch) split their planners over th
 Compile time is reported apart. The worlds are padded to one block count (degenerate blocks far
 outside) so one compilation serves every problem; JAX therefore checks more blocks than there are.
 
-  .venv/bin/python experiments/bench_planner.py [--seeds 5] [--no-ompl]
+  .venv/bin/python experiments/bench_planner.py [--seeds 5] [--no-ompl] [--steering report]
       [--out results/bench_planner]
 """
 
@@ -158,7 +160,15 @@ def main(argv=None):
     )
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--planners", type=int, default=8, help="K of the `p2a plan` pipeline")
-    parser.add_argument("--iterations", type=int, default=2000, help="per planner, p2a plan")
+    parser.add_argument(
+        "--iterations", type=int, default=R.RRTStarConfig.iterations, help="per planner, p2a plan"
+    )
+    parser.add_argument(
+        "--steering",
+        choices=("connect", "report"),
+        default="connect",
+        help="the JAX planners' steering (report: every edge at most 1.5 m, as OMPL's range)",
+    )
     parser.add_argument("--batch", type=int, default=64, help="planners for the aggregate rate")
     parser.add_argument("--ompl", nargs="*", default=["RRTstar", "InformedRRTstar"])
     parser.add_argument("--no-ompl", action="store_true")
@@ -177,14 +187,17 @@ def main(argv=None):
         flush=True,
     )
 
-    first_cfg = R.RRTStarConfig(iterations=4000, stop_when_solved=True)
+    connect = args.steering == "connect"
+    first_cfg = R.RRTStarConfig(iterations=4000, stop_when_solved=True, connect=connect)
     # Long enough that 2 s of batched planning ends inside the run on this CPU.
     curve_iters = 16000
     curve_cfg = R.RRTStarConfig(
-        iterations=curve_iters, checkpoints=tuple(range(200, curve_iters + 1, 200))
+        iterations=curve_iters,
+        checkpoints=tuple(range(200, curve_iters + 1, 200)),
+        connect=connect,
     )
-    plan_cfg = R.RRTStarConfig(iterations=args.iterations)
-    rate_cfg = R.RRTStarConfig(iterations=1000)
+    plan_cfg = R.RRTStarConfig(iterations=args.iterations, connect=connect)
+    rate_cfg = R.RRTStarConfig(iterations=1000, connect=connect)
     rows, compile_s = [], {}
     for p in problems:
         cspace = inflate(pad_blocks(worlds[p.name], nb))

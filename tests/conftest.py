@@ -38,6 +38,7 @@ SLOW = (
     "test_closed_loop.py::test_penalty_is_zero_exactly_when_every_flight_keeps_within",
     "test_endpoints.py::test_plan_fly_and_sweep_accept_the_start_and_start_there",
     "test_cli.py::test_track_disturbance_options_change_the_flight_as_stated",
+    "test_cli.py::test_plan_steering_report_keeps_edges_short_and_connect_joins_long_ones",
     "test_cli_safety.py::test_a_run_folder_is_replaced_with_the_umask_and_a_marker",
     "test_cli_safety.py::test_sigterm_while_writing_figures_keeps_the_old_result",
     "test_rollout.py::test_window_truncates_the_gradient_and_keeps_the_flight",

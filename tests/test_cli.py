@@ -292,3 +292,22 @@ def test_maps_lists_what_the_map_reader_reads(capsys):
         assert line.startswith(f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, ")
         assert f"{world.num_blocks:3d} blocks" in line
     assert len(lines) == len(builtin.map_names()) + 1
+
+
+def test_plan_steering_report_keeps_edges_short_and_connect_joins_long_ones(capsys, tmp_path):
+    """`--steering report` is the report's RRT* (every raw-path edge at most eta = 1.5 m); the
+    default connects samples in sight, so its raw path has longer edges. Both are recorded."""
+    small = ["--planners", "4", "--iterations", "800", "--time-budget", "0", "-q"]
+    longest = {}
+    for steering in ("report", "connect"):
+        out = tmp_path / steering
+        code, _, err = run(capsys, "plan", "map3", "--steering", steering, "--out", out, *small)
+        assert code == 0, err
+        record = io.read_json(out / "path.json")
+        assert record["steering"] == steering and record["solved_planners"] >= 1
+        raw = np.asarray(record["raw_path"])
+        longest[steering] = float(np.linalg.norm(np.diff(raw, axis=0), axis=1).max())
+    assert longest["report"] <= 1.5 + 1e-5
+    assert longest["connect"] > 1.5
+    code, _, err = run(capsys, "plan", "window", "--steering", "straight", "--out", tmp_path / "x")
+    assert code == 2 and "--steering" in err

@@ -148,7 +148,7 @@ def test_connecting_planners_scale_with_the_blocks_up_to_the_volume():
     config = R.RRTStarConfig(iterations=500, eta=1.5)
     cspace = inflate(make_world([0, 0, 0, 60, 60, 8], []))
     volume = 59.7 * 59.7 * 7.5 / 1.5**3
-    budget = planning.PlanBudget()
+    budget = planning.PlanBudget(nodes_per_block=8.0)
     assert planning.scaled_iterations(config, cspace, budget, blocks=0) == 500
     assert planning.scaled_iterations(config, cspace, budget, blocks=50) == 500  # 400 wanted
     n = planning.scaled_iterations(config, cspace, budget, blocks=300)  # 2400 wanted

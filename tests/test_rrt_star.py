@@ -124,20 +124,18 @@ def test_report_planner_edges_at_most_eta(report_planner):
 
 def test_connect_crosses_an_open_room_in_one_edge(planner, report_planner):
     """Start and goal see each other: with `connect` the root's goal edge solves before the first
-    sample (iteration 0) at the straight line's length; the report's planner needs a chain of eta
-    steps."""
+    sample (iteration 0) at the straight line's length, and the batch stops there (nothing is
+    shorter; every checkpoint holds it); the report's planner needs a chain of eta steps."""
     cspace = inflate(OPEN)
     keys = jax.random.split(jax.random.key(2), K)
     d = float(np.linalg.norm(GOAL - START))
     res = jax.device_get(planner(cspace, START, GOAL, keys)).results
     assert res.solved.all() and np.all(res.first_solution_iteration == 0)
     np.testing.assert_allclose(res.cost, d, rtol=1e-6)
-    # (Informed samples then fall on the line itself; a chain of them may tie with the edge.)
-    for k in range(K):
-        path = used(jax.tree_util.tree_map(lambda x, k=k: x[k], res.path))
-        np.testing.assert_allclose(
-            np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), d, rtol=1e-6
-        )
+    np.testing.assert_array_equal(res.iterations, 0)
+    np.testing.assert_array_equal(res.num_nodes, 1)
+    np.testing.assert_array_equal(res.path.count, 2)
+    np.testing.assert_allclose(res.checkpoint_costs, d, rtol=1e-6)
     report = jax.device_get(report_planner(cspace, START, GOAL, keys[:2])).results
     assert report.solved.any()
     for k in range(2):

@@ -376,6 +376,21 @@ def add_time_budget_option(p) -> None:
     )
 
 
+#: `--steering`: RRTStarConfig.connect for each choice.
+STEERING = {"connect": True, "report": False}
+
+
+def add_steering_option(p) -> None:
+    """--steering of the planning commands: RRTStarConfig.connect, or the report's eta steps."""
+    p.add_argument(
+        "--steering",
+        choices=tuple(STEERING),
+        default="connect",
+        help="connect: a sample in sight of its nearest node joins the tree whole and rewiring "
+        "reaches 6 m; report: the report's RRT*, every edge at most 1.5 m",
+    )
+
+
 def add_problem_options(p) -> None:
     """--start, --goal and --seed of the planning commands."""
     for name, what in (("--start", "start"), ("--goal", "goal")):

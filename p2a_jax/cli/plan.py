@@ -6,10 +6,12 @@ import jax
 import numpy as np
 
 from p2a_jax.cli.common import (
+    STEERING,
     StepProgress,
     add_figure_options,
     add_output_options,
     add_problem_options,
+    add_steering_option,
     add_time_budget_option,
     figure,
     int_at_least,
@@ -33,7 +35,7 @@ def run(args) -> int:
     map_path = resolve_map(args.map)
     world = load_map(map_path)
     start, goal = start_and_goal(args, map_path)
-    config = RRTStarConfig(iterations=args.iterations)
+    config = RRTStarConfig(iterations=args.iterations, connect=STEERING[args.steering])
     with StepProgress("plan", "step") as bar:
         bar.line(
             f"planning {args.map}: {args.planners} RRT* planners x {args.iterations} iterations "
@@ -63,6 +65,7 @@ def run(args) -> int:
         "planners": args.planners,
         "iterations": args.iterations,
         "iterations_used": sol.iterations,
+        "steering": args.steering,
         "rounds": sol.rounds,
         "wall_time_s": sol.wall_time_s,
         "margin": args.margin,
@@ -109,6 +112,7 @@ def add(sub) -> None:
         default=MissionConfig.iterations,
         help="iterations per planner (more on large maps with many blocks)",
     )
+    add_steering_option(p)
     p.add_argument(
         "--margin",
         type=non_negative,

@@ -28,8 +28,10 @@ from p2a_jax.cli.common import (
     COURSE_HELIX,
     MAX_DT,
     MAX_SEED,
+    STEERING,
     add_output_options,
     add_problem_options,
+    add_steering_option,
     float_in,
     int_at_least,
     non_negative,
@@ -268,7 +270,7 @@ def _prepare_seeds(args) -> dict:
 
 
 def _run_seeds(args, job) -> int:
-    config = RRTStarConfig(iterations=args.iterations)
+    config = RRTStarConfig(iterations=args.iterations, connect=STEERING[args.steering])
     if _lead():
         say(
             f"sweep      {args.map}: {args.seeds} RRT* planners (seeds {args.seed} ... "
@@ -303,6 +305,7 @@ def _run_seeds(args, job) -> int:
         "seeds": args.seeds,
         "first_seed": args.seed,
         "iterations": args.iterations,
+        "steering": args.steering,
         "solved": int(ok.sum()),
         "success_rate": float(ok.mean()),
         "cost_min_m": float(solved_cost.min()) if ok.any() else None,
@@ -505,6 +508,7 @@ def add(sub) -> None:
     p.add_argument(
         "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
     )
+    add_steering_option(p)
     p.add_argument(
         "--margin",
         type=non_negative,

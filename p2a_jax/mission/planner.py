@@ -3,7 +3,10 @@ widest margin that works (`plan`): K RRT* planners and shortening, at the first 
 then 0, between approach points when an end point has less room than the planner's margin.
 
 The planner keeps margin + path_clearance from the blocks; the spline then only has to keep
-`margin`, so it may bulge into the rest.
+`margin`, so it may bulge into the rest. Every planner's path is tightened (not only the two
+shortest after the shortcut, `p2a plan`'s default): which homotopy class is shortest shows only
+once taut, and the flight's time follows the path's length (the forest over seeds 0-5: at most
+32.74 m against up to 33.96 m, for 0.3 s more planning).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from p2a_jax.mission.config import MissionConfig, checked
 from p2a_jax.mission.stages import Planned, Problem
 from p2a_jax.planning import endpoints, rrt_star
 from p2a_jax.planning.enclosure import enclosure
+from p2a_jax.planning.shorten import ShortenConfig
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import World
 
@@ -130,6 +134,7 @@ def _solve(problem: Problem, ends, planner_margin: float, last: bool, progress):
         jax.random.key(problem.seed),
         config.planners,
         rrt_star.RRTStarConfig(iterations=config.iterations),
+        ShortenConfig(candidates=config.planners),
         margin=planner_margin,
         plan_budget=planning.PlanBudget(time_budget_s=config.time_budget_s if last else None),
     )

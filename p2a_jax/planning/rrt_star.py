@@ -61,6 +61,7 @@ from p2a_jax.planning.rrt_tree import (
     PlanResult,
     Solved,
     Tree,
+    at_straight_line,
     extract_path,
     finish,
     grow_slots,
@@ -191,8 +192,10 @@ def _step(st: PlannerStatic, prob: Problem, width: int, i, s: LoopState, u) -> L
     return jax.vmap(functools.partial(record, st), in_axes=(None, 0))(i, s)
 
 
-def _running(st: PlannerStatic, i, s: LoopState, stop) -> jax.Array:
-    more = i < stop
+def _running(st: PlannerStatic, prob: Problem, i, s: LoopState, stop) -> jax.Array:
+    """Whether the batch goes on: iterations left, no planner solved (`stop_when_solved`), and
+    not every planner holding the straight line (nothing can be shorter)."""
+    more = (i < stop) & ~jnp.all(at_straight_line(s.best_cost, prob))
     if st.stop_when_solved:
         more &= ~jnp.any(jnp.isfinite(s.best_cost))
     return more
@@ -207,12 +210,12 @@ def _run_stage(st: PlannerStatic, prob: Problem, width: int, i, s: LoopState, st
         u = jax.vmap(functools.partial(draws, st), in_axes=(0, None))(s.key, i0)  # (K, CHUNK, .)
         end = jnp.minimum(i0 + RNG_CHUNK, stop)
         return jax.lax.while_loop(
-            lambda c: _running(st, c[0], c[1], end),
+            lambda c: _running(st, prob, c[0], c[1], end),
             lambda c: (c[0] + 1, _step(st, prob, width, c[0], c[1], u[:, c[0] - i0])),
             (i0, s),
         )
 
-    return jax.lax.while_loop(lambda c: _running(st, c[0], c[1], stop), chunk, (i, s))
+    return jax.lax.while_loop(lambda c: _running(st, prob, c[0], c[1], stop), chunk, (i, s))
 
 
 def _plan_local(st: PlannerStatic, world: World, start, goal, keys) -> PlanResult:

@@ -57,7 +57,8 @@ class PlanResult:
       checkpoint_costs: (C,) m, best cost after each of `config.checkpoints` iterations (inf before
         the first solution).
       num_nodes: () int32 nodes in the tree.
-      iterations: () int32 iterations run (fewer than configured only with stop_when_solved).
+      iterations: () int32 iterations run (fewer than configured with stop_when_solved, or when
+        every planner of the batch holds the straight line).
       gamma: () m, the near-radius constant used (the same for every planner on a world).
     """
 
@@ -160,16 +161,28 @@ def grow_slots(s: LoopState, start, n: int) -> LoopState:
     )
 
 
+def at_straight_line(cost, prob: Problem):
+    """Whether costs (m, any shape) are the straight line's length (to float rounding of a chain
+    of collinear edges): no path can be shorter, so such a planner is done."""
+    return cost <= prob.frame[2] * (1.0 + 1e-6)
+
+
 def finish(st: PlannerStatic, prob: Problem, s: LoopState, iterations) -> PlanResult:
-    """One planner's PlanResult from its final state after `iterations` () iterations."""
+    """One planner's PlanResult from its final state after `iterations` () iterations; a
+    planner at the straight line (the batch may have stopped there) holds it at every later
+    checkpoint."""
     tree = Tree(s.pos.T, s.parent, s.cost, jnp.arange(st.n_slots) < s.num_nodes, s.goal_edge)
+    later = jnp.asarray(st.checkpoints, jnp.int32) > iterations
+    checkpoint_costs = jnp.where(
+        later & at_straight_line(s.best_cost, prob), s.best_cost, s.checkpoint_costs
+    )
     return PlanResult(
         tree=tree,
         path=extract_path(tree, prob.goal),
         cost=s.best_cost,
         solved=jnp.isfinite(s.best_cost),
         first_solution_iteration=s.first,
-        checkpoint_costs=s.checkpoint_costs,
+        checkpoint_costs=checkpoint_costs,
         num_nodes=s.num_nodes,
         iterations=iterations,
         gamma=prob.gamma,

@@ -87,8 +87,8 @@ class PlanBudget:
     Attributes:
       scale_to_map: raise the iterations to what the map asks for.
       nodes_per_cell: iterations per eta^3 of free configuration space.
-      nodes_per_block: with `connect`, iterations per block, the cap on the volume's count (8: the
-        2000-pillar room keeps its volume's 6144 iterations, a forest of 79 trees gets 768, a map
+      nodes_per_block: with `connect`, iterations per block, the cap on the volume's count (24:
+        the 2000-pillar room and the forest's 79 blocks keep their volume's 6144 and 1024, a map
         of a few walls the configured count).
       time_budget_s: s, planning wall time (compilation not counted) that no further round may
         be expected to run past (a round of twice the iterations is taken to run ROUND_GROWTH
@@ -98,7 +98,7 @@ class PlanBudget:
 
     scale_to_map: bool = True
     nodes_per_cell: float = 1.0
-    nodes_per_block: float = 8.0
+    nodes_per_block: float = 24.0
     time_budget_s: float | None = None
     max_iterations: int = 1 << 15
 
