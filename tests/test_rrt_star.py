@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 from segment_reference import ref_segment_free
 
 from p2a_jax.planning import rrt_star as R
@@ -98,6 +100,33 @@ def test_tree_edges_free(many):
     longest = [check_tree(many.results, k, CSPACE).max() for k in range(K)]
     # `connect` joins free samples whole: open space is crossed in edges longer than the step.
     assert max(longest) > 2 * CONFIG.eta
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.lists(st.tuples(*[st.floats(0.0, 1.0)] * 6), min_size=3, max_size=3))
+def test_connected_trees_stay_free_on_random_rooms(planner, unit_boxes):
+    """Random rooms of three boxes (the shapes of WORLD, one compilation): every node and every
+    edge, however long, free by the float64 reference, every cost its parent chain's length."""
+    size = np.array([12.0, 6.0, 4.0])
+    blocks = []
+    for u in unit_boxes:
+        lo = np.array(u[:3]) * size * 0.7
+        blocks.append(np.concatenate([lo, lo + 0.5 + np.array(u[3:]) * size * 0.5]))
+    world = make_world([0, 0, 0, *size], np.asarray(blocks))
+    cspace = inflate(world)
+    # An end point inside a box is not a problem the planner is given; a free straight line is
+    # solved before any sample (test_connect_crosses_an_open_room_in_one_edge).
+    assume(ref_segment_free(START, START, cspace) and ref_segment_free(GOAL, GOAL, cspace))
+    assume(not ref_segment_free(START, GOAL, cspace))
+    res = jax.device_get(planner(cspace, START, GOAL, jax.random.split(jax.random.key(5), K)))
+    res = res.results
+    assert np.all(res.num_nodes > 1)
+    for k in range(K):
+        check_tree(res, k, cspace)
+        pos, parent, cost = res.tree.positions[k], res.tree.parent[k], res.tree.cost[k]
+        n = int(res.num_nodes[k])
+        ref = np.array([chain_length(pos, parent, i) for i in range(n)])
+        np.testing.assert_allclose(cost[:n], ref, rtol=2e-6, atol=2e-5)
 
 
 # The report's planner (connect=False) on the same room and on an open one of the same shapes (one
