@@ -28,6 +28,7 @@ outside) so one compilation serves every problem; JAX therefore checks more bloc
 from __future__ import annotations
 
 from p2a_jax.cli import add_output_options, guarded, run_record
+from p2a_jax.cli.common import STEERING, add_steering_option
 from p2a_jax.output import io
 from p2a_jax.runtime.devices import use_all_cores
 
@@ -163,12 +164,7 @@ def main(argv=None):
     parser.add_argument(
         "--iterations", type=int, default=R.RRTStarConfig.iterations, help="per planner, p2a plan"
     )
-    parser.add_argument(
-        "--steering",
-        choices=("connect", "report"),
-        default="connect",
-        help="the JAX planners' steering (report: every edge at most 1.5 m, as OMPL's range)",
-    )
+    add_steering_option(parser)  # report: every edge at most 1.5 m, as OMPL's range
     parser.add_argument("--batch", type=int, default=64, help="planners for the aggregate rate")
     parser.add_argument("--ompl", nargs="*", default=["RRTstar", "InformedRRTstar"])
     parser.add_argument("--no-ompl", action="store_true")
@@ -187,7 +183,7 @@ def main(argv=None):
         flush=True,
     )
 
-    connect = args.steering == "connect"
+    connect = STEERING[args.steering]
     first_cfg = R.RRTStarConfig(iterations=4000, stop_when_solved=True, connect=connect)
     # Long enough that 2 s of batched planning ends inside the run on this CPU.
     curve_iters = 16000

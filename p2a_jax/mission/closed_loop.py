@@ -479,8 +479,8 @@ class RefineProblem:
       dt: s, control period.
       lead: s, the acceleration feed-forward's lead it is flown with.
       disturbance: disturbance.FlightConfig, the acceptance's disturbance model.
-      joint_gains: where the joint searches start (e.g. gains tuned on this spline: the
-        mission's tune stage); None: `gains`.
+
+    The joint searches start from `gains` too (Retiming.joint_start).
     """
 
     trajectory: spline.Trajectory
@@ -494,7 +494,6 @@ class RefineProblem:
     dt: float
     lead: float
     disturbance: FlightConfig
-    joint_gains: Any = None
 
 
 def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> list[Refined]:
@@ -532,9 +531,7 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
             jnp.asarray(mask),
             jnp.asarray(durations),
             flights,
-            params_from_gains(
-                problem.gains if problem.joint_gains is None else problem.joint_gains
-            ),
+            params_from_gains(problem.gains),
         ),
         RefineSettings(
             method=method, steps=steps, dt=float(dt), lead=float(problem.lead), config=config

@@ -144,7 +144,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     then flown one clearance threshold at a time, boldest first: each threshold's certified
     curves are flown as the candidates were, each with its own gains (the kept flight's for a
     durations-only search, its refined ones for a joint search: closed_loop.searches, which
-    starts from Choice.tuned's gains when the choice has some, else from the kept ones), and
+    starts from the kept ones; the tune stage runs beside this one), and
     re-flown under the same trials (choice.robust_choice, the robust choice's goal-hold shares
     reused); the fastest that passes them all and reaches the goal sooner is kept (a new pool
     with its flights added). The next threshold is tried only when none passes. Runs with
@@ -174,7 +174,6 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         dt=config.dt,
         lead=base.lead,
         disturbance=config.robust.disturbance,
-        joint_gains=None if choice.tuned is None else choice.gain_sets[choice.tuned],
     )
     # Every threshold's searches run in one vmapped call (one serial chain of Adam steps for the
     # whole ladder); their picks are flown one threshold at a time, boldest first.

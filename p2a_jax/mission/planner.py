@@ -5,8 +5,7 @@ then 0, between approach points when an end point has less room than the planner
 The planner keeps margin + path_clearance from the blocks; the spline then only has to keep
 `margin`, so it may bulge into the rest. Every planner's path is tightened (not only the two
 shortest after the shortcut, `p2a plan`'s default): which homotopy class is shortest shows only
-once taut, and the flight's time follows the path's length (the forest over seeds 0-5: at most
-32.74 m against up to 33.96 m, for 0.3 s more planning).
+once taut, and the flight's time follows the path's length (docs/results.md, "Planner").
 """
 
 from __future__ import annotations

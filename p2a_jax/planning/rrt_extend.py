@@ -131,15 +131,16 @@ def extend(st: PlannerStatic, prob: Problem, s: LoopState, p: Proposal, near, ne
     near_goal_edge = s.goal_edge[near]
     # One exact check for every candidate edge and the goal edge. An edge that is never used (a
     # padding candidate of a ball with fewer than K nodes, one longer than the reach, a goal edge
-    # longer than eta) is replaced by x_new -> x_new, so a segment runs past one broad-phase row
-    # only when it is a real candidate. A sample reached directly takes its K nearest at any
-    # length; the nearest's edge was checked in `propose`.
+    # longer than eta), or one known free already (the nearest's when the sample was reached
+    # directly: `propose` checked it, and it is also among the K nearest), is replaced by
+    # x_new -> x_new, so a segment runs past one broad-phase row only when it is a real,
+    # unchecked candidate. A sample reached directly takes its K nearest at any length.
     cand_len = jnp.sqrt(p.d2_new[cand])
     usable = cand_ok & ((cand_len <= st.reach) | p.direct)
-    known_free = jnp.concatenate([jnp.zeros(near.shape, bool), p.direct[None]])
+    known_free = p.direct & (cand == p.nearest)
     d_goal = norm(goal - x_new)
     goal_end = jnp.where(d_goal <= st.eta, goal, x_new)
-    cand_end = jnp.where(usable[:, None], s.pos[:, cand].T, x_new[None, :])
+    cand_end = jnp.where((usable & ~known_free)[:, None], s.pos[:, cand].T, x_new[None, :])
     ends_a = jnp.concatenate([cand_end, goal_end[None, :]])
     ends_b = jnp.broadcast_to(x_new[None, :], ends_a.shape)
     free = geometry.segments_free(ends_a, ends_b, prob.world)
