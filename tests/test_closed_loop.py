@@ -152,6 +152,34 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     assert np.all(np.diff(history[:, :3].sum(axis=1)) <= 1e-6)  # never slower on the way
 
 
+def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_steps():
+    """Nothing binds and Adam's large steps reach the speed-up bound within a few steps; from
+    there every iterate repeats the bound's total, so none is faster: the run ends `patience`
+    steps after the last faster one, long before config.steps, holding the same iterates as the
+    full run up to there."""
+    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
+    steps = ft.step_count(6.0, DT, 1.0)
+    config = ft.RefineConfig(
+        steps=20,
+        learning_rate=0.3,
+        tracking_tolerance=10.0,
+        clearances=(0.0,),
+        gains=False,
+        patience=3,
+    )
+    problem = _retiming(wp, mask, d, _flights(steps, OPEN))
+    history, _, pen = ft.refine_durations(problem, _settings(steps, config))
+    full, _, _ = ft.refine_durations(
+        problem, _settings(steps, dataclasses.replace(config, patience=0))
+    )
+    assert full.shape[1] == 20 and history.shape[1] < 20
+    totals = full[0].sum(axis=1)
+    faster = np.flatnonzero(np.diff(np.minimum.accumulate(totals)) < -1e-3 * totals[0]) + 1
+    assert history.shape[1] == faster[-1] + 1 + config.patience
+    np.testing.assert_allclose(history[0], full[0, : history.shape[1]], rtol=1e-6)
+    np.testing.assert_allclose(history[0, -1, :3], 2.0 / 1.25, rtol=1e-5)
+
+
 def test_refine_returns_only_faster_certified_timings():
     wp, mask = spline.pad_path(WAYPOINTS, 3)
     slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))
@@ -236,28 +264,6 @@ def test_mission_stage_is_never_slower_and_a_replacement_passed_every_trial(tmp_
         assert spline.certify(kept.trajectory, on.world, on.margin).all()
 
 
-def test_near_blocks_keeps_exactly_the_blocks_within_reach():
-    """Against a brute-force distance from each block to each point."""
-    rng = np.random.default_rng(0)
-    lo = rng.uniform(0, 9, (40, 3))
-    blocks = np.concatenate([lo, lo + rng.uniform(0.1, 1.0, (40, 3))], axis=1)
-    text = "boundary 0 0 0 10 10 10\n" + "".join(
-        "block " + " ".join(f"{v:.3f}" for v in b) + " 0 0 0\n" for b in blocks
-    )
-    world = parse_map(text)
-    points = rng.uniform(0, 10, (25, 3)).astype(np.float32)
-    reach = 1.5
-    near = ft.near_blocks(world, points, reach)
-    b = np.asarray(world.blocks)
-    want = [
-        i
-        for i in range(len(b))
-        if min(np.linalg.norm(np.clip(q, b[i, :3], b[i, 3:]) - q) for q in points) <= reach
-    ]
-    np.testing.assert_array_equal(np.asarray(near.blocks), b[want])
-    np.testing.assert_array_equal(np.asarray(near.boundary), np.asarray(world.boundary))
-
-
 def test_blocks_beyond_reach_change_nothing_and_large_maps_refine():
     """200 cubes far off the path (a map the mission flies through a broad phase) give the same
     refined timings as the two pillars alone."""
@@ -329,7 +335,12 @@ def test_the_joint_search_moves_the_gains_within_their_range_beside_a_durations_
     wp, mask, d = _padded(np.array([0.6, 0.6, 0.6], np.float32))
     steps = ft.step_count(1.8, DT, 1.0)
     config = ft.RefineConfig(
-        steps=6, tracking_tolerance=0.0, clearances=(0.05,), gains=True, gain_learning_rate=0.2
+        steps=6,
+        tracking_tolerance=0.0,
+        clearances=(0.05,),
+        gains=True,
+        gain_learning_rate=0.2,
+        patience=0,
     )
     assert ft.searches(config) == ((0.05, False), (0.05, True))
     problem = _retiming(wp, mask, d, _flights(steps, PILLARS))

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from p2a_jax.errors import MapError
 from p2a_jax.world.mapfile import dump_map, load_map, parse_map
-from p2a_jax.world.model import DEFAULT_COLOR, inflate, inflate_fraction, make_world
+from p2a_jax.world.model import DEFAULT_COLOR, inflate, inflate_fraction, make_world, near_blocks
 
 GOOD = """# a comment
 block 1 1 1 2 2 2 255 0 0
@@ -183,3 +183,25 @@ def test_pad_blocks_changes_no_answer_inside_the_boundary():
     np.testing.assert_allclose(clearance(a, padded)[inside], clearance(a, w)[inside])
     with pytest.raises(ValueError):
         pad_blocks(padded, 4)
+
+
+def test_near_blocks_keeps_exactly_the_blocks_within_reach():
+    """Against a brute-force distance from each block to each point."""
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(0, 9, (40, 3))
+    blocks = np.concatenate([lo, lo + rng.uniform(0.1, 1.0, (40, 3))], axis=1)
+    text = "boundary 0 0 0 10 10 10\n" + "".join(
+        "block " + " ".join(f"{v:.3f}" for v in b) + " 0 0 0\n" for b in blocks
+    )
+    world = parse_map(text)
+    points = rng.uniform(0, 10, (25, 3)).astype(np.float32)
+    reach = 1.5
+    near = near_blocks(world, points, reach)
+    b = np.asarray(world.blocks)
+    want = [
+        i
+        for i in range(len(b))
+        if min(np.linalg.norm(np.clip(q, b[i, :3], b[i, 3:]) - q) for q in points) <= reach
+    ]
+    np.testing.assert_array_equal(np.asarray(near.blocks), b[want])
+    np.testing.assert_array_equal(np.asarray(near.boundary), np.asarray(world.boundary))

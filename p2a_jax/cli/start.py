@@ -1,10 +1,15 @@
 """The `p2a` entry point: --help, --version, `p2a maps` and `p2a check-map` are answered without
 importing JAX or the package's numeric core (cli/light.py, about 0.1 s); every other command
 hands its arguments to cli/app.py, which imports what that command needs, once.
+
+Run as the `p2a` program, a command that imported JAX ends with os._exit once its files are
+written and its output flushed: tearing down JAX's runtime and the interpreter's objects takes
+over half a second and does nothing a finished command needs.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 
 from p2a_jax.cli import light
@@ -12,12 +17,22 @@ from p2a_jax.cli.guard import guarded
 
 
 def main(argv=None) -> int:
-    """The `p2a` entry point: the light answers here, every other command through cli/app.py."""
-    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    """The `p2a` entry point: the light answers here, every other command through cli/app.py.
+    Called with `argv` (tests, scripts) it returns the exit status; as the program (argv None)
+    a command of cli/app.py exits the process itself."""
+    program, argv = argv is None, sys.argv[1:] if argv is None else [str(a) for a in argv]
     if light.answers(argv):
         # --help, --version, a missing command and a usage mistake exit in parse_args.
         args = light.top_parser().parse_args(argv)
         return guarded(f"p2a {args.command}", lambda: args.func(args))
     from p2a_jax.cli import app  # the numeric code, only for the commands that need it
 
-    return app.run(argv)
+    code = app.run(argv)
+    if program:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe or stream: nothing left to say
+                pass
+        os._exit(code)
+    return code

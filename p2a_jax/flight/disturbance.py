@@ -11,6 +11,7 @@ these conditions, and the mission's robust re-flights (robust.py) draw theirs th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -142,8 +143,12 @@ def nominal_conditions(steps: int) -> Conditions:
     )
 
 
+# One compiled program per (config, shape, steps): drawn eagerly, every operation of the vmapped
+# draw would be a program of its own.
+@functools.partial(jax.jit, static_argnames=("config", "shape", "steps"))
 def draw_conditions(key, config: FlightConfig, shape: tuple[int, ...], steps: int) -> Conditions:
-    """Conditions with leading axes `shape` (e.g. (N, C)), one independent draw per entry."""
+    """Conditions with leading axes `shape` (a tuple, e.g. (N, C)), one independent draw per
+    entry (config, shape and steps static)."""
     keys = jax.random.split(key, math.prod(shape))
     conds = jax.vmap(lambda k: sample_conditions(k, config, steps))(keys)
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), conds)

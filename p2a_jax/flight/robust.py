@@ -70,10 +70,12 @@ class Trials:
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
+@functools.partial(jax.jit, static_argnames=("config", "steps", "dt"))
 def draw_trials(key, config: RobustConfig, steps: int, dt: float) -> Trials:
     """config.trials independent conditions for flights of `steps` control steps of `dt` s,
     drawn as the tuner draws its training flights (disturbance.draw_conditions), the start
-    offsets then put on the sphere of radius config.disturbance.offset."""
+    offsets then put on the sphere of radius config.disturbance.offset (config, steps and dt
+    static: one compiled program)."""
     disturbance = dataclasses.replace(config.disturbance, dt=dt)
     conds = draw_conditions(key, disturbance, (config.trials,), steps)
     direction = conds.offset / jnp.linalg.norm(conds.offset, axis=1, keepdims=True)

@@ -62,7 +62,7 @@ from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.flight import gains_from_params, params_from_gains
 from p2a_jax.world import broadphase, geometry
-from p2a_jax.world.model import World, inflate, pad_blocks, pow2_bucket
+from p2a_jax.world.model import World, inflate, near_blocks, pad_blocks, pow2_bucket
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +90,10 @@ class RefineConfig:
       reach: m, the penalty measures the blocks within this of the start's reference only.
       feasible_penalty: an iterate counts as feasible on the training flights when its P is at
         most this or the start's (`picks`).
+      patience: stop once no search has found a faster feasible iterate (what `picks` could
+        offer) for this many Adam steps (0: run every step). The penalty weight only grows, so
+        a search whose iterates have been slower or infeasible that long seldom comes back below
+        its best.
       gains: besides each threshold's durations-only search, run one that refines the flights'
         gains jointly with the durations (its iterates offered with their own gains).
       gain_learning_rate: Adam's step in log-gain units.
@@ -118,6 +122,7 @@ class RefineConfig:
     mode: str = "reverse"
     remat_steps: int = 8192
     feasible_penalty: float = 1e-4
+    patience: int = 6
     gains: bool = True
     gain_learning_rate: float = 0.02
     gain_range: float = 1.5
@@ -125,6 +130,8 @@ class RefineConfig:
     def __post_init__(self):
         if self.steps < 1 or self.conditions < 1 or not self.clearances:
             raise InputError("refine: steps, conditions and clearances must be >= 1")
+        if self.patience < 0:
+            raise InputError("refine: patience must be >= 0")
         if not (self.learning_rate > 0 and 0 < self.weight_start <= self.weight_end):
             raise InputError("refine: learning_rate and the penalty weights must be positive")
         if not (self.max_speedup >= 1 and self.max_slowdown >= 1):
@@ -363,13 +370,14 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     minimising L of the module docstring: one optimisation per search of `searches(config)` (K of
     them; each threshold at most the reference's own robot clearance at each step).
 
-    Host side: config.steps calls of one compiled step (refine_step vmapped over the thresholds),
-    so one Adam step is what compiles (and what a new process traces).
+    Host side: up to config.steps calls of one compiled step (refine_step vmapped over the
+    thresholds), so one Adam step is what compiles (and what a new process traces); the calls end
+    early once config.patience steps in a row gave no search a faster feasible iterate.
 
     Returns:
-      (K, config.steps, M) s, the durations before each Adam step's update (zero on padded
-      segments); (K, config.steps, ...) the log-gains there (Gains.stack layout); and
-      (K, config.steps) P at each (numpy).
+      (K, S, M) s, the durations before each of the S Adam steps run (S <= config.steps; zero on
+      padded segments); (K, S, ...) the log-gains there (Gains.stack layout); and (K, S) P at
+      each (numpy).
     """
     config = settings.config
     pairs = searches(config)
@@ -381,6 +389,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     gains_start = params["gains"]
     state = jax.vmap(_adam(config).init)(params)
     ratio = config.weight_end / config.weight_start
+    total0 = float(np.sum(np.where(np.asarray(problem.mask), np.asarray(problem.durations), 0)))
+    best, since, start_p = np.full(len(pairs), np.inf), 0, None
     history, gains, penalties = [], [], []
     for k in range(config.steps):
         weight = jnp.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
@@ -390,6 +400,14 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
         history.append(d)
         gains.append(g)
         penalties.append(p)
+        if config.patience:
+            totals, pen = np.sum(np.asarray(d), axis=-1), np.asarray(p)
+            start_p = pen if start_p is None else start_p
+            faster = feasible(totals, pen, start_p, total0, config) & (totals < best)
+            best = np.where(faster, totals, best)
+            since = 0 if faster.any() else since + 1
+            if since >= config.patience:
+                break
     stack = lambda xs: np.stack(jax.device_get(xs), axis=1)  # noqa: E731
     return stack(history), stack(gains), stack(penalties)
 
@@ -402,26 +420,7 @@ def configuration_space(world: World, margin: float) -> World:
     return inflate(broadphase.attach(padded, None), margin=margin)
 
 
-def near_blocks(world: World, points, reach: float) -> World:
-    """`world` with only the blocks within `reach` m of some point of `points` ((N, 3) m; host
-    side, no broad phase): what the penalty measures against. Beyond `reach` of the start's
-    reference a flight is far off its track (the tracking term has it) and a refined curve that
-    strays there is rejected by spline.certify (against every block)."""
-    blocks = np.asarray(world.blocks, np.float32)
-    pts = np.asarray(points, np.float32)
-    near = np.zeros(len(blocks), bool)
-    for i in range(0, len(blocks), 256):  # (256, N, 3) at a time
-        lo, hi = blocks[i : i + 256, None, :3], blocks[i : i + 256, None, 3:]
-        gap = np.maximum(np.maximum(lo - pts[None], pts[None] - hi), 0.0)
-        near[i : i + 256] = np.min(np.sum(gap * gap, axis=-1), axis=1) <= reach * reach
-    keep = np.flatnonzero(near)
-    return World(
-        boundary=world.boundary,
-        blocks=jnp.asarray(blocks[keep]),
-        colors=jnp.asarray(np.asarray(world.colors)[keep]),
-    )
-
-
+@functools.partial(jax.jit, static_argnames=("count", "disturbance", "steps", "dt"))
 def training_trials(key, count: int, disturbance, steps: int, dt: float) -> robust.Trials:
     """`count` conditions for the objective: the nominal vehicle (no offset, no wind) and
     count - 1 drawn as robust.draw_trials draws the acceptance's (from another key)."""
@@ -566,6 +565,14 @@ def _iterate_gains(log_gains, start):
     return gains_from_params(jnp.asarray(log_gains), start)
 
 
+def feasible(totals, penalties, start_penalty, total0: float, config: RefineConfig) -> np.ndarray:
+    """Which iterates `picks` may offer (host side, elementwise): P at most
+    config.feasible_penalty or the start's P (`start_penalty`), and a total duration (s) below
+    the start's `total0`."""
+    limit = np.maximum(config.feasible_penalty, start_penalty)
+    return (np.asarray(penalties) <= limit) & (np.asarray(totals) < total0 * (1 - 1e-3))
+
+
 def picks(totals, penalties, total0: float, config: RefineConfig) -> list[int]:
     """Which iterates of one optimisation to offer (host side): among those feasible on the
     training flights (P at most config.feasible_penalty or the start's P) and faster than the
@@ -581,8 +588,7 @@ def picks(totals, penalties, total0: float, config: RefineConfig) -> list[int]:
       Iterate indices, fastest first, without repeats.
     """
     totals, penalties = np.asarray(totals), np.asarray(penalties)
-    ok = (penalties <= max(config.feasible_penalty, penalties[0])) & (totals < total0 * (1 - 1e-3))
-    candidates = np.flatnonzero(ok)
+    candidates = np.flatnonzero(feasible(totals, penalties, penalties[0], total0, config))
     if not candidates.size:
         return []
     fastest = float(totals[candidates].min())

@@ -2,12 +2,12 @@
 before the flight, so the gains can be made for it.
 
     tune        the kept candidate's reference (its trajectory at the control period, the settle
-                hover after it) tuned by tuning.tune_on_reference from the kept gains, in the
-                map, under the re-flights' disturbance model and the candidate's feed-forward
-                lead; gains that fly the held-out conditions closer (PerFlightConfig's
-                acceptance) are kept on the Choice (Choice.tuned); the mission runs it beside
-                the refinement (both start from the same Choice) and hands them on with
-                `with_tuned`
+                hover after it) tuned by tuning.tune_on_reference from the kept gains, among
+                the blocks within reach of it, under the re-flights' disturbance model and the
+                candidate's feed-forward lead; gains that fly the held-out conditions closer
+                (PerFlightConfig's acceptance) are kept on the Choice (Choice.tuned); the
+                mission runs it beside the refinement (both start from the same Choice) and
+                hands them on with `with_tuned`
     fly tuned   after the refinement, the kept candidate flown with those gains: they replace
                 the kept ones when it passes the same randomised re-flights and reaches the goal
                 no later (better tracking that costs flight time is not kept: the flight time
@@ -31,7 +31,7 @@ from p2a_jax.mission.improve import adopted, fly_and_accept
 from p2a_jax.mission.stages import Choice, FlightSetup
 from p2a_jax.tuning.per_flight import tune_on_reference
 from p2a_jax.world import geometry
-from p2a_jax.world.model import inflate
+from p2a_jax.world.model import inflate, near_blocks, pad_blocks, pow2_bucket
 
 
 def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
@@ -53,7 +53,7 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
     result = tune_on_reference(
         reference,
         jax.random.fold_in(jax.random.key(setup.seed), 29),
-        world=setup.world,
+        world=_near(setup.world, reference.pos, config.refine.reach),
         flight=_tuning_flight(setup, candidate.lead),
         config=config.tuning,
         starts={trial.gains: choice.gains(setup)},
@@ -105,6 +105,15 @@ def fly_tuned(setup: FlightSetup, choice: Choice, progress: Callable[[str], None
         f"{flown.tracking_rmse_m:.3f} m (was {trial.tracking_rmse_m:.3f} m; {seconds:.1f} s)"
     )
     return adopted(choice, accepted, {"tune_flights": seconds})
+
+
+def _near(world, points, reach: float):
+    """The blocks within `reach` m of the reference's `points` (model.near_blocks; the
+    refinement's reach), padded to a power of two (few shapes compile): the tuning's flights
+    meet only those, so a map of thousands of blocks tunes at the cost of its neighbourhood. The
+    tuned gains are then re-flown in the whole map (`fly_tuned`)."""
+    near = near_blocks(world, points, reach)
+    return pad_blocks(near, pow2_bucket(near.num_blocks, 8))
 
 
 def _tuning_flight(setup: FlightSetup, lead: float):

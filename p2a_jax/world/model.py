@@ -175,3 +175,24 @@ def pad_blocks(world: World, num: int) -> World:
         colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
         grid=world.grid,
     )
+
+
+def near_blocks(world: World, points, reach: float) -> World:
+    """`world` with only the blocks within `reach` m of some point of `points` ((N, 3) m; host
+    side, no broad phase, the blocks in their order): what a flight that keeps within `reach` of
+    those points can meet. The closed-loop refinement and the per-flight tuning measure their
+    penalties against it (a map of any size then costs what the neighbourhood of one reference
+    costs); what they offer is checked against every block afterwards."""
+    blocks = np.asarray(world.blocks, np.float32)
+    pts = np.asarray(points, np.float32)
+    near = np.zeros(len(blocks), bool)
+    for i in range(0, len(blocks), 256):  # (256, N, 3) at a time
+        lo, hi = blocks[i : i + 256, None, :3], blocks[i : i + 256, None, 3:]
+        gap = np.maximum(np.maximum(lo - pts[None], pts[None] - hi), 0.0)
+        near[i : i + 256] = np.min(np.sum(gap * gap, axis=-1), axis=1) <= reach * reach
+    keep = np.flatnonzero(near)
+    return World(
+        boundary=world.boundary,
+        blocks=jnp.asarray(blocks[keep]),
+        colors=jnp.asarray(np.asarray(world.colors)[keep]),
+    )
