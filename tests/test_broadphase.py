@@ -154,6 +154,34 @@ def test_random_float_segments_and_points_equal_brute_force(thousand):
     assert_same(world, gridded, a, b, a)
 
 
+def test_capped_clearance_is_the_clearance_up_to_the_rows_room_and_differentiates(thousand):
+    """capped_clearance = min(brute-force clearance, the row's room) for points anywhere (near
+    blocks, in them, far from them), the room at least 0.45 cells inside the boundary; its
+    reverse-mode gradient is finite and equals brute force's where the clearance is below the
+    room."""
+    world, gridded = thousand
+    rng = np.random.default_rng(5)
+    blocks = np.asarray(world.blocks)
+    points = np.concatenate(
+        [face_points(rng, blocks, N // 2), rng.uniform(0.5, SIZE - 0.5, (N // 2, 3))]
+    ).astype(np.float32)
+    points += rng.normal(0, 0.05, points.shape).astype(np.float32)
+    exact = np.asarray(_clearance(points, world))
+    _, room = broadphase.centred_rows(jnp.asarray(points), gridded.grid)
+    capped = np.asarray(jax.jit(geometry.capped_clearance)(points, gridded))
+    np.testing.assert_array_equal(capped, np.minimum(exact, np.asarray(room)))
+    inside = np.all((points > 0) & (points < SIZE), axis=1)
+    assert inside.mean() > 0.9
+    assert np.all(np.asarray(room)[inside] >= 0.45 * float(gridded.grid.cell) - 1e-5)
+    below = exact < np.asarray(room)
+    assert 0.2 < below.mean() < 1.0
+    grad = jax.jit(jax.grad(lambda p, w: jnp.sum(geometry.capped_clearance(p, w))))
+    g_capped = np.asarray(grad(points, gridded))
+    g_exact = np.asarray(jax.jit(jax.grad(lambda p: jnp.sum(geometry.clearance(p, world))))(points))
+    assert np.isfinite(g_capped).all()
+    np.testing.assert_allclose(g_capped[below], g_exact[below], atol=1e-6)
+
+
 def test_hundred_thousand_blocks(tmp_path):
     rng = np.random.default_rng(3)
     world = make_world([0, 0, 0, 64, 64, 64], grid_blocks(rng, 100_000, 64.0, 10))

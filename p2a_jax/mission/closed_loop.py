@@ -157,8 +157,8 @@ class Flights:
       gains: control.Gains or GainSchedule flown.
       start: (3,) m, where every flight starts (plus its trial's offset).
       trials: robust.Trials, C conditions of >= `steps` steps (RefineSettings.steps).
-      robot_space: the robot's configuration space (configuration_space(world, 0)), where the
-        flights' clearance is measured.
+      robot_space: the robot's configuration space (configuration_space(world, 0, room) with
+        room the largest clearance threshold), where the flights' clearance is measured.
       cspace: the configuration space the reference must stay in (configuration_space(world,
         margin)).
       margin: () m, cspace's margin.
@@ -256,7 +256,8 @@ def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.
 
     pos = jax.vmap(one)(trials.offset, trials.params, trials.wind)  # (C, H, 3)
     error = jnp.sqrt(jnp.sum(jnp.square(pos - ref.pos[None]), axis=-1) + 1e-12)
-    robot = geometry.clearance(pos.reshape(-1, 3), robot_space).reshape(pos.shape[:2])
+    # Only clearance below the threshold counts, and that is what a one-row pass measures.
+    robot = geometry.capped_clearance(pos.reshape(-1, 3), robot_space).reshape(pos.shape[:2])
     lost = jax.nn.relu(threshold[None] - robot)
     flown = jnp.square(jax.nn.relu(error - config.tracking_tolerance))
     flown = jnp.mean(jnp.sum(flown + config.clearance_weight * lost * lost, axis=1))
@@ -412,12 +413,20 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     return stack(history), stack(gains), stack(penalties)
 
 
-def configuration_space(world: World, margin: float) -> World:
-    """The robot's configuration space at `margin` (its blocks padded to a power of two, no broad
-    phase): at margin 0 where the flights' clearance is measured, at the mission's margin where
-    the reference's samples must stay."""
+def configuration_space(world: World, margin: float, room: float = 0.0) -> World:
+    """The robot's configuration space at `margin` (its blocks padded to a power of two): at
+    margin 0 where the flights' clearance is measured, at the mission's margin where the
+    reference's samples must stay. With `room` > 0 (m), a broad phase whose one-row pass covers
+    at least that much (geometry.capped_clearance; cells of room / 0.45 or more) where one pays,
+    else none."""
     padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
-    return inflate(broadphase.attach(padded, None), margin=margin)
+    space = inflate(broadphase.attach(padded, None), margin=margin)
+    if room <= 0.0:
+        return space
+    grid = broadphase.build_grid(
+        np.asarray(space.blocks)[: world.num_blocks], space.boundary, min_cell=room / 0.45
+    )
+    return broadphase.attach(space, grid)
 
 
 @functools.partial(jax.jit, static_argnames=("count", "disturbance", "steps", "dt"))
@@ -520,7 +529,7 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
         gains=problem.gains,
         start=jnp.asarray(problem.start, jnp.float32),
         trials=trials,
-        robot_space=configuration_space(near, 0.0),
+        robot_space=configuration_space(near, 0.0, room=max(config.clearances)),
         cspace=configuration_space(near, problem.margin),
         margin=jnp.float32(problem.margin),
     )

@@ -269,6 +269,34 @@ def clearance(points: jax.Array, world: World) -> jax.Array:
     return jnp.minimum(to_blocks, to_walls)
 
 
+def capped_clearance(points: jax.Array, world: World) -> jax.Array:
+    """min(clearance(points, world), room): the clearance wherever it is below `room`, the
+    distance the broad phase's one row centred on each point is known to cover
+    (broadphase.centred_rows: at least 0.45 cells inside the boundary), and `room` elsewhere.
+    One pass over one row per point with no loop, so reverse mode differentiates it at the cost
+    of a few blocks per point: for a penalty that only counts clearance below a threshold, exact
+    when the cells are at least threshold / 0.45 (closed_loop builds them so). Without a grid,
+    clearance itself.
+
+    Args:
+      points: (N, 3) m, world frame.
+      world: the world to measure against, with its broad phase.
+
+    Returns:
+      (N,) m.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    if world.grid is None:
+        return clearance(points, world)
+    rows, room = broadphase.centred_rows(points, world.grid)
+    index = world.grid.cells[rows].reshape(rows.shape[0], -1)
+    sdf = jnp.where(index >= 0, _sdf(points, _gathered_columns(world.blocks, index)), jnp.inf)
+    to_blocks = jnp.min(sdf, axis=1, initial=jnp.inf)
+    lo, hi = world.boundary[:3], world.boundary[3:]
+    to_walls = jnp.minimum(jnp.min(points - lo[None], axis=1), jnp.min(hi[None] - points, axis=1))
+    return jnp.minimum(jnp.minimum(to_blocks, room), to_walls)
+
+
 def _sdf(p, cols):
     """(N, 3) points, six bounds broadcastable to (N, C) -> (N, C) m signed box distances."""
     outside_sq = 0.0
