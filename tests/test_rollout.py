@@ -404,6 +404,36 @@ def test_a_broad_phase_that_reaches_the_cuboid_gives_the_brute_force_flight(simu
     assert any(collided) and not all(collided)
 
 
+def test_a_clearance_cap_records_min_clearance_and_cap_and_changes_nothing_else(simulate):
+    """The 150 poles again, each flight flown exactly and with RolloutConfig.clearance_cap,
+    against every block and through a grid: every step's clearance is min(exact, cap) (through
+    the grid the cap is at most 0.45 cells), collisions and the flight itself are the same."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0.5, 11.5, (150, 2))
+    poles = np.column_stack([xy, np.zeros(150), xy + 0.2, np.full(150, 4.0)])
+    brute = make_world([0.0, 0.0, 0.0, 12.0, 12.0, 4.0], poles)
+    gridded = broadphase.with_grid(brute, 0.5, reach=ROBOT_HALF_EXTENTS, min_blocks=0)
+    cap = 0.3
+    capped = jax.jit(ro.make_rollout(dataclasses.replace(CONFIG, clearance_cap=cap)))
+    seen = []
+    for x0, y0 in rng.uniform(1.0, 9.0, (4, 2)):
+        ref = _line_reference(length=2.0, start=(x0, y0, 1.0))
+        start = quad.rest_state(ref.pos[0])
+        exact = simulate(_gains(), ref, start, PARAMS, brute, NO_WIND)
+        for world, limit in ((brute, cap), (gridded, min(cap, 0.45 * 0.5))):
+            log = capped(_gains(), ref, start, PARAMS, world, NO_WIND)
+            np.testing.assert_array_equal(log.collided, exact.collided)
+            np.testing.assert_array_equal(log.pos, exact.pos)
+            np.testing.assert_allclose(
+                log.clearance, np.minimum(exact.clearance, np.float32(limit)), atol=1e-6
+            )
+        seen.append(np.asarray(exact.clearance))
+    seen = np.concatenate(seen)
+    assert (seen < 0.2).any() and (seen > cap).any()  # both sides of the cap were flown
+    with pytest.raises(ValueError, match="clearance_cap"):
+        ro.RolloutConfig(steps=10, clearance_cap=0.0)
+
+
 def test_segment_check_catches_a_wall_between_samples(simulate):
     """At 40 m/s the robot moves 0.4 m per step, more than the inflated thickness of a 1 mm wall
     (0.301 m): every sampled position is free, yet the flight passes through the wall."""

@@ -43,7 +43,7 @@ from p2a_jax.flight.reference import Reference
 from p2a_jax.flight.rollout_config import RolloutConfig
 from p2a_jax.numerics import sum_sq3
 from p2a_jax.world import broadphase
-from p2a_jax.world.geometry import clearance, segments_free
+from p2a_jax.world.geometry import capped_clearance, clearance, segments_free
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate
 
 # ----------------------------------------------------------------------------- records
@@ -130,17 +130,26 @@ class _Sample(NamedTuple):
     wind: jax.Array
 
 
-def _collision_check(world: World):
+def _collision_check(world: World, cap: float | None = None):
     """check(a, b) -> (collided, clearance at a): the step's segment a -> b ((3,) m each) of the
     robot cuboid against the NON-inflated `world`. Through `world.grid` when it reaches the
     cuboid (decided in the compiled code: the reach is an array), else against every block; the
-    answers are the same."""
+    answers are the same. With a `cap` (RolloutConfig.clearance_cap) the clearance is
+    min(clearance, cap), and through a grid min(clearance, cap, 0.45 cells): one row read
+    (geometry.capped_clearance), no search for a far block."""
     cspace = inflate(world)  # world.inflate: no grid
 
     def against(w: World):
+        def measure(a):
+            if cap is None:
+                return clearance(a, w)
+            if w.grid is None:
+                return jnp.minimum(clearance(a, w), cap)
+            return jnp.minimum(capped_clearance(a, w), jnp.minimum(cap, 0.45 * w.grid.cell))
+
         def check(a, b):
             hit = ~segments_free(a[None], b[None], w)[0]
-            return hit, clearance(a[None], w)[0].astype(a.dtype)
+            return hit, measure(a[None])[0].astype(a.dtype)
 
         return check
 
@@ -155,7 +164,7 @@ def _collision_check(world: World):
 def _make_step(config: RolloutConfig, gains, params, inner, world: World):
     """The flight step of one vehicle: (FlightState, _Sample) -> (FlightState, StepRecord)."""
     dt = config.dt
-    check = _collision_check(world) if config.check_collisions else None
+    check = _collision_check(world, config.clearance_cap) if config.check_collisions else None
 
     def step(carry: FlightState, x: _Sample):
         state = carry.vehicle

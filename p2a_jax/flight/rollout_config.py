@@ -39,6 +39,11 @@ class RolloutConfig:
         jax.lax.stop_gradient every `window` steps, so the gradient of a long closed-loop flight
         does not explode (0: one window, the whole flight); must divide `steps`. The forward
         flight is the same either way.
+      clearance_cap: m, or None. Each step's clearance is recorded as min(clearance, cap), and
+        on a world with a broad phase as min(clearance, cap, 0.45 grid cells): exact below that,
+        one grid row read per step instead of a search for the nearest block when it is far (on
+        a large open map most of a flight's cost). For flights judged by a clearance threshold
+        below the cap; None: the exact clearance.
     """
 
     steps: int
@@ -51,8 +56,11 @@ class RolloutConfig:
     max_rate: float = 200.0
     remat: bool = False
     window: int = 0
+    clearance_cap: float | None = None
 
     def __post_init__(self):
+        if self.clearance_cap is not None and not self.clearance_cap > 0:
+            raise ValueError(f"RolloutConfig: clearance_cap {self.clearance_cap} must be > 0")
         if self.steps < 1 or self.window < 0 or (self.window and self.steps % self.window):
             raise ValueError(
                 f"RolloutConfig: steps {self.steps} must be >= 1 and window {self.window} 0 or a "

@@ -88,7 +88,10 @@ def robust_choice(
     if rc.trials == 0:
         return RobustPick(order[0], {}, {}, {})
     rollout_config = ro.RolloutConfig(
-        steps=flown.steps, dt=config.dt, goal_tolerance=rc.goal_tolerance
+        steps=flown.steps,
+        dt=config.dt,
+        goal_tolerance=rc.goal_tolerance,
+        clearance_cap=config.clearance_cap,
     )
     fly = robust.make_trials_evaluator(rollout_config)  # cached per configuration
     world = setup.flown_in

@@ -89,6 +89,10 @@ class MissionConfig:
         (one more batch of re-flights; 0: off). The acceleration limits are a coarse ladder, so
         the kept flight can be much slower than a fast one that failed one trial in sixteen.
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
+      clearance_cap: m, the candidates' and re-flights' clearance is recorded up to this
+        (RolloutConfig.clearance_cap; on a map with a broad phase up to 0.45 of its cells): only
+        whether it stays above safety_clearance decides, and on a large open map the exact
+        distance to a far block is most of a flight's cost. The final flight's is exact.
       max_tracking_error: m, largest position error a flight may have to be chosen (clearance is
         what keeps a flight safe; this keeps it close to the plan it was verified on).
       settle_time: s, hover at the goal after the trajectory ends.
@@ -121,6 +125,7 @@ class MissionConfig:
     robust_candidates: int = 8
     stretches: int = 4
     safety_clearance: float = 0.03
+    clearance_cap: float = 1.0
     max_tracking_error: float = 0.5
     settle_time: float = 3.0
     dt: float = 0.01
@@ -146,6 +151,8 @@ def checked(config: MissionConfig) -> tuple[str, tuple[float, ...]]:
         raise InputError(
             f"feed-forward leads {config.feedforward_leads!r} s: give one or more leads, 0 to 5 s"
         )
+    if not config.clearance_cap > config.safety_clearance:
+        raise InputError("clearance_cap must exceed safety_clearance")
     if config.candidate_paths < 1 or config.robust_candidates < 1 or config.stretches < 0:
         raise InputError("candidate_paths and robust_candidates must be >= 1, stretches >= 0")
     return TRAJECTORIES[config.trajectory], leads

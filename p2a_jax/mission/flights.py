@@ -61,7 +61,10 @@ def fly_candidates(setup: FlightSetup, cands, progress: Callable[[str], None]) -
     resources.check_flight(steps, n * g, what=f"flying {n} candidates x {g} gain sets")
     gains, tiled = _every_pairing(setup.stacked, refs, n, g)
     rollout_config = ro.RolloutConfig(
-        steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
+        steps=steps,
+        dt=config.dt,
+        goal_tolerance=config.goal_tolerance,
+        clearance_cap=config.clearance_cap,
     )
     init = quad.rest_state(jnp.asarray(setup.start, jnp.float32))
     args = (gains, tiled, init, quad.QuadParams.tello(), setup.flown_in, jnp.zeros(3, jnp.float32))

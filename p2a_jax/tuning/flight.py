@@ -130,9 +130,17 @@ def _loss_accumulator(objective: ObjectiveConfig) -> rollout.Accumulator:
     return rollout.Accumulator(init, update)
 
 
-def flight_rollout_config(config: FlightConfig, steps: int, window: int = 0):
+#: m: tuning flights record clearance up to this (RolloutConfig.clearance_cap; at least twice
+#: the objective's clear_margin): the objective counts clearance below clear_margin only, and
+#: among many blocks the exact distance to a far one is most of a flight's cost.
+CLEARANCE_CAP = 1.0
+
+
+def flight_rollout_config(
+    config: FlightConfig, steps: int, window: int = 0, clearance_cap: float | None = CLEARANCE_CAP
+):
     """The RolloutConfig of a tuning flight of `steps` steps (window: truncated-backpropagation
-    window, 0 for none)."""
+    window, 0 for none; clearance_cap: RolloutConfig's, None for the exact clearance)."""
     window = 0 if window >= steps else window
     if window and steps % window:
         raise InputError(f"tuning: window {window} must divide the flight's {steps} steps")
@@ -142,6 +150,7 @@ def flight_rollout_config(config: FlightConfig, steps: int, window: int = 0):
         runaway_distance=config.runaway_distance,
         remat=True,
         window=window,
+        clearance_cap=clearance_cap,
     )
 
 
@@ -155,7 +164,9 @@ def make_flight(
     Pure, for one flight: vmap over gains, scenarios and conditions outside.
     """
     window = objective.window if window is None else window
-    rconfig = flight_rollout_config(config, steps, window)
+    rconfig = flight_rollout_config(
+        config, steps, window, max(CLEARANCE_CAP, 2.0 * objective.clear_margin)
+    )
     accumulator = _loss_accumulator(objective)
 
     def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:

@@ -16,6 +16,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import control
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
+from p2a_jax.tuning.flight import CLEARANCE_CAP
 
 
 @pytest.mark.parametrize("lead", [0.0, 0.2])
@@ -42,7 +43,9 @@ def test_flight_matches_rollout_evaluate(scenarios, lead):
     np.testing.assert_allclose(mine.pos_rmse, theirs.pos_rmse, rtol=1e-5)
     np.testing.assert_allclose(mine.vel_rmse, theirs.vel_rmse, rtol=1e-5)
     np.testing.assert_allclose(mine.max_pos_error, theirs.max_pos_error, rtol=1e-5)
-    np.testing.assert_allclose(mine.min_clearance, theirs.min_clearance, rtol=1e-6)
+    # Tuning flights record clearance up to tuning.flight.CLEARANCE_CAP.
+    want = min(float(theirs.min_clearance), CLEARANCE_CAP)
+    np.testing.assert_allclose(mine.min_clearance, want, rtol=1e-6)
     assert bool(mine.diverged) == bool(theirs.diverged) is False
     assert bool(mine.collided) == bool(theirs.collided) is False
 
