@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from p2a_jax import mission
+from p2a_jax.cli import drawing
 from p2a_jax.cli.common import (
     FLIGHT_CSV_HEADER,
     StepProgress,
@@ -30,6 +31,7 @@ from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.output import blender, io, plotting
 from p2a_jax.trajectory import spline
 from p2a_jax.world.mapfile import load_map
+from p2a_jax.world.model import inflate
 
 
 def _tree_edges(tree) -> np.ndarray:
@@ -50,14 +52,30 @@ def run(args) -> int:
         f"fly        {map_path}: {fmt_point(start)} -> {fmt_point(goal)}, gains {args.gains}, "
         f"seed {args.seed}"
     )
-    with StepProgress("fly", "step") as bar:
-        result = mission.fly(
-            map_path, start, goal, args.seed, gains, config, progress=bar.line, on_step=bar.stage
-        )
-    summary = {**result.summary(), "versions": versions()}
+    # The run folder is staged before the mission so the tree can be drawn (by the figure helper,
+    # cli/drawing.py) while the rest of the mission runs; a failed mission leaves nothing.
     with run_folder(args) as out:
-        _write_data(out, result, summary)
-        _write_figures(args, out, result, map_path.name)
+        try:
+            with StepProgress("fly", "step") as bar:
+                result = mission.fly(
+                    map_path,
+                    start,
+                    goal,
+                    args.seed,
+                    gains,
+                    config,
+                    progress=bar.line,
+                    on_step=bar.stage,
+                    on_planned=lambda world, plan, margin: _draw_tree(
+                        args, out, world, plan, margin, map_path.name
+                    ),
+                )
+            summary = {**result.summary(), "versions": versions()}
+            _write_data(out, result, summary)
+            _write_figures(args, out, result, map_path.name)
+            drawing.finish()
+        finally:
+            drawing.finish(cancel=True)  # after an error: no figure still writing into `out`
     verdict = "SUCCESS" if result.success else "FAILED"
     if result.reached_goal:
         say(
@@ -119,31 +137,38 @@ def _write_data(out, result: mission.MissionResult, summary: dict) -> None:
     io.write_table(out / "flight.csv", FLIGHT_CSV_HEADER, table)
 
 
-def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
-    """The tree, flight_3d and tracking figures into `out`, and the video and Blender scene
-    when asked for."""
-    log, plan = result.log, result.plan
-    say(f"figures    tree, flight_3d, tracking (.{args.format}) ...")
-    plotting.plot_tree(
-        result.world,
-        result.cspace,
-        plan.tree.positions,
-        plan.tree.parent,
-        plan.tree.valid,
-        plan.path,
+def _draw_tree(args, out, world, plan, margin: float, name: str) -> None:
+    """The tree figure into `out`, drawn by the figure helper while the mission goes on."""
+    tree = plan.tree
+    drawing.draw(
+        plotting.plot_tree,
+        jax.device_get(world),
+        jax.device_get(inflate(world, margin=margin)),
+        np.asarray(tree.positions),
+        np.asarray(tree.parent),
+        np.asarray(tree.valid),
+        np.asarray(plan.path),
         figure(args, out, "tree"),
         dpi=args.dpi,
-        raw_path=plan.raw_path,
+        raw_path=np.asarray(plan.raw_path),
         title=f"{name}: RRT* tree and path ({plan.cost:.2f} m)",
     )
-    plotting.plot_flight_3d(
-        log.ref_pos,
-        log.pos,
+
+
+def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
+    """The flight_3d (by the figure helper) and tracking figures into `out` (the tree is drawn
+    once planning is done: `_draw_tree`), and the video and Blender scene when asked for."""
+    log = result.log
+    say(f"figures    tree, flight_3d, tracking (.{args.format}) ...")
+    drawing.draw(
+        plotting.plot_flight_3d,
+        np.asarray(log.ref_pos),
+        np.asarray(log.pos),
         figure(args, out, "flight_3d"),
-        world=result.world,
+        world=jax.device_get(result.world),
         title=f"{name}: smoothed ({result.trajectory_kind}) vs flown",
-        times=log.times,
-        inflated=result.cspace,
+        times=np.asarray(log.times),
+        inflated=jax.device_get(result.cspace),
         dpi=args.dpi,
     )
     plotting.plot_tracking(
@@ -176,7 +201,7 @@ def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
             result.world,
             result.cspace,
             result.waypoints,
-            _tree_edges(plan.tree) if args.blender_tree else None,
+            _tree_edges(result.plan.tree) if args.blender_tree else None,
             log.pos[::stride],
             log.quat[::stride],
             fps=25,

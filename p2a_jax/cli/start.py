@@ -2,9 +2,10 @@
 importing JAX or the package's numeric core (cli/light.py, about 0.1 s); every other command
 hands its arguments to cli/app.py, which imports what that command needs, once.
 
-Run as the `p2a` program, a command that imported JAX ends with os._exit once its files are
-written and its output flushed: tearing down JAX's runtime and the interpreter's objects takes
-over half a second and does nothing a finished command needs.
+Run as the `p2a` program, `p2a fly` starts its figure helper (cli/drawing.py) before anything
+else, and a command that imported JAX ends with os._exit once its files are written and its
+output flushed: tearing down JAX's runtime and the interpreter's objects takes over half a second
+and does nothing a finished command needs.
 """
 
 from __future__ import annotations
@@ -25,6 +26,11 @@ def main(argv=None) -> int:
         # --help, --version, a missing command and a usage mistake exit in parse_args.
         args = light.top_parser().parse_args(argv)
         return guarded(f"p2a {args.command}", lambda: args.func(args))
+    if program and argv[:1] == ["fly"]:
+        # The figure helper's imports run on the other core while this process imports JAX.
+        from p2a_jax.cli import drawing
+
+        drawing.start()
     from p2a_jax.cli import app  # the numeric code, only for the commands that need it
 
     code = app.run(argv)

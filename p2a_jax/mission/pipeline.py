@@ -58,6 +58,7 @@ def fly(
     config: MissionConfig = MissionConfig(),
     progress: Callable[[str], None] = quiet,
     on_step: Callable[[str, int, int], None] = no_steps,
+    on_planned: Callable[[World, object, float], None] | None = None,
 ) -> MissionResult:
     """Plan, time the candidates, choose the fastest safe and robust flight, improve it, fly and
     verify one problem.
@@ -71,12 +72,17 @@ def fly(
       progress: called with one line per stage.
       on_step: called as on_step(stage, done, total) within the stages that loop on the host
         (the timing's certifications), e.g. for a progress bar.
+      on_planned: called once as on_planned(world, plan, margin) when planning is done (the
+        map, its planning.Solution and the margin it was planned at), e.g. to draw the tree
+        while the rest runs.
 
     Raises:
       MapError, InfeasibleProblem, PlanningFailed, InputError.
     """
     problem = planner.problem(map_or_world, start, goal, seed, gains, config)
     planned = planner.plan(problem, progress)
+    if on_planned is not None:
+        on_planned(problem.world, planned.plan, planned.margin)
     timed = candidates.time_candidates(problem, planned, progress, on_step)
     setup = flights.flight_setup(problem, planned)
     flown = flights.fly_candidates(setup, timed.pool.candidates, progress)

@@ -1,0 +1,64 @@
+"""cli/drawing.py: figures drawn by the helper process are the files drawing here writes; an error
+there is raised here; without a helper, or after it stopped, the figures are drawn here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from p2a_jax.cli import drawing
+from p2a_jax.output import plotting
+
+T = np.arange(0.0, 2.0, 0.01)
+POS = np.stack([np.sin(T), np.cos(T), 1 + 0 * T], axis=1)
+VEL = np.gradient(POS, 0.01, axis=0)
+
+
+def _tracking(path):
+    return plotting.plot_tracking, (T, POS, VEL, POS + 0.01, VEL, path), {"dpi": 40}
+
+
+@pytest.fixture
+def helper():
+    drawing.start()
+    yield
+    drawing.finish(cancel=True)
+
+
+def test_without_a_helper_a_figure_is_drawn_at_once(tmp_path):
+    fn, args, kwargs = _tracking(tmp_path / "here.png")
+    drawing.draw(fn, *args, **kwargs)
+    assert (tmp_path / "here.png").stat().st_size > 0
+    drawing.finish()  # nothing to wait for
+
+
+def test_the_helper_draws_what_this_process_would(tmp_path, helper):
+    assert drawing._pool is not None
+    for name in ("a", "b"):
+        fn, args, kwargs = _tracking(tmp_path / f"{name}.png")
+        drawing.draw(fn, *args, **kwargs)
+    drawing.finish()
+    assert drawing._pool is None and drawing._pending == []
+    fn, args, kwargs = _tracking(tmp_path / "here.png")
+    fn(*args, **kwargs)
+    here = imread(tmp_path / "here.png")
+    np.testing.assert_array_equal(imread(tmp_path / "a.png"), here)
+    np.testing.assert_array_equal(imread(tmp_path / "b.png"), here)
+
+
+def test_an_error_in_the_helper_is_raised_by_finish(tmp_path, helper):
+    fn, args, kwargs = _tracking(tmp_path / "bad.jpg")  # a format no figure is saved in
+    drawing.draw(fn, *args, **kwargs)
+    with pytest.raises(ValueError, match="must end in"):
+        drawing.finish()
+    assert drawing._pool is None
+
+
+def test_a_figure_the_stopped_helper_could_not_draw_is_drawn_here(tmp_path, helper):
+    for process in drawing._pool._processes.values():
+        process.kill()
+    fn, args, kwargs = _tracking(tmp_path / "late.png")
+    drawing.draw(fn, *args, **kwargs)
+    drawing.finish()
+    assert (tmp_path / "late.png").stat().st_size > 0
