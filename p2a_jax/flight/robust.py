@@ -108,6 +108,7 @@ def make_trials_evaluator(config: ro.RolloutConfig):
     return fly
 
 
+@jax.jit
 def hover_references(refs: ro.Reference) -> ro.Reference:
     """References (any leading axes, samples on the second to last) that hold each one's last
     sample for their whole length: a hover at the goal, at rest."""
@@ -120,6 +121,7 @@ def hover_references(refs: ro.Reference) -> ro.Reference:
     )
 
 
+@jax.jit
 def without_offsets(trials: Trials) -> Trials:
     """The same conditions, every flight starting on its point (a hover's trials)."""
     return dataclasses.replace(trials, offset=jnp.zeros_like(trials.offset))

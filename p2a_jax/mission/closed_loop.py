@@ -222,6 +222,9 @@ def reference_of(traj: spline.Trajectory, steps: int, dt: float, lead: float) ->
     return dataclasses.replace(ro.reference_from_spline(traj, times), acc=ahead.acc)
 
 
+_reference_jit = jax.jit(reference_of, static_argnames=("steps", "dt", "lead"))
+
+
 def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.Array:
     """() P of the module docstring: `traj` flown settings.steps steps by flights.gains from
     flights.start + each trial's offset under its vehicle and wind, the robot's clearance
@@ -353,6 +356,15 @@ def refine_step(
     return new, opt_state, d, params["gains"], p
 
 
+@functools.partial(jax.jit, static_argnames="config")
+def _starts(problem: Retiming, config: RefineConfig):
+    """Every search's start (start_params, stacked in `searches` order) and its Adam state, in
+    one compiled program."""
+    starts = [start_params(problem, config, j) for _, j in searches(config)]
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    return params, jax.vmap(_adam(config).init)(params)
+
+
 @functools.lru_cache(maxsize=8)
 def _step_batch(settings: RefineSettings):
     """refine_step jitted and vmapped over searches (params, their state, c_min, joint and the
@@ -385,10 +397,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     clearances = jnp.asarray([c for c, _ in pairs], jnp.float32)
     joint = jnp.asarray([j for _, j in pairs])
     step = _step_batch(settings)
-    starts = [start_params(problem, config, j) for _, j in pairs]
-    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
+    params, state = _starts(problem, config)
     gains_start = params["gains"]
-    state = jax.vmap(_adam(config).init)(params)
     ratio = config.weight_end / config.weight_start
     total0 = float(np.sum(np.where(np.asarray(problem.mask), np.asarray(problem.durations), 0)))
     best, since, start_p = np.full(len(pairs), np.inf), 0, None
@@ -524,7 +534,8 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
     total0 = float(durations.sum())
     steps = step_count(total0, dt, config.hold_s)
     trials = training_trials(problem.key, config.conditions, problem.disturbance, steps, dt)
-    near = near_blocks(world, reference_of(traj, steps, dt, problem.lead).pos, config.reach)
+    start_ref = _reference_jit(traj, steps, float(dt), float(problem.lead))
+    near = near_blocks(world, start_ref.pos, config.reach)
     flights = Flights(
         gains=problem.gains,
         start=jnp.asarray(problem.start, jnp.float32),

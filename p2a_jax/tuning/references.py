@@ -16,6 +16,7 @@ pytrees of arrays.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -150,6 +151,13 @@ def stack_scenarios(named: list[tuple[str, Scenario]], steps: int) -> ScenarioSe
     if not named:
         raise InputError("tuning: no references given")
     num_blocks = max(s.world.num_blocks for _, s in named)
+    stacked = _stacked([s for _, s in named], steps, num_blocks)
+    return ScenarioSet(stacked, tuple(name for name, _ in named))
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "num_blocks"))
+def _stacked(scenarios: list[Scenario], steps: int, num_blocks: int) -> Scenario:
+    """stack_scenarios' arrays, in one compiled program."""
     out = [
         Scenario(
             _fit_reference(s.reference, steps),
@@ -157,10 +165,9 @@ def stack_scenarios(named: list[tuple[str, Scenario]], steps: int) -> ScenarioSe
             pad_blocks(s.world, num_blocks),
             s.start_offset,
         )
-        for _, s in named
+        for s in scenarios
     ]
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *out)
-    return ScenarioSet(stacked, tuple(name for name, _ in named))
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *out)
 
 
 def cut_to(scenarios: ScenarioSet, steps: int) -> ScenarioSet:
