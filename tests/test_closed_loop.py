@@ -180,6 +180,25 @@ def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_step
     np.testing.assert_allclose(history[0, -1, :3], 2.0 / 1.25, rtol=1e-5)
 
 
+def test_before_anything_faster_is_on_offer_every_step_runs():
+    """No speed-up allowed (max_speedup 1): no iterate is ever faster than the start, so the
+    patience never starts counting and all config.steps run."""
+    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
+    steps = ft.step_count(6.0, DT, 1.0)
+    config = ft.RefineConfig(
+        steps=8,
+        max_speedup=1.0,
+        tracking_tolerance=10.0,
+        clearances=(0.0,),
+        gains=False,
+        patience=2,
+    )
+    history, _, _ = ft.refine_durations(
+        _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
+    )
+    assert history.shape[1] == 8
+
+
 def test_refine_returns_only_faster_certified_timings():
     wp, mask = spline.pad_path(WAYPOINTS, 3)
     slow = spline.cubic(jnp.asarray(wp), jnp.full(3, 2.0, jnp.float32), jnp.asarray(mask))

@@ -90,10 +90,11 @@ class RefineConfig:
       reach: m, the penalty measures the blocks within this of the start's reference only.
       feasible_penalty: an iterate counts as feasible on the training flights when its P is at
         most this or the start's (`picks`).
-      patience: stop once no search has found a faster feasible iterate (what `picks` could
-        offer) for this many Adam steps (0: run every step). The penalty weight only grows, so
-        a search whose iterates have been slower or infeasible that long seldom comes back below
-        its best.
+      patience: once some search has found a faster feasible iterate (what `picks` could
+        offer), stop when none has found a faster one for this many Adam steps (0: run every
+        step). The penalty weight only grows, so a search whose iterates have been slower or
+        infeasible that long seldom comes back below its best; before anything is on offer every
+        step runs.
       gains: besides each threshold's durations-only search, run one that refines the flights'
         gains jointly with the durations (its iterates offered with their own gains).
       gain_learning_rate: Adam's step in log-gain units.
@@ -385,7 +386,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
 
     Host side: up to config.steps calls of one compiled step (refine_step vmapped over the
     thresholds), so one Adam step is what compiles (and what a new process traces); the calls end
-    early once config.patience steps in a row gave no search a faster feasible iterate.
+    early once, after a first faster feasible iterate, config.patience steps in a row gave no
+    search a faster one.
 
     Returns:
       (K, S, M) s, the durations before each of the S Adam steps run (S <= config.steps; zero on
@@ -416,7 +418,9 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
             start_p = pen if start_p is None else start_p
             faster = feasible(totals, pen, start_p, total0, config) & (totals < best)
             best = np.where(faster, totals, best)
-            since = 0 if faster.any() else since + 1
+            # The clock runs once something is on offer: a search that first slows down to
+            # meet its penalty may come back faster than the start late (map1: step 26 of 30).
+            since = 0 if faster.any() else since + bool(np.isfinite(best).any())
             if since >= config.patience:
                 break
     stack = lambda xs: np.stack(jax.device_get(xs), axis=1)  # noqa: E731
