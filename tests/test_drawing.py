@@ -62,3 +62,15 @@ def test_a_figure_the_stopped_helper_could_not_draw_is_drawn_here(tmp_path, help
     drawing.draw(fn, *args, **kwargs)
     drawing.finish()
     assert (tmp_path / "late.png").stat().st_size > 0
+
+
+def test_stop_ends_the_helper_at_once_and_later_figures_are_drawn_here(tmp_path, helper):
+    processes = list(drawing._pool._processes.values())
+    drawing.stop()
+    assert drawing._pool is None
+    for process in processes:
+        process.join(timeout=5)
+        assert not process.is_alive()
+    fn, args, kwargs = _tracking(tmp_path / "after.png")
+    drawing.draw(fn, *args, **kwargs)
+    assert (tmp_path / "after.png").stat().st_size > 0

@@ -5,7 +5,7 @@ second each; a command that writes several can hand some to a helper process and
 itself. `start` launches the helper as early as possible (cli/start.py calls it for the commands
 that draw, before JAX is imported, so the helper's own imports run on the other core); `draw`
 submits a figure, `finish` waits for every figure submitted (raising the first error) and stops
-the helper. Where no process can be started, `draw` draws in this one: the figures are the same
+the helper, `stop` ends it at once (a command that ended early). Where no process can be started, `draw` draws in this one: the figures are the same
 either way.
 
 The helper imports the plotting code only, ignores Ctrl-C (this process cleans up) and takes its
@@ -86,3 +86,17 @@ def finish(cancel: bool = False) -> None:
                 fn(*args, **kwargs)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def stop() -> None:
+    """Stop the helper now, drawing nothing more (a command that ended before its figures, by an
+    error or a usage message, should not wait for the helper's imports)."""
+    global _pool
+    pool, _pool = _pool, None
+    _pending.clear()
+    if pool is None:
+        return
+    # ProcessPoolExecutor has no public terminate before Python 3.14; the helper holds no state.
+    for process in list(getattr(pool, "_processes", {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)  # joins what is left: no leaked locks

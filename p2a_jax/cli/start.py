@@ -26,14 +26,19 @@ def main(argv=None) -> int:
         # --help, --version, a missing command and a usage mistake exit in parse_args.
         args = light.top_parser().parse_args(argv)
         return guarded(f"p2a {args.command}", lambda: args.func(args))
-    if program and argv[:1] == ["fly"]:
+    helper = program and argv[:1] == ["fly"]
+    if helper:
         # The figure helper's imports run on the other core while this process imports JAX.
         from p2a_jax.cli import drawing
 
         drawing.start()
     from p2a_jax.cli import app  # the numeric code, only for the commands that need it
 
-    code = app.run(argv)
+    try:
+        code = app.run(argv)
+    finally:
+        if helper:
+            drawing.stop()  # what is left of the helper: nothing waits for it any more
     if program:
         for stream in (sys.stdout, sys.stderr):
             try:
