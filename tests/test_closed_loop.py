@@ -152,25 +152,24 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     assert np.all(np.diff(history[:, :3].sum(axis=1)) <= 1e-6)  # never slower on the way
 
 
+def _open_crawl(**settings):
+    """Three 2 s segments in open space, where nothing binds: the Retiming, the RefineSettings
+    of a durations-only RefineConfig(**settings) and that config."""
+    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
+    steps = ft.step_count(6.0, DT, 1.0)
+    config = ft.RefineConfig(tracking_tolerance=10.0, clearances=(0.0,), gains=False, **settings)
+    return _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config), config
+
+
 def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_steps():
     """Nothing binds and Adam's large steps reach the speed-up bound within a few steps; from
     there every iterate repeats the bound's total, so none is faster: the run ends `patience`
     steps after the last faster one, long before config.steps, holding the same iterates as the
     full run up to there."""
-    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
-    steps = ft.step_count(6.0, DT, 1.0)
-    config = ft.RefineConfig(
-        steps=20,
-        learning_rate=0.3,
-        tracking_tolerance=10.0,
-        clearances=(0.0,),
-        gains=False,
-        patience=3,
-    )
-    problem = _retiming(wp, mask, d, _flights(steps, OPEN))
-    history, _, pen = ft.refine_durations(problem, _settings(steps, config))
+    problem, settings, config = _open_crawl(steps=20, learning_rate=0.3, patience=3)
+    history, _, _ = ft.refine_durations(problem, settings)
     full, _, _ = ft.refine_durations(
-        problem, _settings(steps, dataclasses.replace(config, patience=0))
+        problem, dataclasses.replace(settings, config=dataclasses.replace(config, patience=0))
     )
     assert full.shape[1] == 20 and history.shape[1] < 20
     totals = full[0].sum(axis=1)
@@ -183,19 +182,8 @@ def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_step
 def test_before_anything_faster_is_on_offer_every_step_runs():
     """No speed-up allowed (max_speedup 1): no iterate is ever faster than the start, so the
     patience never starts counting and all config.steps run."""
-    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
-    steps = ft.step_count(6.0, DT, 1.0)
-    config = ft.RefineConfig(
-        steps=8,
-        max_speedup=1.0,
-        tracking_tolerance=10.0,
-        clearances=(0.0,),
-        gains=False,
-        patience=2,
-    )
-    history, _, _ = ft.refine_durations(
-        _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
-    )
+    problem, settings, _ = _open_crawl(steps=8, max_speedup=1.0, patience=2)
+    history, _, _ = ft.refine_durations(problem, settings)
     assert history.shape[1] == 8
 
 

@@ -5,8 +5,8 @@ second each; a command that writes several can hand some to a helper process and
 itself. `start` launches the helper as early as possible (cli/start.py calls it for the commands
 that draw, before JAX is imported, so the helper's own imports run on the other core); `draw`
 submits a figure, `finish` waits for every figure submitted (raising the first error) and stops
-the helper, `stop` ends it at once (a command that ended early). Where no process can be started, `draw` draws in this one: the figures are the same
-either way.
+the helper, `stop` ends it at once (a command that ended early). Where no process can be
+started, `draw` draws in this one: the figures are the same either way.
 
 The helper imports the plotting code only, ignores Ctrl-C (this process cleans up) and takes its
 arguments by pickle: numpy arrays and plain values (jax.device_get what is on a device).
