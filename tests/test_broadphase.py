@@ -172,7 +172,9 @@ def test_capped_clearance_is_the_clearance_up_to_the_rows_room_and_differentiate
     np.testing.assert_array_equal(capped, np.minimum(exact, np.asarray(room)))
     inside = np.all((points > 0) & (points < SIZE), axis=1)
     assert inside.mean() > 0.9
-    assert np.all(np.asarray(room)[inside] >= 0.45 * float(gridded.grid.cell) - 1e-5)
+    least = broadphase.LEAST_ROOM * float(gridded.grid.cell)
+    assert broadphase.LEAST_ROOM == 0.45
+    assert np.all(np.asarray(room)[inside] >= least - 1e-5)
     below = exact < np.asarray(room)
     assert 0.2 < below.mean() < 1.0
     grad = jax.jit(jax.grad(lambda p, w: jnp.sum(geometry.capped_clearance(p, w))))

@@ -420,7 +420,7 @@ def test_a_clearance_cap_records_min_clearance_and_cap_and_changes_nothing_else(
         ref = _line_reference(length=2.0, start=(x0, y0, 1.0))
         start = quad.rest_state(ref.pos[0])
         exact = simulate(_gains(), ref, start, PARAMS, brute, NO_WIND)
-        for world, limit in ((brute, cap), (gridded, min(cap, 0.45 * 0.5))):
+        for world, limit in ((brute, cap), (gridded, min(cap, broadphase.LEAST_ROOM * 0.5))):
             log = capped(_gains(), ref, start, PARAMS, world, NO_WIND)
             np.testing.assert_array_equal(log.collided, exact.collided)
             np.testing.assert_array_equal(log.pos, exact.pos)

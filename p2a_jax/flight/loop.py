@@ -135,8 +135,8 @@ def _collision_check(world: World, cap: float | None = None):
     robot cuboid against the NON-inflated `world`. Through `world.grid` when it reaches the
     cuboid (decided in the compiled code: the reach is an array), else against every block; the
     answers are the same. With a `cap` (RolloutConfig.clearance_cap) the clearance is
-    min(clearance, cap), and through a grid min(clearance, cap, 0.45 cells): one row read
-    (geometry.capped_clearance), no search for a far block."""
+    min(clearance, cap), and through a grid min(clearance, cap, broadphase.LEAST_ROOM cells): one
+    row read (geometry.capped_clearance), no search for a far block."""
     cspace = inflate(world)  # world.inflate: no grid
 
     def against(w: World):
@@ -145,7 +145,8 @@ def _collision_check(world: World, cap: float | None = None):
                 return clearance(a, w)
             if w.grid is None:
                 return jnp.minimum(clearance(a, w), cap)
-            return jnp.minimum(capped_clearance(a, w), jnp.minimum(cap, 0.45 * w.grid.cell))
+            least = broadphase.LEAST_ROOM * w.grid.cell
+            return jnp.minimum(capped_clearance(a, w), jnp.minimum(cap, least))
 
         def check(a, b):
             hit = ~segments_free(a[None], b[None], w)[0]

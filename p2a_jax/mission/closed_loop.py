@@ -431,14 +431,16 @@ def configuration_space(world: World, margin: float, room: float = 0.0) -> World
     """The robot's configuration space at `margin` (its blocks padded to a power of two): at
     margin 0 where the flights' clearance is measured, at the mission's margin where the
     reference's samples must stay. With `room` > 0 (m), a broad phase whose one-row pass covers
-    at least that much (geometry.capped_clearance; cells of room / 0.45 or more) where one pays,
-    else none."""
+    at least that much (geometry.capped_clearance; cells of room / broadphase.LEAST_ROOM or more)
+    where one pays, else none."""
     padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
     space = inflate(broadphase.attach(padded, None), margin=margin)
     if room <= 0.0:
         return space
     grid = broadphase.build_grid(
-        np.asarray(space.blocks)[: world.num_blocks], space.boundary, min_cell=room / 0.45
+        np.asarray(space.blocks)[: world.num_blocks],
+        space.boundary,
+        min_cell=room / broadphase.LEAST_ROOM,
     )
     return broadphase.attach(space, grid)
 

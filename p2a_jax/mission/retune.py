@@ -26,12 +26,12 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from p2a_jax.mission.flights import references
+from p2a_jax.mission.flights import flight_world, references
 from p2a_jax.mission.improve import adopted, fly_and_accept
 from p2a_jax.mission.stages import Choice, FlightSetup
 from p2a_jax.tuning.per_flight import tune_on_reference
-from p2a_jax.world import broadphase, geometry
-from p2a_jax.world.model import ROBOT_HALF_EXTENTS, inflate, near_blocks, pad_blocks, pow2_bucket
+from p2a_jax.world import geometry
+from p2a_jax.world.model import inflate, near_blocks
 
 
 def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
@@ -113,11 +113,7 @@ def _near(world, points, reach: float):
     broadphase.MIN_BLOCKS of them (as flights.flight_world): the tuning's flights meet only
     those, so a map of thousands of blocks tunes at the cost of its neighbourhood. The tuned
     gains are then re-flown in the whole map (`fly_tuned`)."""
-    near = near_blocks(world, points, reach)
-    padded = pad_blocks(near, pow2_bucket(near.num_blocks, 8))
-    if near.num_blocks < broadphase.MIN_BLOCKS:
-        return padded
-    return broadphase.with_grid(padded, reach=ROBOT_HALF_EXTENTS, min_blocks=0)
+    return flight_world(near_blocks(world, points, reach))
 
 
 def _tuning_flight(setup: FlightSetup, lead: float):

@@ -60,6 +60,9 @@ REGISTRATION_SLACK = 2e-3
 ROUNDING = 2.0**-18
 #: Cells of margin on a clearance query's room (its distance to the edge of the rows it read).
 ROOM_MARGIN = 0.05
+#: Cells: the least room `centred_rows` reports for a point inside the grid (the point is at
+#: least half a cell from its window's edge, less the margin).
+LEAST_ROOM = 0.5 - ROOM_MARGIN
 
 
 def bucket(n: int, least: int = 1) -> int:

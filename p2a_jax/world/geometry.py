@@ -264,19 +264,25 @@ def clearance(points: jax.Array, world: World) -> jax.Array:
     """
     points = jnp.asarray(points, jnp.float32)
     to_blocks = _block_distance(points, world.blocks, world.grid)
-    lo, hi = world.boundary[:3], world.boundary[3:]
-    to_walls = jnp.minimum(jnp.min(points - lo[None], axis=1), jnp.min(hi[None] - points, axis=1))
-    return jnp.minimum(to_blocks, to_walls)
+    return jnp.minimum(to_blocks, _to_walls(points, world.boundary))
+
+
+def _to_walls(points: jax.Array, boundary: jax.Array) -> jax.Array:
+    """(N,) m, the signed distance from each point to the nearest boundary face (negative
+    outside)."""
+    lo, hi = boundary[:3], boundary[3:]
+    return jnp.minimum(jnp.min(points - lo[None], axis=1), jnp.min(hi[None] - points, axis=1))
 
 
 def capped_clearance(points: jax.Array, world: World) -> jax.Array:
     """min(clearance(points, world), room): the clearance wherever it is below `room`, the
     distance the broad phase's one row centred on each point is known to cover
-    (broadphase.centred_rows: at least 0.45 cells inside the boundary), and `room` elsewhere.
+    (broadphase.centred_rows: at least broadphase.LEAST_ROOM cells inside the boundary), and
+    `room` elsewhere.
     One pass over one row per point with no loop, so reverse mode differentiates it at the cost
     of a few blocks per point: for a penalty that only counts clearance below a threshold, exact
-    when the cells are at least threshold / 0.45 (closed_loop builds them so). Without a grid,
-    clearance itself.
+    when the cells are at least threshold / LEAST_ROOM (closed_loop builds them so). Without a
+    grid, clearance itself.
 
     Args:
       points: (N, 3) m, world frame.
@@ -292,9 +298,7 @@ def capped_clearance(points: jax.Array, world: World) -> jax.Array:
     index = world.grid.cells[rows].reshape(rows.shape[0], -1)
     sdf = jnp.where(index >= 0, _sdf(points, _gathered_columns(world.blocks, index)), jnp.inf)
     to_blocks = jnp.min(sdf, axis=1, initial=jnp.inf)
-    lo, hi = world.boundary[:3], world.boundary[3:]
-    to_walls = jnp.minimum(jnp.min(points - lo[None], axis=1), jnp.min(hi[None] - points, axis=1))
-    return jnp.minimum(jnp.minimum(to_blocks, room), to_walls)
+    return jnp.minimum(jnp.minimum(to_blocks, room), _to_walls(points, world.boundary))
 
 
 def _sdf(p, cols):
