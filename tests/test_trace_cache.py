@@ -19,6 +19,11 @@ def folder(tmp_path):
     trace_cache.enable(None)
 
 
+def _programs(folder):
+    """The traced programs kept (their executables lie beside them: test_executables.py)."""
+    return sorted(folder.glob("*.jaxexport"))
+
+
 def _counted():
     traced = []
 
@@ -34,7 +39,7 @@ def test_a_second_process_loads_the_program_instead_of_tracing(folder):
     x = jnp.asarray([1.0, -2.0, 0.5], jnp.float32)
     fn, traced = _counted()
     first = trace_cache.jit(fn, "demo")(tree, x)
-    assert len(traced) == 1 and len(list(folder.iterdir())) == 1
+    assert len(traced) == 1 and len(_programs(folder)) == 1
     # A new jit object stands for a new process: the program comes from the file.
     again = trace_cache.jit(fn, "demo")(tree, x)
     assert len(traced) == 1
@@ -51,14 +56,14 @@ def test_other_shapes_and_static_settings_get_their_own_program(folder):
     trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
     trace_cache.jit(fn, "demo")(tree, jnp.ones(4))
     trace_cache.jit(fn, "demo", static=("other",))(tree, jnp.ones(4))
-    assert len(traced) == 3 and len(list(folder.iterdir())) == 3
+    assert len(traced) == 3 and len(_programs(folder)) == 3
 
 
 def test_an_unreadable_file_is_traced_again(folder):
     tree = {"a": jnp.float32(1.0), "b": jnp.float32(0.0)}
     fn, traced = _counted()
     trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
-    (path,) = folder.iterdir()
+    (path,) = _programs(folder)
     path.write_bytes(b"not a program")
     out = trace_cache.jit(fn, "demo")(tree, jnp.ones(3))
     assert len(traced) == 2 and float(out["norm"]) == pytest.approx(3**0.5)
@@ -82,14 +87,14 @@ def test_compile_cached_keeps_a_program_with_its_static_settings(folder):
     tree = {"a": jnp.float32(3.0), "b": jnp.ones(2, jnp.float32)}
     x = jnp.asarray([0.5, 2.0], jnp.float32)
     compiled, _ = walltime.compile_cached(fn, tree, x, label="demo_cached", static=("v", 1))
-    assert [p.name.split("-")[0] for p in folder.iterdir()] == ["demo_cached"]
+    assert [p.name.split("-")[0] for p in _programs(folder)] == ["demo_cached"]
     got, want = compiled(tree, x), jax.jit(fn)(tree, x)
     np.testing.assert_array_equal(got["sum"], want["sum"])
     np.testing.assert_array_equal(got["norm"], want["norm"])
     # Without static settings nothing is kept (the function's closure might differ unseen).
     tree3 = {"a": jnp.float32(3.0), "b": jnp.ones(3, jnp.float32)}
     walltime.compile_cached(fn, tree3, jnp.ones(3, jnp.float32), label="demo_plain")
-    assert len(list(folder.iterdir())) == 1
+    assert len(_programs(folder)) == 1
 
 
 def test_the_digest_covers_every_subpackage(tmp_path):
@@ -115,15 +120,17 @@ def test_persistent_jit_keeps_each_static_value_apart_and_defers_inside_a_trace(
     np.testing.assert_allclose(fast(x, 2.0), 2.0 * x**2)
     np.testing.assert_allclose(fast(x, 2.0, power=3), 2.0 * x**3)
     np.testing.assert_allclose(fast(x, 2.0, 3), 2.0 * x**3)  # static given by position
-    assert len(list(folder.iterdir())) == 2  # one program per static value
+    assert len(_programs(folder)) == 2  # one program per static value
     # A new wrapper stands for a new process: both programs come from their files.
     again = trace_cache.persistent_jit(scaled, "scaled", static_argnames=("power",))
     count = len(traced)
     np.testing.assert_allclose(again(x, 5.0, power=3), 5.0 * x**3)
     assert len(traced) == count
-    # Inside another trace it is jax.jit's: grad and vmap see through it.
+    # Inside another trace it is jax.jit's: grad and vmap see through it, and a static argument
+    # may come by position or by name there too.
     grad = jax.grad(lambda f: jnp.sum(fast(x, f, power=2)))(1.0)
     assert float(grad) == pytest.approx(float(jnp.sum(x**2)))
+    np.testing.assert_allclose(jax.jit(lambda y: fast(y, 2.0, 3))(x), 2.0 * x**3)
 
 
 def test_fingerprint_sees_the_values_a_closure_holds():

@@ -34,16 +34,17 @@ def build_parser() -> Parser:
     return parser
 
 
-def run(argv=None) -> int:
+def run(argv=None, prefetch: bool = False) -> int:
     """Parse `argv` with the full parser and run its command (cli.main's path for every command
-    but the ones cli/start.py answers)."""
+    but the ones cli/start.py answers). prefetch: load the executables the command's previous
+    runs used in the background (the `p2a` program, which ends with os._exit)."""
     args = build_parser().parse_args(argv)
     common.QUIET = getattr(args, "quiet", False)
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
     use_all_cores()
 
     def job():
-        enable_compilation_cache()
+        enable_compilation_cache(args.command if prefetch else None)
         if getattr(args, "writes", None) == "folder":
             # Refuse an output folder before any planning or flying, not after it.
             check_output_dir(args.out, args.overwrite, input_paths(args))

@@ -31,7 +31,7 @@ from p2a_jax.cli.parser import (  # noqa: F401 (re-exported)
 )
 from p2a_jax.errors import InputError
 from p2a_jax.output import io
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import executables, trace_cache
 from p2a_jax.world import builtin
 
 #: The largest seed: jax.random.key takes a 32-bit unsigned integer.
@@ -63,9 +63,13 @@ FLIGHT_CSV_HEADER = (
 COURSE_HELIX = "course-helix"
 
 
-def enable_compilation_cache() -> Path | None:
+def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
     of the same command does not compile again. P2A_CACHE_DIR overrides the folder.
+
+    prefetch: a command's name, to start loading the executables its previous runs used in the
+    background (runtime/executables.py); only for a process that ends with os._exit or calls
+    executables.stop() (the `p2a` program).
 
     A location that cannot be used (not a folder, read-only, no home) turns the cache off with a
     one-line warning on stderr; the command still runs. Returns the folder, or None when off.
@@ -92,7 +96,9 @@ def enable_compilation_cache() -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     # and the traced programs whose tracing costs seconds (the refinement's differentiated step)
-    trace_cache.enable(folder / "traced")
+    traced = trace_cache.enable(folder / "traced")
+    if prefetch and traced is not None:
+        executables.prefetch(traced, prefetch)
     return folder
 
 

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from p2a_jax.cli import app  # the numeric code, only for the commands that need it
 
     try:
-        code = app.run(argv)
+        code = app.run(argv, prefetch=program)
     finally:
         if helper:
             drawing.stop()  # what is left of the helper: nothing waits for it any more

@@ -21,6 +21,7 @@ import numpy as np
 from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.numerics import safe_sqrt, sum_sq3
+from p2a_jax.runtime import trace_cache
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,9 +144,11 @@ def nominal_conditions(steps: int) -> Conditions:
     )
 
 
-# One compiled program per (config, shape, steps): drawn eagerly, every operation of the vmapped
-# draw would be a program of its own.
-@functools.partial(jax.jit, static_argnames=("config", "shape", "steps"))
+# One compiled program per (config, shape, steps), kept on disk (trace_cache): drawn eagerly,
+# every operation of the vmapped draw would be a program of its own.
+@functools.partial(
+    trace_cache.persistent_jit, name="draw_conditions", static_argnames=("config", "shape", "steps")
+)
 def draw_conditions(key, config: FlightConfig, shape: tuple[int, ...], steps: int) -> Conditions:
     """Conditions with leading axes `shape` (a tuple, e.g. (N, C)), one independent draw per
     entry (config, shape and steps static)."""

@@ -25,6 +25,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.disturbance import FlightConfig, draw_conditions
+from p2a_jax.runtime import trace_cache
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,8 +70,9 @@ class Trials:
     wind: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
-@functools.partial(jax.jit, static_argnames=("config", "steps", "dt"))
+@functools.partial(
+    trace_cache.persistent_jit, name="draw_trials", static_argnames=("config", "steps", "dt")
+)
 def draw_trials(key, config: RobustConfig, steps: int, dt: float) -> Trials:
     """config.trials independent conditions for flights of `steps` control steps of `dt` s,
     drawn as the tuner draws its training flights (disturbance.draw_conditions), the start

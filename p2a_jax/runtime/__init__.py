@@ -3,6 +3,7 @@ compiled calls, and up-front resource checks.
 
     devices      CPU cores as devices, meshes
     trace_cache  traced programs kept on disk (jax.export)
+    executables  their compiled executables kept on disk, loaded ahead of use by the `p2a` program
     walltime     compile apart from run: timed compiles and calls, an in-process executable cache
     resources    refuse requests that cannot fit this machine before any work starts
 """

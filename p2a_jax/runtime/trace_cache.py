@@ -7,7 +7,9 @@ comes after, the compile. For a differentiated closed-loop flight the tracing al
 seconds. `jit` exports the traced program once (jax.export), keeps its serialisation in a folder
 (keyed by a name, the argument tree and shapes, the compiler options, the jax version and the
 package's own source, so an edited package never runs a stale program), and a later process
-deserialises it and goes straight to the compile, which the compilation cache then serves.
+deserialises it and goes straight to the compile. `compile_for` keeps the compiled executable
+as well (runtime/executables.py), so a later process skips the lowering and the compile too, and
+can have it loaded before it is needed (`executables.prefetch`).
 
 Off until `enable(folder)` (the CLI turns it on beside the compilation cache): until then `jit`
 is jax.jit and `compile_for` jax.jit(...).lower(...).compile(). Like the compilation cache, a
@@ -28,6 +30,8 @@ import jaxlib
 import numpy as np
 from jax import export
 
+from p2a_jax.runtime import executables
+
 _folder: Path | None = None
 #: The package whose source a traced program depends on.
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
@@ -35,9 +39,11 @@ PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 
 def enable(folder: str | Path | None) -> Path | None:
     """Keep traced programs in `folder` (created if missing); None, or a folder that cannot be
-    made, turns the cache off. Returns the folder in use, or None."""
+    made, turns the cache off. Returns the folder in use, or None. Whatever a previous folder's
+    prefetch had queued is dropped."""
     global _folder
     _folder = None
+    executables.stop()
     if folder is not None:
         try:
             Path(folder).mkdir(parents=True, exist_ok=True)
@@ -126,15 +132,16 @@ def persistent_jit(
     A call from inside another trace (an argument is a tracer) is jax.jit's, so the function can
     be used under jit, vmap and grad as before.
     """
-    plain = jax.jit(
-        fn,
-        static_argnums=static_argnums,
-        static_argnames=static_argnames,
-        compiler_options=compiler_options,
-    )
     signature = inspect.signature(fn)
     params = list(signature.parameters)
     static_names = {params[i] for i in static_argnums} | set(static_argnames)
+    # Both forms, so that a call from inside a trace may give a static argument either way.
+    plain = jax.jit(
+        fn,
+        static_argnums=tuple(i for i, n in enumerate(params) if n in static_names),
+        static_argnames=tuple(sorted(static_names)),
+        compiler_options=compiler_options,
+    )
     programs: dict = {}
 
     @functools.wraps(fn)
@@ -165,18 +172,26 @@ def persistent_jit(
 
 def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict | None = None):
     """`jax.jit(fn, compiler_options=...).lower(*args).compile()`, its tracing kept as `jit`
-    keeps it while `enable` has a folder (else exactly that). Returns a callable taking the
-    same pytrees as `args`."""
+    keeps it while `enable` has a folder (else exactly that), and its executable kept beside it
+    (runtime/executables.py: loaded, or prefetched, without lowering or compiling it again).
+    Returns a callable taking the same pytrees as `args`."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    kept = (
-        None
-        if _folder is None
-        else _load_or_export(fn, name, static, tree, leaves, compiler_options)
-    )
+    if _folder is None:
+        return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+    kept = _load_or_export(fn, _key(name, static, tree, leaves, compiler_options), tree, leaves)
     if kept is None:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     exported, out_tree = kept
-    run = jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
+    key = executables.key(name, exported.mlir_module_serialized, compiler_options)
+    run = executables.load(_folder, key)
+    if run is None:
+        run = executables.compile_and_keep(
+            _folder,
+            key,
+            lambda: (
+                jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
+            ),
+        )
 
     def call(*xs):
         return jax.tree_util.tree_unflatten(out_tree, run(*jax.tree_util.tree_leaves(xs)))
@@ -184,13 +199,19 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
     return call
 
 
-def _load_or_export(fn, name, static, tree, leaves, compiler_options):
+def _key(name, static, tree, leaves, compiler_options) -> str:
+    """The file stem of a traced program: its name and a digest of what it was built from (the
+    static settings, the argument tree and signature, the compiler options, source_digest)."""
+    options = tuple(sorted((compiler_options or {}).items()))
+    text = repr((name, repr(static), str(tree), _signature(leaves), options, source_digest()))
+    return f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:20]}"
+
+
+def _load_or_export(fn, key, tree, leaves):
     """(jax.export.Exported of fn flattened, the output tree), from the folder or traced now
     (and then written there); None for a program over several devices (it would need their
     shardings at the call: jax.jit serves it, and the file only remembers that)."""
-    options = tuple(sorted((compiler_options or {}).items()))
-    text = repr((name, repr(static), str(tree), _signature(leaves), options, source_digest()))
-    path = _folder / f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:20]}.jaxexport"
+    path = _folder / f"{key}.jaxexport"
     try:
         with open(path, "rb") as f:
             out_tree, data = pickle.load(f)

@@ -1,0 +1,195 @@
+"""Compiled executables kept on disk, and loaded ahead of their first use.
+
+A program that trace_cache keeps (its tracing exported once) still costs every new process its
+lowering, a persistent-cache key computed over its whole module, and the load of its executable.
+This module keeps the executable itself, under a digest of the program's module (`key`), so a
+later process goes from the module straight to the load. The load is most of what is left: it
+rebuilds the program's HLO module and buffer assignment (about 0.1 s per MB of module; the
+tuning's and the refinement's steps are 6-9 MB), and it releases the GIL. So the `p2a` program
+loads a command's executables on a background thread (`prefetch`), in the order the previous run
+of the same command first used them, while the command's first stages run, and a later stage
+finds its program ready.
+
+What the last run of a command used is remembered, in first-use order, in a small text file
+beside the executables: a hint only. A listed program that this run never needs (the last run
+had other options) costs a load on the other core and nothing else; a program that is not
+listed, or not loaded yet, is loaded where it is first needed.
+
+A kept executable is native code for this machine: its file name adds the CPU's features and
+XLA_FLAGS to the module's key (which covers the jax and jaxlib versions and the compiler options).
+Only an executable this process compiled is kept: one that JAX's persistent compilation cache
+served cannot be serialised again whole (jaxlib 0.10 drops its functions), so it is left to that
+cache, which serves it as before.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import hashlib
+import os
+import pickle
+import platform
+import threading
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jaxlib
+from jax.experimental import serialize_executable
+
+#: Executables a command's prefetch loads at most (its recent list's length).
+RECENT = 64
+
+_lock = threading.Lock()
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pending: dict[str, concurrent.futures.Future] = {}
+_used: list[str] = []  # this process's keys, in first-use order
+_command: tuple[Path, str] | None = None  # (folder, command) whose use is remembered
+
+
+@functools.lru_cache(maxsize=1)
+def machine() -> str:
+    """A digest of what native code depends on besides the program: the CPU's model and feature
+    flags (Linux's /proc/cpuinfo, else the platform) and XLA_FLAGS."""
+    digest = hashlib.sha256(os.environ.get("XLA_FLAGS", "").encode())
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))]
+        digest.update("\n".join(sorted(set(lines))).encode())
+    except OSError:
+        digest.update(f"{platform.machine()} {platform.processor()}".encode())
+    return digest.hexdigest()[:16]
+
+
+def key(name: str, module: bytes, compiler_options: dict | None = None) -> str:
+    """The key of a program's executable: its name and a digest of its serialised module
+    (jax.export's), the compiler options, the device count and the jax and jaxlib versions."""
+    options = tuple(sorted((compiler_options or {}).items()))
+    digest = hashlib.sha256(module)
+    digest.update(repr((options, jax.device_count(), jax.__version__, jaxlib.__version__)).encode())
+    return f"{name}-{digest.hexdigest()[:20]}"
+
+
+def _path(folder: Path, key: str) -> Path:
+    return folder / f"{key}-{machine()}.xla"
+
+
+def _read(folder: Path, key: str):
+    """The jax.stages.Compiled in `key`'s file, or None when it is absent or unreadable."""
+    try:
+        with open(_path(folder, key), "rb") as f:
+            in_tree, out_tree, device_ids, packed = pickle.load(f)
+        by_id = {d.id: d for d in jax.devices()}
+        compiled = serialize_executable.deserialize_and_load(
+            zlib.decompress(packed),
+            in_tree,
+            out_tree,
+            execution_devices=[by_id[i] for i in device_ids],
+        )
+    except Exception:  # noqa: BLE001 - absent, truncated, or from another jaxlib: compile again
+        return None
+    return compiled
+
+
+def load(folder: Path, key: str):
+    """The executable (jax.stages.Compiled) kept under `key`: waited for if the prefetch is
+    loading it, else read here; None when there is none (then `compile_and_keep` it). Either way,
+    the key is remembered as used by this run."""
+    with _lock:
+        future = _pending.pop(key, None)
+        if key not in _used:
+            _used.append(key)
+            _write_recent()
+    if future is not None and not future.cancel():  # started (or done): its result
+        return future.result()
+    return _read(folder, key)
+
+
+def compile_and_keep(folder: Path, key: str, compile_: Callable[[], Any]):
+    """compile_() (a jax.stages.Compiled), its executable written under `key` unless JAX's
+    persistent compilation cache served it (module docstring); a folder that cannot be written,
+    or an executable that cannot be serialised, keeps nothing."""
+    _served.count = 0
+    compiled = compile_()
+    if _served.count:
+        return compiled
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        # The devices it was compiled for (loaded as it is, it would expect every device).
+        device_ids = [d.id for d in compiled.runtime_executable().local_devices()]
+        data = pickle.dumps((in_tree, out_tree, device_ids, zlib.compress(payload, 1)))
+    except Exception:  # noqa: BLE001 - e.g. host callbacks: the program still runs
+        return compiled
+    _write_atomically(_path(folder, key), data)
+    return compiled
+
+
+#: Per thread: persistent-cache hits since compile_and_keep's compile began.
+_served = threading.local()
+
+
+def _count_hits(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits" and hasattr(_served, "count"):
+        _served.count += 1
+
+
+jax.monitoring.register_event_listener(_count_hits)
+
+
+def prefetch(folder: Path, command: str) -> int:
+    """Start loading, on one background thread, the executables `command`'s last run used (in
+    their first-use order), and remember this run's use under `command`. Returns how many are
+    queued."""
+    global _pool, _command
+    recent = folder / f"recent-{command}.txt"
+    try:
+        keys = [k for k in recent.read_text().split() if _path(folder, k).is_file()]
+    except OSError:
+        keys = []
+    with _lock:
+        _command = (folder, command)
+        if _pool is None:
+            _pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="p2a-prefetch")
+        for key in keys:
+            if key not in _pending and key not in _used:
+                _pending[key] = _pool.submit(_read, folder, key)
+    return len(keys)
+
+
+def stop() -> None:
+    """Cancel what the prefetch has not started, wait for the load in progress, and forget this
+    run's use. A process that prefetched and does not end with os._exit calls it before exiting
+    (the prefetch thread would otherwise load its whole queue first)."""
+    global _command, _pool
+    with _lock:
+        pool, _pool = _pool, None
+        for future in _pending.values():
+            future.cancel()
+        _pending.clear()
+        _used.clear()
+        _command = None
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _write_recent() -> None:
+    """The command's recent list: this run's keys in first-use order, RECENT at most (called
+    with _lock held)."""
+    if _command is None:
+        return
+    folder, command = _command
+    _write_atomically(folder / f"recent-{command}.txt", "\n".join(_used[:RECENT]).encode())
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """A reader never sees half a file: written beside, then renamed; a folder that cannot be
+    written keeps nothing."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)

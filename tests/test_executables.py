@@ -1,0 +1,136 @@
+"""executables.py: a program compiled once is loaded in a later process without lowering or
+compiling it; what a command's last run used is prefetched in first-use order; an executable that JAX's
+persistent cache served, or a file that cannot be read, is never trusted."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from p2a_jax.runtime import executables, trace_cache
+
+
+@pytest.fixture
+def folder(tmp_path):
+    trace_cache.enable(tmp_path / "traced")
+    yield tmp_path / "traced"
+    trace_cache.enable(None)
+
+
+@pytest.fixture
+def lowerings():
+    """How many modules JAX lowers (a listener on its lowering events)."""
+    seen = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            seen.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    yield seen
+    jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def _fn(tree, x):
+    return {"y": tree["a"] * jnp.cumsum(x) + tree["b"], "n": jnp.sqrt(jnp.sum(x * x))}
+
+
+def _args(n=5):
+    tree = {"a": jnp.float32(1.5), "b": jnp.arange(n, dtype=jnp.float32)}
+    return tree, jnp.linspace(-1.0, 2.0, n, dtype=jnp.float32)
+
+
+def _check(got):
+    want = jax.jit(_fn)(*_args(len(got["y"])))
+    np.testing.assert_array_equal(got["y"], want["y"])
+    np.testing.assert_array_equal(got["n"], want["n"])
+
+
+def _new_process():
+    """What a new process starts from: no prefetch queued, nothing used yet."""
+    executables.stop()
+
+
+def test_a_later_process_loads_the_executable_without_lowering_it(folder, lowerings):
+    _check(trace_cache.jit(_fn, "demo")(*_args()))
+    assert len(list(folder.glob("demo-*.xla"))) == 1 and lowerings
+    _new_process()
+    lowerings.clear()
+    got = trace_cache.jit(_fn, "demo")(*_args())
+    assert lowerings == []
+    _check(got)
+
+
+def test_an_unreadable_executable_is_compiled_and_written_again(folder, lowerings):
+    trace_cache.jit(_fn, "demo")(*_args())
+    (path,) = folder.glob("*.xla")
+    path.write_bytes(b"not an executable")
+    _new_process()
+    lowerings.clear()
+    got = trace_cache.jit(_fn, "demo")(*_args())
+    assert lowerings and path.read_bytes() != b"not an executable"
+    _check(got)
+
+
+def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path):
+    compiled = jax.jit(_fn).lower(*_args()).compile()
+
+    def served():
+        jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
+        return compiled
+
+    assert executables.compile_and_keep(tmp_path, "demo-a", served) is compiled
+    assert not list(tmp_path.iterdir())
+    assert executables.compile_and_keep(tmp_path, "demo-b", lambda: compiled) is compiled
+    assert [p.name.split("-")[1] for p in tmp_path.iterdir()] == ["b"]
+
+
+def test_the_key_follows_the_module_and_the_options():
+    a = executables.key("p", b"module one")
+    assert a == executables.key("p", b"module one")
+    assert a != executables.key("p", b"module two")
+    assert a != executables.key("p", b"module one", {"xla_cpu_prefer_vector_width": 512})
+    assert a != executables.key("q", b"module one")
+
+
+def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, lowerings):
+    executables.prefetch(folder, "demo")
+    trace_cache.jit(_fn, "second")(*_args(4))
+    trace_cache.jit(_fn, "first")(*_args(6))
+    recent = (folder / "recent-demo.txt").read_text().split()
+    assert [k.split("-")[0] for k in recent] == ["second", "first"]
+    _new_process()
+    assert executables.prefetch(folder, "demo") == 2
+    assert executables.prefetch(folder, "other") == 0  # each command has its own list
+    lowerings.clear()
+    executables.prefetch(folder, "demo")  # the run of `demo` goes on: its use is remembered
+    first = trace_cache.jit(_fn, "first")(*_args(6))
+    second = trace_cache.jit(_fn, "second")(*_args(4))
+    assert lowerings == []
+    _check(first), _check(second)
+    # The list is this run's, in this run's order.
+    _new_process()
+    executables.prefetch(folder, "demo")
+    trace_cache.jit(_fn, "third")(*_args(3))
+    trace_cache.jit(_fn, "first")(*_args(6))
+    recent = (folder / "recent-demo.txt").read_text().split()
+    assert [k.split("-")[0] for k in recent] == ["third", "first"]
+
+
+def test_the_recent_list_is_bounded(folder, monkeypatch):
+    monkeypatch.setattr(executables, "RECENT", 2)
+    executables.prefetch(folder, "demo")
+    for n in (2, 3, 4):
+        trace_cache.jit(_fn, "demo")(*_args(n))
+    assert len((folder / "recent-demo.txt").read_text().split()) == 2
+
+
+def test_stop_drops_what_was_queued(folder):
+    executables.prefetch(folder, "demo")
+    trace_cache.jit(_fn, "demo")(*_args())
+    _new_process()
+    executables.prefetch(folder, "demo")
+    executables.stop()
+    assert executables._pending == {} and executables._pool is None
