@@ -1,6 +1,6 @@
 """executables.py: a program compiled once is loaded in a later process without lowering or
-compiling it; what a command's last run used is prefetched in first-use order; an executable that JAX's
-persistent cache served, or a file that cannot be read, is never trusted."""
+compiling it; what a command's last run used is prefetched in first-use order; an executable
+that JAX's persistent cache served, or a file that cannot be read, is never trusted."""
 
 from __future__ import annotations
 
