@@ -35,7 +35,7 @@ from p2a_jax.planning.endpoints import (
 from p2a_jax.planning.rrt_star import RRTStarConfig, make_planner, make_shortener
 from p2a_jax.planning.rrt_tree import Solved, Tree
 from p2a_jax.planning.shorten import ShortenConfig
-from p2a_jax.runtime import resources
+from p2a_jax.runtime import resources, trace_cache
 from p2a_jax.runtime.devices import make_mesh
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.world import broadphase, geometry
@@ -211,7 +211,7 @@ def _round_keys(key, round_: int, planners: int) -> jax.Array:
     """(planners,) keys of round `round_` (1-based): split(key) in the first round, split(fold_in(
     key, round_ - 1)) in later ones."""
     round_key = key if round_ == 1 else jax.random.fold_in(key, round_ - 1)
-    return jax.random.split(round_key, planners)
+    return trace_cache.split(round_key, planners)
 
 
 def _run_planners(cspace: World, start, goal, keys, config: RRTStarConfig):

@@ -242,3 +242,12 @@ def _write_atomically(path: Path, data: bytes) -> None:
         os.replace(tmp, path)
     except OSError:
         tmp.unlink(missing_ok=True)
+
+
+def _split(key, num: int = 2):
+    return jax.random.split(key, num)
+
+
+#: jax.random.split(key, num), one kept program per num: a split of a concrete key outside any
+#: trace would otherwise lower the threefry hash again in every process (tens of ms each).
+split = persistent_jit(_split, "split", static_argnames=("num",))

@@ -245,14 +245,14 @@ def validation_draws(key, flight: FlightConfig, config: OptimiserConfig, validat
     """The (N, C) validation conditions `optimise(..., key, ...)` flies (OptimiseResult.val_draws),
     for scoring other gains on exactly those flights without optimising."""
     return validation_conditions(
-        jax.random.split(key)[0], flight, config.val_conditions, validation
+        trace_cache.split(key)[0], flight, config.val_conditions, validation
     )
 
 
 def training_key(key):
     """The key `optimise` draws its training flights from (Adam's per-step keys, L-BFGS's
     default conditions)."""
-    return jax.random.split(key)[1]
+    return trace_cache.split(key)[1]
 
 
 def default_lbfgs_conditions(key, train: ScenarioSet, flight, objective, config):
@@ -312,7 +312,7 @@ def optimise(
     )
     theta = project(params_from_gains(init_gains, config.zero_gain), upper)
     state = method.init(theta)
-    keys = jax.random.split(training_key(key), config.steps)
+    keys = trace_cache.split(training_key(key), config.steps)
     t0 = time.perf_counter()
     step_c, score = _compile(method, val_score, theta, state, keys[0], validation, val_conds)
     compile_s = time.perf_counter() - t0

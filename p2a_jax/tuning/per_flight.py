@@ -32,6 +32,7 @@ from p2a_jax.flight import control
 from p2a_jax.flight.disturbance import FlightConfig, draw_conditions
 from p2a_jax.flight.gains import GainSchedule
 from p2a_jax.flight.reference import Reference
+from p2a_jax.runtime import trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig
 from p2a_jax.tuning.flight import evaluate_gains
 from p2a_jax.tuning.optimise import optimise
@@ -232,7 +233,7 @@ def tune_on_reference(
         val_conditions=config.val_conditions,
         rollback=2.0,
     )
-    search_key, held_key = jax.random.split(key)
+    search_key, held_key = trace_cache.split(key)
     held_out = draw_conditions(held_key, flight, (1, config.held_out), steps)
     starts = default_starts() if starts is None else starts
     if not starts:
