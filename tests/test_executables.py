@@ -33,8 +33,24 @@ def lowerings():
     jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def _fn(tree, x):
+def _salted(fn):
+    """`fn` with a constant output of its own: a module no earlier test (or test session) has
+    compiled, so JAX's persistent cache (which the suite keeps between runs) never serves it."""
+    salt = np.float32(np.random.default_rng().random())
+
+    def salted(tree, x):
+        return {**fn(tree, x), "salt": jnp.float32(salt)}
+
+    return salted
+
+
+def _plain(tree, x):
     return {"y": tree["a"] * jnp.cumsum(x) + tree["b"], "n": jnp.sqrt(jnp.sum(x * x))}
+
+
+@pytest.fixture
+def _fn():
+    return _salted(_plain)
 
 
 def _args(n=5):
@@ -43,7 +59,7 @@ def _args(n=5):
 
 
 def _check(got):
-    want = jax.jit(_fn)(*_args(len(got["y"])))
+    want = jax.jit(_plain)(*_args(len(got["y"])))
     np.testing.assert_array_equal(got["y"], want["y"])
     np.testing.assert_array_equal(got["n"], want["n"])
 
@@ -53,7 +69,7 @@ def _new_process():
     executables.stop()
 
 
-def test_a_later_process_loads_the_executable_without_lowering_it(folder, lowerings):
+def test_a_later_process_loads_the_executable_without_lowering_it(folder, lowerings, _fn):
     _check(trace_cache.jit(_fn, "demo")(*_args()))
     assert len(list(folder.glob("demo-*.xla"))) == 1 and lowerings
     _new_process()
@@ -63,7 +79,7 @@ def test_a_later_process_loads_the_executable_without_lowering_it(folder, loweri
     _check(got)
 
 
-def test_an_unreadable_executable_is_compiled_and_written_again(folder, lowerings):
+def test_an_unreadable_executable_is_compiled_and_written_again(folder, lowerings, _fn):
     trace_cache.jit(_fn, "demo")(*_args())
     (path,) = folder.glob("*.xla")
     path.write_bytes(b"not an executable")
@@ -75,7 +91,7 @@ def test_an_unreadable_executable_is_compiled_and_written_again(folder, lowering
 
 
 def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path):
-    compiled = jax.jit(_fn).lower(*_args()).compile()
+    compiled = jax.jit(_plain).lower(*_args()).compile()
 
     def served():
         jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
@@ -95,7 +111,7 @@ def test_the_key_follows_the_module_and_the_options():
     assert a != executables.key("q", b"module one")
 
 
-def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, lowerings):
+def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, lowerings, _fn):
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "second")(*_args(4))
     trace_cache.jit(_fn, "first")(*_args(6))
@@ -119,7 +135,7 @@ def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, 
     assert [k.split("-")[0] for k in recent] == ["third", "first"]
 
 
-def test_the_recent_list_is_bounded(folder, monkeypatch):
+def test_the_recent_list_is_bounded(folder, monkeypatch, _fn):
     monkeypatch.setattr(executables, "RECENT", 2)
     executables.prefetch(folder, "demo")
     for n in (2, 3, 4):
@@ -127,10 +143,27 @@ def test_the_recent_list_is_bounded(folder, monkeypatch):
     assert len((folder / "recent-demo.txt").read_text().split()) == 2
 
 
-def test_stop_drops_what_was_queued(folder):
+def test_stop_drops_what_was_queued(folder, _fn):
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "demo")(*_args())
     _new_process()
     executables.prefetch(folder, "demo")
     executables.stop()
     assert executables._pending == {} and executables._pool is None
+
+
+def _other(tree, x):
+    return {"y": jnp.cumsum(x * x) - tree["b"], "n": jnp.max(jnp.abs(x)) * tree["a"]}
+
+
+def test_several_loaded_executables_run_beside_the_ones_compiled_here(folder, _fn):
+    args, other = _args(), _salted(_other)
+    want = {name: jax.jit(f)(*args) for name, f in (("one", _fn), ("two", other))}
+    trace_cache.jit(_fn, "one")(*args), trace_cache.jit(other, "two")(*args)
+    assert len(list(folder.glob("*.xla"))) == 2
+    _new_process()
+    # Loaded side by side, with the same kernels' names, and with the compiled ones still alive.
+    got = {"one": trace_cache.jit(_fn, "one")(*args), "two": trace_cache.jit(other, "two")(*args)}
+    for name in want:
+        for k in want[name]:
+            np.testing.assert_array_equal(got[name][k], want[name][k])
