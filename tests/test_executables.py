@@ -79,14 +79,16 @@ def test_a_later_process_loads_the_executable_without_lowering_it(folder, loweri
     _check(got)
 
 
-def test_an_unreadable_executable_is_compiled_and_written_again(folder, lowerings, _fn):
+def test_an_unreadable_executable_is_compiled_again(folder, lowerings, _fn):
     trace_cache.jit(_fn, "demo")(*_args())
     (path,) = folder.glob("*.xla")
     path.write_bytes(b"not an executable")
     _new_process()
     lowerings.clear()
     got = trace_cache.jit(_fn, "demo")(*_args())
-    assert lowerings and path.read_bytes() != b"not an executable"
+    # Compiled again (or served by JAX's cache, which the suite may have filled with it): the
+    # bad file is gone, or holds the executable compiled now.
+    assert lowerings and (not path.exists() or path.read_bytes() != b"not an executable")
     _check(got)
 
 
@@ -167,3 +169,10 @@ def test_several_loaded_executables_run_beside_the_ones_compiled_here(folder, _f
     for name in want:
         for k in want[name]:
             np.testing.assert_array_equal(got[name][k], want[name][k])
+
+
+def test_a_serialisation_without_native_code_is_not_kept(tmp_path, monkeypatch):
+    compiled = jax.jit(_plain).lower(*_args()).compile()
+    monkeypatch.setattr(executables, "_ELF", b"no such bytes in any executable")
+    assert executables.compile_and_keep(tmp_path, "demo-a", lambda: compiled) is compiled
+    assert not list(tmp_path.iterdir())

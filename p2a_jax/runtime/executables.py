@@ -18,8 +18,8 @@ listed, or not loaded yet, is loaded where it is first needed.
 A kept executable is native code for this machine: its file name adds the CPU's features and
 XLA_FLAGS to the module's key (which covers the jax and jaxlib versions and the compiler options).
 Only an executable this process compiled is kept: one that JAX's persistent compilation cache
-served cannot be serialised again whole (jaxlib 0.10 drops its functions), so it is left to that
-cache, which serves it as before.
+served cannot be serialised again whole (jaxlib 0.10 drops its kernels), so it is left to that
+cache, which serves it as before; a serialisation without native code is never written either.
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ from jax.experimental import serialize_executable
 
 #: Executables a command's prefetch loads at most (its recent list's length).
 RECENT = 64
+#: An ELF object's first bytes: a CPU executable serialised whole carries its kernels as ELF
+#: objects (Linux); one re-serialised after a load from JAX's cache carries none.
+_ELF = b"\x7fELF"
 
 _lock = threading.Lock()
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -78,9 +81,11 @@ def _path(folder: Path, key: str) -> Path:
 
 
 def _read(folder: Path, key: str):
-    """The jax.stages.Compiled in `key`'s file, or None when it is absent or unreadable."""
+    """The jax.stages.Compiled in `key`'s file, or None when it is absent or unreadable (an
+    unreadable one is removed: the program compiles again, or JAX's cache serves it)."""
+    path = _path(folder, key)
     try:
-        with open(_path(folder, key), "rb") as f:
+        with open(path, "rb") as f:
             in_tree, out_tree, device_ids, packed = pickle.load(f)
         by_id = {d.id: d for d in jax.devices()}
         compiled = serialize_executable.deserialize_and_load(
@@ -89,7 +94,10 @@ def _read(folder: Path, key: str):
             out_tree,
             execution_devices=[by_id[i] for i in device_ids],
         )
-    except Exception:  # noqa: BLE001 - absent, truncated, or from another jaxlib: compile again
+    except FileNotFoundError:
+        return None
+    except Exception:  # noqa: BLE001 - truncated or foreign: compile again
+        path.unlink(missing_ok=True)
         return None
     return compiled
 
@@ -118,6 +126,8 @@ def compile_and_keep(folder: Path, key: str, compile_: Callable[[], Any]):
         return compiled
     try:
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        if _ELF not in payload:  # no native code in it: a copy that would fail at its first run
+            return compiled
         # The devices it was compiled for (loaded as it is, it would expect every device).
         device_ids = [d.id for d in compiled.runtime_executable().local_devices()]
         data = pickle.dumps((in_tree, out_tree, device_ids, zlib.compress(payload, 1)))
