@@ -92,8 +92,8 @@ def test_an_unreadable_executable_is_compiled_again(folder, lowerings, _fn):
     _check(got)
 
 
-def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path):
-    compiled = jax.jit(_plain).lower(*_args()).compile()
+def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path, _fn):
+    compiled = jax.jit(_fn).lower(*_args()).compile()  # compiled here: its module is new
 
     def served():
         jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
@@ -171,8 +171,8 @@ def test_several_loaded_executables_run_beside_the_ones_compiled_here(folder, _f
             np.testing.assert_array_equal(got[name][k], want[name][k])
 
 
-def test_a_serialisation_without_native_code_is_not_kept(tmp_path, monkeypatch):
-    compiled = jax.jit(_plain).lower(*_args()).compile()
+def test_a_serialisation_without_native_code_is_not_kept(tmp_path, monkeypatch, _fn):
+    compiled = jax.jit(_fn).lower(*_args()).compile()
     monkeypatch.setattr(executables, "_ELF", b"no such bytes in any executable")
     assert executables.compile_and_keep(tmp_path, "demo-a", lambda: compiled) is compiled
     assert not list(tmp_path.iterdir())

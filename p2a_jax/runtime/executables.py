@@ -133,7 +133,7 @@ def compile_and_keep(folder: Path, key: str, compile_: Callable[[], Any]):
         data = pickle.dumps((in_tree, out_tree, device_ids, zlib.compress(payload, 1)))
     except Exception:  # noqa: BLE001 - e.g. host callbacks: the program still runs
         return compiled
-    _write_atomically(_path(folder, key), data)
+    write_atomically(_path(folder, key), data)
     return compiled
 
 
@@ -191,12 +191,12 @@ def _write_recent() -> None:
     if _command is None:
         return
     folder, command = _command
-    _write_atomically(folder / f"recent-{command}.txt", "\n".join(_used[:RECENT]).encode())
+    write_atomically(folder / f"recent-{command}.txt", "\n".join(_used[:RECENT]).encode())
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
-    """A reader never sees half a file: written beside, then renamed; a folder that cannot be
-    written keeps nothing."""
+def write_atomically(path: Path, data: bytes) -> None:
+    """A reader never sees half a file: written beside, then renamed (the temporary name is this
+    process's and thread's); a folder that cannot be written keeps nothing."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         tmp.write_bytes(data)

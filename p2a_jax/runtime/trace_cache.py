@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
-import os
 import pickle
 from pathlib import Path
 
@@ -227,21 +226,10 @@ def _load_or_export(fn, key, tree, leaves):
 
     exported = export.export(jax.jit(flat))(*leaves)
     if exported.nr_devices != 1:
-        _write_atomically(path, pickle.dumps((None, None)))
+        executables.write_atomically(path, pickle.dumps((None, None)))
         return None
-    _write_atomically(path, pickle.dumps((box["tree"], bytes(exported.serialize()))))
+    executables.write_atomically(path, pickle.dumps((box["tree"], bytes(exported.serialize()))))
     return exported, box["tree"]
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    """A reader never sees half a file: written beside, then renamed; a folder that cannot be
-    written keeps nothing (the program still runs)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except OSError:
-        tmp.unlink(missing_ok=True)
 
 
 def _split(key, num: int = 2):
