@@ -117,6 +117,7 @@ def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, 
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "second")(*_args(4))
     trace_cache.jit(_fn, "first")(*_args(6))
+    executables.remember()
     recent = (folder / "recent-demo.txt").read_text().split()
     assert [k.split("-")[0] for k in recent] == ["second", "first"]
     _new_process()
@@ -133,6 +134,7 @@ def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, 
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "third")(*_args(3))
     trace_cache.jit(_fn, "first")(*_args(6))
+    executables.remember()
     recent = (folder / "recent-demo.txt").read_text().split()
     assert [k.split("-")[0] for k in recent] == ["third", "first"]
 
@@ -142,12 +144,14 @@ def test_the_recent_list_is_bounded(folder, monkeypatch, _fn):
     executables.prefetch(folder, "demo")
     for n in (2, 3, 4):
         trace_cache.jit(_fn, "demo")(*_args(n))
+    executables.remember()
     assert len((folder / "recent-demo.txt").read_text().split()) == 2
 
 
 def test_stop_drops_what_was_queued(folder, _fn):
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "demo")(*_args())
+    executables.remember()
     _new_process()
     executables.prefetch(folder, "demo")
     executables.stop()

@@ -17,6 +17,7 @@ from p2a_jax.cli.common import (
     input_paths,
 )
 from p2a_jax.output.io import check_output_dir
+from p2a_jax.runtime import executables
 from p2a_jax.runtime.devices import use_all_cores
 
 
@@ -36,8 +37,9 @@ def build_parser() -> Parser:
 
 def run(argv=None, prefetch: bool = False) -> int:
     """Parse `argv` with the full parser and run its command (cli.main's path for every command
-    but the ones cli/start.py answers). prefetch: load the executables the command's previous
-    runs used in the background (the `p2a` program, which ends with os._exit)."""
+    but the ones cli/start.py answers). prefetch: load the executables the command's last run
+    used in the background, and remember this run's (the `p2a` program, which ends with
+    os._exit)."""
     args = build_parser().parse_args(argv)
     common.QUIET = getattr(args, "quiet", False)
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
@@ -50,4 +52,7 @@ def run(argv=None, prefetch: bool = False) -> int:
             check_output_dir(args.out, args.overwrite, input_paths(args))
         return args.func(args)
 
-    return guarded(f"p2a {args.command}", job)
+    code = guarded(f"p2a {args.command}", job)
+    if prefetch and code == 0:  # a failed run's use is partial: the last good list stays
+        executables.remember()  # what this run used, for the next run of the command to load
+    return code

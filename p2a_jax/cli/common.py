@@ -67,9 +67,9 @@ def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
     of the same command does not compile again. P2A_CACHE_DIR overrides the folder.
 
-    prefetch: a command's name, to start loading the executables its previous runs used in the
+    prefetch: a command's name, to start loading the executables its last run used in the
     background (runtime/executables.py); only for a process that ends with os._exit or calls
-    executables.stop() (the `p2a` program).
+    executables.stop() (the `p2a` program), and calls executables.remember() when done.
 
     A location that cannot be used (not a folder, read-only, no home) turns the cache off with a
     one-line warning on stderr; the command still runs. Returns the folder, or None when off.

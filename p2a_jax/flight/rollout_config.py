@@ -40,10 +40,10 @@ class RolloutConfig:
         does not explode (0: one window, the whole flight); must divide `steps`. The forward
         flight is the same either way.
       clearance_cap: m, or None. Each step's clearance is recorded as min(clearance, cap), and
-        on a world with a broad phase as min(clearance, cap, 0.45 grid cells): exact below that,
-        one grid row read per step instead of a search for the nearest block when it is far (on
-        a large open map most of a flight's cost). For flights judged by a clearance threshold
-        below the cap; None: the exact clearance.
+        on a world with a broad phase as min(clearance, cap, broadphase.LEAST_ROOM grid cells):
+        exact below that, one grid row read per step instead of a search for the nearest block
+        when it is far (on a large open map most of a flight's cost). For flights judged by a
+        clearance threshold below the cap; None: the exact clearance.
     """
 
     steps: int

@@ -90,7 +90,8 @@ class MissionConfig:
         the kept flight can be much slower than a fast one that failed one trial in sixteen.
       safety_clearance: m, least robot-cuboid clearance a flight must keep to be chosen.
       clearance_cap: m, the candidates' and re-flights' clearance is recorded up to this
-        (RolloutConfig.clearance_cap; on a map with a broad phase up to 0.45 of its cells): only
+        (RolloutConfig.clearance_cap; on a map with a broad phase up to broadphase.LEAST_ROOM of
+        its cells): only
         whether it stays above safety_clearance decides, and on a large open map the exact
         distance to a far block is most of a flight's cost. The final flight's is exact.
       max_tracking_error: m, largest position error a flight may have to be chosen (clearance is

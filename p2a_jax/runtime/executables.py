@@ -105,12 +105,11 @@ def _read(folder: Path, key: str):
 def load(folder: Path, key: str):
     """The executable (jax.stages.Compiled) kept under `key`: waited for if the prefetch is
     loading it, else read here; None when there is none (then `compile_and_keep` it). Either way,
-    the key is remembered as used by this run."""
+    the key counts as used by this run (`remember`)."""
     with _lock:
         future = _pending.pop(key, None)
         if key not in _used:
             _used.append(key)
-            _write_recent()
     if future is not None and not future.cancel():  # started (or done): its result
         return future.result()
     return _read(folder, key)
@@ -151,8 +150,8 @@ jax.monitoring.register_event_listener(_count_hits)
 
 def prefetch(folder: Path, command: str) -> int:
     """Start loading, on one background thread, the executables `command`'s last run used (in
-    their first-use order), and remember this run's use under `command`. Returns how many are
-    queued."""
+    their first-use order); `remember` then writes this run's use under `command`. Returns how
+    many are queued."""
     global _pool, _command
     recent = folder / f"recent-{command}.txt"
     try:
@@ -185,13 +184,16 @@ def stop() -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _write_recent() -> None:
-    """The command's recent list: this run's keys in first-use order, RECENT at most (called
-    with _lock held)."""
-    if _command is None:
-        return
-    folder, command = _command
-    write_atomically(folder / f"recent-{command}.txt", "\n".join(_used[:RECENT]).encode())
+def remember() -> None:
+    """Write this run's use as the prefetching command's recent list: its keys in first-use
+    order, RECENT at most (nothing when `prefetch` was not called). The `p2a` program calls it
+    once, when the command is done."""
+    with _lock:
+        if _command is None:
+            return
+        folder, command = _command
+        keys = list(_used[:RECENT])
+    write_atomically(folder / f"recent-{command}.txt", "\n".join(keys).encode())
 
 
 def write_atomically(path: Path, data: bytes) -> None:
