@@ -105,6 +105,27 @@ def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path, _fn):
     assert [p.name.split("-")[1] for p in tmp_path.iterdir()] == ["b"]
 
 
+def test_a_program_an_earlier_version_left_in_jaxs_cache_is_compiled_and_kept(
+    folder, monkeypatch, _fn
+):
+    # An earlier version: its compile (without OWN_CACHE_ENTRY) left the program in JAX's
+    # persistent cache and kept no executable.
+    min_time = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    try:
+        with monkeypatch.context() as m:
+            m.setattr(executables, "OWN_CACHE_ENTRY", {})
+            m.setattr(executables, "compile_and_keep", lambda folder, key, compile_: compile_())
+            trace_cache.jit(_fn, "demo")(*_args())
+        assert not list(folder.glob("*.xla"))
+        _new_process()
+        got = trace_cache.jit(_fn, "demo")(*_args())
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
+    assert len(list(folder.glob("demo-*.xla"))) == 1  # compiled here (not served), and kept
+    _check(got)
+
+
 def test_the_key_follows_the_module_and_the_options():
     a = executables.key("p", b"module one")
     assert a == executables.key("p", b"module one")

@@ -20,6 +20,9 @@ XLA_FLAGS to the module's key (which covers the jax and jaxlib versions and the 
 Only an executable this process compiled is kept: one that JAX's persistent compilation cache
 served cannot be serialised again whole (jaxlib 0.10 drops its kernels), so it is left to that
 cache, which serves it as before; a serialisation without native code is never written either.
+A kept program compiles with `OWN_CACHE_ENTRY` among its options, so that JAX's cache holds no
+entry for it from a version that did not keep executables: without it, such a cache would serve
+the program in every run, and it would never be kept.
 """
 
 from __future__ import annotations
@@ -45,6 +48,10 @@ RECENT = 64
 #: An ELF object's first bytes: a CPU executable serialised whole carries its kernels as ELF
 #: objects (Linux); one re-serialised after a load from JAX's cache carries none.
 _ELF = b"\x7fELF"
+
+#: A kept program's extra compiler option: XLA's default (a no-op for the code), which gives its
+#: compile a persistent-cache key of its own (module docstring).
+OWN_CACHE_ENTRY = {"xla_cpu_enable_fast_math": False}
 
 _lock = threading.Lock()
 _pool: concurrent.futures.ThreadPoolExecutor | None = None

@@ -181,15 +181,14 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
     if kept is None:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     exported, out_tree = kept
-    key = executables.key(name, exported.mlir_module_serialized, compiler_options)
+    options = {**executables.OWN_CACHE_ENTRY, **(compiler_options or {})}
+    key = executables.key(name, exported.mlir_module_serialized, options)
     run = executables.load(_folder, key)
     if run is None:
         run = executables.compile_and_keep(
             _folder,
             key,
-            lambda: (
-                jax.jit(exported.call, compiler_options=compiler_options).lower(*leaves).compile()
-            ),
+            lambda: jax.jit(exported.call, compiler_options=options).lower(*leaves).compile(),
         )
 
     def call(*xs):
