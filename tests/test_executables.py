@@ -33,10 +33,11 @@ def lowerings():
     jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def _salted(fn):
-    """`fn` with a constant output of its own: a module no earlier test (or test session) has
-    compiled, so JAX's persistent cache (which the suite keeps between runs) never serves it."""
-    salt = np.float32(np.random.default_rng().random())
+def _salted(fn, salt=None):
+    """`fn` with a constant output of its own (`salt`, else a random one): a module no earlier test
+    (or test session) has compiled, so JAX's persistent cache (which the suite keeps between runs)
+    never serves it."""
+    salt = np.float32(np.random.default_rng().random() if salt is None else salt)
 
     def salted(tree, x):
         return {**fn(tree, x), "salt": jnp.float32(salt)}
@@ -92,30 +93,61 @@ def test_an_unreadable_executable_is_compiled_again(folder, lowerings, _fn):
     _check(got)
 
 
-def test_an_executable_the_persistent_cache_served_is_not_kept(tmp_path, _fn):
-    compiled = jax.jit(_fn).lower(*_args()).compile()  # compiled here: its module is new
+def _served_first(compiled, times=1):
+    """A compile_ for compile_and_keep: JAX's persistent cache serves its first `times` calls
+    (the hit event of a served compile), and every call's options are recorded."""
+    calls = []
 
-    def served():
-        jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
+    def compile_(options):
+        calls.append(options)
+        if len(calls) <= times:
+            jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
         return compiled
 
-    assert executables.compile_and_keep(tmp_path, "demo-a", served) is compiled
-    assert not list(tmp_path.iterdir())
-    assert executables.compile_and_keep(tmp_path, "demo-b", lambda: compiled) is compiled
-    assert [p.name.split("-")[1] for p in tmp_path.iterdir()] == ["b"]
+    return compile_, calls
+
+
+def test_a_served_executable_is_compiled_once_more_under_a_key_of_its_own_and_kept(tmp_path, _fn):
+    compiled = jax.jit(_fn).lower(*_args()).compile()  # compiled here: its module is new
+    compile_, calls = _served_first(compiled)
+    assert executables.compile_and_keep(tmp_path, "demo-a", compile_) is compiled
+    assert len(calls) == 2 and calls[0] != calls[1]
+    assert calls[0] == executables.compile_options("demo-a")
+    assert [p.name.split("-")[1] for p in tmp_path.iterdir()] == ["a"]
+
+
+def test_an_executable_the_persistent_cache_served_is_never_kept(tmp_path, _fn):
+    compiled = jax.jit(_fn).lower(*_args()).compile()
+    compile_, calls = _served_first(compiled, times=2)  # even under the fresh key
+    assert executables.compile_and_keep(tmp_path, "demo-a", compile_) is compiled
+    assert len(calls) == 2 and not list(tmp_path.iterdir())
+    # A folder that cannot be written: served once is served, with no compile to keep it.
+    compile_, calls = _served_first(compiled)
+    assert executables.compile_and_keep(tmp_path / "absent", "demo-b", compile_) is compiled
+    assert len(calls) == 1
+
+
+def test_the_compile_options_give_each_executable_a_cache_key_of_its_own():
+    mine = {"xla_cpu_prefer_vector_width": 512}
+    a = executables.compile_options("p-1", mine)
+    assert a["xla_cpu_prefer_vector_width"] == 512 and mine == {"xla_cpu_prefer_vector_width": 512}
+    assert a != executables.compile_options("p-2", mine)
+    both = executables.compile_options("p-1", {"xla_disable_hlo_passes": "some-pass"})
+    assert both["xla_disable_hlo_passes"].split(",")[0] == "some-pass"
 
 
 def test_a_program_an_earlier_version_left_in_jaxs_cache_is_compiled_and_kept(
     folder, monkeypatch, _fn
 ):
-    # An earlier version: its compile (without OWN_CACHE_ENTRY) left the program in JAX's
-    # persistent cache and kept no executable.
+    # An earlier version: its compile (without the option of executables.compile_options) left
+    # the program in JAX's persistent cache and kept no executable.
     min_time = jax.config.jax_persistent_cache_min_compile_time_secs
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     try:
         with monkeypatch.context() as m:
-            m.setattr(executables, "OWN_CACHE_ENTRY", {})
-            m.setattr(executables, "compile_and_keep", lambda folder, key, compile_: compile_())
+            m.setattr(
+                executables, "compile_and_keep", lambda folder, key, compile_, _: compile_({})
+            )
             trace_cache.jit(_fn, "demo")(*_args())
         assert not list(folder.glob("*.xla"))
         _new_process()
@@ -126,12 +158,64 @@ def test_a_program_an_earlier_version_left_in_jaxs_cache_is_compiled_and_kept(
     _check(got)
 
 
+def _plain_moved(tree, x):  # _plain on other source lines: its module differs in locations only
+    return {"y": tree["a"] * jnp.cumsum(x) + tree["b"], "n": jnp.sqrt(jnp.sum(x * x))}
+
+
+def test_an_edit_that_only_moves_code_loads_its_executable(folder, monkeypatch):
+    salt = np.random.default_rng().random()
+    trace_cache.jit(_salted(_plain, salt), "demo")(*_args())
+    compiles = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    # An edited package (every program is traced again) that moved the code.
+    monkeypatch.setattr(trace_cache, "source_digest", lambda: "an edited package")
+    _new_process()
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        got = trace_cache.jit(_salted(_plain_moved, salt), "demo")(*_args())
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert len(list(folder.glob("demo-*.jaxexport"))) == 2
+    assert len(list(folder.glob("demo-*.xla"))) == 1 and compiles == []
+    _check(got)
+
+
 def test_the_key_follows_the_module_and_the_options():
-    a = executables.key("p", b"module one")
-    assert a == executables.key("p", b"module one")
-    assert a != executables.key("p", b"module two")
-    assert a != executables.key("p", b"module one", {"xla_cpu_prefer_vector_width": 512})
-    assert a != executables.key("q", b"module one")
+    a = executables.key("p", "module one")
+    assert a == executables.key("p", "module one")
+    assert a != executables.key("p", "module two")
+    assert a != executables.key("p", "module one", {"xla_cpu_prefer_vector_width": 512})
+    assert a != executables.key("q", "module one")
+
+
+def _scaled(x):
+    return 2.0 * jnp.sin(x)
+
+
+# The same computation as _scaled, defined on other source lines (under the same name, as
+# trace_cache exports every program: its module is named after it).
+def _scaled_elsewhere(x):
+    return 2.0 * jnp.sin(x)
+
+
+_scaled_elsewhere.__name__ = _scaled.__name__
+
+
+def _shifted(x):
+    return 2.0 * jnp.sin(x) + 1.0
+
+
+def test_the_module_digest_ignores_where_the_code_stands():
+    x = jnp.ones(4, jnp.float32)
+    here, there = (jax.export.export(jax.jit(f))(x) for f in (_scaled, _scaled_elsewhere))
+    assert here.mlir_module() != there.mlir_module()  # their source lines differ
+    assert executables.module_digest(here) == executables.module_digest(there)
+    a = executables.module_digest(here)
+    assert a != executables.module_digest(jax.export.export(jax.jit(_shifted))(x))
 
 
 def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, lowerings, _fn):
@@ -199,5 +283,11 @@ def test_several_loaded_executables_run_beside_the_ones_compiled_here(folder, _f
 def test_a_serialisation_without_native_code_is_not_kept(tmp_path, monkeypatch, _fn):
     compiled = jax.jit(_fn).lower(*_args()).compile()
     monkeypatch.setattr(executables, "_ELF", b"no such bytes in any executable")
-    assert executables.compile_and_keep(tmp_path, "demo-a", lambda: compiled) is compiled
-    assert not list(tmp_path.iterdir())
+    compile_, calls = _served_first(compiled, times=0)
+    assert executables.compile_and_keep(tmp_path, "demo-a", compile_) is compiled
+    assert not list(tmp_path.glob("*.xla"))
+    # Remembered: a later run compiles it as jax.jit does, even where JAX's cache serves it.
+    _new_process()
+    compile_, calls = _served_first(compiled)
+    assert executables.compile_and_keep(tmp_path, "demo-a", compile_) is compiled
+    assert len(calls) == 1 and not list(tmp_path.glob("*.xla"))

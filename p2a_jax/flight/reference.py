@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory import spline
 
 
@@ -95,7 +96,7 @@ def lead_feedforward(reference: Reference, lead: float, dt: float) -> Reference:
     return dataclasses.replace(reference, acc=_take_samples(reference.acc, index))
 
 
-@jax.jit
+@trace_cache.kept
 def _take_samples(x, index):
     """(..., T, 3) x at (..., T) sample indices along its second-to-last axis."""
     return jnp.take_along_axis(x, index[..., None], axis=-2)

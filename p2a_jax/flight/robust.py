@@ -110,7 +110,7 @@ def make_trials_evaluator(config: ro.RolloutConfig):
     return fly
 
 
-@jax.jit
+@trace_cache.kept
 def hover_references(refs: ro.Reference) -> ro.Reference:
     """References (any leading axes, samples on the second to last) that hold each one's last
     sample for their whole length: a hover at the goal, at rest."""

@@ -21,6 +21,7 @@ from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import first_twins
 from p2a_jax.mission.stages import Choice, FlightSetup, Flown, WallTimes
+from p2a_jax.runtime import trace_cache
 from p2a_jax.runtime.walltime import compile_cached
 from p2a_jax.world import geometry
 from p2a_jax.world.model import inflate
@@ -169,7 +170,7 @@ def robust_choice(
     return RobustPick(best, fractions, hold, {"robust": seconds})
 
 
-@jax.jit
+@trace_cache.kept
 def _take(trees, indices):
     """Each pytree of `trees` at its own leading-axis `indices`, in one program."""
     pairs = zip(trees, indices, strict=True)

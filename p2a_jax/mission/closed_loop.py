@@ -223,7 +223,9 @@ def reference_of(traj: spline.Trajectory, steps: int, dt: float, lead: float) ->
     return dataclasses.replace(ro.reference_from_spline(traj, times), acc=ahead.acc)
 
 
-_reference_jit = jax.jit(reference_of, static_argnames=("steps", "dt", "lead"))
+_reference_jit = trace_cache.persistent_jit(
+    reference_of, "reference_of", static_argnames=("steps", "dt", "lead")
+)
 
 
 def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.Array:
@@ -357,7 +359,7 @@ def refine_step(
     return new, opt_state, d, params["gains"], p
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@trace_cache.kept(static_argnames="config")
 def _starts(problem: Retiming, config: RefineConfig):
     """Every search's start (start_params, stacked in `searches` order) and its Adam state, in
     one compiled program."""

@@ -223,7 +223,7 @@ def _candidates_evaluator(config: ro.RolloutConfig):
     return jax.vmap(ro.make_evaluate(config), in_axes=(0, 0, None, None, None, None))
 
 
-@functools.partial(jax.jit, static_argnames=("n", "g"))
+@trace_cache.kept(static_argnames=("n", "g"))
 def _every_pairing(stacked, refs, n: int, g: int):
     """Gain-set-major pairs of `g` stacked gain sets and `n` references: each gain set repeated
     n times, the references tiled g times (leading axes (g * n,))."""

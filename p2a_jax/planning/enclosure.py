@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from p2a_jax.runtime import trace_cache
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate
 
 #: m, the finest cell per axis (x, y, z): half the inflated robot's smallest wall in each axis at
@@ -154,7 +155,7 @@ def _has(v: jax.Array, cell: jax.Array) -> jax.Array:
     return ((word >> (cell[2] % BITS).astype(jnp.uint32)) & 1) == 1
 
 
-@jax.jit
+@trace_cache.kept
 def flood(free: jax.Array, seed: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The cells reachable from the cell `seed` through `free` cells (26-neighbours), grown until
     nothing changes or the cell `target` is reached.

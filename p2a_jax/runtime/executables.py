@@ -20,9 +20,11 @@ XLA_FLAGS to the module's key (which covers the jax and jaxlib versions and the 
 Only an executable this process compiled is kept: one that JAX's persistent compilation cache
 served cannot be serialised again whole (jaxlib 0.10 drops its kernels), so it is left to that
 cache, which serves it as before; a serialisation without native code is never written either.
-A kept program compiles with `OWN_CACHE_ENTRY` among its options, so that JAX's cache holds no
-entry for it from a version that did not keep executables: without it, such a cache would serve
-the program in every run, and it would never be kept.
+So a kept program compiles with one more option (`compile_options`): an HLO pass to leave out
+that no compiler has, named after the executable's file (a no-op for the code), which gives the
+compile a persistent-cache key of its own. Without it, any entry for the same module in JAX's
+cache (a version of the package that did not keep executables, or kept them under other names)
+would serve the program in every run, and it would never be kept.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ import hashlib
 import os
 import pickle
 import platform
+import re
 import threading
+import time
 import zlib
 from collections.abc import Callable
 from pathlib import Path
@@ -44,14 +48,14 @@ import jaxlib
 from jax.experimental import serialize_executable
 
 #: Executables a command's prefetch loads at most (its recent list's length).
-RECENT = 64
+RECENT = 128
 #: An ELF object's first bytes: a CPU executable serialised whole carries its kernels as ELF
 #: objects (Linux); one re-serialised after a load from JAX's cache carries none.
 _ELF = b"\x7fELF"
-
-#: A kept program's extra compiler option: XLA's default (a no-op for the code), which gives its
-#: compile a persistent-cache key of its own (module docstring).
-OWN_CACHE_ENTRY = {"xla_cpu_enable_fast_math": False}
+#: A module's printed debug locations: their definitions (`#loc12 = loc(...)`, a line each) and
+#: the references to them or inline ones (` loc(#loc12)`, ` loc("xs[0]")`).
+_LOCATION_DEF = re.compile(r"^#loc\d*\s*=.*\n?", re.MULTILINE)
+_LOCATION_REF = re.compile(r'\s*loc\((?:#loc\d*|"[^"]*")\)')
 
 _lock = threading.Lock()
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -74,17 +78,36 @@ def machine() -> str:
     return digest.hexdigest()[:16]
 
 
-def key(name: str, module: bytes, compiler_options: dict | None = None) -> str:
-    """The key of a program's executable: its name and a digest of its serialised module
-    (jax.export's), the compiler options, the device count and the jax and jaxlib versions."""
+def module_digest(exported) -> str:
+    """sha256 of a jax.export.Exported's module without its debug locations (source files and
+    lines, argument names): what its compiled code depends on. JAX's persistent cache keys a
+    module without them too, so an edit that only moves code keeps both keys as they were."""
+    text = _LOCATION_REF.sub("", _LOCATION_DEF.sub("", exported.mlir_module()))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def key(name: str, module: str, compiler_options: dict | None = None) -> str:
+    """The key of a program's executable: its name and the digest of its module
+    (`module_digest`), the compiler options, the device count and the jax and jaxlib versions."""
     options = tuple(sorted((compiler_options or {}).items()))
-    digest = hashlib.sha256(module)
+    digest = hashlib.sha256(module.encode())
     digest.update(repr((options, jax.device_count(), jax.__version__, jaxlib.__version__)).encode())
     return f"{name}-{digest.hexdigest()[:20]}"
 
 
 def _path(folder: Path, key: str) -> Path:
     return folder / f"{key}-{machine()}.xla"
+
+
+def compile_options(key: str, compiler_options: dict | None = None) -> dict:
+    """The options `key`'s program compiles with: `compiler_options` and an HLO pass to disable
+    that no compiler has, named after its executable's file: a persistent-cache key of its own
+    (module docstring), and the same code."""
+    options = dict(compiler_options or {})
+    own = f"p2a-kept-{key}-{machine()}"
+    passes = options.get("xla_disable_hlo_passes")
+    options["xla_disable_hlo_passes"] = f"{passes},{own}" if passes else own
+    return options
 
 
 def _read(folder: Path, key: str):
@@ -122,25 +145,46 @@ def load(folder: Path, key: str):
     return _read(folder, key)
 
 
-def compile_and_keep(folder: Path, key: str, compile_: Callable[[], Any]):
-    """compile_() (a jax.stages.Compiled), its executable written under `key` unless JAX's
-    persistent compilation cache served it (module docstring); a folder that cannot be written,
-    or an executable that cannot be serialised, keeps nothing."""
-    _served.count = 0
-    compiled = compile_()
-    if _served.count:
-        return compiled
+def compile_and_keep(
+    folder: Path, key: str, compile_: Callable[[dict], Any], compiler_options: dict | None = None
+):
+    """compile_(options) (a jax.stages.Compiled) with `compile_options(key, compiler_options)`,
+    its executable written under `key`. Should JAX's persistent cache serve it all the same (an
+    entry from a run whose file was since removed), it is compiled once more under a key no cache
+    holds, to be kept, when the folder can be written. A folder that cannot be written, or an
+    executable that cannot be serialised, keeps nothing; one that cannot be kept (no native code
+    in its serialisation, as a program of copies alone has, or host callbacks) is remembered as
+    such, and later runs compile it as jax.jit does, served by JAX's cache."""
+    options = compile_options(key, compiler_options)
+    unkeepable = _path(folder, key).with_suffix(".none")
+    if unkeepable.exists():
+        return _compile(compile_, options)[0]
+    compiled, served = _compile(compile_, options)
+    if served:
+        if not os.access(folder, os.W_OK):
+            return compiled
+        fresh = f"{key}-{os.getpid()}-{threading.get_ident()}-{time.time_ns()}"
+        compiled, served = _compile(compile_, compile_options(fresh, compiler_options))
+        if served:
+            return compiled
     try:
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
-        if _ELF not in payload:  # no native code in it: a copy that would fail at its first run
-            return compiled
+        # Without native code a copy could fail at its first run (the module docstring's case).
+        keepable = _ELF in payload
         # The devices it was compiled for (loaded as it is, it would expect every device).
         device_ids = [d.id for d in compiled.runtime_executable().local_devices()]
         data = pickle.dumps((in_tree, out_tree, device_ids, zlib.compress(payload, 1)))
     except Exception:  # noqa: BLE001 - e.g. host callbacks: the program still runs
-        return compiled
-    write_atomically(_path(folder, key), data)
+        keepable = False
+    write_atomically(_path(folder, key) if keepable else unkeepable, data if keepable else b"")
     return compiled
+
+
+def _compile(compile_: Callable[[dict], Any], options: dict):
+    """(compile_(options), whether JAX's persistent cache served it)."""
+    _served.count = 0
+    compiled = compile_(options)
+    return compiled, _served.count > 0
 
 
 #: Per thread: persistent-cache hits since compile_and_keep's compile began.

@@ -169,6 +169,20 @@ def persistent_jit(
     return call
 
 
+def kept(fn=None, *, static_argnames=(), compiler_options: dict | None = None):
+    """Decorator form of `persistent_jit`, for a module-level function called from host code:
+    `@kept` or `@kept(static_argnames=...)`. Its programs are named after the function's module
+    and name (unique in the package, as the keys need)."""
+
+    names = (static_argnames,) if isinstance(static_argnames, str) else tuple(static_argnames)
+
+    def wrap(f):
+        name = f"{f.__module__.removeprefix('p2a_jax.')}.{f.__qualname__}"
+        return persistent_jit(f, name, static_argnames=names, compiler_options=compiler_options)
+
+    return wrap if fn is None else wrap(fn)
+
+
 def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict | None = None):
     """`jax.jit(fn, compiler_options=...).lower(*args).compile()`, its tracing kept as `jit`
     keeps it while `enable` has a folder (else exactly that), and its executable kept beside it
@@ -180,15 +194,17 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
     kept = _load_or_export(fn, _key(name, static, tree, leaves, compiler_options), tree, leaves)
     if kept is None:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
-    exported, out_tree = kept
-    options = {**executables.OWN_CACHE_ENTRY, **(compiler_options or {})}
-    key = executables.key(name, exported.mlir_module_serialized, options)
+    exported, out_tree, module = kept
+    key = executables.key(name, module, compiler_options)
     run = executables.load(_folder, key)
     if run is None:
         run = executables.compile_and_keep(
             _folder,
             key,
-            lambda: jax.jit(exported.call, compiler_options=options).lower(*leaves).compile(),
+            lambda options: (
+                jax.jit(exported.call, compiler_options=options).lower(*leaves).compile()
+            ),
+            compiler_options,
         )
 
     def call(*xs):
@@ -206,16 +222,17 @@ def _key(name, static, tree, leaves, compiler_options) -> str:
 
 
 def _load_or_export(fn, key, tree, leaves):
-    """(jax.export.Exported of fn flattened, the output tree), from the folder or traced now
-    (and then written there); None for a program over several devices (it would need their
-    shardings at the call: jax.jit serves it, and the file only remembers that)."""
+    """(jax.export.Exported of fn flattened, the output tree, executables.module_digest of it),
+    from the folder or traced now (and then written there); None for a program over several
+    devices (it would need their shardings at the call: jax.jit serves it, and the file only
+    remembers that)."""
     path = _folder / f"{key}.jaxexport"
     try:
         with open(path, "rb") as f:
-            out_tree, data = pickle.load(f)
-        return None if data is None else (export.deserialize(bytearray(data)), out_tree)
+            out_tree, data, module = pickle.load(f)
+        return None if data is None else (export.deserialize(bytearray(data)), out_tree, module)
     except (OSError, EOFError, ValueError, TypeError, AttributeError, pickle.UnpicklingError):
-        pass  # absent or unreadable: trace it (again)
+        pass  # absent, unreadable or of an older layout: trace it (again)
     box = {}
 
     def flat(*xs):
@@ -225,10 +242,12 @@ def _load_or_export(fn, key, tree, leaves):
 
     exported = export.export(jax.jit(flat))(*leaves)
     if exported.nr_devices != 1:
-        executables.write_atomically(path, pickle.dumps((None, None)))
+        executables.write_atomically(path, pickle.dumps((None, None, None)))
         return None
-    executables.write_atomically(path, pickle.dumps((box["tree"], bytes(exported.serialize()))))
-    return exported, box["tree"]
+    module = executables.module_digest(exported)
+    data = bytes(exported.serialize())
+    executables.write_atomically(path, pickle.dumps((box["tree"], data, module)))
+    return exported, box["tree"], module
 
 
 def _split(key, num: int = 2):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory.piecewise import default_float, segment_mask
 
 #: Shortest segment duration the allocators return (for repeated waypoints): s.
@@ -56,7 +57,7 @@ def _trapezoid_time(s, total, v_max, a_max):
     return jnp.where(s <= ramp, accelerating, jnp.where(rest <= ramp, braking, cruising))
 
 
-@jax.jit
+@trace_cache.kept
 def allocate_times_trapezoidal(
     waypoints, v_max, a_max, mask=None, min_duration: float = MIN_DURATION
 ) -> jax.Array:

@@ -66,7 +66,12 @@ def with_refine_grid(world: World, margin: float, tolerance: float) -> World:
 _chords_free_jit = trace_cache.persistent_jit(
     _chords_free, "chords_free", static_argnames=("samples",)
 )
-_max_second_derivative_jit = jax.jit(lambda traj: jnp.max(_second_derivative_bound(traj)))
+
+
+@trace_cache.kept
+def _max_second_derivative(traj: Trajectory) -> jax.Array:
+    """() m: the largest of `_second_derivative_bound` (its samples are chosen from it)."""
+    return jnp.max(_second_derivative_bound(traj))
 
 
 def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.005) -> np.ndarray:
@@ -76,7 +81,7 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     segments count as free. Durations change the shape of a fitted spline, so a re-timed curve
     needs this check again; a uniform `scale_time` does not. A `world.grid` (broadphase) that
     reaches the robot cuboid plus margin + delta speeds the check up on large maps."""
-    bound = float(_max_second_derivative_jit(traj))
+    bound = float(_max_second_derivative(traj))
     # Samples so that delta = bound h^2 / 8 <= tolerance, h = 1 / (S - 1).
     need = math.ceil(math.sqrt(bound / (8.0 * tolerance))) + 1
     samples = min(pow2_bucket(need, 16), 4096)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from p2a_jax.runtime import trace_cache
 from p2a_jax.trajectory.piecewise import (
     Trajectory,
     default_float,
@@ -304,4 +305,4 @@ def min_snap(waypoints, durations, mask=None, solver: str = "banded") -> Traject
 #: Fitting functions by name (`RefineConfig.method`).
 FITTERS = {"cubic": cubic, "min_snap": min_snap}
 #: The fitters jitted once, for host-side callers fitting one path at a time.
-FIT_JIT = {name: jax.jit(f) for name, f in FITTERS.items()}
+FIT_JIT = {name: trace_cache.persistent_jit(f, f"fit_{name}") for name, f in FITTERS.items()}

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError
+from p2a_jax.runtime import trace_cache
 
 
 @jax.tree_util.register_dataclass
@@ -64,7 +65,7 @@ class Trajectory:
         return jnp.concatenate([self.starts, self.duration[None]])
 
 
-@jax.jit
+@trace_cache.kept
 def _real_total(durations, mask) -> jax.Array:
     """() s, the sum of the real segments' durations (one program when called on the host)."""
     return jnp.sum(jnp.where(mask, durations, 0.0))
@@ -124,7 +125,7 @@ def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     )
 
 
-@functools.partial(jax.jit, static_argnames="num_segments")
+@trace_cache.kept(static_argnames="num_segments")
 def trim(traj: Trajectory, num_segments: int) -> Trajectory:
     """The first `num_segments` segments of `traj` (host side): a padded trajectory back to its
     real segments, the inverse of pad_trajectory."""
@@ -234,7 +235,7 @@ def sample_segments(traj: Trajectory, num: int, order: int = 0):
 # ----------------------------------------------------------------------------- time scaling
 
 
-@jax.jit
+@trace_cache.kept
 def scale_time(traj: Trajectory, factor) -> Trajectory:
     """Fly the same curve `factor` times slower: durations and start times times `factor`.
 

@@ -24,11 +24,10 @@ rounding can only turn a near miss within one ulp into a reported contact, never
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
+from p2a_jax.runtime import trace_cache
 from p2a_jax.world import broadphase
 from p2a_jax.world.model import Grid, World
 
@@ -98,7 +97,7 @@ def _strictly_inside(points: jax.Array, boundary: jax.Array) -> jax.Array:
     return inside
 
 
-@jax.jit
+@trace_cache.kept
 def points_free(points: jax.Array, world: World) -> jax.Array:
     """Which points lie in free space: strictly inside the boundary and outside every closed block.
 
@@ -187,7 +186,7 @@ def _slab(a, b, cols):
     return hit
 
 
-@jax.jit
+@trace_cache.kept
 def segments_free(a: jax.Array, b: jax.Array, world: World) -> jax.Array:
     """Which segments a[n] -> b[n] lie wholly in free space, by an exact slab test (no sampling).
 
@@ -247,7 +246,7 @@ def _segment_passes(a, b, blocks, grid: Grid, pieces: tuple[int, ...]) -> jax.Ar
     return _redo(~fits, hit, rest, (a, b), _fallback_chunk(a.shape[0], width))
 
 
-@jax.jit
+@trace_cache.kept
 def clearance(points: jax.Array, world: World) -> jax.Array:
     """Signed distance from each point to the nearest block surface or boundary face.
 
@@ -349,7 +348,7 @@ def _distance_passes(points, blocks, grid: Grid, passes: tuple[bool, ...]) -> ja
     return _redo(~(near < room), near, rest, (points,), _fallback_chunk(points.shape[0], width))
 
 
-@functools.partial(jax.jit, static_argnames="num_samples")
+@trace_cache.kept(static_argnames="num_samples")
 def free_volume_fraction(world: World, key: jax.Array, num_samples: int = 1 << 18) -> jax.Array:
     """Monte Carlo estimate of the fraction of the boundary box that is free, in [0, 1].
 

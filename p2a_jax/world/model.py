@@ -14,11 +14,12 @@ every planner and checker downstream works with points and segments only.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from p2a_jax.runtime import trace_cache
 
 # Re-exported: the map format's fixed numbers live where the command line can read them cheaply.
 from p2a_jax.world.constants import DEFAULT_COLOR as DEFAULT_COLOR
@@ -110,7 +111,7 @@ def make_world(boundary, blocks=(), colors=None) -> World:
 # ----------------------------------------------------------------------------- configuration space
 
 
-@jax.jit
+@trace_cache.kept
 def inflate(world: World, half_extents=ROBOT_HALF_EXTENTS, margin: float = 0.0) -> World:
     """The configuration space of an axis-aligned cuboid robot: a point there is free iff the robot
     centred on it is free in `world`.
@@ -153,7 +154,7 @@ def pow2_bucket(n: int, least: int = 1) -> int:
     return max(least, 1 << max(0, (n - 1).bit_length()))
 
 
-@functools.partial(jax.jit, static_argnames="num")
+@trace_cache.kept(static_argnames="num")
 def pad_blocks(world: World, num: int) -> World:
     """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
     boundary, which no check inside the boundary ever touches: worlds of different block counts
