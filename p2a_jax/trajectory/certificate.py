@@ -91,3 +91,44 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
     grid = grid_reaching(world, grow)
     bare = broadphase.attach(world, None)  # the grid travels apart: one traced structure
     return np.asarray(_chords_free_jit(traj, bare, grid, grow, samples=samples))
+
+
+@trace_cache.kept
+def _max_second_derivatives(trajs: Trajectory) -> jax.Array:
+    """(N,) m: `_max_second_derivative` of each of a batch of trajectories."""
+    return jax.vmap(lambda t: jnp.max(_second_derivative_bound(t)))(trajs)
+
+
+def _chords_free_batch(trajs: Trajectory, world: World, grid, grows, samples: int):
+    """(N, M) bool: `_chords_free` of each trajectory of a batch at its own growth (N,) m."""
+    return jax.vmap(lambda t, g: _chords_free(t, world, grid, g, samples))(trajs, grows)
+
+
+_chords_free_batch_jit = trace_cache.persistent_jit(
+    _chords_free_batch, "chords_free_batch", static_argnames=("samples",)
+)
+
+
+def certify_many(
+    trajs: Trajectory, world: World, margin: float, tolerance: float = 0.005
+) -> np.ndarray:
+    """(N, M) bool, host side: `certify` of each of a batch of N trajectories (leading axis),
+    the same answers in one call per sample count (`certify` picks each curve's from its bound)
+    instead of one per curve."""
+    bounds = np.asarray(_max_second_derivatives(trajs), np.float64)
+    need = np.ceil(np.sqrt(bounds / (8.0 * tolerance))).astype(int) + 1
+    samples = np.array([min(pow2_bucket(int(n), 16), 4096) for n in need])
+    delta = bounds / (8.0 * (samples - 1.0) ** 2)
+    world = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
+    grows = (np.float32(margin) + delta).astype(np.float32)  # as `certify` rounds it
+    bare = broadphase.attach(world, None)
+    free = np.zeros(trajs.mask.shape, bool)
+    for count in np.unique(samples):
+        rows = np.flatnonzero(samples == count)
+        # Padded to a power of two, so that few batch shapes compile.
+        padded = np.concatenate([rows, np.repeat(rows[-1:], pow2_bucket(len(rows), 1) - len(rows))])
+        group = jax.tree_util.tree_map(lambda x, i=padded: np.asarray(x)[i], trajs)
+        grid = grid_reaching(world, float(np.max(grows[rows])))
+        out = _chords_free_batch_jit(group, bare, grid, grows[padded], samples=int(count))
+        free[rows] = np.asarray(out)[: len(rows)]
+    return free
