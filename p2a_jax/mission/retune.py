@@ -25,6 +25,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from p2a_jax.mission.flights import flight_world, references
 from p2a_jax.mission.improve import adopted, fly_and_accept
@@ -45,7 +46,7 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
     trial, candidate = choice.trial, choice.candidate
     # The reference without the lead: the tuning's flights apply it (FlightConfig).
     refs, _ = references([dataclasses.replace(candidate, lead=0.0)], config.dt, config.settle_time)
-    reference = jax.tree_util.tree_map(lambda x: x[0], refs)
+    reference = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], refs)
     progress(
         f"tune       the {trial.gains} gains on the kept {trial.goal_time_s:.2f} s spline, "
         f"{config.tuning.steps} steps x {config.tuning.batch} flights ..."

@@ -15,6 +15,7 @@ from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import references
 from p2a_jax.mission.stages import Choice, FinalFlight, FlightSetup
+from p2a_jax.runtime import trace_cache
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.world import broadphase, geometry
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World
@@ -27,12 +28,12 @@ def final_flight(
     `verify_flight` of it against the map."""
     config = setup.config
     one, steps = references([choice.candidate], config.dt, config.settle_time)
-    ref = jax.tree_util.tree_map(lambda x: x[0], one)
+    ref = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], one)
     rollout_config = ro.RolloutConfig(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
     )
     simulate = _simulator(rollout_config)
-    init = quad.rest_state(jnp.asarray(setup.start, jnp.float32))
+    init = quad.rest_state(np.asarray(setup.start, np.float32))
     fargs = (
         choice.gains(setup),
         ref,
@@ -50,7 +51,7 @@ def final_flight(
     )
     log, run_s = run_timed(compiled, *fargs)
     log = jax.device_get(log)
-    metrics = jax.device_get(ro.metrics(log, ref, rollout_config))
+    metrics = jax.device_get(_metrics(log, ref, rollout_config))
     verified = verify_flight(setup.world, log)
     progress(
         f"fly        {float(metrics.goal_time):.2f} s to the goal, "
@@ -73,6 +74,9 @@ def verify_flight(world: World, log: ro.FlightLog) -> bool:
     pos = np.concatenate([np.asarray(log.pos, np.float32), np.asarray(log.final.pos)[None]])
     cspace = broadphase.inflate(world, ROBOT_HALF_EXTENTS)
     return bool(np.all(np.asarray(geometry.segments_free(pos[:-1], pos[1:], cspace))))
+
+
+_metrics = trace_cache.persistent_jit(ro.metrics, "metrics", static_argnames=("config",))
 
 
 @functools.lru_cache(maxsize=16)

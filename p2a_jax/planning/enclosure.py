@@ -221,13 +221,13 @@ def enclosure(
     a, b = _cell_of(start, origin, h, shape), _cell_of(goal, origin, h, shape)
     if not (free[tuple(a)] and free[tuple(b)]):
         return None  # an end point in a blocked cell is not free: check_endpoints says why
-    packed = jnp.asarray(pack(free))
-    from_start, joined = flood(packed, jnp.asarray(a), jnp.asarray(b))
+    packed = jax.device_put(pack(free))
+    from_start, joined = flood(packed, a, b)
     if bool(joined):
         return None
     # Closed off: name the end point in the smaller region (the goal in a closed room, or a start
     # in one), with that region's extent.
-    from_goal, _ = flood(packed, jnp.asarray(b), jnp.asarray(a))
+    from_goal, _ = flood(packed, b, a)
     from_start, from_goal = (unpack(np.asarray(r), shape[2]) for r in (from_start, from_goal))
     start_side = from_start.sum() < from_goal.sum()
     which, point, reached = (

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InfeasibleProblem
@@ -48,8 +47,9 @@ def check_endpoints(
         (closer than SAME_POINT), or the boundary leaves the robot no room at this margin.
     """
     cspace = inflate(world, half_extents, margin)
-    lo, hi = np.asarray(cspace.boundary[:3]), np.asarray(cspace.boundary[3:])
-    raw_lo, raw_hi = np.asarray(world.boundary[:3]), np.asarray(world.boundary[3:])
+    # Host copies first: slicing a device array compiles a program per slice.
+    box, raw = np.asarray(cspace.boundary), np.asarray(world.boundary)
+    lo, hi, raw_lo, raw_hi = box[:3], box[3:], raw[:3], raw[3:]
     need = np.asarray(half_extents, np.float64) + margin
     blocks = np.asarray(cspace.blocks, np.float64)
     for k, axis in enumerate("xyz"):
@@ -69,7 +69,7 @@ def check_endpoints(
             "give a goal elsewhere"
         )
     for name, p in zip(("start", "goal"), ends, strict=True):
-        free = bool(geometry.points_free(jnp.asarray(p, jnp.float32)[None, :], cspace)[0])
+        free = bool(np.asarray(geometry.points_free(p.astype(np.float32)[None, :], cspace))[0])
         if free:
             continue
         where = f"{name} {format_point(p)}"
@@ -103,8 +103,8 @@ def check_endpoints(
 def end_room(world: World, point, half_extents=ROBOT_HALF_EXTENTS) -> float:
     """m: END_ROOM of the robot cuboid's clearance at `point` (the most margin a path from it can
     keep at its first step)."""
-    p = jnp.asarray(point, jnp.float32).reshape(1, 3)
-    return END_ROOM * float(geometry.clearance(p, inflate(world, half_extents))[0])
+    p = np.asarray(point, np.float32).reshape(1, 3)
+    return END_ROOM * float(np.asarray(geometry.clearance(p, inflate(world, half_extents)))[0])
 
 
 def approach_ends(
@@ -154,7 +154,7 @@ def planner_ends(world: World, start, goal, margin: float, half_extents=ROBOT_HA
       InfeasibleProblem: as approach_ends.
     """
     at_margin = inflate(world, half_extents, margin)
-    free = geometry.points_free(jnp.asarray(np.stack([start, goal]), jnp.float32), at_margin)
+    free = geometry.points_free(np.stack([start, goal]).astype(np.float32), at_margin)
     if bool(np.all(np.asarray(free))):
         return None
     return approach_ends(world, start, goal, margin, half_extents)

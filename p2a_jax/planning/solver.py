@@ -341,7 +341,7 @@ def _solution(found: _Found, began: float) -> Solution:
     order = [int(k) for k in np.argsort(costs, kind="stable") if np.isfinite(costs[k])]
     pick = jax.tree_util.tree_map(lambda x: np.asarray(x)[best], results)
     return Solution(
-        path=_used(out.paths.points[best], out.paths.count[best]),
+        path=_used(np.asarray(out.paths.points)[best], np.asarray(out.paths.count)[best]),
         cost=float(out.costs[best]),
         raw_path=_used(pick.path.points, pick.path.count),
         raw_cost=float(pick.cost),

@@ -95,13 +95,15 @@ def certify(traj: Trajectory, world: World, margin: float, tolerance: float = 0.
 
 @trace_cache.kept
 def _max_second_derivatives(trajs: Trajectory) -> jax.Array:
-    """(N,) m: `_max_second_derivative` of each of a batch of trajectories."""
-    return jax.vmap(lambda t: jnp.max(_second_derivative_bound(t)))(trajs)
+    """(N,) m: `_max_second_derivative` of each of a batch of trajectories, one after another in
+    one program (lax.map: each the bound alone, to the last bit, as `certify` computes it)."""
+    return jax.lax.map(lambda t: jnp.max(_second_derivative_bound(t)), trajs)
 
 
 def _chords_free_batch(trajs: Trajectory, world: World, grid, grows, samples: int):
-    """(N, M) bool: `_chords_free` of each trajectory of a batch at its own growth (N,) m."""
-    return jax.vmap(lambda t, g: _chords_free(t, world, grid, g, samples))(trajs, grows)
+    """(N, M) bool: `_chords_free` of each trajectory of a batch at its own growth (N,) m, one
+    after another (as `_max_second_derivatives`)."""
+    return jax.lax.map(lambda x: _chords_free(x[0], world, grid, x[1], samples), (trajs, grows))
 
 
 _chords_free_batch_jit = trace_cache.persistent_jit(

@@ -355,8 +355,9 @@ def _optimisation_jobs(kept, envelopes) -> list:
 @trace_cache.kept
 def _trapezoids(waypoints, v_max, a_max, mask) -> jax.Array:
     """(N, M) s: allocation.allocate_times_trapezoidal of each of N padded paths (N, M + 1, 3) m
-    at its own limits (N,) m/s and m/s^2."""
-    return jax.vmap(allocation.allocate_times_trapezoidal)(waypoints, v_max, a_max, mask)
+    at its own limits (N,) m/s and m/s^2, row after row (as `_onto_rows`)."""
+    one = allocation.allocate_times_trapezoidal
+    return jax.lax.map(lambda row: one(*row), (waypoints, v_max, a_max, mask))
 
 
 def _optimise_jobs(jobs, method: str, config: TimingConfig) -> np.ndarray:
@@ -413,10 +414,12 @@ def _rows(refined, jobs, optimised, envelopes) -> list[list[_Row]]:
 
 
 def _onto_rows(wp, mask, report, optimised, lam, envelope, method: str, samples: int):
-    """`_onto` of each row of a batch (every argument but the static ones with a leading axis)."""
-    return jax.vmap(functools.partial(_onto, method=method, samples=samples))(
-        wp, mask, report, optimised, lam, envelope
-    )
+    """`_onto` of each row of a batch (every argument but the static ones with a leading axis),
+    row after row in one program (lax.map): each row's arithmetic is `_onto`'s alone, to the
+    last bit, where vmap's batched kernels may round differently, and a timing must not depend on
+    the other rows."""
+    one = functools.partial(_onto, method=method, samples=samples)
+    return jax.lax.map(lambda row: one(*row), (wp, mask, report, optimised, lam, envelope))
 
 
 _onto_rows_jit = trace_cache.persistent_jit(
@@ -425,8 +428,9 @@ _onto_rows_jit = trace_cache.persistent_jit(
 
 
 def _fit_rows(wp, d, mask, method: str) -> piecewise.Trajectory:
-    """The spline fit of each row of a batch: (N, M + 1, 3) m, (N, M) s, (N, M)."""
-    return jax.vmap(_fit(method))(wp, d, mask)
+    """The spline fit of each row of a batch: (N, M + 1, 3) m, (N, M) s, (N, M); row after row,
+    as `_onto_rows` (each the fit alone)."""
+    return jax.lax.map(lambda row: _fit(method)(*row), (wp, d, mask))
 
 
 _fit_rows_jit = trace_cache.persistent_jit(_fit_rows, "fit_rows", static_argnames=("method",))

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError, PlanningFailed
@@ -229,8 +228,8 @@ def refine(waypoints, world: World, config: RefineConfig = RefineConfig()) -> Re
         cap = pow2_bucket(n, 8)
         padded, mask = pad_path(path, cap)
         traj = _fit_for_refine_jit(
-            jnp.asarray(padded),
-            jnp.asarray(mask),
+            padded,
+            mask,
             np.float32(config.v_max),
             np.float32(config.a_max),
             method=config.method,
