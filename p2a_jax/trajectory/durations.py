@@ -337,27 +337,19 @@ def _optimisation_jobs(kept, envelopes) -> list:
     path padded to one power-of-two segment count M (few shapes compile)."""
     longest = max(len(r.waypoints) - 1 for r in kept)
     cap = pow2_bucket(longest, 8)  # padded sizes: few shapes compile
-    padded = [piecewise.pad_path(r.waypoints, cap) for r in kept]
-    # Every path's trapezoidal start within every envelope, in one call.
-    wps = np.stack([wp for wp, _ in padded for _ in envelopes])
-    masks = np.stack([mask for _, mask in padded for _ in envelopes])
-    limits = np.asarray([(e.v_max, e.a_max) for _ in kept for e in envelopes], np.float32)
-    trapezoids = np.asarray(_trapezoids(wps, limits[:, 0], limits[:, 1], masks))
     jobs = []  # (waypoints, mask, start, envelope): per path, per envelope, two starts
-    for k, (r, (wp, mask)) in enumerate(zip(kept, padded, strict=True)):
+    for r in kept:
+        wp, mask = piecewise.pad_path(r.waypoints, cap)
         report = np.zeros(cap, np.float32)
         report[: len(r.waypoints) - 1] = np.asarray(r.trajectory.durations)
-        for j, e in enumerate(envelopes):
-            jobs += [(wp, mask, report, e), (wp, mask, trapezoids[k * len(envelopes) + j], e)]
+        for e in envelopes:
+            trapezoid = np.asarray(
+                allocation.allocate_times_trapezoidal(
+                    jnp.asarray(wp), e.v_max, e.a_max, jnp.asarray(mask)
+                )
+            )
+            jobs += [(wp, mask, report, e), (wp, mask, trapezoid, e)]
     return jobs
-
-
-@trace_cache.kept
-def _trapezoids(waypoints, v_max, a_max, mask) -> jax.Array:
-    """(N, M) s: allocation.allocate_times_trapezoidal of each of N padded paths (N, M + 1, 3) m
-    at its own limits (N,) m/s and m/s^2, row after row (as `_onto_rows`)."""
-    one = allocation.allocate_times_trapezoidal
-    return jax.lax.map(lambda row: one(*row), (waypoints, v_max, a_max, mask))
 
 
 def _optimise_jobs(jobs, method: str, config: TimingConfig) -> np.ndarray:
@@ -374,26 +366,15 @@ def _optimise_jobs(jobs, method: str, config: TimingConfig) -> np.ndarray:
     )
 
 
-@dataclasses.dataclass(frozen=True)
-class _Row:
-    """One path x envelope to certify: the path's padded waypoints (M + 1, 3) m and mask (M,),
-    its real segment count, the report's durations (M,) s and the optimised ones (its pool)."""
-
-    refined: object
-    wp: np.ndarray
-    mask: np.ndarray
-    n: int
-    report: np.ndarray
-    pool: list
-    envelope: Envelope
-
-
-def _rows(refined, jobs, optimised, envelopes) -> list[list[_Row]]:
-    """rows[k][e] of every refined path k (an empty list for a failed one) and envelope e."""
-    rows, per_path, k = [], 2 * len(envelopes), 0
+def _certify_durations(
+    refined, jobs, optimised, world, margin, envelopes, method, config, blends, tick
+) -> list[list[Timed]]:
+    """timed[k][e] (`allocate`'s result) from the optimised durations (J, M) s of the jobs; `tick`
+    is called after each certification."""
+    timed, per_path, k = [], 2 * len(envelopes), 0
     for r in refined:
         if r is None:
-            rows.append([])
+            timed.append([])
             continue
         wp, mask, report, _ = jobs[k * per_path]
         mine = optimised[k * per_path : (k + 1) * per_path]
@@ -407,161 +388,53 @@ def _rows(refined, jobs, optimised, envelopes) -> list[list[_Row]]:
                 if f.v_max <= e.v_max and (f.a_max, f.j_max) == (e.a_max, e.j_max)
                 for s in (0, 1)
             ]
-            row.append(_Row(r, wp, mask, len(r.waypoints) - 1, report, pool, e))
-        rows.append(row)
-        k += 1
-    return rows
-
-
-def _onto_rows(wp, mask, report, optimised, lam, envelope, method: str, samples: int):
-    """`_onto` of each row of a batch (every argument but the static ones with a leading axis),
-    row after row in one program (lax.map): each row's arithmetic is `_onto`'s alone, to the
-    last bit, where vmap's batched kernels may round differently, and a timing must not depend on
-    the other rows."""
-    one = functools.partial(_onto, method=method, samples=samples)
-    return jax.lax.map(lambda row: one(*row), (wp, mask, report, optimised, lam, envelope))
-
-
-_onto_rows_jit = trace_cache.persistent_jit(
-    _onto_rows, "onto_rows", static_argnames=("method", "samples")
-)
-
-
-def _fit_rows(wp, d, mask, method: str) -> piecewise.Trajectory:
-    """The spline fit of each row of a batch: (N, M + 1, 3) m, (N, M) s, (N, M); row after row,
-    as `_onto_rows` (each the fit alone)."""
-    return jax.lax.map(lambda row: _fit(method)(*row), (wp, d, mask))
-
-
-_fit_rows_jit = trace_cache.persistent_jit(_fit_rows, "fit_rows", static_argnames=("method",))
-
-
-def _padded(*arrays) -> tuple[int, list[np.ndarray]]:
-    """(N, the arrays stacked with their first row repeated up to a power-of-two length): few
-    batch shapes compile."""
-    n = len(arrays[0])
-    size = pow2_bucket(n)
-    return n, [np.stack(list(a) + [a[0]] * (size - n)) for a in arrays]
-
-
-def _onto_many(rows: list[_Row], report, optimised, lam: float, method: str, samples: int):
-    """(N, M) s: `_onto` of every row with its report and optimised durations, in one call."""
-    n, (wp, mask, rep, opt) = _padded(
-        [r.wp for r in rows], [r.mask for r in rows], report, optimised
-    )
-    envelopes = [r.envelope for r in rows] + [rows[0].envelope] * (len(wp) - n)
-    lams = np.full(len(wp), lam, np.float32)
-    out = _onto_rows_jit(wp, mask, rep, opt, lams, _stack_envelopes(envelopes), method, samples)
-    return np.asarray(out)[:n]
-
-
-def _certify_durations(
-    refined, jobs, optimised, world, margin, envelopes, method, config, blends, tick
-) -> list[list[Timed]]:
-    """timed[k][e] (`allocate`'s result) from the optimised durations (J, M) s of the jobs; `tick`
-    is called after each certification.
-
-    Every row's report timing and its candidates are stretched onto the envelope in one call,
-    and every row's fastest candidate is certified in one call per sample count (most are
-    free); a row whose fastest fails goes on through `_certified`, one curve at a time."""
-    table = _rows(refined, jobs, optimised, envelopes)
-    rows = [row for path in table for row in path]
-    if not rows:
-        return [[] for _ in table]
-    samples = config.check_samples
-    reports = _onto_many(
-        rows, [r.report for r in rows], [r.report for r in rows], 0.0, method, samples
-    )
-    owner = [i for i, r in enumerate(rows) for _ in r.pool]
-    stretched = _onto_many(
-        [rows[i] for i in owner],
-        [reports[i] for i in owner],
-        [d for r in rows for d in r.pool],
-        1.0,
-        method,
-        samples,
-    )
-    candidates = [[] for _ in rows]
-    for i, d in zip(owner, stretched, strict=True):
-        candidates[i].append(d)
-    candidates = [
-        sorted({float(np.sum(d)): d for d in ds}.items()) for ds in candidates
-    ]  # fastest first; equal durations once
-    totals = [float(np.sum(r)) for r in reports]
-    # The fastest candidate of each row that beats its report timing, certified all at once.
-    first = [
-        next((d for total, d in cs if total < t), None) if blends and blends[0] == 1.0 else None
-        for cs, t in zip(candidates, totals, strict=True)
-    ]
-    tried = [i for i, d in enumerate(first) if d is not None]
-    passed = {}
-    if tried:
-        _, (wp, d, mask) = _padded(
-            [rows[i].wp for i in tried], [first[i] for i in tried], [rows[i].mask for i in tried]
-        )
-        trajs = jax.device_get(_fit_rows_jit(wp, d, mask, method))
-        ok = certificate.certify_many(trajs, world, margin)
-        for j, i in enumerate(tried):
-            if ok[j, : rows[i].n].all():
-                passed[i] = jax.tree_util.tree_map(lambda x, j=j: x[j], trajs)
-    timed, index = [], 0
-    for path in table:
-        out = []
-        for row in path:
-            i = index
-            index += 1
-            if i in passed:
-                chosen = (passed[i], 1.0)
-            else:
-                chosen = _certified(
-                    row,
-                    candidates[i],
-                    reports[i],
-                    totals[i],
-                    world,
-                    margin,
-                    method,
-                    samples,
-                    blends,
-                    first[i],
-                )
-            out.append(_timed(row, chosen, totals[i]))
+            row.append(
+                _certified(r, wp, mask, report, pool, world, margin, e, method, config, blends)
+            )
             tick()
-        timed.append(out)
+        timed.append(row)
+        k += 1
     return timed
 
 
 def _certified(
-    row: _Row, candidates, report, report_total, world, margin, method, samples, blends, skip
-):
-    """(trajectory, blend): the fastest of the row's candidates (sorted (total, durations), each
-    stretched onto its envelope), or of their blends toward the report's timing, that
-    certificate.certify proves free, the highest blend first; the report's timing itself when
-    none is. `skip`: a candidate already found not free at the first blend (or None)."""
-    wp, mask = jnp.asarray(row.wp), jnp.asarray(row.mask)
+    refined, wp, mask, report, optimised, world, margin, envelope, method, config, blends
+) -> Timed:
+    """The fastest of the optimised durations, each stretched onto `envelope` (or their blends
+    toward the report's), that certificate.certify proves free; the report's timing when none is."""
+    wp, mask = jnp.asarray(wp), jnp.asarray(mask)
+    n = len(refined.waypoints) - 1
     onto = functools.partial(
-        _onto_jit, wp, mask, envelope=row.envelope, method=method, samples=samples
+        _onto_jit, wp, mask, envelope=envelope, method=method, samples=config.check_samples
     )
+    report = onto(jnp.asarray(report), jnp.asarray(report), 0.0)
+    report_total = float(np.sum(np.asarray(report)))
+    candidates = sorted(
+        {
+            float(np.sum(d)): d
+            for d in (np.asarray(onto(report, jnp.asarray(d), 1.0)) for d in optimised)
+        }.items()
+    )  # fastest first; equal durations once
+    chosen = None
     for lam in blends:
         for total, d in candidates:
-            if lam == blends[0] and skip is not None and d is skip:
-                continue
             if lam < 1.0:
-                d = np.asarray(onto(jnp.asarray(report), jnp.asarray(d), lam))
+                d = np.asarray(onto(report, jnp.asarray(d), lam))
                 total = float(np.sum(d))
             if total >= report_total:
                 continue  # no faster than the report's timing
             traj = fitting.FIT_JIT[method](wp, jnp.asarray(d), mask)
-            if certificate.certify(traj, world, margin)[: row.n].all():
-                return traj, lam
-    return fitting.FIT_JIT[method](wp, jnp.asarray(report), mask), 0.0
-
-
-def _timed(row: _Row, chosen, report_total: float) -> Timed:
-    trimmed, lam = piecewise.trim(jax.device_get(chosen[0]), row.n), chosen[1]
+            if certificate.certify(traj, world, margin)[:n].all():
+                chosen = (traj, lam)
+                break
+        if chosen is not None:
+            break
+    if chosen is None:
+        chosen = (fitting.FIT_JIT[method](wp, report, mask), 0.0)
+    trimmed, lam = piecewise.trim(jax.device_get(chosen[0]), n), chosen[1]
     return Timed(
         trajectory=trimmed,
-        waypoints=np.asarray(row.refined.waypoints),
+        waypoints=np.asarray(refined.waypoints),
         duration_s=float(np.sum(trimmed.durations)),
         report_duration_s=report_total,
         blend=lam,
