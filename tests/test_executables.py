@@ -184,6 +184,21 @@ def test_an_edit_that_only_moves_code_loads_its_executable(folder, monkeypatch):
     _check(got)
 
 
+def _first(tree, unused):
+    return {"y": tree["a"] * jnp.cumsum(tree["b"])}
+
+
+def test_programs_alike_but_for_an_unused_arguments_shape_keep_executables_of_their_own(folder):
+    # The exported module leaves an unused argument out; its executable still takes it.
+    tree = _args()[0]
+    small, large = jnp.zeros(3, jnp.float32), jnp.zeros(7, jnp.float32)
+    want = jax.jit(_first)(tree, small)["y"]
+    np.testing.assert_array_equal(trace_cache.jit(_first, "demo")(tree, small)["y"], want)
+    _new_process()
+    np.testing.assert_array_equal(trace_cache.jit(_first, "demo")(tree, large)["y"], want)
+    assert len(list(folder.glob("demo-*.xla"))) == 2
+
+
 def test_the_key_follows_the_module_and_the_options():
     a = executables.key("p", "module one")
     assert a == executables.key("p", "module one")

@@ -80,10 +80,13 @@ def machine() -> str:
 
 def module_digest(exported) -> str:
     """sha256 of a jax.export.Exported's module without its debug locations (source files and
-    lines, argument names): what its compiled code depends on. JAX's persistent cache keys a
-    module without them too, so an edit that only moves code keeps both keys as they were."""
+    lines, argument names), and of its signature: what its compiled executable depends on. JAX's
+    persistent cache keys a module without locations too, so an edit that only moves code keeps
+    both keys as they were. The signature counts because the module leaves out the arguments the
+    program does not use, while the executable still takes (and checks) them."""
     text = _LOCATION_REF.sub("", _LOCATION_DEF.sub("", exported.mlir_module()))
-    return hashlib.sha256(text.encode()).hexdigest()
+    signature = repr((exported.in_avals, exported.out_avals, exported.module_kept_var_idx))
+    return hashlib.sha256(f"{signature}\n{text}".encode()).hexdigest()
 
 
 def key(name: str, module: str, compiler_options: dict | None = None) -> str:
