@@ -311,3 +311,15 @@ def test_plan_steering_report_keeps_edges_short_and_connect_joins_long_ones(caps
     assert longest["connect"] > 1.5
     code, _, err = run(capsys, "plan", "window", "--steering", "straight", "--out", tmp_path / "x")
     assert code == 2 and "--steering" in err
+
+
+def test_only_commands_that_never_join_a_cluster_prefetch(monkeypatch, tmp_path):
+    """The `p2a` program loads a command's executables in the background, which starts JAX's
+    backends; a sweep may join a JAX cluster, which must start them itself."""
+    from p2a_jax.cli import app
+
+    asked = []
+    monkeypatch.setattr(app, "enable_compilation_cache", lambda command=None: asked.append(command))
+    for argv in (["fly", "no-such-map"], ["sweep", "seeds", "no-such-map"]):
+        assert app.run([*argv, "--out", str(tmp_path / argv[0])], prefetch=True) == 2
+    assert asked == ["fly", None]

@@ -4,6 +4,10 @@ that JAX's persistent cache served, or a file that cannot be read, is never trus
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -197,6 +201,40 @@ def test_programs_alike_but_for_an_unused_arguments_shape_keep_executables_of_th
     _new_process()
     np.testing.assert_array_equal(trace_cache.jit(_first, "demo")(tree, large)["y"], want)
     assert len(list(folder.glob("demo-*.xla"))) == 2
+
+
+_TWO_DEVICES = """
+import sys
+import jax, jax.numpy as jnp, numpy as np
+from p2a_jax.runtime import executables, trace_cache
+folder = trace_cache.enable(sys.argv[1])
+first, second = jax.devices()
+salt = np.float32(np.random.default_rng().random())
+fn = lambda a, x: {"y": a * jnp.cumsum(x) + salt}
+x = jnp.linspace(-1.0, 2.0, 5, dtype=jnp.float32)
+want = np.asarray(jax.jit(fn)(jnp.float32(1.5), x)["y"])
+on = [jax.device_put((jnp.float32(1.5), x), d) for d in (first, second)]
+for args in (on[0], on[1], on[0]):  # the second device's program beside the first's
+    got = trace_cache.jit(fn, "demo")(*args)["y"]
+    np.testing.assert_array_equal(np.asarray(got), want)
+assert len(list(folder.glob("demo-*.xla"))) == 2
+executables.stop()  # as a new process: loaded from the files
+got = trace_cache.jit(fn, "demo")(*on[1])["y"]
+assert set(got.devices()) == {second}
+np.testing.assert_array_equal(np.asarray(got), want)
+"""
+
+
+def test_arguments_on_another_device_get_an_executable_of_their_own(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    done = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICES, str(tmp_path / "traced")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
 
 
 def test_the_key_follows_the_module_and_the_options():

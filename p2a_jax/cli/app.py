@@ -39,9 +39,12 @@ def run(argv=None, prefetch: bool = False) -> int:
     """Parse `argv` with the full parser and run its command (cli.main's path for every command
     but the ones cli/start.py answers). prefetch: load the executables the command's last run
     used in the background, and remember this run's (the `p2a` program, which ends with
-    os._exit)."""
+    os._exit); never for the sweeps, which may join a cluster."""
     args = build_parser().parse_args(argv)
     common.QUIET = getattr(args, "quiet", False)
+    # A sweep may join a JAX cluster, which must start JAX's backends itself: loading an
+    # executable in the background would start them first.
+    prefetch = prefetch and not getattr(args, "joins_cluster", False)
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
     use_all_cores()
 

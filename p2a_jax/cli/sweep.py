@@ -523,7 +523,7 @@ def add(sub) -> None:
     )
     _add_common(p)
     add_output_options(p, "runs/sweep-seeds")
-    p.set_defaults(func=run_seeds, writes="folder", inputs=("map",))
+    p.set_defaults(func=run_seeds, writes="folder", inputs=("map",), joins_cluster=True)
     _PARSERS["seeds"] = p
 
     p = kinds.add_parser(
@@ -576,5 +576,5 @@ def add(sub) -> None:
     )
     _add_common(p)
     add_output_options(p, "runs/sweep-gains")
-    p.set_defaults(func=run_gains, writes="folder", inputs=("ref", "gains"))
+    p.set_defaults(func=run_gains, writes="folder", inputs=("ref", "gains"), joins_cluster=True)
     _PARSERS["gains"] = p

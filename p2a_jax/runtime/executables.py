@@ -89,12 +89,15 @@ def module_digest(exported) -> str:
     return hashlib.sha256(f"{signature}\n{text}".encode()).hexdigest()
 
 
-def key(name: str, module: str, compiler_options: dict | None = None) -> str:
+def key(name: str, module: str, compiler_options: dict | None = None, placement: str = "") -> str:
     """The key of a program's executable: its name and the digest of its module
-    (`module_digest`), the compiler options, the device count and the jax and jaxlib versions."""
+    (`module_digest`), the compiler options, the device count, the jax and jaxlib versions, and
+    `placement`, where its arguments live (an executable runs on the device it was compiled for:
+    one for arguments on the second device is another executable)."""
     options = tuple(sorted((compiler_options or {}).items()))
     digest = hashlib.sha256(module.encode())
-    digest.update(repr((options, jax.device_count(), jax.__version__, jaxlib.__version__)).encode())
+    versions = (options, jax.device_count(), jax.__version__, jaxlib.__version__, placement)
+    digest.update(repr(versions).encode())
     return f"{name}-{digest.hexdigest()[:20]}"
 
 

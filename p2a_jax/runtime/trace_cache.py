@@ -189,13 +189,16 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
     (runtime/executables.py: loaded, or prefetched, without lowering or compiling it again).
     Returns a callable taking the same pytrees as `args`."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    if _folder is None:
+    # A process of a multi-process cluster compiles as jax.jit does: its devices are not the ones
+    # a lone process keeps programs for.
+    if _folder is None or jax.process_count() > 1:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     kept = _load_or_export(fn, _key(name, static, tree, leaves, compiler_options), tree, leaves)
     if kept is None:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     exported, out_tree, module = kept
-    key = executables.key(name, module, compiler_options)
+    placement = repr([str(getattr(x, "sharding", None)) for x in leaves])
+    key = executables.key(name, module, compiler_options, placement)
     run = executables.load(_folder, key)
     if run is None:
         run = executables.compile_and_keep(
