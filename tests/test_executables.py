@@ -271,13 +271,17 @@ def test_the_module_digest_ignores_where_the_code_stands():
     assert a != executables.module_digest(jax.export.export(jax.jit(_shifted))(x))
 
 
+def _recent(folder) -> list[str]:
+    """The names of the programs in `demo`'s recent list, in its order."""
+    return [k.split("-")[0] for k in (folder / "recent-demo.txt").read_text().split()]
+
+
 def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, lowerings, _fn):
     executables.prefetch(folder, "demo")
     trace_cache.jit(_fn, "second")(*_args(4))
     trace_cache.jit(_fn, "first")(*_args(6))
     executables.remember()
-    recent = (folder / "recent-demo.txt").read_text().split()
-    assert [k.split("-")[0] for k in recent] == ["second", "first"]
+    assert _recent(folder) == ["second", "first"]
     _new_process()
     assert executables.prefetch(folder, "demo") == 2
     assert executables.prefetch(folder, "other") == 0  # each command has its own list
@@ -293,8 +297,7 @@ def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, 
     trace_cache.jit(_fn, "third")(*_args(3))
     trace_cache.jit(_fn, "first")(*_args(6))
     executables.remember()
-    recent = (folder / "recent-demo.txt").read_text().split()
-    assert [k.split("-")[0] for k in recent] == ["third", "first"]
+    assert _recent(folder) == ["third", "first"]
 
 
 def test_the_recent_list_is_bounded(folder, monkeypatch, _fn):

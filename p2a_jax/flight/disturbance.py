@@ -11,7 +11,6 @@ these conditions, and the mission's robust re-flights (robust.py) draw theirs th
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -146,9 +145,7 @@ def nominal_conditions(steps: int) -> Conditions:
 
 # One compiled program per (config, shape, steps), kept on disk (trace_cache): drawn eagerly,
 # every operation of the vmapped draw would be a program of its own.
-@functools.partial(
-    trace_cache.persistent_jit, name="draw_conditions", static_argnames=("config", "shape", "steps")
-)
+@trace_cache.kept(static_argnames=("config", "shape", "steps"))
 def draw_conditions(key, config: FlightConfig, shape: tuple[int, ...], steps: int) -> Conditions:
     """Conditions with leading axes `shape` (a tuple, e.g. (N, C)), one independent draw per
     entry (config, shape and steps static)."""

@@ -70,9 +70,7 @@ class Trials:
     wind: jax.Array
 
 
-@functools.partial(
-    trace_cache.persistent_jit, name="draw_trials", static_argnames=("config", "steps", "dt")
-)
+@trace_cache.kept(static_argnames=("config", "steps", "dt"))
 def draw_trials(key, config: RobustConfig, steps: int, dt: float) -> Trials:
     """config.trials independent conditions for flights of `steps` control steps of `dt` s,
     drawn as the tuner draws its training flights (disturbance.draw_conditions), the start

@@ -447,11 +447,7 @@ def configuration_space(world: World, margin: float, room: float = 0.0) -> World
     return broadphase.attach(space, grid)
 
 
-@functools.partial(
-    trace_cache.persistent_jit,
-    name="training_trials",
-    static_argnames=("count", "disturbance", "steps", "dt"),
-)
+@trace_cache.kept(static_argnames=("count", "disturbance", "steps", "dt"))
 def training_trials(key, count: int, disturbance, steps: int, dt: float) -> robust.Trials:
     """`count` conditions for the objective: the nominal vehicle (no offset, no wind) and
     count - 1 drawn as robust.draw_trials draws the acceptance's (from another key)."""

@@ -197,8 +197,9 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
     if kept is None:
         return jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     exported, out_tree, module = kept
-    placement = repr([str(getattr(x, "sharding", None)) for x in leaves])
-    key = executables.key(name, module, compiler_options, placement)
+    # Where the arguments live (their shardings, in the signature): an executable is bound to
+    # its devices.
+    key = executables.key(name, module, compiler_options, repr(_signature(leaves)))
     run = executables.load(_folder, key)
     if run is None:
         run = executables.compile_and_keep(
