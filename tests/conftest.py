@@ -115,3 +115,17 @@ def course_helix_csv() -> Path:
 @pytest.fixture(scope="session")
 def project_maps() -> Path:
     return PROJECT_MAPS
+
+
+@pytest.fixture
+def lowerings():
+    """How many modules JAX lowers (a listener on its lowering events)."""
+    seen = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            seen.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    yield seen
+    jax.monitoring.unregister_event_duration_listener(listen)

@@ -23,20 +23,6 @@ def folder(tmp_path):
     trace_cache.enable(None)
 
 
-@pytest.fixture
-def lowerings():
-    """How many modules JAX lowers (a listener on its lowering events)."""
-    seen = []
-
-    def listen(event, duration, **_):
-        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
-            seen.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    yield seen
-    jax.monitoring.unregister_event_duration_listener(listen)
-
-
 def _salted(fn, salt=None):
     """`fn` with a constant output of its own (`salt`, else a random one): a module no earlier test
     (or test session) has compiled, so JAX's persistent cache (which the suite keeps between runs)

@@ -353,6 +353,22 @@ def test_padding_with_mask_equals_unpadded(path):
         np.testing.assert_allclose(evaluate(again, t)[0], evaluate(full, t)[0], atol=1e-5)
 
 
+def test_trim_undoes_padding_on_the_host_and_traced(path, lowerings):
+    """trim is the inverse of pad_trajectory: the same leaves from the host path (numpy, no
+    program lowered) and from a trace."""
+    wp, dur = path
+    full = fit("cubic", wp, dur)
+    padded = jax.jit(spline.pad_trajectory, static_argnums=1)(full, 10)
+    traced = jax.jit(spline.trim, static_argnums=1)(padded, M)
+    lowerings.clear()
+    host = spline.trim(padded, M)
+    assert lowerings == []
+    for a, b, c in zip(*map(jax.tree.leaves, (host, traced, full)), strict=True):
+        assert isinstance(a, jax.Array) and a.dtype == c.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
 def test_vmap_over_paths_equals_loop():
     rng = np.random.default_rng(1)
     wp = np.cumsum(rng.normal(size=(4, M + 1, 3)), axis=1).astype(np.float32)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -183,6 +185,21 @@ def test_pad_blocks_changes_no_answer_inside_the_boundary():
     np.testing.assert_allclose(clearance(a, padded)[inside], clearance(a, w)[inside])
     with pytest.raises(ValueError):
         pad_blocks(padded, 4)
+
+
+def test_pad_blocks_on_the_host_equals_it_traced(lowerings):
+    """The host path (numpy) and the traced path (jax.numpy) give the same bits, and the host
+    path lowers no program."""
+    from p2a_jax.world.model import pad_blocks
+
+    w = make_world([-1.5, 0, 0.25, 4, 7.3, 4], [[1, 1, 1, 2, 2, 2], [0, 3, 0, 1, 4, 3]])
+    traced = jax.jit(pad_blocks, static_argnums=1)(w, 16)
+    lowerings.clear()
+    host = pad_blocks(w, 16)
+    assert lowerings == []
+    assert isinstance(host.blocks, jax.Array) and host.blocks.dtype == jnp.float32
+    for a, b in zip(jax.tree.leaves(host), jax.tree.leaves(traced), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_near_blocks_keeps_exactly_the_blocks_within_reach():

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 
 
 @jax.tree_util.register_dataclass
@@ -125,17 +125,14 @@ def pad_trajectory(traj: Trajectory, num_segments: int) -> Trajectory:
     )
 
 
-@trace_cache.kept(static_argnames="num_segments")
 def trim(traj: Trajectory, num_segments: int) -> Trajectory:
-    """The first `num_segments` segments of `traj` (host side): a padded trajectory back to its
-    real segments, the inverse of pad_trajectory."""
+    """The first `num_segments` segments of `traj`: a padded trajectory back to its real
+    segments, the inverse of pad_trajectory. On the host the leaves are sliced in numpy
+    (runtime/host.py: no compiled program)."""
     n = num_segments
-    return Trajectory(
-        coeffs=traj.coeffs[:n],
-        durations=traj.durations[:n],
-        starts=traj.starts[:n],
-        mask=traj.mask[:n],
-    )
+    if host.is_traced(traj):
+        return jax.tree.map(lambda x: x[:n], traj)
+    return jax.tree.map(lambda x: host.put_like(np.asarray(x)[:n], x), traj)
 
 
 def falling_factorial(j: int, k: int) -> float:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 
 # Re-exported: the map format's fixed numbers live where the command line can read them cheaply.
 from p2a_jax.world.constants import DEFAULT_COLOR as DEFAULT_COLOR
@@ -155,13 +155,13 @@ def pow2_bucket(n: int, least: int = 1) -> int:
     return max(least, 1 << max(0, (n - 1).bit_length()))
 
 
-@trace_cache.kept(static_argnames="num")
 def pad_blocks(world: World, num: int) -> World:
     """The same world with its block list padded to `num` blocks by unit boxes 1 km beyond the
     boundary, which no check inside the boundary ever touches: worlds of different block counts
-    then share one compiled shape (and stack for vmap). Works under jit (num is static). A grid
-    is kept: it lists the original blocks by index, and the far boxes meet no query whose answer
-    counts (a point or segment end outside the boundary is never free).
+    then share one compiled shape (and stack for vmap). Works under jit (num is static); called
+    from host code it pads in numpy (runtime/host.py: no compiled program). A grid is kept: it
+    lists the original blocks by index, and the far boxes meet no query whose answer counts (a
+    point or segment end outside the boundary is never free).
 
     Raises:
       ValueError: if the world already has more than `num` blocks.
@@ -169,14 +169,16 @@ def pad_blocks(world: World, num: int) -> World:
     extra = num - world.num_blocks
     if extra < 0:
         raise ValueError(f"cannot pad {world.num_blocks} blocks down to {num}")
-    far = world.boundary[3:] + 1e3
-    box = jnp.broadcast_to(jnp.concatenate([far, far + 1.0]), (extra, 6))
-    return World(
-        boundary=world.boundary,
-        blocks=jnp.concatenate([world.blocks, box.astype(world.blocks.dtype)]),
-        colors=jnp.concatenate([world.colors, jnp.zeros((extra, 3), world.colors.dtype)]),
-        grid=world.grid,
+    xp = jnp if host.is_traced(world.boundary, world.blocks, world.colors) else np
+    far = xp.asarray(world.boundary)[3:] + xp.float32(1e3)
+    box = xp.broadcast_to(xp.concatenate([far, far + xp.float32(1.0)]), (extra, 6))
+    blocks = xp.concatenate([xp.asarray(world.blocks), box.astype(world.blocks.dtype)])
+    colors = xp.concatenate(
+        [xp.asarray(world.colors), xp.zeros((extra, 3), world.colors.dtype)]
     )
+    if xp is np:
+        blocks, colors = host.put_like(blocks, world.blocks), host.put_like(colors, world.colors)
+    return World(boundary=world.boundary, blocks=blocks, colors=colors, grid=world.grid)
 
 
 def near_blocks(world: World, points, reach: float) -> World:
