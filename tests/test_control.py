@@ -66,6 +66,25 @@ def test_unstack_keeps_leading_batch_axes():
         control.Gains.unstack(np.zeros((3, 6)))
 
 
+def test_gains_and_schedules_built_on_the_host_equal_their_traced_forms(lowerings):
+    """report, stack, unstack, single and of on the host (numpy, no program lowered) give the
+    bits jax.numpy gives inside jit."""
+    rows = np.arange(18, dtype=np.float32).reshape(6, 3) / 7.0
+    traced = jax.jit(lambda r: control.Gains.unstack(r).stack())(rows)
+    traced_single = jax.jit(lambda r: control.GainSchedule.single(control.Gains.unstack(r)))(rows)
+    lowerings.clear()
+    gains = control.Gains.unstack(rows)
+    stacked, single = gains.stack(), control.GainSchedule.single(gains)
+    table = control.GainSchedule.of([gains, control.Gains.report()], [0.0, 0.5])
+    assert lowerings == []
+    np.testing.assert_array_equal(np.asarray(stacked), np.asarray(traced))
+    for x, y in zip(jax.tree.leaves(single), jax.tree.leaves(traced_single), strict=True):
+        assert isinstance(x, jax.Array) and (x.shape, x.dtype) == (y.shape, y.dtype)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(np.asarray(table.row(0).stack()), rows)
+    assert table.knots.dtype == jnp.float32 and table.rows.pos_kp.shape == (2, 3)
+
+
 def test_pid_matches_a_hand_worked_sequence():
     """kp 2, ki 1, kd 0.5, limit 1, dt 0.1, alpha 0.25, errors 0.2, 0.4, 0.8."""
     mem = control.PIDState.zeros()

@@ -202,3 +202,22 @@ def test_derivative_is_vmappable_over_params():
         quad.rest_state(jnp.zeros(3)), jnp.full(4, 0.5), params, jnp.zeros(3)
     )
     np.testing.assert_allclose(d.vel[:, 2], G * (0.08 / masses - 1.0), rtol=1e-5, atol=1e-5)
+
+
+def _same_leaves(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert isinstance(x, jax.Array) and (x.shape, x.dtype) == (y.shape, y.dtype)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_the_host_builds_the_tello_and_a_rest_state_as_a_trace_does(lowerings):
+    """Built on the host (numpy, no program lowered) or inside jit: the same bits."""
+    traced_params = jax.jit(lambda m: quad.QuadParams.tello(mass=m, motor_tau=0.02))(0.09)
+    traced_state = jax.jit(quad.rest_state)(jnp.asarray([1.0, -2.5, 0.3]), 0.4)
+    lowerings.clear()
+    params = quad.QuadParams.tello(mass=0.09, motor_tau=0.02)
+    state = quad.rest_state([1.0, -2.5, 0.3], 0.4)
+    assert lowerings == []
+    _same_leaves(params, traced_params)
+    _same_leaves(state, traced_state)
+

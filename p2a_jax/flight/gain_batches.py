@@ -52,10 +52,10 @@ def stack_gains(gain_sets: Sequence) -> Gains | GainSchedule:
     return _stacked(sets)
 
 
-@jax.jit
 def _stacked(sets):
-    """A list of equal pytrees stacked leaf by leaf on a new leading axis, in one program."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *sets)
+    """A list of equal pytrees stacked leaf by leaf on a new leading axis, in numpy (an exact
+    copy without a compiled program: runtime/host.py)."""
+    return jax.tree.map(lambda *xs: jax.device_put(np.stack([np.asarray(x) for x in xs])), *sets)
 
 
 def _check_batch(gains) -> None:

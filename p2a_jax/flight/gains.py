@@ -22,13 +22,17 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import presets
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.numerics import clamp, safe_norm, safe_sqrt, sum_sq3
+from p2a_jax.runtime import host
 
 #: Names of the tunable gains, in their (6, 3) stacking order.
 GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
 
 
 def _vec3(x) -> jax.Array:
-    return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
+    if host.is_traced(x):
+        return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
+    # On the host in numpy (runtime/host.py: eager jax.numpy compiles a program per call).
+    return jax.device_put(np.broadcast_to(np.asarray(x, np.float32), (3,)).copy())
 
 
 @jax.tree_util.register_dataclass
@@ -77,20 +81,25 @@ class Gains:
     def stack(self) -> jax.Array:
         """(..., 6, 3): rows in GAIN_NAMES order (for optimisers and tables); a batch of gain
         settings with (..., 3) leaves gives a batch of stacks."""
-        return jnp.stack([getattr(self, n) for n in GAIN_NAMES], axis=-2)
+        rows = [getattr(self, n) for n in GAIN_NAMES]
+        if host.is_traced(rows):
+            return jnp.stack(rows, axis=-2)
+        return jax.device_put(np.stack([np.asarray(r) for r in rows], axis=-2))
 
     @classmethod
     def unstack(cls, array) -> Gains:
         """Inverse of `stack`: (..., 6, 3) -> Gains with (..., 3) leaves, so a (K, 6, 3) batch
         of stacks gives a batch of K gain settings (works under jit, vmap and grad)."""
-        array = jnp.asarray(array)
+        traced = host.is_traced(array)
+        array = jnp.asarray(array) if traced else np.asarray(array)
         if array.shape[-2:] != (len(GAIN_NAMES), 3):
             raise ValueError(f"Gains.unstack: expected (..., 6, 3), got {array.shape}")
-        return cls(*(array[..., i, :] for i in range(len(GAIN_NAMES))))
+        rows = [array[..., i, :] for i in range(len(GAIN_NAMES))]
+        return cls(*(rows if traced else (jax.device_put(r.copy()) for r in rows)))
 
     def to_dict(self) -> dict[str, list[float]]:
         """{name: [x, y, z]} of plain floats (host side; not under jit)."""
-        return {n: [float(v) for v in jnp.asarray(getattr(self, n))] for n in GAIN_NAMES}
+        return {n: [float(v) for v in np.asarray(getattr(self, n))] for n in GAIN_NAMES}
 
     @classmethod
     def from_dict(cls, data, source: str = "gains") -> Gains:
@@ -183,8 +192,15 @@ class GainSchedule:
     @classmethod
     def single(cls, gains: Gains, variable: str = "error") -> GainSchedule:
         """The one-row table of `gains` (flies exactly as `gains`)."""
-        rows = jax.tree_util.tree_map(lambda g: jnp.asarray(g)[None], gains)
-        return cls(rows=rows, knots=jnp.zeros(1, jnp.float32), variable=variable)
+        if host.is_traced(gains):
+            rows = jax.tree_util.tree_map(lambda g: jnp.asarray(g)[None], gains)
+            return cls(rows=rows, knots=jnp.zeros(1, jnp.float32), variable=variable)
+        rows = jax.tree_util.tree_map(lambda g: np.asarray(g)[None], gains)
+        return cls(
+            rows=host.to_device(rows),
+            knots=jax.device_put(np.zeros(1, np.float32)),
+            variable=variable,
+        )
 
     @classmethod
     def of(cls, gains_rows, knots, variable: str = "error") -> GainSchedule:
@@ -205,8 +221,13 @@ class GainSchedule:
             raise InputError(
                 f"schedule: variable {variable!r}; use one of {', '.join(SCHEDULE_VARIABLES)}"
             )
-        rows = jax.tree_util.tree_map(lambda *g: jnp.stack(g), *gains_rows)
-        return cls(rows=rows, knots=jnp.asarray(knots, jnp.float32), variable=variable)
+        if host.is_traced(gains_rows):
+            rows = jax.tree_util.tree_map(lambda *g: jnp.stack(g), *gains_rows)
+        else:
+            rows = jax.tree_util.tree_map(lambda *g: jax.device_put(np.stack(g)), *gains_rows)
+        return cls(
+            rows=rows, knots=jax.device_put(np.asarray(knots, np.float32)), variable=variable
+        )
 
     def weights(self, value) -> jax.Array:
         """(R,) blend weights of the rows at `value` () of the variable (they sum to 1)."""
@@ -243,7 +264,7 @@ class GainSchedule:
         return {
             "variable": self.variable,
             "knots": [float(k) for k in np.asarray(self.knots)],
-            "rows": [Gains.unstack(jnp.asarray(r, jnp.float32)).to_dict() for r in rows],
+            "rows": [Gains.unstack(np.asarray(r, np.float32)).to_dict() for r in rows],
         }
 
     @classmethod

@@ -38,8 +38,10 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from p2a_jax.numerics import at_least, clamp
+from p2a_jax.runtime import host
 
 #: Course Tello constants.
 TELLO_MASS = 0.08
@@ -57,6 +59,10 @@ ROTOR_YAW_SIGNS = (1.0, 1.0, -1.0, -1.0)
 
 def _f32(x) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
+
+
+def _f32_host(x) -> np.ndarray:
+    return np.asarray(x, np.float32)
 
 
 @jax.tree_util.register_dataclass
@@ -98,20 +104,24 @@ class QuadParams:
         """The course's Tello (mass 0.08 kg, inertia diag(0.0097, 0.0097, 0.017) kg m^2, 0.06 m
         half-diagonal X, yaw drag 0.08, hover at half command), with optional overrides."""
         d = ARM_HALF_DIAGONAL / math.sqrt(2.0)
-        arms = jnp.stack(
-            [_f32(ROTOR_X_SIGNS) * d, _f32(ROTOR_Y_SIGNS) * d, jnp.zeros(4, jnp.float32)], axis=1
+        # On the host in numpy (runtime/host.py: eager jax.numpy compiles a program per call).
+        traced = host.is_traced(mass, inertia, thrust_scale, motor_tau)
+        xp, f32 = (jnp, _f32) if traced else (np, _f32_host)
+        arms = xp.stack(
+            [f32(ROTOR_X_SIGNS) * d, f32(ROTOR_Y_SIGNS) * d, xp.zeros(4, np.float32)], axis=1
         )
-        return cls(
-            mass=_f32(mass),
-            inertia=jnp.broadcast_to(_f32(inertia), (3,)),
-            gravity=_f32(GRAVITY),
+        params = cls(
+            mass=f32(mass),
+            inertia=xp.broadcast_to(f32(inertia), (3,)),
+            gravity=f32(GRAVITY),
             arms=arms,
-            yaw_signs=_f32(ROTOR_YAW_SIGNS),
-            yaw_coeff=_f32(YAW_DRAG_COEFF),
-            max_rotor_thrust=_f32(MAX_ROTOR_THRUST),
-            thrust_scale=_f32(thrust_scale),
-            motor_tau=_f32(motor_tau),
+            yaw_signs=f32(ROTOR_YAW_SIGNS),
+            yaw_coeff=f32(YAW_DRAG_COEFF),
+            max_rotor_thrust=f32(MAX_ROTOR_THRUST),
+            thrust_scale=f32(thrust_scale),
+            motor_tau=f32(motor_tau),
         )
+        return params if traced else host.to_device(params)
 
     def hover_command(self) -> jax.Array:
         """() the motor command (same on all rotors) whose thrust balances gravity."""
@@ -141,14 +151,17 @@ class QuadState:
 
 def rest_state(pos, motor=0.5) -> QuadState:
     """At rest and level at `pos` ((3,) m, world frame), motors at `motor` (default hover)."""
-    pos = _f32(pos)
-    return QuadState(
+    traced = host.is_traced(pos, motor)
+    xp, f32 = (jnp, _f32) if traced else (np, _f32_host)
+    pos = f32(pos)
+    state = QuadState(
         pos=pos,
-        vel=jnp.zeros_like(pos),
-        quat=jnp.asarray([1.0, 0.0, 0.0, 0.0], jnp.float32),
-        omega=jnp.zeros_like(pos),
-        motor=jnp.broadcast_to(_f32(motor), (4,)),
+        vel=xp.zeros_like(pos),
+        quat=f32([1.0, 0.0, 0.0, 0.0]),
+        omega=xp.zeros_like(pos),
+        motor=xp.broadcast_to(f32(motor), (4,)),
     )
+    return state if traced else host.to_device(state)
 
 
 # ----------------------------------------------------------------------------- quaternions

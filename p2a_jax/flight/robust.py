@@ -25,7 +25,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.disturbance import FlightConfig, draw_conditions
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +124,11 @@ def hover_references(refs: ro.Reference) -> ro.Reference:
 @jax.jit
 def without_offsets(trials: Trials) -> Trials:
     """The same conditions, every flight starting on its point (a hover's trials)."""
-    return dataclasses.replace(trials, offset=jnp.zeros_like(trials.offset))
+    offset = trials.offset
+    if host.is_traced(offset):
+        return dataclasses.replace(trials, offset=jnp.zeros_like(offset))
+    zeros = jax.device_put(np.zeros(offset.shape, offset.dtype))  # runtime/host.py
+    return dataclasses.replace(trials, offset=zeros)
 
 
 def safe_fraction(metrics: ro.FlightMetrics, until=None, settled=None) -> np.ndarray:

@@ -13,7 +13,6 @@ import time
 from collections.abc import Callable, Mapping
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import PlanningFailed
@@ -21,7 +20,7 @@ from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import first_twins
 from p2a_jax.mission.stages import Choice, FlightSetup, Flown, WallTimes
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 from p2a_jax.runtime.walltime import compile_cached
 from p2a_jax.world import geometry
 from p2a_jax.world.model import inflate
@@ -98,8 +97,10 @@ def robust_choice(
     world = setup.flown_in
     # A start offset never puts the robot into a block or through the boundary: near one, the
     # offsets shrink to 90% of the start's clearance.
-    start = jnp.asarray(setup.start, jnp.float32)
-    room = 0.9 * float(geometry.clearance(start[None], inflate(world))[0])
+    start = host.device_array(setup.start)
+    room = 0.9 * float(
+        np.asarray(geometry.clearance(host.device_array([setup.start]), inflate(world)))[0]
+    )
     offset = min(rc.disturbance.offset, max(room, 0.0))
     rc = dataclasses.replace(rc, disturbance=dataclasses.replace(rc.disturbance, offset=offset))
     draws = robust.draw_trials(
@@ -124,7 +125,7 @@ def robust_choice(
     # Can the goal be held in the gusts at all? Each gain set hovers there from rest under the
     # same conditions (one batch of the same shape: the same compiled flight).
     goal, calm_start = (
-        jnp.asarray(flown.refs.pos[0, -1], jnp.float32),
+        host.device_array(np.asarray(flown.refs.pos)[0, -1]),
         robust.without_offsets(draws),
     )
     labels, hold = setup.labels, dict(hold or {})

@@ -58,7 +58,7 @@ from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.disturbance import FlightConfig
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.flight import gains_from_params, params_from_gains
 from p2a_jax.world import broadphase, geometry
@@ -398,8 +398,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     """
     config = settings.config
     pairs = searches(config)
-    clearances = jnp.asarray([c for c, _ in pairs], jnp.float32)
-    joint = jnp.asarray([j for _, j in pairs])
+    clearances = host.device_array([c for c, _ in pairs])
+    joint = host.device_array([j for _, j in pairs], bool)
     step = _step_batch(settings)
     params, state = _starts(problem, config)
     gains_start = params["gains"]
@@ -546,17 +546,17 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
     near = near_blocks(world, start_ref.pos, config.reach)
     flights = Flights(
         gains=problem.gains,
-        start=jnp.asarray(problem.start, jnp.float32),
+        start=host.device_array(problem.start),
         trials=trials,
         robot_space=configuration_space(near, 0.0, room=max(config.clearances)),
         cspace=configuration_space(near, problem.margin),
-        margin=jnp.float32(problem.margin),
+        margin=host.device_array(problem.margin),
     )
     history, log_gains, pen = refine_durations(
         Retiming(
-            jnp.asarray(wp),
-            jnp.asarray(mask),
-            jnp.asarray(durations),
+            host.device_array(wp),
+            host.device_array(mask, bool),
+            host.device_array(durations),
             flights,
             params_from_gains(problem.gains),
         ),
@@ -573,7 +573,9 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
                 continue
             seen.add(tag)
             curve = jax.device_get(
-                spline.FIT_JIT[method](jnp.asarray(wp), jnp.asarray(d), jnp.asarray(mask))
+                spline.FIT_JIT[method](
+                    host.device_array(wp), host.device_array(d), host.device_array(mask, bool)
+                )
             )
             if spline.certify(curve, world, problem.margin)[:n].all():
                 kept.append(
@@ -590,7 +592,7 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
 
 def _iterate_gains(log_gains, start):
     """An iterate's gains, shaped like `start`."""
-    return gains_from_params(jnp.asarray(log_gains), start)
+    return gains_from_params(host.device_array(log_gains), start)
 
 
 def feasible(totals, penalties, start_penalty, total0: float, config: RefineConfig) -> np.ndarray:

@@ -22,7 +22,7 @@ from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.control import Gains
 from p2a_jax.mission.results import Candidate, SpeedTrial
 from p2a_jax.mission.stages import CandidatePool, FlightSetup, Flown, Planned, Problem
-from p2a_jax.runtime import resources, trace_cache
+from p2a_jax.runtime import host, resources, trace_cache
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.trajectory import spline
 from p2a_jax.world import broadphase
@@ -66,8 +66,15 @@ def fly_candidates(setup: FlightSetup, cands, progress: Callable[[str], None]) -
         goal_tolerance=config.goal_tolerance,
         clearance_cap=config.clearance_cap,
     )
-    init = quad.rest_state(jnp.asarray(setup.start, jnp.float32))
-    args = (gains, tiled, init, quad.QuadParams.tello(), setup.flown_in, jnp.zeros(3, jnp.float32))
+    init = quad.rest_state(setup.start)
+    args = (
+        gains,
+        tiled,
+        init,
+        quad.QuadParams.tello(),
+        setup.flown_in,
+        host.device_array(np.zeros(3)),
+    )
     leads = len({c.lead for c in cands})
     progress(
         f"candidates flying {n // leads} candidates x {leads} feed-forward(s) x {g} gain "

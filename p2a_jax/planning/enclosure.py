@@ -70,8 +70,9 @@ class Enclosure:
 def grid_shape(world: World, cell=FINEST_CELL, max_cells: int = MAX_CELLS):
     """(origin (3,) m, cell size (3,) m, shape (3,)) of the grid over `world`'s boundary: cells
     of `cell` size, scaled up evenly until there are at most `max_cells`."""
-    lo = np.asarray(world.boundary[:3], np.float64)
-    size = np.maximum(np.asarray(world.boundary[3:], np.float64) - lo, 1e-9)
+    bounds = np.asarray(world.boundary, np.float64)  # sliced in numpy: no slicing programs
+    lo = bounds[:3]
+    size = np.maximum(bounds[3:] - lo, 1e-9)
     h = np.asarray(cell, np.float64)
     count = float(np.prod(np.ceil(size / h)))
     if count > max_cells:

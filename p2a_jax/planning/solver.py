@@ -20,7 +20,6 @@ import time
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InfeasibleProblem, PlanningFailed
@@ -35,7 +34,7 @@ from p2a_jax.planning.endpoints import (
 from p2a_jax.planning.rrt_star import RRTStarConfig, make_planner, make_shortener
 from p2a_jax.planning.rrt_tree import Solved, Tree
 from p2a_jax.planning.shorten import ShortenConfig
-from p2a_jax.runtime import resources, trace_cache
+from p2a_jax.runtime import host, resources, trace_cache
 from p2a_jax.runtime.devices import make_mesh
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.world import broadphase, geometry
@@ -116,7 +115,8 @@ def scaled_iterations(
         return config.iterations
     fraction = geometry.free_volume_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES)
     free = float(fraction)
-    size = np.maximum(np.asarray(cspace.upper) - np.asarray(cspace.lower), 0.0)
+    bounds = np.asarray(cspace.boundary)  # one read, no slicing program
+    size = np.maximum(bounds[3:] - bounds[:3], 0.0)
     wanted = plan_budget.nodes_per_cell * free * float(np.prod(size)) / config.eta**3
     if config.connect:
         blocks = cspace.num_blocks if blocks is None else blocks
@@ -340,9 +340,11 @@ def _solution(found: _Found, began: float) -> Solution:
     costs = np.asarray(out.costs, np.float64)
     order = [int(k) for k in np.argsort(costs, kind="stable") if np.isfinite(costs[k])]
     pick = jax.tree_util.tree_map(lambda x: np.asarray(x)[best], results)
+    # Read once, sliced in numpy: no slicing programs.
+    points, counts = np.asarray(out.paths.points), np.asarray(out.paths.count)
     return Solution(
-        path=_used(np.asarray(out.paths.points)[best], np.asarray(out.paths.count)[best]),
-        cost=float(out.costs[best]),
+        path=_used(points[best], counts[best]),
+        cost=float(costs[best]),
         raw_path=_used(pick.path.points, pick.path.count),
         raw_cost=float(pick.cost),
         planner=best,
@@ -355,7 +357,7 @@ def _solution(found: _Found, began: float) -> Solution:
         costs=costs,
         # The planner's cost is already inf when unsolved; the mask says so without relying on it.
         raw_costs=np.where(solved, np.asarray(results.cost, np.float64), np.inf),
-        paths=[_used(out.paths.points[k], out.paths.count[k]) for k in order],
+        paths=[_used(points[k], counts[k]) for k in order],
         iterations=found.iterations,
         rounds=found.rounds,
         wall_time_s=time.perf_counter() - began,
@@ -428,8 +430,8 @@ def solve(
     config = _with_iterations(config, iterations)
     found = _plan_rounds(
         cspace,
-        jnp.asarray(a, jnp.float32),
-        jnp.asarray(b, jnp.float32),
+        host.device_array(a),
+        host.device_array(b),
         key,
         planners,
         config,

@@ -5,5 +5,6 @@ compiled calls, and up-front resource checks.
     trace_cache  traced programs kept on disk (jax.export)
     executables  their compiled executables kept on disk, loaded ahead of use by the `p2a` program
     walltime     compile apart from run: timed compiles and calls, an in-process executable cache
+    host         array work on the host that compiles nothing (numpy, then jax.device_put)
     resources    refuse requests that cannot fit this machine before any work starts
 """

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from p2a_jax.errors import InputError, PlanningFailed
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 from p2a_jax.trajectory import allocation, certificate, fitting, piecewise, spline
 from p2a_jax.world.model import World, pow2_bucket
 
@@ -236,7 +236,7 @@ _onto_jit = trace_cache.persistent_jit(_onto, "onto", static_argnames=("method",
 def _stack_envelopes(envelopes) -> Envelope:
     return Envelope(
         *(
-            jnp.asarray([getattr(e, f) for e in envelopes], jnp.float32)
+            host.device_array([getattr(e, f) for e in envelopes])
             for f in ("v_max", "a_max", "j_max")
         )
     )
@@ -345,7 +345,7 @@ def _optimisation_jobs(kept, envelopes) -> list:
         for e in envelopes:
             trapezoid = np.asarray(
                 allocation.allocate_times_trapezoidal(
-                    jnp.asarray(wp), e.v_max, e.a_max, jnp.asarray(mask)
+                    host.device_array(wp), e.v_max, e.a_max, host.device_array(mask, bool)
                 )
             )
             jobs += [(wp, mask, report, e), (wp, mask, trapezoid, e)]
@@ -356,9 +356,9 @@ def _optimise_jobs(jobs, method: str, config: TimingConfig) -> np.ndarray:
     """(J, M) s, the optimised durations of every job (`_optimisation_jobs`) in one vmapped call."""
     return np.asarray(
         _optimise_batch(
-            jnp.asarray(np.stack([j[0] for j in jobs])),
-            jnp.asarray(np.stack([j[1] for j in jobs])),
-            jnp.asarray(np.stack([j[2] for j in jobs])),
+            host.device_array(np.stack([j[0] for j in jobs])),
+            host.device_array(np.stack([j[1] for j in jobs]), bool),
+            host.device_array(np.stack([j[2] for j in jobs])),
             method,
             _stack_envelopes([j[3] for j in jobs]),
             config,
@@ -402,28 +402,29 @@ def _certified(
 ) -> Timed:
     """The fastest of the optimised durations, each stretched onto `envelope` (or their blends
     toward the report's), that certificate.certify proves free; the report's timing when none is."""
-    wp, mask = jnp.asarray(wp), jnp.asarray(mask)
+    wp, mask = host.device_array(wp), host.device_array(mask, bool)
     n = len(refined.waypoints) - 1
     onto = functools.partial(
         _onto_jit, wp, mask, envelope=envelope, method=method, samples=config.check_samples
     )
-    report = onto(jnp.asarray(report), jnp.asarray(report), 0.0)
+    report = host.device_array(report)
+    report = onto(report, report, 0.0)
     report_total = float(np.sum(np.asarray(report)))
     candidates = sorted(
         {
             float(np.sum(d)): d
-            for d in (np.asarray(onto(report, jnp.asarray(d), 1.0)) for d in optimised)
+            for d in (np.asarray(onto(report, host.device_array(d), 1.0)) for d in optimised)
         }.items()
     )  # fastest first; equal durations once
     chosen = None
     for lam in blends:
         for total, d in candidates:
             if lam < 1.0:
-                d = np.asarray(onto(report, jnp.asarray(d), lam))
+                d = np.asarray(onto(report, host.device_array(d), lam))
                 total = float(np.sum(d))
             if total >= report_total:
                 continue  # no faster than the report's timing
-            traj = fitting.FIT_JIT[method](wp, jnp.asarray(d), mask)
+            traj = fitting.FIT_JIT[method](wp, host.device_array(d), mask)
             if certificate.certify(traj, world, margin)[:n].all():
                 chosen = (traj, lam)
                 break

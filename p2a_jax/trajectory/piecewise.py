@@ -199,7 +199,7 @@ def evaluate_derivatives(traj: Trajectory, t, orders: int = 4):
     return tuple(v * inv_t**k for k, v in enumerate(values))
 
 
-@jax.jit
+@trace_cache.kept
 def evaluate(traj: Trajectory, t):
     """Sample the trajectory.
 

@@ -82,6 +82,7 @@ class _LossSums:
 # ----------------------------------------------------------------------------- parameters
 
 
+@trace_cache.kept
 def params_from_gains(gains, zero_gain: float = 0.05) -> jax.Array:
     """Unconstrained theta = log(gains, with an exact 0 replaced by zero_gain) in Gains.stack
     layout: (6, 3) for Gains, (R, 6, 3) for a GainSchedule's rows."""
@@ -89,6 +90,7 @@ def params_from_gains(gains, zero_gain: float = 0.05) -> jax.Array:
     return jnp.log(jnp.where(g > 0, g, zero_gain))
 
 
+@trace_cache.kept
 def gains_from_params(theta: jax.Array, like=None):
     """exp(theta) as gains, every gain strictly positive: Gains for theta (6, 3), or, given a
     GainSchedule `like`, that schedule with these (R, 6, 3) rows (its knots and variable kept)."""

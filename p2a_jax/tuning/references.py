@@ -24,6 +24,7 @@ import numpy as np
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight.rollout import Reference, make_reference
+from p2a_jax.runtime import host
 from p2a_jax.trajectory import spline
 from p2a_jax.world import builtin, geometry
 from p2a_jax.world.mapfile import load_map
@@ -121,10 +122,8 @@ def make_scenario(
     t = np.arange(n) * DT
     end = t[-1] if duration is None else duration + SETTLE_S
     mask = (t <= end + 1e-9) * np.where(t > end - TAIL_S + 1e-9, tail_weight, 1.0)
-    offset = jnp.zeros(3, jnp.float32) if start_offset is None else start_offset
-    return Scenario(
-        reference, jnp.asarray(mask, jnp.float32), world, jnp.asarray(offset, jnp.float32)
-    )
+    offset = np.zeros(3) if start_offset is None else start_offset
+    return Scenario(reference, host.device_array(mask), world, host.device_array(offset))
 
 
 def _fit_length(x: jax.Array, steps: int, hold: bool) -> jax.Array:

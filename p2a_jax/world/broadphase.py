@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from p2a_jax.runtime import host
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, Grid, World
 from p2a_jax.world.model import inflate as inflate_world
 
@@ -178,12 +179,12 @@ def build_grid(
         return None
     table, dims = built
     return Grid(
-        origin=jnp.asarray(origin, jnp.float32),
-        cell=jnp.float32(cell),
-        inv_cell=jnp.float32(1.0 / cell),
-        dims=jnp.asarray(dims, jnp.int32),
-        reach=jnp.asarray(reach, jnp.float32),
-        cells=jnp.asarray(table),
+        origin=host.device_array(origin),
+        cell=host.device_array(cell),
+        inv_cell=host.device_array(1.0 / cell),
+        dims=host.device_array(dims, np.int32),
+        reach=host.device_array(reach),
+        cells=host.device_array(table, np.int32),
     )
 
 

@@ -173,9 +173,7 @@ def pad_blocks(world: World, num: int) -> World:
     far = xp.asarray(world.boundary)[3:] + xp.float32(1e3)
     box = xp.broadcast_to(xp.concatenate([far, far + xp.float32(1.0)]), (extra, 6))
     blocks = xp.concatenate([xp.asarray(world.blocks), box.astype(world.blocks.dtype)])
-    colors = xp.concatenate(
-        [xp.asarray(world.colors), xp.zeros((extra, 3), world.colors.dtype)]
-    )
+    colors = xp.concatenate([xp.asarray(world.colors), xp.zeros((extra, 3), world.colors.dtype)])
     if xp is np:
         blocks, colors = host.put_like(blocks, world.blocks), host.put_like(colors, world.colors)
     return World(boundary=world.boundary, blocks=blocks, colors=colors, grid=world.grid)
@@ -197,6 +195,6 @@ def near_blocks(world: World, points, reach: float) -> World:
     keep = np.flatnonzero(near)
     return World(
         boundary=world.boundary,
-        blocks=jnp.asarray(blocks[keep]),
-        colors=jnp.asarray(np.asarray(world.colors)[keep]),
+        blocks=host.device_array(blocks[keep]),
+        colors=host.device_array(np.asarray(world.colors)[keep]),
     )
