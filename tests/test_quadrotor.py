@@ -220,4 +220,3 @@ def test_the_host_builds_the_tello_and_a_rest_state_as_a_trace_does(lowerings):
     assert lowerings == []
     _same_leaves(params, traced_params)
     _same_leaves(state, traced_state)
-

@@ -20,6 +20,7 @@ from p2a_jax.flight.gains import Gains, GainSchedule
 from p2a_jax.flight.log import FlightMetrics, make_evaluate
 from p2a_jax.flight.reference import Reference
 from p2a_jax.flight.rollout_config import RolloutConfig, compiler_options, open_world
+from p2a_jax.runtime import host
 from p2a_jax.world.model import World
 
 
@@ -53,8 +54,11 @@ def stack_gains(gain_sets: Sequence) -> Gains | GainSchedule:
 
 
 def _stacked(sets):
-    """A list of equal pytrees stacked leaf by leaf on a new leading axis, in numpy (an exact
-    copy without a compiled program: runtime/host.py)."""
+    """A list of equal pytrees stacked leaf by leaf on a new leading axis: in numpy on the host
+    (an exact copy without a compiled program: runtime/host.py), with jax.numpy under a trace
+    (a gradient with respect to the gains)."""
+    if host.is_traced(sets):
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *sets)
     return jax.tree.map(lambda *xs: jax.device_put(np.stack([np.asarray(x) for x in xs])), *sets)
 
 

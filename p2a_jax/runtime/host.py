@@ -32,12 +32,6 @@ def to_device(tree):
     )
 
 
-def put_like(value, like):
-    """`value` (numpy) as a jax.Array on the default device where `like` is a jax.Array, as it
-    is where `like` is numpy."""
-    return jax.device_put(value) if isinstance(like, jax.Array) else np.asarray(value)
-
-
 def device_array(x, dtype=np.float32) -> jax.Array:
     """`x` (host values: numpy, Python, or a jax.Array read back) as a jax.Array of `dtype` on the
     default device: jnp.asarray(x, dtype) without a compiled conversion."""

@@ -132,7 +132,7 @@ def trim(traj: Trajectory, num_segments: int) -> Trajectory:
     n = num_segments
     if host.is_traced(traj):
         return jax.tree.map(lambda x: x[:n], traj)
-    return jax.tree.map(lambda x: host.put_like(np.asarray(x)[:n], x), traj)
+    return jax.tree.map(lambda x: jax.device_put(np.asarray(x)[:n]), traj)
 
 
 def falling_factorial(j: int, k: int) -> float:

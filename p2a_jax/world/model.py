@@ -169,13 +169,13 @@ def pad_blocks(world: World, num: int) -> World:
     extra = num - world.num_blocks
     if extra < 0:
         raise ValueError(f"cannot pad {world.num_blocks} blocks down to {num}")
-    xp = jnp if host.is_traced(world.boundary, world.blocks, world.colors) else np
+    xp = host.xp(world.boundary, world.blocks, world.colors)
     far = xp.asarray(world.boundary)[3:] + xp.float32(1e3)
     box = xp.broadcast_to(xp.concatenate([far, far + xp.float32(1.0)]), (extra, 6))
     blocks = xp.concatenate([xp.asarray(world.blocks), box.astype(world.blocks.dtype)])
     colors = xp.concatenate([xp.asarray(world.colors), xp.zeros((extra, 3), world.colors.dtype)])
     if xp is np:
-        blocks, colors = host.put_like(blocks, world.blocks), host.put_like(colors, world.colors)
+        blocks, colors = jax.device_put(blocks), jax.device_put(colors)
     return World(boundary=world.boundary, blocks=blocks, colors=colors, grid=world.grid)
 
 
