@@ -72,6 +72,7 @@ def test_gains_and_schedules_built_on_the_host_equal_their_traced_forms(lowering
     rows = np.arange(18, dtype=np.float32).reshape(6, 3) / 7.0
     traced = jax.jit(lambda r: control.Gains.unstack(r).stack())(rows)
     traced_single = jax.jit(lambda r: control.GainSchedule.single(control.Gains.unstack(r)))(rows)
+    jax.clear_caches()  # nothing served from this process's caches: what runs here lowers
     lowerings.clear()
     gains = control.Gains.unstack(rows)
     stacked, single = gains.stack(), control.GainSchedule.single(gains)

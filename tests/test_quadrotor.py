@@ -214,6 +214,7 @@ def test_the_host_builds_the_tello_and_a_rest_state_as_a_trace_does(lowerings):
     """Built on the host (numpy, no program lowered) or inside jit: the same bits."""
     traced_params = jax.jit(lambda m: quad.QuadParams.tello(mass=m, motor_tau=0.02))(0.09)
     traced_state = jax.jit(quad.rest_state)(jnp.asarray([1.0, -2.5, 0.3]), 0.4)
+    jax.clear_caches()  # nothing served from this process's caches: what runs here lowers
     lowerings.clear()
     params = quad.QuadParams.tello(mass=0.09, motor_tau=0.02)
     state = quad.rest_state([1.0, -2.5, 0.3], 0.4)

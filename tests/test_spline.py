@@ -360,6 +360,7 @@ def test_trim_undoes_padding_on_the_host_and_traced(path, lowerings):
     full = fit("cubic", wp, dur)
     padded = jax.jit(spline.pad_trajectory, static_argnums=1)(full, 10)
     traced = jax.jit(spline.trim, static_argnums=1)(padded, M)
+    jax.clear_caches()  # nothing served from this process's caches: what runs here lowers
     lowerings.clear()
     host = spline.trim(padded, M)
     assert lowerings == []

@@ -194,6 +194,7 @@ def test_pad_blocks_on_the_host_equals_it_traced(lowerings):
 
     w = make_world([-1.5, 0, 0.25, 4, 7.3, 4], [[1, 1, 1, 2, 2, 2], [0, 3, 0, 1, 4, 3]])
     traced = jax.jit(pad_blocks, static_argnums=1)(w, 16)
+    jax.clear_caches()  # nothing served from this process's caches: what runs here lowers
     lowerings.clear()
     host = pad_blocks(w, 16)
     assert lowerings == []
