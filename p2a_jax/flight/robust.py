@@ -121,14 +121,13 @@ def hover_references(refs: ro.Reference) -> ro.Reference:
     )
 
 
-@jax.jit
 def without_offsets(trials: Trials) -> Trials:
-    """The same conditions, every flight starting on its point (a hover's trials)."""
+    """The same conditions, every flight starting on its point (a hover's trials); on the host
+    the zeros come from numpy (runtime/host.py: no compiled program)."""
     offset = trials.offset
     if host.is_traced(offset):
         return dataclasses.replace(trials, offset=jnp.zeros_like(offset))
-    zeros = jax.device_put(np.zeros(offset.shape, offset.dtype))  # runtime/host.py
-    return dataclasses.replace(trials, offset=zeros)
+    return dataclasses.replace(trials, offset=jax.device_put(np.zeros(offset.shape, offset.dtype)))
 
 
 def safe_fraction(metrics: ro.FlightMetrics, until=None, settled=None) -> np.ndarray:
