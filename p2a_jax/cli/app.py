@@ -17,7 +17,7 @@ from p2a_jax.cli.common import (
     input_paths,
 )
 from p2a_jax.output.io import check_output_dir
-from p2a_jax.runtime import executables
+from p2a_jax.runtime import cache_size, executables
 from p2a_jax.runtime.devices import use_all_cores
 
 
@@ -48,8 +48,10 @@ def run(argv=None, prefetch: bool = False) -> int:
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
     use_all_cores()
 
+    cache = []
+
     def job():
-        enable_compilation_cache(args.command if prefetch else None)
+        cache.append(enable_compilation_cache(args.command if prefetch else None))
         if getattr(args, "writes", None) == "folder":
             # Refuse an output folder before any planning or flying, not after it.
             check_output_dir(args.out, args.overwrite, input_paths(args))
@@ -58,4 +60,6 @@ def run(argv=None, prefetch: bool = False) -> int:
     code = guarded(f"p2a {args.command}", job)
     if prefetch and code == 0:  # a failed run's use is partial: the last good list stays
         executables.remember()  # what this run used, for the next run of the command to load
+    if prefetch and cache and cache[0] is not None:
+        cache_size.prune_if_grown(cache[0])  # the least recently used files, over the budget
     return code

@@ -4,8 +4,9 @@ A program that trace_cache keeps (its tracing exported once) still costs every n
 lowering, a persistent-cache key computed over its whole module, and the load of its executable.
 This module keeps the executable itself, under a digest of the program's module (`key`), so a
 later process goes from the module straight to the load. The load is most of what is left: it
-rebuilds the program's HLO module and buffer assignment (about 0.1 s per MB of module; the
-tuning's and the refinement's steps are 6-9 MB), and it releases the GIL. So the `p2a` program
+rebuilds the program's HLO module and buffer assignment (0.1-0.2 s per MB of serialised
+executable, most of it the optimised HLO module; the tuning's and the refinement's steps are 6-9
+MB), and it releases the GIL for most of that. So the `p2a` program
 loads a command's executables on a background thread (`prefetch`), in the order the previous run
 of the same command first used them, while the command's first stages run, and a later stage
 finds its program ready.
@@ -46,6 +47,8 @@ from typing import Any
 import jax
 import jaxlib
 from jax.experimental import serialize_executable
+
+from p2a_jax.runtime import cache_size
 
 #: Executables a command's prefetch loads at most (its recent list's length).
 RECENT = 128
@@ -135,6 +138,7 @@ def _read(folder: Path, key: str):
     except Exception:  # noqa: BLE001 - truncated or foreign: compile again
         path.unlink(missing_ok=True)
         return None
+    cache_size.touch(path)  # used: the folder's pruning keeps it
     return compiled
 
 
@@ -183,6 +187,7 @@ def compile_and_keep(
     except Exception:  # noqa: BLE001 - e.g. host callbacks: the program still runs
         keepable = False
     write_atomically(_path(folder, key) if keepable else unkeepable, data if keepable else b"")
+    cache_size.grew()
     return compiled
 
 

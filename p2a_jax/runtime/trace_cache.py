@@ -29,7 +29,7 @@ import jaxlib
 import numpy as np
 from jax import export
 
-from p2a_jax.runtime import executables
+from p2a_jax.runtime import cache_size, executables
 
 _folder: Path | None = None
 #: The package whose source a traced program depends on.
@@ -234,6 +234,7 @@ def _load_or_export(fn, key, tree, leaves):
     try:
         with open(path, "rb") as f:
             out_tree, data, module = pickle.load(f)
+        cache_size.touch(path)  # used: the folder's pruning keeps it
         return None if data is None else (export.deserialize(bytearray(data)), out_tree, module)
     except (OSError, EOFError, ValueError, TypeError, AttributeError, pickle.UnpicklingError):
         pass  # absent, unreadable or of an older layout: trace it (again)
@@ -251,6 +252,7 @@ def _load_or_export(fn, key, tree, leaves):
     module = executables.module_digest(exported)
     data = bytes(exported.serialize())
     executables.write_atomically(path, pickle.dumps((box["tree"], data, module)))
+    cache_size.grew()
     return exported, box["tree"], module
 
 
