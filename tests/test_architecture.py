@@ -71,11 +71,13 @@ FILE_MODULE_CALLS = {
 }
 FILE_MODULES = ("shutil", "tempfile")
 #: The functions (None: all) of a core module that may touch files: the map reader, the compile
-#: caches that keep their programs on disk, and the memory probe that reads /proc and the cgroup.
+#: caches that keep their programs on disk (and the pruning of their folder), and the memory probe
+#: that reads /proc and the cgroup.
 FILE_ALLOWED = {
     "world.maptext": {"read_map_text"},
     "runtime.trace_cache": None,
     "runtime.executables": None,
+    "runtime.cache_size": {"touch", "prune"},
     "runtime.resources": {"available_bytes"},
 }
 #: Functions that import inside: the device set-up imports JAX only once XLA's flags are set.

@@ -48,10 +48,11 @@ def run(argv=None, prefetch: bool = False) -> int:
     # Before JAX starts its backends: one XLA device per core, so batched planners use every core.
     use_all_cores()
 
-    cache = []
+    folder = None
 
     def job():
-        cache.append(enable_compilation_cache(args.command if prefetch else None))
+        nonlocal folder
+        folder = enable_compilation_cache(args.command if prefetch else None)
         if getattr(args, "writes", None) == "folder":
             # Refuse an output folder before any planning or flying, not after it.
             check_output_dir(args.out, args.overwrite, input_paths(args))
@@ -60,6 +61,6 @@ def run(argv=None, prefetch: bool = False) -> int:
     code = guarded(f"p2a {args.command}", job)
     if prefetch and code == 0:  # a failed run's use is partial: the last good list stays
         executables.remember()  # what this run used, for the next run of the command to load
-    if prefetch and cache and cache[0] is not None:
-        cache_size.prune_if_grown(cache[0])  # the least recently used files, over the budget
+    if prefetch and folder is not None:
+        cache_size.prune_if_grown(folder)  # the least recently used files, over the budget
     return code
