@@ -225,9 +225,7 @@ class GainSchedule:
             rows = jax.tree_util.tree_map(lambda *g: jnp.stack(g), *gains_rows)
         else:
             rows = jax.tree_util.tree_map(lambda *g: jax.device_put(np.stack(g)), *gains_rows)
-        return cls(
-            rows=rows, knots=jax.device_put(np.asarray(knots, np.float32)), variable=variable
-        )
+        return cls(rows=rows, knots=host.device_array(knots), variable=variable)
 
     def weights(self, value) -> jax.Array:
         """(R,) blend weights of the rows at `value` () of the variable (they sum to 1)."""

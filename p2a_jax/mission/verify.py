@@ -8,14 +8,13 @@ import functools
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import references
 from p2a_jax.mission.stages import Choice, FinalFlight, FlightSetup
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import host, trace_cache
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.world import broadphase, geometry
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World
@@ -33,14 +32,14 @@ def final_flight(
         steps=steps, dt=config.dt, goal_tolerance=config.goal_tolerance
     )
     simulate = _simulator(rollout_config)
-    init = quad.rest_state(np.asarray(setup.start, np.float32))
+    init = quad.rest_state(setup.start)
     fargs = (
         choice.gains(setup),
         ref,
         init,
         quad.QuadParams.tello(),
         setup.flown_in,
-        jnp.zeros(3, jnp.float32),
+        host.device_array(np.zeros(3)),
     )
     compiled, compile_s = compile_cached(
         simulate,

@@ -101,11 +101,10 @@ def make_world(boundary, blocks=(), colors=None) -> World:
     blocks = np.asarray(blocks, np.float32).reshape(-1, 6)
     if colors is None:
         colors = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (blocks.shape[0], 1))
-    # device_put, not jnp.asarray: that compiles a small program per shape.
-    return World(
-        boundary=jax.device_put(np.asarray(boundary, np.float32).reshape(6)),
-        blocks=jax.device_put(blocks),
-        colors=jax.device_put(np.asarray(colors, np.float32).reshape(-1, 3)),
+    return World(  # host.device_array, not jnp.asarray: that compiles a program per shape
+        boundary=host.device_array(np.reshape(boundary, 6)),
+        blocks=host.device_array(blocks),
+        colors=host.device_array(np.reshape(colors, (-1, 3))),
     )
 
 
