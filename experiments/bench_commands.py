@@ -38,21 +38,24 @@ from p2a_jax.output import io
 P2A = str(Path(sys.executable).parent / "p2a")
 
 
-def timed(argv: list[str], cwd: Path, env=None) -> float:
-    """s, the wall time of one run of `argv` (it must succeed; env: the environment, default
-    this one's)."""
+def timed(argv: list[str], cwd: Path, env=None, status: int = 0) -> float:
+    """s, the wall time of one run of `argv` (it must exit with `status`, 0: succeed; env: the
+    environment, default this one's)."""
     t0 = time.perf_counter()
     done = subprocess.run(argv, cwd=cwd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
-    if done.returncode != 0:
+    if done.returncode != status:
         raise SystemExit(f"{' '.join(argv)} failed: {done.stderr.strip()[-500:]}")
     return seconds
 
 
-def measure(name: str, argv: list[str], repeats: int, cwd: Path, record=None) -> dict:
-    """{name, cold_s, warm_s (median), runs, and `record()`'s stages of the last run}."""
-    cold = timed(argv, cwd)
-    runs = [timed(argv, cwd) for _ in range(repeats)]
+def measure(
+    name: str, argv: list[str], repeats: int, cwd: Path, record=None, status: int = 0
+) -> dict:
+    """{name, cold_s, warm_s (median), runs, and `record()`'s stages of the last run}; every run
+    must exit with `status`."""
+    cold = timed(argv, cwd, status=status)
+    runs = [timed(argv, cwd, status=status) for _ in range(repeats)]
     row = {"command": name, "cold_s": cold, "warm_s": statistics.median(runs), "runs": runs}
     if record is not None:
         row["stages_s"] = record()
@@ -129,8 +132,11 @@ def main(argv=None) -> int:
         python = sys.executable
         rows.append(measure("python -c pass", [python, "-c", "pass"], args.repeats, cwd))
         rows.append(measure("python -c 'import jax'", [python, "-c", "import jax"], 3, cwd))
-        for name, extra in (("--version", ["--version"]), ("--help", ["--help"])):
-            rows.append(measure(f"p2a {name}", [P2A, *extra], args.repeats, cwd))
+        for extra in (["--version"], ["--help"], ["fly", "--help"]):
+            rows.append(measure(f"p2a {' '.join(extra)}", [P2A, *extra], args.repeats, cwd))
+        # a usage mistake (no map): its one-line error, exit status 2
+        usage = [P2A, "plan", "--planners", "4"]
+        rows.append(measure("p2a plan (usage error)", usage, args.repeats, cwd, status=2))
         rows.append(measure("p2a maps", [P2A, "maps"], args.repeats, cwd))
         rows.append(measure("p2a check-map forest", [P2A, "check-map", "forest"], 3, cwd))
         plan = cwd / "plan"

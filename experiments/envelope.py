@@ -40,6 +40,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import control, recovery
 from p2a_jax.output import io, plotting
 from p2a_jax.tuning import envelope
+from p2a_jax.tuning.pipeline import schedule_start
 
 METHODS = (
     "report",
@@ -140,7 +141,7 @@ def run_seed(seed: int, args, config: tuning.TuneConfig) -> dict:
             "test_speeds": list(test.speeds),
             "rows": rows,
         }
-    init = config.schedule.start(report)
+    init = schedule_start(config.schedule, report)
     t0 = time.perf_counter()
     tuned = tuning.tune(train, val, report, seed, config)
     tune_s = time.perf_counter() - t0

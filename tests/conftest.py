@@ -54,7 +54,7 @@ SLOW = (
     "tuning/test_tuning_pipeline.py",
     "tuning/test_gain_oracle.py",
     "tuning/test_per_flight.py::test_tuning_lowers_a_poor_starts_error_on_fresh_conditions",
-    "tuning/test_tuning_optimise.py",
+    "tuning/test_tuning_optimiser.py",
     "tuning/test_gain_refine.py",
     "tuning/test_tuning_flight.py::test_gradient_matches_central_differences",
     "tuning/test_tuning_flight.py::test_gain_margin_flies_every_other_flight_with_higher_gains",

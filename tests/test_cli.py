@@ -258,12 +258,27 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
 
 @pytest.mark.parametrize(
     "argv",
-    [["--version"], ["--help"], ["maps"], [], ["check-map", "map1"], ["check-map", "nothere"]],
+    [
+        ["--version"],
+        ["--help"],
+        ["maps"],
+        [],
+        ["check-map", "map1"],
+        ["check-map", "nothere"],
+        ["fly", "--help"],
+        ["tune", "--help"],
+        ["sweep", "gains", "--help"],
+        ["plan"],
+        ["fly", "--planners", "0"],
+        ["tune", "--steps", "x"],
+        ["sweep", "gains", "ref.csv", "--grid", "nogain=1"],
+        ["make-forest", "--trees", "0"],
+    ],
 )
 def test_the_light_answers_import_no_numeric_code(argv):
-    """--version, --help, `maps`, `check-map` (a map or an error) and a missing command are
-    answered before JAX, numpy's heavy users or matplotlib load (a fresh interpreter; what it
-    imported is the check)."""
+    """--version, --help, every command's --help, `maps`, `check-map` (a map or an error), a
+    missing command and every usage error are answered before JAX, numpy's heavy users or
+    matplotlib load (a fresh interpreter; what it imported is the check)."""
     code = (
         "import sys\n"
         "from p2a_jax.cli import main\n"
@@ -279,8 +294,24 @@ def test_the_light_answers_import_no_numeric_code(argv):
     assert "HEAVY []" in done.stdout, done.stdout + done.stderr
 
 
-def test_the_light_parser_gives_the_full_parsers_top_level_help():
-    assert light.top_parser().format_help() == build_parser().format_help()
+def test_every_parser_default_is_its_settings_default():
+    """The parsers read their defaults from the settings modules (no copies): each default that
+    names a setting is that setting's default."""
+    from p2a_jax import mission, tuning
+
+    def default(argv, dest):
+        return vars(build_parser().parse_args(argv))[dest]
+
+    config = mission.MissionConfig()
+    assert default(["fly"], "iterations") == config.iterations
+    assert default(["fly"], "margin") == config.margin
+    assert default(["fly"], "lead") == list(config.feedforward_leads)
+    assert default(["fly"], "time_budget") == config.time_budget_s
+    assert default(["track", "r.csv"], "lead") == tuning.FlightConfig().feedforward_lead
+    objective = tuning.ObjectiveConfig()
+    assert default(["tune"], "horizon") == objective.horizon
+    assert default(["tune"], "window") == objective.window
+    assert default(["tune"], "recovery_radius") == tuning.RefineConfig().recovery_radius
 
 
 def test_maps_lists_what_the_map_reader_reads(capsys):
@@ -321,5 +352,6 @@ def test_only_commands_that_never_join_a_cluster_prefetch(monkeypatch, tmp_path)
     asked = []
     monkeypatch.setattr(app, "enable_compilation_cache", lambda command=None: asked.append(command))
     for argv in (["fly", "no-such-map"], ["sweep", "seeds", "no-such-map"]):
-        assert app.run([*argv, "--out", str(tmp_path / argv[0])], prefetch=True) == 2
+        args = build_parser().parse_args([*argv, "--out", str(tmp_path / argv[0])])
+        assert app.run(args, prefetch=True) == 2
     assert asked == ["fly", None]

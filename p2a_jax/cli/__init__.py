@@ -9,31 +9,23 @@ p2a check-map FILE   summarise a map or report its first error
 p2a make-forest      write a random forest map
 p2a maps             list the built-in maps
 
-`main` (cli/start.py) answers --help, --version and `maps` without importing JAX; the rest of
-this API is loaded when first used.
+`main` (cli/start.py) parses every command line, and answers --help, --version, usage errors,
+`maps` and `check-map`, without importing JAX; the rest of this API is loaded when first used.
 """
 
 from __future__ import annotations
 
-import importlib
-
 from p2a_jax.cli.start import main as main
+from p2a_jax.runtime import lazy
 
-_LAZY = {
-    "build_parser": "p2a_jax.cli.app",
+#: The command line's helpers -> the modules that define them (imported on first use).
+_EXPORTS = {
+    "build_parser": "p2a_jax.cli.commands",
     "add_output_options": "p2a_jax.cli.common",
     "enable_compilation_cache": "p2a_jax.cli.common",
     "guarded": "p2a_jax.cli.common",
     "run_record": "p2a_jax.cli.common",
 }
 
-__all__ = sorted([*_LAZY, "main"])
-
-
-def __getattr__(name: str):
-    """The command line's helpers, imported when first asked for."""
-    if name not in _LAZY:
-        raise AttributeError(f"module 'p2a_jax.cli' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_LAZY[name]), name)
-    globals()[name] = value
-    return value
+__all__ = sorted([*_EXPORTS, "main"])
+__getattr__, __dir__ = lazy.exports(__name__, _EXPORTS)

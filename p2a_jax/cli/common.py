@@ -4,7 +4,6 @@ runs a command (or an experiment) under the rules for user errors and signals.""
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import subprocess
@@ -19,26 +18,33 @@ import numpy as np
 import p2a_jax
 from p2a_jax.cli.guard import Terminated, guarded  # noqa: F401 (re-exported)
 from p2a_jax.cli.parser import (  # noqa: F401 (re-exported)
+    COURSE_HELIX,
     EXIT_USAGE,
+    FIGURE_FORMATS,
+    MAX_DT,
+    MAX_SEED,
+    STEERING,
     HelpFormatter,
     Parser,
+    add_figure_options,
+    add_output_options,
+    add_problem_options,
     add_quiet_option,
+    add_steering_option,
+    add_time_budget_option,
     finite_float,
     float_in,
+    int_at_least,
     non_negative,
     positive,
     resolve_map,
+    seed_type,
 )
 from p2a_jax.errors import InputError
 from p2a_jax.output import io
 from p2a_jax.runtime import executables, trace_cache
 from p2a_jax.world import builtin
 
-#: The largest seed: jax.random.key takes a 32-bit unsigned integer.
-MAX_SEED = 2**32 - 1
-#: s, the longest control period: the PIDs' derivative low-pass (tau 0.04 s, forward Euler) is
-#: unstable beyond it.
-MAX_DT = 0.04
 #: Column names of flight.csv (`p2a track`, `p2a fly`).
 FLIGHT_CSV_HEADER = (
     "t",
@@ -59,8 +65,6 @@ FLIGHT_CSV_HEADER = (
     "vy_ref",
     "vz_ref",
 )
-#: The name `p2a track` takes for the course's reference trajectory (MP.csv).
-COURSE_HELIX = "course-helix"
 
 
 def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
@@ -145,33 +149,6 @@ def run_record(args, **settings) -> dict:
 # one-line usage error (exit 2), before any work.
 
 
-def seed_type(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
-    if not 0 <= value <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"seed {text} must be in 0 ... {MAX_SEED}")
-    return value
-
-
-def int_at_least(low: int, high: int | None = None):
-    """An integer >= low (and <= high)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < low or (high is not None and value > high):
-            span = f">= {low}" if high is None else f"in {low} ... {high}"
-            raise argparse.ArgumentTypeError(f"{text} must be {span}")
-        return value
-
-    parse.__name__ = "integer"
-    return parse
-
-
 def point(values) -> tuple[float, float, float]:
     return tuple(float(v) for v in values)
 
@@ -202,35 +179,6 @@ def problem_for(map_path: Path):
 
 
 # ----------------------------------------------------------------------------- outputs
-
-
-def add_output_options(p, default: str, what: str = "folder") -> None:
-    """--out and --overwrite, with the rules every output follows."""
-    p.add_argument(
-        "--out",
-        default=default,
-        help=f"output {what}; an existing {what} p2a did not write is refused unless --overwrite",
-    )
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help=f"replace an existing {what} at --out even if p2a did not write it",
-    )
-
-
-#: Figure file formats (matplotlib writes each from the file's suffix).
-FIGURE_FORMATS = ("png", "pdf", "svg")
-
-
-def add_figure_options(p) -> None:
-    """--format and --dpi of the figures a command writes."""
-    p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help="figure file format")
-    p.add_argument(
-        "--dpi",
-        type=int_at_least(30, 1200),
-        default=150,
-        help="figure resolution, dots per inch (png; pdf and svg are vector graphics)",
-    )
 
 
 def figure(args, out: Path, name: str) -> Path:
@@ -367,45 +315,3 @@ def start_and_goal(args, map_path: Path):
             "give --start X Y Z --goal X Y Z"
         )
     return problem.start, problem.goal
-
-
-def add_time_budget_option(p) -> None:
-    from p2a_jax.mission.pipeline import MissionConfig
-
-    p.add_argument(
-        "--time-budget",
-        type=non_negative,
-        default=MissionConfig.time_budget_s,
-        metavar="S",
-        help="seconds of planning after which no further round starts when no planner found a "
-        "path (each round doubles the iterations; 0: one round)",
-    )
-
-
-#: `--steering`: RRTStarConfig.connect for each choice.
-STEERING = {"connect": True, "report": False}
-
-
-def add_steering_option(p) -> None:
-    """--steering of the planning commands: RRTStarConfig.connect, or the report's eta steps."""
-    p.add_argument(
-        "--steering",
-        choices=tuple(STEERING),
-        default="connect",
-        help="connect: a sample in sight of its nearest node joins the tree whole and rewiring "
-        "reaches 6 m; report: the report's RRT*, every edge at most 1.5 m",
-    )
-
-
-def add_problem_options(p) -> None:
-    """--start, --goal and --seed of the planning commands."""
-    for name, what in (("--start", "start"), ("--goal", "goal")):
-        p.add_argument(
-            name,
-            type=float,
-            nargs=3,
-            metavar=("X", "Y", "Z"),
-            help=f"{what} position, m, world frame (default: the map's problem in problems.txt "
-            "beside it)",
-        )
-    p.add_argument("--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1")

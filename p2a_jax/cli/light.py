@@ -1,59 +1,17 @@
-"""The answers `p2a` gives before any numeric code loads (cli/start.py): the top-level parser
-(--help, --version), `p2a maps` and `p2a check-map`, importing neither JAX nor the package's
-numeric core (maps parse with world.maptext, free volumes come from world.volume)."""
+"""The commands `p2a` runs without any numeric code (cli/start.py): `p2a maps` and `p2a check-map`,
+importing neither JAX nor the package's numeric core (maps parse with world.maptext, free volumes
+come from world.volume)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from p2a_jax import __version__
-from p2a_jax.cli.parser import COMMANDS, Parser, add_quiet_option, non_negative, resolve_map
+from p2a_jax.cli.parser import resolve_map
 from p2a_jax.world import builtin
-from p2a_jax.world.constants import PLANNING_MARGIN, ROBOT_HALF_EXTENTS
+from p2a_jax.world.constants import ROBOT_HALF_EXTENTS
 from p2a_jax.world.maptext import parse_map_data, read_map_text
 from p2a_jax.world.problems import parse_problems
 from p2a_jax.world.volume import free_fraction
-
-#: The `p2a` parser's description.
-DESCRIPTION = (
-    "The `p2a` command: a thin layer over the library. Errors users cause print one line, exit 2."
-)
-#: What the light parser answers on its own.
-TOP_FLAGS = ("-h", "--help", "--version")
-
-
-def top_parser() -> Parser:
-    """The `p2a` parser with every command named but none's options: what --help and --version
-    need (the same top-level help as cli/app.py's full parser)."""
-    parser = Parser(prog="p2a", description=DESCRIPTION)
-    parser.add_argument("--version", action="version", version=f"p2a {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for name, text in COMMANDS.items():
-        if name == "check-map":
-            add_check_map(sub)
-        else:
-            sub.add_parser(name, help=text).set_defaults(func=list_maps)
-    return parser
-
-
-def answers(argv: list[str]) -> bool:
-    """Whether the light path answers `argv` on its own (no command, a top-level flag, `p2a maps`
-    without options, or `p2a check-map`)."""
-    return not argv or argv[0] in TOP_FLAGS or argv == ["maps"] or argv[0] == "check-map"
-
-
-def add_check_map(sub) -> None:
-    """`p2a check-map`'s parser (the full parser registers this one too)."""
-    p = sub.add_parser("check-map", help=COMMANDS["check-map"])
-    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=PLANNING_MARGIN,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
-    add_quiet_option(p)
-    p.set_defaults(func=check_map)
 
 
 def check_map(args) -> int:

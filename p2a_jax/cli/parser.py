@@ -1,12 +1,16 @@
-"""The command line's argument parser and its one-line help per command: no numeric imports, so
-`p2a --help`, `p2a --version` and `p2a maps` answer before JAX loads (cli/start.py)."""
+"""What every command's parser shares: the one-line help per command, the usage errors on one
+line, option types that refuse bad numbers before any work, and the options several commands
+take. No numeric imports (the defaults come from the settings modules, which need no JAX), so
+every command's --help and usage errors answer before JAX loads (cli/start.py)."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 from pathlib import Path
 
+from p2a_jax.mission.config import MissionConfig
 from p2a_jax.world import builtin
 
 #: The exit status of a usage mistake or an error the user caused.
@@ -54,6 +58,17 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def job(module: str, name: str = "run"):
+    """A command's `func`: `module`'s `name`, imported when the command runs (the command's
+    module loads the numeric code; its parser, here and in cli/commands, does not)."""
+
+    def run(args) -> int:
+        return getattr(importlib.import_module(module), name)(args)
+
+    run.__qualname__ = f"{module}.{name}"
+    return run
+
+
 def float_in(low: float | None = None, high: float | None = None, open_low: bool = False):
     """A finite float with low <= x (low < x when open_low) and x <= high."""
 
@@ -97,3 +112,110 @@ def add_quiet_option(p) -> None:
         action="store_true",
         help="print nothing but errors and warnings (results are still written)",
     )
+
+
+#: The largest seed: jax.random.key takes a 32-bit unsigned integer.
+MAX_SEED = 2**32 - 1
+#: s, the longest control period: the PIDs' derivative low-pass (tau 0.04 s, forward Euler) is
+#: unstable beyond it.
+MAX_DT = 0.04
+
+
+#: The name `p2a track` takes for the course's reference trajectory (MP.csv).
+COURSE_HELIX = "course-helix"
+
+
+def seed_type(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seed {text} must be in 0 ... {MAX_SEED}")
+    return value
+
+
+def int_at_least(low: int, high: int | None = None):
+    """An integer >= low (and <= high)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in {low} ... {high}"
+            raise argparse.ArgumentTypeError(f"{text} must be {span}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def add_output_options(p, default: str, what: str = "folder") -> None:
+    """--out and --overwrite, with the rules every output follows."""
+    p.add_argument(
+        "--out",
+        default=default,
+        help=f"output {what}; an existing {what} p2a did not write is refused unless --overwrite",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help=f"replace an existing {what} at --out even if p2a did not write it",
+    )
+
+
+#: Figure file formats (matplotlib writes each from the file's suffix).
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
+def add_figure_options(p) -> None:
+    """--format and --dpi of the figures a command writes."""
+    p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help="figure file format")
+    p.add_argument(
+        "--dpi",
+        type=int_at_least(30, 1200),
+        default=150,
+        help="figure resolution, dots per inch (png; pdf and svg are vector graphics)",
+    )
+
+
+def add_time_budget_option(p) -> None:
+    p.add_argument(
+        "--time-budget",
+        type=non_negative,
+        default=MissionConfig.time_budget_s,
+        metavar="S",
+        help="seconds of planning after which no further round starts when no planner found a "
+        "path (each round doubles the iterations; 0: one round)",
+    )
+
+
+#: `--steering`: RRTStarConfig.connect for each choice.
+STEERING = {"connect": True, "report": False}
+
+
+def add_steering_option(p) -> None:
+    """--steering of the planning commands: RRTStarConfig.connect, or the report's eta steps."""
+    p.add_argument(
+        "--steering",
+        choices=tuple(STEERING),
+        default="connect",
+        help="connect: a sample in sight of its nearest node joins the tree whole and rewiring "
+        "reaches 6 m; report: the report's RRT*, every edge at most 1.5 m",
+    )
+
+
+def add_problem_options(p) -> None:
+    """--start, --goal and --seed of the planning commands."""
+    for name, what in (("--start", "start"), ("--goal", "goal")):
+        p.add_argument(
+            name,
+            type=float,
+            nargs=3,
+            metavar=("X", "Y", "Z"),
+            help=f"{what} position, m, world frame (default: the map's problem in problems.txt "
+            "beside it)",
+        )
+    p.add_argument("--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1")

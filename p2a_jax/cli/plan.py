@@ -8,22 +8,13 @@ import numpy as np
 from p2a_jax.cli.common import (
     STEERING,
     StepProgress,
-    add_figure_options,
-    add_output_options,
-    add_problem_options,
-    add_steering_option,
-    add_time_budget_option,
     figure,
-    int_at_least,
-    non_negative,
     resolve_map,
     run_folder,
     run_record,
     say,
     start_and_goal,
 )
-from p2a_jax.cli.parser import COMMANDS
-from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io, plotting
 from p2a_jax.planning.rrt_star import RRTStarConfig
 from p2a_jax.planning.solver import PlanBudget, solve
@@ -97,29 +88,3 @@ def run(args) -> int:
         )
     say(f"wrote {args.out}/path.json and tree.{args.format}")
     return 0
-
-
-def add(sub) -> None:
-    p = sub.add_parser("plan", help=COMMANDS["plan"])
-    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
-    add_problem_options(p)
-    p.add_argument(
-        "--planners", type=int_at_least(1), default=8, help="RRT* planners run at once (best kept)"
-    )
-    p.add_argument(
-        "--iterations",
-        type=int_at_least(1),
-        default=MissionConfig.iterations,
-        help="iterations per planner (more on large maps with many blocks)",
-    )
-    add_steering_option(p)
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=MissionConfig.margin,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
-    add_figure_options(p)
-    add_time_budget_option(p)
-    add_output_options(p, "runs/plan")
-    p.set_defaults(func=run, writes="folder", inputs=("map",))

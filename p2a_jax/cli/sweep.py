@@ -12,29 +12,20 @@ the cores as XLA devices) and waits for them; `--coordinator HOST:PORT --num-pro
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import json
 import os
-import re
 import sys
 import time
 
 import jax
 import numpy as np
 
+from p2a_jax.cli.commands.sweep import PARSERS
 from p2a_jax.cli.common import (
-    COURSE_HELIX,
-    MAX_DT,
     MAX_SEED,
     STEERING,
-    add_output_options,
-    add_problem_options,
-    add_steering_option,
-    float_in,
-    int_at_least,
-    non_negative,
     resolve_map,
     resolve_reference,
     run_folder,
@@ -42,11 +33,8 @@ from p2a_jax.cli.common import (
     say,
     start_and_goal,
 )
-from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.errors import InputError
 from p2a_jax.flight import rollout as ro
-from p2a_jax.flight.control import GAIN_NAMES
-from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
 from p2a_jax.parallel import distributed, launcher
 from p2a_jax.planning.endpoints import check_endpoints, planner_ends
@@ -57,8 +45,6 @@ from p2a_jax.world.model import inflate
 
 #: Parsed options that say where the process runs, not what it computes.
 _LAUNCH = ("processes", "coordinator", "num_processes", "process_id", "join_timeout")
-#: Each sweep's parser, to rebuild its command line for the processes `--processes` launches.
-_PARSERS: dict[str, argparse.ArgumentParser] = {}
 SEEDS_HEADER = ("seed", "solved", "cost_m", "first_solution", "nodes")
 FLIGHT_HEADER = (
     "tracking_rmse_m",
@@ -68,69 +54,6 @@ FLIGHT_HEADER = (
     "goal_time_s",
     "diverged",
 )
-
-
-# ----------------------------------------------------------------------------- option types
-
-
-def coordinator_type(text: str) -> str:
-    """HOST:PORT of process 0 (a name, an IPv4 address or [IPv6]), port 1 ... 65535."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not HOST:PORT (e.g. 10.0.0.1:8476, a port in 1 ... 65535)"
-        )
-    return text
-
-
-_GRID = re.compile(r"^(?P<field>[a-z_]+)(?:\.(?P<axes>[a-z]+))?=(?P<values>.+)$")
-
-
-def grid_type(text: str) -> distributed.GridAxis:
-    """NAME[.AXES]=LO:HI:N (N values LO ... HI, evenly spaced), NAME[.AXES]=LO:HI:N:log
-    (geometric) or NAME[.AXES]=V1,V2,...; NAME a gain, AXES some of x, y, z (default all)."""
-    example = "e.g. pos_kp.xy=0.5:4:8, vel_kp=1:8:4:log or pos_kd.z=0,0.1,0.2"
-    m = _GRID.match(text.strip())
-    if m is None:
-        raise argparse.ArgumentTypeError(f"{text!r} is not NAME[.AXES]=LO:HI:N ({example})")
-    field, axes, values = m["field"], m["axes"] or "xyz", m["values"]
-    if field not in GAIN_NAMES:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: unknown gain {field!r}; use one of {', '.join(GAIN_NAMES)}"
-        )
-    if set(axes) - set("xyz") or len(set(axes)) != len(axes):
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: axes {axes!r} must be some of x, y, z, each once (e.g. {field}.xy)"
-        )
-    try:
-        if ":" in values:
-            parts = values.split(":")
-            if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "log"):
-                raise ValueError
-            lo, hi, count = float(parts[0]), float(parts[1]), int(parts[2])
-            log = len(parts) == 4
-        else:
-            points = [float(v) for v in values.split(",")]
-            lo = hi = count = log = None
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: values are not LO:HI:N ({example})") from None
-    if count is not None:
-        if not 1 <= count <= 10_000:
-            raise argparse.ArgumentTypeError(f"{text!r}: N = {count} must be in 1 ... 10000")
-        if count == 1 and lo != hi:
-            raise argparse.ArgumentTypeError(f"{text!r}: one value needs LO = HI (or give V1)")
-        if log and min(lo, hi) <= 0:
-            raise argparse.ArgumentTypeError(f"{text!r}: a log grid needs LO, HI > 0")
-        points = (np.geomspace if log else np.linspace)(lo, hi, count)
-    points = np.asarray(points, np.float64)
-    if not np.all(np.isfinite(points)) or np.any(points < 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: gains must be finite and >= 0")
-    return distributed.GridAxis(
-        spec=text.strip(),
-        field=field,
-        axes=tuple(sorted("xyz".index(a) for a in axes)),
-        values=points.astype(np.float32),
-    )
 
 
 # ----------------------------------------------------------------------------- processes
@@ -159,7 +82,7 @@ def _cluster(args) -> distributed.Cluster:
 
 def _child_argv(args) -> list[str]:
     """The command line that repeats this sweep (launch options left out)."""
-    parser = _PARSERS[args.sweep]
+    parser = PARSERS[args.sweep]
     argv = ["sweep", args.sweep]
     for action in parser._actions:  # argparse has no public list of a parser's options
         dest = action.dest
@@ -438,143 +361,3 @@ def run_seeds(args) -> int:
 
 def run_gains(args) -> int:
     return _sweep(args, _prepare_gains, _run_gains)
-
-
-def _add_common(p) -> None:
-    g = p.add_argument_group("processes and machines")
-    g.add_argument(
-        "--processes",
-        type=int_at_least(1, 64),
-        metavar="P",
-        help="run as P processes on this machine, the cores shared out as devices (default 1: "
-        "this process alone)",
-    )
-    g.add_argument(
-        "--coordinator",
-        type=coordinator_type,
-        metavar="HOST:PORT",
-        help="address of process 0 in a run across machines (process 0 listens on PORT)",
-    )
-    g.add_argument(
-        "--num-processes",
-        type=int_at_least(1),
-        metavar="N",
-        help="processes in a run across machines, all machines together",
-    )
-    g.add_argument(
-        "--process-id",
-        type=int_at_least(0),
-        metavar="I",
-        help="this process's index, 0 ... N-1, in a run across machines (0 writes --out)",
-    )
-    g.add_argument(
-        "--join-timeout",
-        type=int_at_least(1),
-        default=300,
-        metavar="S",
-        help="seconds to wait for every process to join a multi-process run",
-    )
-    # Also after the sweep's name (`p2a sweep seeds ... -q`); SUPPRESS keeps `p2a sweep -q seeds`.
-    p.add_argument(
-        "-q",
-        "--quiet",
-        action="store_true",
-        default=argparse.SUPPRESS,
-        help="print nothing but errors and warnings (results are still written)",
-    )
-
-
-def add(sub) -> None:
-    top = sub.add_parser(
-        "sweep",
-        help=COMMANDS["sweep"],
-        description="Sweep planner seeds or a gain grid, on one process, several local processes "
-        "or several machines, with the same results.",
-    )
-    kinds = top.add_subparsers(dest="sweep", required=True, parser_class=type(top))
-
-    p = kinds.add_parser(
-        "seeds",
-        help="one RRT* planner per seed on a map: success, cost, first solution",
-        description="One RRT* planner per seed on a map (planner s: jax.random.key(s)); writes "
-        "results.csv (seed, solved, cost_m, first_solution, nodes) and summary.json.",
-    )
-    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
-    add_problem_options(p)
-    for action in p._actions:  # argparse has no public way to reword an option's help
-        if action.dest == "seed":
-            action.help = "the first seed: planners use seeds SEED ... SEED + N - 1"
-    p.add_argument("--seeds", type=int_at_least(1), default=64, metavar="N", help="planners")
-    p.add_argument(
-        "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
-    )
-    add_steering_option(p)
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=MissionConfig.margin,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
-    p.add_argument(
-        "--chunk",
-        type=int_at_least(1),
-        default=256,
-        help="planners per compiled call in each process (bounds memory)",
-    )
-    _add_common(p)
-    add_output_options(p, "runs/sweep-seeds")
-    p.set_defaults(func=run_seeds, writes="folder", inputs=("map",), joins_cluster=True)
-    _PARSERS["seeds"] = p
-
-    p = kinds.add_parser(
-        "gains",
-        help="fly every point of a gain grid on a reference: RMSE, max error, ...",
-        description="Fly every point of a grid over some of the 18 PID gains (the others from "
-        "--gains) on a reference, as p2a track does; writes results.csv (one row per point: "
-        "the gains, tracking_rmse_m, max_tracking_error_m, final_error_m, reached_goal, "
-        "goal_time_s, diverged) and summary.json.",
-    )
-    p.add_argument(
-        "ref",
-        help=f"reference CSV (course 9-row format, 0.05 s spacing), or {COURSE_HELIX} "
-        "(the course's MP.csv)",
-    )
-    p.add_argument(
-        "--grid",
-        type=grid_type,
-        nargs="+",
-        action="extend",
-        required=True,
-        metavar="NAME=LO:HI:N",
-        help="a grid axis: NAME[.AXES]=LO:HI:N (N values, evenly spaced), LO:HI:N:log "
-        f"(geometric) or V1,V2,...; NAME one of {', '.join(GAIN_NAMES)}, AXES some of x, y, z "
-        "(default all three, one value), e.g. pos_kp.xy=0.5:4:8 vel_kp.z=1,2,4; several axes "
-        "make their product; a schedule's rows all take the value",
-    )
-    p.add_argument(
-        "--gains",
-        default="tuned",
-        help="the gains off the grid: tuned (the shipped preset), report, or a gains JSON file",
-    )
-    p.add_argument(
-        "--dt",
-        type=float_in(0.0, MAX_DT, open_low=True),
-        default=0.01,
-        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
-    )
-    p.add_argument(
-        "--duration",
-        type=float_in(0.0, open_low=True),
-        metavar="S",
-        help="fly only the reference's first S seconds (default: all of it)",
-    )
-    p.add_argument(
-        "--chunk",
-        type=int_at_least(1),
-        default=512,
-        help="flights per compiled call in each process (bounds memory)",
-    )
-    _add_common(p)
-    add_output_options(p, "runs/sweep-gains")
-    p.set_defaults(func=run_gains, writes="folder", inputs=("ref", "gains"), joins_cluster=True)
-    _PARSERS["gains"] = p

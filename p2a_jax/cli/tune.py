@@ -9,22 +9,15 @@ import jax
 import numpy as np
 
 from p2a_jax import tuning
+from p2a_jax.cli.commands.tune import ENVELOPE
 from p2a_jax.cli.common import (
-    add_figure_options,
-    add_output_options,
     figure,
-    float_in,
-    int_at_least,
-    non_negative,
-    positive,
     progress_bar,
     run_folder,
     run_record,
     say,
-    seed_type,
     versions,
 )
-from p2a_jax.cli.parser import COMMANDS
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control
 from p2a_jax.flight import rollout as ro
@@ -49,10 +42,6 @@ def course_helix():
     """(Reference, duration s) of the course's MP.csv, the training split's helix."""
     course = io.course_helix()
     return ro.reference_from_course(course), course.duration
-
-
-#: The --references value for the whole flight envelope (tuning.envelope's splits).
-ENVELOPE = "envelope"
 
 
 def _knots(texts) -> list[float]:
@@ -173,142 +162,3 @@ def run(args) -> int:
         f"tuning.{args.format}) in {time.perf_counter() - start:.1f} s"
     )
     return 0
-
-
-def add(sub) -> None:
-    """The `p2a tune` subcommand on `sub` (argparse subparsers), its options in groups."""
-    p = sub.add_parser("tune", help=COMMANDS["tune"])
-    _add_reference_options(p)
-    _add_optimiser_options(p)
-    _add_objective_options(p)
-    _add_refine_options(p)
-    _add_start_options(p)
-    add_figure_options(p)
-    add_output_options(p, "runs/tune")
-    p.add_argument(
-        "--no-progress",
-        action="store_true",
-        help="no progress bar (the stage lines stay; --quiet drops both)",
-    )
-    p.set_defaults(func=run, writes="folder", inputs=("init", "references", "validation"))
-
-
-def _add_reference_options(p) -> None:
-    """What is tuned on which flights: --references, --schedule, --no-soft-cap, --validation."""
-    p.add_argument(
-        "--references",
-        nargs="+",
-        default=[ENVELOPE],
-        metavar="REF",
-        help=f"training references: {ENVELOPE} (the default: the flight envelope's training and "
-        f"validation splits), or built-in families ({' '.join(tuning.FAMILIES)}) and course "
-        "CSV files",
-    )
-    p.add_argument(
-        "--schedule",
-        nargs="+",
-        metavar="VAR",
-        default=[tuning.ScheduleConfig.variable, *map(str, tuning.ScheduleConfig.knots)],
-        help="the gain schedule tuned: a variable "
-        f"({', '.join(control.SCHEDULE_VARIABLES)}) and its knots, or none for plain gains "
-        f"(default {tuning.ScheduleConfig.variable} "
-        f"{' '.join(map(str, tuning.ScheduleConfig.knots))})",
-    )
-    p.add_argument(
-        "--no-soft-cap",
-        action="store_true",
-        help="let the schedule's last row (flown far from the reference) grow stiffer than the "
-        "--init gains (by default it is held at or below them)",
-    )
-    p.add_argument(
-        "--validation",
-        nargs="+",
-        metavar="REF",
-        help="held-out references (default: the held-out variants of --references)",
-    )
-
-
-def _add_optimiser_options(p) -> None:
-    """The optimiser and its flights: --steps, --batch, --horizon (control steps), --window,
-    --lr."""
-    p.add_argument("--steps", type=int_at_least(1), default=100, help="optimiser steps")
-    p.add_argument("--batch", type=int_at_least(1), default=16, help="flights per step")
-    p.add_argument(
-        "--horizon",
-        type=int_at_least(1),
-        default=tuning.ObjectiveConfig.horizon,
-        help=f"control steps per flight ({tuning.ObjectiveConfig.horizon})",
-    )
-    p.add_argument(
-        "--window",
-        type=int_at_least(0),
-        default=tuning.ObjectiveConfig.window,
-        help=f"truncated-BPTT window ({tuning.ObjectiveConfig.window})",
-    )
-    p.add_argument("--lr", type=positive, default=0.015, help="Adam learning rate")
-
-
-def _add_objective_options(p) -> None:
-    """The training objective's gain margin and baseline constraint: --gain-margin,
-    --baseline-weight, --constraint."""
-    p.add_argument(
-        "--gain-margin",
-        type=float_in(0.0, 10.0),
-        default=tuning.ObjectiveConfig.gain_margin,
-        help="fly every other training flight with the gains (1 + this) times higher "
-        f"(default {tuning.ObjectiveConfig.gain_margin:g}; 0: off)",
-    )
-    p.add_argument(
-        "--baseline-weight",
-        type=non_negative,
-        default=tuning.ObjectiveConfig.baseline_weight,
-        help="weight of the constraint that every training flight beat the --init gains "
-        f"(default {tuning.ObjectiveConfig.baseline_weight:g}; 0: off)",
-    )
-    p.add_argument(
-        "--constraint",
-        choices=("max", "mean"),
-        default=tuning.ObjectiveConfig.constraint,
-        help="the constraint prices each minibatch's worst flight (max) or its mean excess",
-    )
-
-
-def _add_refine_options(p) -> None:
-    """The structured refinement on validation: --recovery-radius (m), --refine-margin,
-    --no-refine."""
-    p.add_argument(
-        "--recovery-radius",
-        type=non_negative,
-        default=tuning.RefineConfig.recovery_radius,
-        help="the refinement keeps only gains that recover hover from this offset, m "
-        f"(default {tuning.RefineConfig.recovery_radius:g}; 0: not checked)",
-    )
-    p.add_argument(
-        "--refine-margin",
-        type=non_negative,
-        default=0.2,
-        help="refinement's gain margin: each candidate also flies (1 + this) x its gains "
-        "(default 0.2; 0: off)",
-    )
-    p.add_argument(
-        "--no-refine",
-        action="store_true",
-        help="keep the gradient's gains (skip the structured refinement on validation)",
-    )
-
-
-def _add_start_options(p) -> None:
-    """The tuning flights' lead (s), the start gains and the seed: --lead, --init, --seed."""
-    p.add_argument(
-        "--lead",
-        type=float_in(0.0, 5.0),
-        default=tuning.FlightConfig.feedforward_lead,
-        metavar="S",
-        help="acceleration feed-forward lead of every tuning flight, s (default "
-        f"{tuning.FlightConfig.feedforward_lead:g}, as p2a fly's lead candidates; 0: the "
-        "course's feed-forward)",
-    )
-    p.add_argument("--init", default="report", help="'report' or a gains JSON file to start from")
-    p.add_argument(
-        "--seed", type=seed_type, default=0, help="seed of the minibatches and conditions"
-    )

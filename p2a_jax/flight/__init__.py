@@ -1,6 +1,7 @@
 """Flight: the Tello quadrotor, its cascaded PID, the one rollout step and its scan, the
 disturbance model, robust re-flights and recovery.
 
+    config         the settings without JAX: FlightConfig, RobustConfig, the gains' names
     quadrotor      rigid-body dynamics of the Tello (state, step)
     gains          the 18 tunable gains and their schedules
     inner_loop     the cascade's fixed parameters, its memory and what a step reports

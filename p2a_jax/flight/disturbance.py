@@ -2,10 +2,11 @@
 the rotors' thrust scale off their nominal values, and a gusting wind (a mean force plus an
 Ornstein-Uhlenbeck process per axis).
 
-`FlightConfig` holds the model's ranges (and the control period and divergence rule of such a
-flight); `sample_conditions` draws one flight's `Conditions` from a key, `draw_conditions` a batch
-of them, `nominal_conditions` is the undisturbed flight. The tuner trains and validates under
-these conditions, and the mission's robust re-flights (robust.py) draw theirs the same way.
+`FlightConfig` (flight/config.py) holds the model's ranges (and the control period and divergence
+rule of such a flight); `sample_conditions` draws one flight's `Conditions` from a key,
+`draw_conditions` a batch of them, `nominal_conditions` is the undisturbed flight. The tuner
+trains and validates under these conditions, and the mission's robust re-flights (robust.py) draw
+theirs the same way.
 """
 
 from __future__ import annotations
@@ -17,58 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
+from p2a_jax.flight.config import FlightConfig
 from p2a_jax.numerics import safe_sqrt, sum_sq3
 from p2a_jax.runtime import trace_cache
-
-
-@dataclasses.dataclass(frozen=True)
-class FlightConfig:
-    """One randomised flight: its control period, divergence rule and the ranges its conditions
-    are drawn from (`sample_conditions`).
-
-    Attributes:
-      dt: s, control period.
-      runaway_distance: m, farther than this from the reference counts as diverged (the flight
-        freezes; rollout's divergence rule).
-      offset: m, radius of the initial position offset (uniform in the ball).
-      mass_range: relative half-range of the true mass (0.1: +-10%).
-      thrust_range: relative half-range of the rotors' thrust scale.
-      wind_mean: N, half-range of the wind's mean force per axis.
-      wind_sigma: N, the gusts' standard deviation per axis.
-      wind_tau: s, the gusts' correlation time.
-      feedforward_lead: s, every flight's acceleration feed-forward is taken this far ahead on
-        its reference (rollout.lead_feedforward): the attitude loop's time constant, so the gains
-        are tuned for the feed-forward `p2a fly`'s lead candidates fly; 0: the course's.
-    """
-
-    dt: float = 0.01
-    runaway_distance: float = 20.0
-    offset: float = 0.2
-    mass_range: float = 0.1
-    thrust_range: float = 0.1
-    wind_mean: float = 0.02
-    wind_sigma: float = 0.02
-    wind_tau: float = 1.0
-    feedforward_lead: float = 0.3
-
-    def __post_init__(self):
-        if not (self.dt > 0 and self.runaway_distance > 0 and self.wind_tau > 0):
-            raise InputError("flight: dt, runaway_distance and wind_tau must be positive")
-        ranges = (
-            self.offset,
-            self.mass_range,
-            self.thrust_range,
-            self.wind_mean,
-            self.wind_sigma,
-            self.feedforward_lead,
-        )
-        if not all(r >= 0 for r in ranges) or not (self.mass_range < 1 and self.thrust_range < 1):
-            raise InputError(
-                "flight: offset, wind, ranges and feedforward_lead must be >= 0, mass and thrust "
-                "ranges below 1"
-            )
 
 
 @jax.tree_util.register_dataclass

@@ -21,11 +21,9 @@ import numpy as np
 from p2a_jax.errors import InputError
 from p2a_jax.flight import presets
 from p2a_jax.flight import quadrotor as quad
+from p2a_jax.flight.config import GAIN_NAMES, SCHEDULE_VARIABLES
 from p2a_jax.numerics import clamp, safe_norm, safe_sqrt, sum_sq3
 from p2a_jax.runtime import host
-
-#: Names of the tunable gains, in their (6, 3) stacking order.
-GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
 
 
 def _vec3(x) -> jax.Array:
@@ -146,8 +144,6 @@ class Gains:
         return cls(**values)
 
 
-#: What a GainSchedule may be indexed by (see GainSchedule.variable).
-SCHEDULE_VARIABLES = ("error", "tracking", "speed", "tilt")
 #: s, the weight of the velocity error in the "tracking" variable (a metre of position error
 #: counts as much as 1 / TRACKING_TAU m/s of velocity error).
 TRACKING_TAU = 0.5

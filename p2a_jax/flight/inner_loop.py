@@ -17,15 +17,13 @@ import jax
 import jax.numpy as jnp
 
 from p2a_jax.flight import quadrotor as quad
+from p2a_jax.flight.config import ESTIMATE_TAU
 
 
 def _vec3(x) -> jax.Array:
     return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
 
 
-#: s, the time constant of both estimates in `InnerLoopParams.default()`: long against a step's
-#: noise, short against a manoeuvre's 1-2 s.
-ESTIMATE_TAU = 0.5
 #: m/s^2, bound on each axis of the measured external force (a collision is not wind).
 FORCE_LIMIT = 5.0
 #: Bounds of the hover-thrust ratio (measured and estimated): the estimate never strays beyond

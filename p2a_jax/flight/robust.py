@@ -21,37 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
-from p2a_jax.flight.disturbance import FlightConfig, draw_conditions
+from p2a_jax.flight.config import RobustConfig
+from p2a_jax.flight.disturbance import draw_conditions
 from p2a_jax.runtime import host, trace_cache
-
-
-@dataclasses.dataclass(frozen=True)
-class RobustConfig:
-    """The randomised re-flights.
-
-    Attributes:
-      trials: flights per check (0: no check).
-      disturbance: the disturbance model (disturbance.FlightConfig: mass and thrust errors,
-        wind and gusts); its `offset` is the start offset's length here, every trial starting
-        that far from the start in a random direction; its dt is replaced by the flight's.
-      goal_tolerance: m, a disturbed flight reaches the goal within this distance (a steady
-        0.02 N wind holds gains without integral action, like the report's, about 0.1 m off).
-      hold_s: s, how long after its trajectory ends a re-flight must stay clear, hovering at the
-        goal in the gusts (collisions later are not counted), where the goal can be held at all
-        (see `judged_fraction`).
-    """
-
-    trials: int = 16
-    disturbance: FlightConfig = FlightConfig(offset=0.1)
-    goal_tolerance: float = 0.25
-    hold_s: float = 2.0
-
-    def __post_init__(self):
-        if self.trials < 0 or not self.goal_tolerance > 0 or not self.hold_s >= 0:
-            raise InputError("robust: trials and hold_s must be >= 0 and goal_tolerance positive")
 
 
 @jax.tree_util.register_dataclass

@@ -15,26 +15,24 @@ through the closed loop, fly it and verify it, as a pipeline of stages.
     verify       the final flight and its host re-check
 """
 
-from p2a_jax.mission.candidates import candidate_factors
-from p2a_jax.mission.closed_loop import RefineConfig
-from p2a_jax.mission.config import TIMINGS, TRAJECTORIES, MissionConfig
-from p2a_jax.mission.flights import flight_world, step_bucket
-from p2a_jax.mission.pipeline import fly
-from p2a_jax.mission.results import Candidate, MissionResult, SpeedTrial, point_mass_time
-from p2a_jax.mission.verify import verify_flight
+from p2a_jax.runtime import lazy
 
-__all__ = [
-    "TIMINGS",
-    "TRAJECTORIES",
-    "Candidate",
-    "MissionConfig",
-    "MissionResult",
-    "RefineConfig",
-    "SpeedTrial",
-    "candidate_factors",
-    "flight_world",
-    "fly",
-    "point_mass_time",
-    "step_bucket",
-    "verify_flight",
-]
+#: Every name the package exports -> the module that defines it (imported on first use).
+_EXPORTS = {
+    "candidate_factors": "p2a_jax.mission.candidates",
+    "MissionConfig": "p2a_jax.mission.config",
+    "RefineConfig": "p2a_jax.mission.config",
+    "TIMINGS": "p2a_jax.mission.config",
+    "TRAJECTORIES": "p2a_jax.mission.config",
+    "flight_world": "p2a_jax.mission.flights",
+    "step_bucket": "p2a_jax.mission.flights",
+    "fly": "p2a_jax.mission.pipeline",
+    "Candidate": "p2a_jax.mission.results",
+    "MissionResult": "p2a_jax.mission.results",
+    "SpeedTrial": "p2a_jax.mission.results",
+    "point_mass_time": "p2a_jax.mission.results",
+    "verify_flight": "p2a_jax.mission.verify",
+}
+
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy.exports(__name__, _EXPORTS)

@@ -57,96 +57,13 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
-from p2a_jax.flight.disturbance import FlightConfig
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.mission.config import RefineConfig
 from p2a_jax.runtime import host, trace_cache
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.flight import gains_from_params, params_from_gains
 from p2a_jax.world import broadphase, geometry
 from p2a_jax.world.model import World, inflate, near_blocks, pad_blocks, pow2_bucket
-
-
-@dataclasses.dataclass(frozen=True)
-class RefineConfig:
-    """Settings of the closed-loop refinement (static: a change recompiles).
-
-    Attributes:
-      enabled: refine the mission's kept flight (`p2a fly --no-refine` turns it off: it
-        is the longest stage of a warm `p2a fly` on the default forest: docs/results.md).
-      steps: Adam steps.
-      learning_rate: Adam's step in log-duration units.
-      conditions: C, flights per objective evaluation (the first nominal).
-      tracking_tolerance: m, e_tol, position error beyond which the penalty starts.
-      clearances: m, the ladder of c_min, robot-cuboid clearance below which the penalty starts:
-        one optimisation each (`refine` runs them in one vmapped call; the mission climbs the
-        ladder one threshold at a time, boldest first, and stops at the first whose durations
-        pass its acceptance).
-      clearance_weight: w_clear, the clearance term's weight against the tracking term.
-      weight_start, weight_end: the penalty weight w_k at the first and last step (geometric).
-      max_speedup: a segment may become at most this many times shorter.
-      max_slowdown: or at most this many times longer.
-      hold_s: s, flown past the start's duration, at the goal (its hover counts too).
-      backoffs: besides each threshold's fastest feasible iterate, offer those a fraction f of
-        the way back to the start's total (`picks`).
-      reach: m, the penalty measures the blocks within this of the start's reference only.
-      feasible_penalty: an iterate counts as feasible on the training flights when its P is at
-        most this or the start's (`picks`).
-      patience: once some search has found a faster feasible iterate (what `picks` could
-        offer), stop when none has found a faster one for this many Adam steps (0: run every
-        step). The penalty weight only grows, so a search whose iterates have been slower or
-        infeasible that long seldom comes back below its best; before anything is on offer every
-        step runs.
-      gains: besides each threshold's durations-only search, run one that refines the flights'
-        gains jointly with the durations (its iterates offered with their own gains).
-      gain_learning_rate: Adam's step in log-gain units.
-      gain_range: every gain stays within this factor of its start (either way).
-      mode: "forward" (forward-mode: one flight carries a tangent per segment) or "reverse"
-        (reverse mode through the flight).
-      remat_steps: reverse mode keeps every step's intermediates for flights of up to this many
-        steps (faster; memory grows with steps x conditions x thresholds), and recomputes them in
-        the backward pass for longer ones.
-    """
-
-    enabled: bool = True
-    steps: int = 30
-    learning_rate: float = 0.04
-    conditions: int = 6
-    tracking_tolerance: float = 0.25
-    clearances: tuple[float, ...] = (0.05, 0.2)
-    clearance_weight: float = 30.0
-    weight_start: float = 3.0
-    weight_end: float = 300.0
-    max_speedup: float = 1.25
-    max_slowdown: float = 1.6
-    hold_s: float = 1.0
-    backoffs: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
-    reach: float = 2.0
-    mode: str = "reverse"
-    remat_steps: int = 8192
-    feasible_penalty: float = 1e-4
-    patience: int = 6
-    gains: bool = True
-    gain_learning_rate: float = 0.02
-    gain_range: float = 1.5
-
-    def __post_init__(self):
-        if self.steps < 1 or self.conditions < 1 or not self.clearances:
-            raise InputError("refine: steps, conditions and clearances must be >= 1")
-        if self.patience < 0:
-            raise InputError("refine: patience must be >= 0")
-        if not (self.learning_rate > 0 and 0 < self.weight_start <= self.weight_end):
-            raise InputError("refine: learning_rate and the penalty weights must be positive")
-        if not (self.max_speedup >= 1 and self.max_slowdown >= 1):
-            raise InputError("refine: max_speedup and max_slowdown must be >= 1")
-        if self.mode not in ("forward", "reverse"):
-            raise InputError(f"refine: mode {self.mode!r}; use 'forward' or 'reverse'")
-        if not (self.tracking_tolerance >= 0 and self.clearance_weight >= 0 and self.hold_s >= 0):
-            raise InputError("refine: tolerance, clearance_weight and hold_s must be >= 0")
-        if not all(0 < f < 1 for f in self.backoffs):
-            raise InputError("refine: every back-off fraction must be in (0, 1)")
-        if not (self.gain_learning_rate > 0 and self.gain_range >= 1):
-            raise InputError("refine: gain_learning_rate must be positive, gain_range >= 1")
-        if not self.reach > max(self.clearances):
-            raise InputError("refine: reach must exceed every clearance threshold")
 
 
 @jax.tree_util.register_dataclass

@@ -4,4 +4,5 @@
     sweep        sharded_map, gain grids and sweep_gains
     distributed  one sweep over several processes (jax.distributed)
     launcher     local processes of one run, and the coordinator check before joining
+    grid         one axis of a gain grid (numpy only: the command line parses it)
 """

@@ -35,6 +35,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.parallel import sweep
+from p2a_jax.parallel.grid import GridAxis
 from p2a_jax.planning import rrt_star
 from p2a_jax.runtime.devices import make_mesh
 from p2a_jax.world.model import World
@@ -250,29 +251,6 @@ def plan_seeds(
 
 
 # ----------------------------------------------------------------------------- gains
-
-
-@dataclasses.dataclass(frozen=True)
-class GridAxis:
-    """One axis of a gain grid: the values one gain takes on some of its x, y, z components.
-
-    Attributes:
-      spec: the text it was given as (e.g. "pos_kp.xy=0.5:4:8"), also its column name's source.
-      field: a control.GAIN_NAMES entry.
-      axes: which components it sets, indices into (x, y, z), ascending.
-      values: (V,) the values, >= 0 (units of the gain: see control.Gains).
-    """
-
-    spec: str
-    field: str
-    axes: tuple[int, ...]
-    values: np.ndarray
-
-    @property
-    def name(self) -> str:
-        """The column name: field, with the components unless all three ("pos_kp.xy")."""
-        suffix = "" if self.axes == (0, 1, 2) else "." + "".join("xyz"[a] for a in self.axes)
-        return self.field + suffix
 
 
 def gain_points(base, grid: list[GridAxis]):

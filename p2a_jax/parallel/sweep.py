@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from p2a_jax import tuning
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
-from p2a_jax.flight.disturbance import FlightConfig
+from p2a_jax.flight.config import FlightConfig
 from p2a_jax.runtime.devices import AXIS, make_mesh
 from p2a_jax.tuning.config import ObjectiveConfig
 

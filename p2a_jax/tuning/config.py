@@ -1,12 +1,15 @@
 """Settings of tuning, one small frozen dataclass per concern (hashable: a change recompiles).
 
-* FlightConfig: what one tuning flight is (control period, divergence limit) and the randomised
-  conditions it flies under (start offset, mass and thrust, gusts).
+* FlightConfig (flight/config.py): what one tuning flight is (control period, divergence limit)
+  and the randomised conditions it flies under (start offset, mass and thrust, gusts).
 * ObjectiveConfig: how flights are scored (horizon, gradient window, loss weights, gain margin).
 * OptimiserConfig: the search (method, steps, step size, batch, validation and early stopping).
 * RefineConfig: the structured refinement after the gradient (gain_refine.py).
 * ScheduleConfig: the gain schedule tuned (control.GainSchedule), or plain gains.
+* PerFlightConfig: the per-flight tuning of `p2a fly` (per_flight.tune_on_reference).
 * TuneConfig: all of them together, what `tuning.tune` (the `p2a tune` pipeline) takes.
+
+No JAX: the command line reads these defaults before JAX loads.
 
 The defaults tune a two-row schedule over the flight envelope (tuning.envelope) against the
 report's gains; the figures behind each default are in docs/tuning.md.
@@ -16,11 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from p2a_jax.errors import InputError
-from p2a_jax.flight import control
-from p2a_jax.flight.disturbance import FlightConfig
+from p2a_jax.flight.config import SCHEDULE_VARIABLES, FlightConfig
+
+#: The report's tuning ladder, in order of difficulty.
+LADDER = ("hover", "line", "climb", "accel", "helix")
+#: Every built-in reference family (references.build_references).
+FAMILIES = LADDER + ("spline", "map")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,7 +189,7 @@ class ScheduleConfig:
     initial gains.
 
     Attributes:
-      variable: the scheduling variable (control.SCHEDULE_VARIABLES), or None for plain gains.
+      variable: the scheduling variable (SCHEDULE_VARIABLES), or None for plain gains.
       knots: its values where each row applies (the first row at the first knot).
       soft_cap: hold the last row (the gains flown far from the reference) at or below the
         baseline's (the report's) wherever the baseline's gain is positive, a box constraint on
@@ -199,30 +204,49 @@ class ScheduleConfig:
     def __post_init__(self):
         if self.variable is None:
             return
-        if self.variable not in control.SCHEDULE_VARIABLES:
+        if self.variable not in SCHEDULE_VARIABLES:
             raise InputError(
                 f"tuning: schedule variable {self.variable!r}; use one of "
-                f"{', '.join(control.SCHEDULE_VARIABLES)} or none"
+                f"{', '.join(SCHEDULE_VARIABLES)} or none"
             )
         k = self.knots
         if len(k) < 2 or any(k[i + 1] <= k[i] for i in range(len(k) - 1)):
             raise InputError(f"tuning: schedule knots {k} must be 2 or more, ascending")
 
-    def start(self, gains):
-        """The schedule to start from: every row `gains` (plain gains when variable is None)."""
-        if self.variable is None:
-            return gains
-        return control.GainSchedule.of([gains] * len(self.knots), self.knots, self.variable)
 
-    def log_upper_bound(self, start, baseline: control.Gains) -> np.ndarray | None:
-        """The box constraint on theta = log(gains) (start's stack shape), or None: +inf except,
-        with soft_cap on a schedule, the last row at log(baseline) where the baseline is > 0."""
-        if not (self.soft_cap and isinstance(start, control.GainSchedule)):
-            return None
-        upper = np.full(np.shape(start.stack()), np.inf, np.float32)
-        base = np.asarray(baseline.stack(), np.float32)
-        upper[-1] = np.where(base > 0, np.log(np.where(base > 0, base, 1.0)), np.inf)
-        return upper
+@dataclasses.dataclass(frozen=True)
+class PerFlightConfig:
+    """The per-flight search and its acceptance test.
+
+    Attributes:
+      steps: Adam steps per start (at most; validation's patience may end a start sooner).
+      learning_rate: Adam's initial step, log-gain units.
+      batch: training flights per step, each under fresh random conditions.
+      window: truncated-backpropagation window, control steps (the flight is padded to a
+        multiple of it).
+      val_every, patience, val_conditions: the search's validation (OptimiserConfig).
+      held_out: conditions of the acceptance test, drawn from a key the search never sees.
+      min_improvement: the share by which the tuned gains' mean held-out RMSE must be lower than
+        every start's to be accepted (0: no higher; a caller for whom a change of gains has a
+        cost, the mission, asks for more).
+    """
+
+    steps: int = 40
+    learning_rate: float = 0.03
+    batch: int = 8
+    window: int = 200
+    val_every: int = 5
+    patience: int = 3
+    val_conditions: int = 16
+    held_out: int = 32
+    min_improvement: float = 0.0
+
+    def __post_init__(self):
+        for name in ("steps", "batch", "window", "val_every", "val_conditions", "held_out"):
+            if getattr(self, name) < 1:
+                raise InputError(f"per-flight tuning: {name} must be >= 1")
+        if not 0 <= self.min_improvement < 1:
+            raise InputError("per-flight tuning: min_improvement must be in [0, 1)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from p2a_jax.errors import InputError
-from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import Conditions, draw_conditions
 from p2a_jax.flight.rollout import Reference, make_reference
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.references import (

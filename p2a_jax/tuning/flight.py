@@ -24,7 +24,8 @@ import numpy as np
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
 from p2a_jax.flight import quadrotor as quad
-from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import Conditions, draw_conditions
 from p2a_jax.numerics import safe_sqrt, sum_sq3
 from p2a_jax.runtime import trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig

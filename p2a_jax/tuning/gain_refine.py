@@ -27,7 +27,8 @@ import numpy as np
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, recovery
-from p2a_jax.flight.disturbance import Conditions, FlightConfig
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import Conditions
 from p2a_jax.tuning.config import ObjectiveConfig, RefineConfig
 from p2a_jax.tuning.flight import gains_from_stack, per_reference_rmse
 from p2a_jax.tuning.references import ScenarioSet

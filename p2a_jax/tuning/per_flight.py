@@ -29,50 +29,16 @@ import numpy as np
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control
-from p2a_jax.flight.disturbance import FlightConfig, draw_conditions
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import draw_conditions
 from p2a_jax.flight.gains import GainSchedule
 from p2a_jax.flight.reference import Reference
 from p2a_jax.runtime import trace_cache
-from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig
+from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig, PerFlightConfig
 from p2a_jax.tuning.flight import evaluate_gains
-from p2a_jax.tuning.optimise import optimise
+from p2a_jax.tuning.optimiser import optimise
 from p2a_jax.tuning.references import ScenarioSet, make_scenario, stack_scenarios
 from p2a_jax.world.model import World
-
-
-@dataclasses.dataclass(frozen=True)
-class PerFlightConfig:
-    """The per-flight search and its acceptance test.
-
-    Attributes:
-      steps: Adam steps per start (at most; validation's patience may end a start sooner).
-      learning_rate: Adam's initial step, log-gain units.
-      batch: training flights per step, each under fresh random conditions.
-      window: truncated-backpropagation window, control steps (the flight is padded to a
-        multiple of it).
-      val_every, patience, val_conditions: the search's validation (OptimiserConfig).
-      held_out: conditions of the acceptance test, drawn from a key the search never sees.
-      min_improvement: the share by which the tuned gains' mean held-out RMSE must be lower than
-        every start's to be accepted (0: no higher; a caller for whom a change of gains has a
-        cost, the mission, asks for more).
-    """
-
-    steps: int = 40
-    learning_rate: float = 0.03
-    batch: int = 8
-    window: int = 200
-    val_every: int = 5
-    patience: int = 3
-    val_conditions: int = 16
-    held_out: int = 32
-    min_improvement: float = 0.0
-
-    def __post_init__(self):
-        for name in ("steps", "batch", "window", "val_every", "val_conditions", "held_out"):
-            if getattr(self, name) < 1:
-                raise InputError(f"per-flight tuning: {name} must be >= 1")
-        if not 0 <= self.min_improvement < 1:
-            raise InputError("per-flight tuning: min_improvement must be in [0, 1)")
 
 
 @dataclasses.dataclass(frozen=True)

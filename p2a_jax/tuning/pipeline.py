@@ -18,12 +18,13 @@ import time
 from collections.abc import Callable
 
 import jax
+import numpy as np
 
 from p2a_jax.flight import control, recovery
-from p2a_jax.tuning.config import TuneConfig
+from p2a_jax.tuning.config import ScheduleConfig, TuneConfig
 from p2a_jax.tuning.flight import evaluate_gains, validation_conditions
 from p2a_jax.tuning.gain_refine import RefineResult, refine
-from p2a_jax.tuning.optimise import OptimiseResult, optimise
+from p2a_jax.tuning.optimiser import OptimiseResult, optimise
 from p2a_jax.tuning.references import ScenarioSet
 
 
@@ -206,6 +207,26 @@ def tune(
     )
 
 
+def schedule_start(schedule: ScheduleConfig, gains):
+    """The schedule `schedule` starts from: every row `gains` (plain gains when its variable is
+    None)."""
+    if schedule.variable is None:
+        return gains
+    return control.GainSchedule.of([gains] * len(schedule.knots), schedule.knots, schedule.variable)
+
+
+def log_upper_bound(schedule: ScheduleConfig, start, baseline: control.Gains) -> np.ndarray | None:
+    """The box constraint on theta = log(gains) (start's stack shape), or None: +inf except,
+    with schedule.soft_cap on a schedule, the last row at log(baseline) where the baseline is
+    > 0."""
+    if not (schedule.soft_cap and isinstance(start, control.GainSchedule)):
+        return None
+    upper = np.full(np.shape(start.stack()), np.inf, np.float32)
+    base = np.asarray(baseline.stack(), np.float32)
+    upper[-1] = np.where(base > 0, np.log(np.where(base > 0, base, 1.0)), np.inf)
+    return upper
+
+
 def _start_and_baseline(
     init_gains, config: TuneConfig
 ) -> tuple[control.Gains | control.GainSchedule, control.Gains]:
@@ -214,7 +235,7 @@ def _start_and_baseline(
     the report's gains."""
     init = control.Gains.report() if init_gains is None else init_gains
     if isinstance(init, control.Gains):
-        return config.schedule.start(init), init
+        return schedule_start(config.schedule, init), init
     return init, control.Gains.report()
 
 
@@ -241,7 +262,7 @@ def _gradient_stage(
         inner,
         on_step=on_step,
         baseline=baseline,
-        upper=config.schedule.log_upper_bound(start, baseline),
+        upper=log_upper_bound(config.schedule, start, baseline),
     )
     progress(
         f"           {grad.steps_run} steps, {grad.rollouts_used} training flights, best step "

@@ -26,14 +26,11 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight.rollout import Reference, make_reference
 from p2a_jax.runtime import host
 from p2a_jax.trajectory import spline
+from p2a_jax.tuning.config import FAMILIES
 from p2a_jax.world import builtin, geometry
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import World, inflate, make_world, pad_blocks
 
-#: The report's tuning ladder, in order of difficulty.
-LADDER = ("hover", "line", "climb", "accel", "helix")
-#: Every built-in family `build_references` knows.
-FAMILIES = LADDER + ("spline", "map")
 #: `p2a tune`'s default training references (validation: their held-out variants).
 DEFAULT_REFERENCES = ("hover", "line", "climb", "accel", "helix", "spline")
 #: The built-in maps the `map` family draws paths in (train, validation, test by turn).

@@ -14,7 +14,8 @@ import numpy as np
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
-from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import Conditions, draw_conditions
 from p2a_jax.tuning.config import ObjectiveConfig
 from p2a_jax.tuning.flight import flat_flights, gains_from_stack, make_gains_loss
 from p2a_jax.tuning.references import ScenarioSet, cut_to

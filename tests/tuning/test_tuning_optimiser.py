@@ -1,4 +1,4 @@
-"""tuning/optimise.py: Adam lowers the validation RMSE, early stopping keeps the best validated
+"""tuning/optimiser.py: Adam lowers the validation RMSE, early stopping keeps the best validated
 gains (re-measured independently), rollback follows its rule, and L-BFGS descends a random
 search's own objective, counting every evaluation."""
 
@@ -16,7 +16,8 @@ from tuning_setup import FLIGHT, OBJECTIVE, OPTIMISER
 from p2a_jax import tuning
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control
-from p2a_jax.tuning.optimise import selection_score
+from p2a_jax.tuning.optimiser import selection_score
+from p2a_jax.tuning.pipeline import log_upper_bound, schedule_start
 
 REPORT = control.Gains.report()
 COURSE = control.InnerLoopParams.course()
@@ -183,12 +184,13 @@ def test_the_box_constraint_holds_every_step_and_binds_where_the_free_run_rises(
 
 def test_the_soft_cap_bounds_only_the_last_row_of_a_schedule():
     schedule = tuning.ScheduleConfig(variable="tilt", knots=(0.0, 0.3, 0.6))
-    start = schedule.start(REPORT)
-    upper = schedule.log_upper_bound(start, REPORT)
+    start = schedule_start(schedule, REPORT)
+    upper = log_upper_bound(schedule, start, REPORT)
     base = np.asarray(REPORT.stack())
     assert upper.shape == (3, 6, 3) and np.all(np.isinf(upper[:2]))
     np.testing.assert_allclose(np.exp(upper[-1][base > 0]), base[base > 0], rtol=1e-6)
     assert np.all(np.isinf(upper[-1][base == 0]))
-    assert dataclasses.replace(schedule, soft_cap=False).log_upper_bound(start, REPORT) is None
+    assert log_upper_bound(dataclasses.replace(schedule, soft_cap=False), start, REPORT) is None
     plain = tuning.ScheduleConfig(variable=None)
-    assert plain.log_upper_bound(plain.start(REPORT), REPORT) is None
+    assert schedule_start(plain, REPORT) is REPORT
+    assert log_upper_bound(plain, REPORT, REPORT) is None

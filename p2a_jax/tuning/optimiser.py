@@ -25,7 +25,8 @@ import optax
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
-from p2a_jax.flight.disturbance import Conditions, FlightConfig, draw_conditions
+from p2a_jax.flight.config import FlightConfig
+from p2a_jax.flight.disturbance import Conditions, draw_conditions
 from p2a_jax.runtime import resources, trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig
 from p2a_jax.tuning.flight import (
@@ -296,7 +297,7 @@ def optimise(
       baseline: the gains the constraint and the "ratio" selection compare with (default the
         report's gains).
       upper: theta's box constraint (log gains, init_gains' stack shape; +inf where free), e.g.
-        ScheduleConfig.log_upper_bound; None: unconstrained. The start is projected onto it.
+        pipeline.log_upper_bound; None: unconstrained. The start is projected onto it.
     """
     validation = train if validation is None else validation
     _check_request(validation, objective, config, conditions)

@@ -1,0 +1,55 @@
+"""The map commands' arguments: `p2a check-map` and `p2a maps` (answered by cli/light.py without
+the numeric code) and `p2a make-forest` (cli/maps.py)."""
+
+from __future__ import annotations
+
+from p2a_jax.cli import light
+from p2a_jax.cli.parser import (
+    COMMANDS,
+    add_quiet_option,
+    float_in,
+    int_at_least,
+    job,
+    non_negative,
+    seed_type,
+)
+from p2a_jax.world.constants import MAX_COORDINATE, PLANNING_MARGIN
+
+#: The most trunks `make-forest` places.
+MAX_TREES = 100_000
+
+
+def add_check_map(sub) -> None:
+    """`p2a check-map`'s parser (the full parser registers this one too)."""
+    p = sub.add_parser("check-map", help=COMMANDS["check-map"])
+    p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
+    p.add_argument(
+        "--margin",
+        type=non_negative,
+        default=PLANNING_MARGIN,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )
+    add_quiet_option(p)
+    p.set_defaults(func=light.check_map, light=True)
+
+
+def add(sub) -> None:
+    add_check_map(sub)
+
+    p = sub.add_parser("make-forest", help=COMMANDS["make-forest"])
+    p.add_argument("--seed", type=seed_type, default=0, help="forest seed, 0 ... 2^32-1")
+    p.add_argument(
+        "--size",
+        type=float_in(0.0, MAX_COORDINATE, open_low=True),
+        nargs=3,
+        default=(30.0, 20.0, 8.0),
+        metavar=("X", "Y", "Z"),
+        help="boundary box from the origin, m",
+    )
+    p.add_argument("--trees", type=int_at_least(1, MAX_TREES), default=60, help="trunks")
+    p.add_argument("--out", help="output map file (default: standard output)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file at --out")
+    p.set_defaults(func=job("p2a_jax.cli.maps", "forest"))
+
+    p = sub.add_parser("maps", help=COMMANDS["maps"])
+    p.set_defaults(func=light.list_maps, light=True)
