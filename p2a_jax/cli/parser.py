@@ -219,3 +219,23 @@ def add_problem_options(p) -> None:
             "beside it)",
         )
     p.add_argument("--seed", type=seed_type, default=0, help="planner seed, 0 ... 2^32-1")
+
+
+def add_margin_option(p) -> None:
+    """--margin of the commands that plan or check a map (p2a fly's own says more)."""
+    p.add_argument(
+        "--margin",
+        type=non_negative,
+        default=MissionConfig.margin,
+        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
+    )
+
+
+def add_dt_option(p) -> None:
+    """--dt of the commands that fly a reference."""
+    p.add_argument(
+        "--dt",
+        type=float_in(0.0, MAX_DT, open_low=True),
+        default=0.01,
+        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
+    )

@@ -6,14 +6,14 @@ from __future__ import annotations
 from p2a_jax.cli import light
 from p2a_jax.cli.parser import (
     COMMANDS,
+    add_margin_option,
     add_quiet_option,
     float_in,
     int_at_least,
     job,
-    non_negative,
     seed_type,
 )
-from p2a_jax.world.constants import MAX_COORDINATE, PLANNING_MARGIN
+from p2a_jax.world.constants import MAX_COORDINATE
 
 #: The most trunks `make-forest` places.
 MAX_TREES = 100_000
@@ -23,12 +23,7 @@ def add_check_map(sub) -> None:
     """`p2a check-map`'s parser (the full parser registers this one too)."""
     p = sub.add_parser("check-map", help=COMMANDS["check-map"])
     p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=PLANNING_MARGIN,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
+    add_margin_option(p)
     add_quiet_option(p)
     p.set_defaults(func=light.check_map, light=True)
 

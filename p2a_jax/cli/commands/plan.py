@@ -5,13 +5,13 @@ from __future__ import annotations
 from p2a_jax.cli.parser import (
     COMMANDS,
     add_figure_options,
+    add_margin_option,
     add_output_options,
     add_problem_options,
     add_steering_option,
     add_time_budget_option,
     int_at_least,
     job,
-    non_negative,
 )
 from p2a_jax.mission.config import MissionConfig
 
@@ -30,12 +30,7 @@ def add(sub) -> None:
         help="iterations per planner (more on large maps with many blocks)",
     )
     add_steering_option(p)
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=MissionConfig.margin,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
+    add_margin_option(p)
     add_figure_options(p)
     add_time_budget_option(p)
     add_output_options(p, "runs/plan")

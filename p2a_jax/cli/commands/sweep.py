@@ -11,17 +11,16 @@ import numpy as np
 from p2a_jax.cli.parser import (
     COMMANDS,
     COURSE_HELIX,
-    MAX_DT,
+    add_dt_option,
+    add_margin_option,
     add_output_options,
     add_problem_options,
     add_steering_option,
     float_in,
     int_at_least,
     job,
-    non_negative,
 )
 from p2a_jax.flight.config import GAIN_NAMES
-from p2a_jax.mission.config import MissionConfig
 from p2a_jax.parallel.grid import GridAxis
 
 #: Each sweep's parser, to rebuild its command line for the processes `--processes` launches.
@@ -160,12 +159,7 @@ def add(sub) -> None:
         "--iterations", type=int_at_least(1), default=2000, help="iterations per planner"
     )
     add_steering_option(p)
-    p.add_argument(
-        "--margin",
-        type=non_negative,
-        default=MissionConfig.margin,
-        help="clearance beyond the robot cuboid, m (p2a fly's default too)",
-    )
+    add_margin_option(p)
     p.add_argument(
         "--chunk",
         type=int_at_least(1),
@@ -212,12 +206,7 @@ def add(sub) -> None:
         default="tuned",
         help="the gains off the grid: tuned (the shipped preset), report, or a gains JSON file",
     )
-    p.add_argument(
-        "--dt",
-        type=float_in(0.0, MAX_DT, open_low=True),
-        default=0.01,
-        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
-    )
+    add_dt_option(p)
     p.add_argument(
         "--duration",
         type=float_in(0.0, open_low=True),

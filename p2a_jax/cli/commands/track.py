@@ -7,7 +7,7 @@ import argparse
 from p2a_jax.cli.parser import (
     COMMANDS,
     COURSE_HELIX,
-    MAX_DT,
+    add_dt_option,
     add_figure_options,
     add_output_options,
     finite_float,
@@ -38,12 +38,7 @@ def add(sub) -> None:
         default=None,
         help="tune the gains on this reference (default: when no --gains is given)",
     )
-    p.add_argument(
-        "--dt",
-        type=float_in(0.0, MAX_DT, open_low=True),
-        default=0.01,
-        help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
-    )
+    add_dt_option(p)
     p.add_argument(
         "--start-offset",
         type=finite_float,
