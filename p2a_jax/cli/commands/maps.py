@@ -19,17 +19,12 @@ from p2a_jax.world.constants import MAX_COORDINATE
 MAX_TREES = 100_000
 
 
-def add_check_map(sub) -> None:
-    """`p2a check-map`'s parser (the full parser registers this one too)."""
+def add(sub) -> None:
     p = sub.add_parser("check-map", help=COMMANDS["check-map"])
     p.add_argument("map", help="map file or built-in map name (course boundary/block format)")
     add_margin_option(p)
     add_quiet_option(p)
     p.set_defaults(func=light.check_map, light=True)
-
-
-def add(sub) -> None:
-    add_check_map(sub)
 
     p = sub.add_parser("make-forest", help=COMMANDS["make-forest"])
     p.add_argument("--seed", type=seed_type, default=0, help="forest seed, 0 ... 2^32-1")
