@@ -18,6 +18,7 @@ from p2a_jax.output import io
 from p2a_jax.world import builtin
 from p2a_jax.world.forest import make_forest
 from p2a_jax.world.mapfile import load_map
+from p2a_jax.world.maptext import MapError
 
 
 def run(capsys, *argv):
@@ -273,12 +274,16 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
         ["tune", "--steps", "x"],
         ["sweep", "gains", "ref.csv", "--grid", "nogain=1"],
         ["make-forest", "--trees", "0"],
+        ["fly", "no-such-map"],
+        ["sweep", "seeds", "no-such-map"],
+        ["plan", "map1", "--start", "1", "1", "1"],
     ],
 )
 def test_the_light_answers_import_no_numeric_code(argv):
     """--version, --help, every command's --help, `maps`, `check-map` (a map or an error), a
-    missing command and every usage error are answered before JAX, numpy's heavy users or
-    matplotlib load (a fresh interpreter; what it imported is the check)."""
+    missing command, every usage error, a missing map and half a problem are answered before
+    JAX, numpy's heavy users or matplotlib load (a fresh interpreter; what it imported is the
+    check)."""
     code = (
         "import sys\n"
         "from p2a_jax.cli import main\n"
@@ -292,6 +297,20 @@ def test_the_light_answers_import_no_numeric_code(argv):
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert "HEAVY []" in done.stdout, done.stdout + done.stderr
+
+
+def test_a_malformed_map_is_refused_before_jax_with_the_readers_message(tmp_path, capsys):
+    """The command's own map reader's one-line error (file and line), exit status 2, before any
+    work: nothing is written at --out."""
+    bad = tmp_path / "bad.txt"
+    bad.write_text("boundary 0 0 0 10 10 5\nblock 1 1 1 2 2 x 0 0 0\n")
+    with pytest.raises(MapError) as reader:
+        load_map(bad)
+    out = tmp_path / "run"
+    assert main(["fly", str(bad), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"p2a fly: error: {reader.value}" and ":2:" in err
+    assert not out.exists()
 
 
 def test_every_parser_default_is_its_settings_default():

@@ -32,6 +32,7 @@ from p2a_jax.cli.parser import (  # noqa: F401 (re-exported)
     add_quiet_option,
     add_steering_option,
     add_time_budget_option,
+    check_problem_options,
     finite_float,
     float_in,
     int_at_least,
@@ -304,8 +305,7 @@ def start_and_goal(args, map_path: Path):
     Raises:
       InputError: for one of the two without the other, or neither and no problem for the map.
     """
-    if (args.start is None) != (args.goal is None):
-        raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
+    check_problem_options(args)
     if args.start is not None:
         return point(args.start), point(args.goal)
     problem = problem_for(map_path)

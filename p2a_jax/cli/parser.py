@@ -10,8 +10,10 @@ import importlib
 import math
 from pathlib import Path
 
+from p2a_jax.errors import InputError
 from p2a_jax.mission.config import MissionConfig
 from p2a_jax.world import builtin
+from p2a_jax.world.maptext import parse_map_data, read_map_text
 
 #: The exit status of a usage mistake or an error the user caused.
 EXIT_USAGE = 2
@@ -239,3 +241,28 @@ def add_dt_option(p) -> None:
         default=0.01,
         help=f"control period, s (at most {MAX_DT:g}, the PIDs' derivative filter)",
     )
+
+
+def check_problem_options(args) -> None:
+    """--start and --goal come together, or neither (the map's problem is flown).
+
+    Raises:
+      InputError: for one of the two without the other.
+    """
+    if (args.start is None) != (args.goal is None):
+        raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
+
+
+def check_inputs(args) -> None:
+    """What can be checked of a command's inputs without the numeric code, so that a mistake is
+    answered before JAX loads: its map is read and parsed as every command reads it
+    (world.maptext: MapError with the file and line), and --start and --goal come together.
+
+    Raises:
+      MapError, InputError: the one-line error the command itself would give.
+    """
+    if "map" in getattr(args, "inputs", ()):
+        path = resolve_map(args.map)
+        parse_map_data(read_map_text(path), str(path))
+    if hasattr(args, "start") and hasattr(args, "goal"):
+        check_problem_options(args)

@@ -1,7 +1,8 @@
 """The `p2a` entry point: the arguments are parsed before any numeric code loads (cli/commands), so
 --help, --version, every command's --help and every usage error answer in about 0.1 s, and so do
-`p2a maps` and `p2a check-map` (cli/light.py); every other command hands its parsed arguments to
-cli/app.py, which imports what that command needs, once.
+a missing or malformed map (parser.check_inputs), `p2a maps` and `p2a check-map` (cli/light.py);
+every other command hands its parsed arguments to cli/app.py, which imports what that command
+needs, once.
 
 Run as the `p2a` program, `p2a fly` starts its figure helper (cli/drawing.py) before anything
 else, and a command that imported JAX ends with os._exit once its files are written and its
@@ -16,6 +17,7 @@ import sys
 
 from p2a_jax.cli.commands import build_parser
 from p2a_jax.cli.guard import guarded
+from p2a_jax.cli.parser import check_inputs
 
 
 def main(argv=None) -> int:
@@ -27,6 +29,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "light", False):
         return guarded(f"p2a {args.command}", lambda: args.func(args))
+    # A missing or malformed map, or half a problem, is answered before JAX loads too.
+    code = guarded(f"p2a {args.command}", lambda: check_inputs(args))
+    if code:
+        return code
     helper = program and args.command == "fly"
     if helper:
         # The figure helper's imports run on the other core while this process imports JAX.
