@@ -21,7 +21,7 @@ ESTIMATE_TAU = 0.5
 @dataclasses.dataclass(frozen=True)
 class FlightConfig:
     """One randomised flight: its control period, divergence rule and the ranges its conditions
-    are drawn from (`sample_conditions`).
+    are drawn from (`disturbance.sample_conditions`).
 
     Attributes:
       dt: s, control period.
@@ -72,14 +72,14 @@ class RobustConfig:
 
     Attributes:
       trials: flights per check (0: no check).
-      disturbance: the disturbance model (FlightConfig: mass and thrust errors,
-        wind and gusts); its `offset` is the start offset's length here, every trial starting
-        that far from the start in a random direction; its dt is replaced by the flight's.
+      disturbance: the disturbance model (FlightConfig: mass and thrust errors, wind and gusts);
+        its `offset` is the start offset's length here, every trial starting that far from the
+        start in a random direction; its dt is replaced by the flight's.
       goal_tolerance: m, a disturbed flight reaches the goal within this distance (a steady
         0.02 N wind holds gains without integral action, like the report's, about 0.1 m off).
       hold_s: s, how long after its trajectory ends a re-flight must stay clear, hovering at the
         goal in the gusts (collisions later are not counted), where the goal can be held at all
-        (see `judged_fraction`).
+        (see `robust.judged_fraction`).
     """
 
     trials: int = 16

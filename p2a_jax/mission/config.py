@@ -29,21 +29,21 @@ class RefineConfig:
       conditions: C, flights per objective evaluation (the first nominal).
       tracking_tolerance: m, e_tol, position error beyond which the penalty starts.
       clearances: m, the ladder of c_min, robot-cuboid clearance below which the penalty starts:
-        one optimisation each (`refine` runs them in one vmapped call; the mission climbs the
-        ladder one threshold at a time, boldest first, and stops at the first whose durations
-        pass its acceptance).
+        one optimisation each (`closed_loop.refine` runs them in one vmapped call; the mission
+        climbs the ladder one threshold at a time, boldest first, and stops at the first whose
+        durations pass its acceptance).
       clearance_weight: w_clear, the clearance term's weight against the tracking term.
       weight_start, weight_end: the penalty weight w_k at the first and last step (geometric).
       max_speedup: a segment may become at most this many times shorter.
       max_slowdown: or at most this many times longer.
       hold_s: s, flown past the start's duration, at the goal (its hover counts too).
       backoffs: besides each threshold's fastest feasible iterate, offer those a fraction f of
-        the way back to the start's total (`picks`).
+        the way back to the start's total (`closed_loop.picks`).
       reach: m, the penalty measures the blocks within this of the start's reference only.
       feasible_penalty: an iterate counts as feasible on the training flights when its P is at
-        most this or the start's (`picks`).
-      patience: once some search has found a faster feasible iterate (what `picks` could
-        offer), stop when none has found a faster one for this many Adam steps (0: run every
+        most this or the start's (`closed_loop.picks`).
+      patience: once some search has found a faster feasible iterate (what `closed_loop.picks`
+        could offer), stop when none has found a faster one for this many Adam steps (0: run every
         step). The penalty weight only grows, so a search whose iterates have been slower or
         infeasible that long seldom comes back below its best; before anything is on offer every
         step runs.
