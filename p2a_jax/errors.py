@@ -32,3 +32,8 @@ class PlanningFailed(P2AError):
 
 class InputError(P2AError):
     """Any other bad user input (a file that cannot be read, a malformed CSV or gains file)."""
+
+
+def missing_file(path) -> InputError:
+    """The error for an input file that does not exist (one message wherever it is found)."""
+    return InputError(f"{path}: no such file; check the path")

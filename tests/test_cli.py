@@ -13,6 +13,9 @@ import numpy as np
 import pytest
 
 from p2a_jax.cli import build_parser, common, light, main
+from p2a_jax.cli.parser import check_inputs
+from p2a_jax.errors import InputError
+from p2a_jax.flight.config import GAIN_PRESET_NAMES
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
 from p2a_jax.world import builtin
@@ -277,6 +280,9 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
         ["fly", "no-such-map"],
         ["sweep", "seeds", "no-such-map"],
         ["plan", "map1", "--start", "1", "1", "1"],
+        ["track", "no-such.csv"],
+        ["fly", "--gains", "no-such.json"],
+        ["tune", "--init", "no-such.json"],
     ],
 )
 def test_the_light_answers_import_no_numeric_code(argv):
@@ -311,6 +317,20 @@ def test_a_malformed_map_is_refused_before_jax_with_the_readers_message(tmp_path
     err = capsys.readouterr().err.strip()
     assert err == f"p2a fly: error: {reader.value}" and ":2:" in err
     assert not out.exists()
+
+
+def test_a_missing_input_file_is_refused_before_jax_as_its_reader_refuses_it(tmp_path, capsys):
+    """A gains or reference file that does not exist: the reader's own one-line error, exit 2;
+    the built-in names (the gain presets, course-helix) are not files and pass."""
+    missing = str(tmp_path / "none.json")
+    with pytest.raises(InputError) as reader:
+        io.read_json(missing)
+    assert main(["fly", "--gains", missing, "--out", str(tmp_path / "run"), "-q"]) == 2
+    assert capsys.readouterr().err.strip() == f"p2a fly: error: {reader.value}"
+    assert not (tmp_path / "run").exists()
+    assert set(io.GAIN_PRESETS) == set(GAIN_PRESET_NAMES)
+    for argv in (["track", "course-helix", "--gains", "report"], ["fly", "--gains", "tuned"]):
+        check_inputs(build_parser().parse_args(argv))  # raises nothing
 
 
 def test_every_parser_default_is_its_settings_default():

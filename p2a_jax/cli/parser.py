@@ -10,7 +10,8 @@ import importlib
 import math
 from pathlib import Path
 
-from p2a_jax.errors import InputError
+from p2a_jax.errors import InputError, missing_file
+from p2a_jax.flight.config import GAIN_PRESET_NAMES
 from p2a_jax.mission.config import MissionConfig
 from p2a_jax.world import builtin
 from p2a_jax.world.maptext import parse_map_data, read_map_text
@@ -253,16 +254,28 @@ def check_problem_options(args) -> None:
         raise InputError("give both --start and --goal, or neither (to fly the map's problem)")
 
 
+#: An input option's values that name something built in, not a file (`check_inputs`); the
+#: other inputs (tune's --references, family names or CSV files) are checked by their command.
+BUILT_IN_NAMES = {"gains": GAIN_PRESET_NAMES, "init": GAIN_PRESET_NAMES, "ref": (COURSE_HELIX,)}
+
+
 def check_inputs(args) -> None:
     """What can be checked of a command's inputs without the numeric code, so that a mistake is
     answered before JAX loads: its map is read and parsed as every command reads it
-    (world.maptext: MapError with the file and line), and --start and --goal come together.
+    (world.maptext: MapError with the file and line), a gains or reference file named exists,
+    and --start and --goal come together.
 
     Raises:
       MapError, InputError: the one-line error the command itself would give.
     """
-    if "map" in getattr(args, "inputs", ()):
+    inputs = getattr(args, "inputs", ())
+    if "map" in inputs:
         path = resolve_map(args.map)
         parse_map_data(read_map_text(path), str(path))
+    for name in inputs:
+        value = getattr(args, name, None)
+        if name in BUILT_IN_NAMES and value is not None and value not in BUILT_IN_NAMES[name]:
+            if not Path(value).exists():
+                raise missing_file(value)
     if hasattr(args, "start") and hasattr(args, "goal"):
         check_problem_options(args)

@@ -1,7 +1,8 @@
 """The flight stage's settings and names that need no JAX, so the command line can read its
 defaults before JAX loads: the disturbance model's ranges (FlightConfig), the robust re-flights
-(RobustConfig), the tunable gains' names, the scheduling variables and the estimates' time
-constant. Their modules (disturbance, robust, gains, inner_loop) use them from here."""
+(RobustConfig), the tunable gains' names, the gain presets' names, the scheduling variables and
+the estimates' time constant. Their modules (disturbance, robust, gains, inner_loop) use them
+from here."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from p2a_jax.errors import InputError
 GAIN_NAMES = ("pos_kp", "pos_ki", "pos_kd", "vel_kp", "vel_ki", "vel_kd")
 #: What a GainSchedule may be indexed by (see GainSchedule.variable).
 SCHEDULE_VARIABLES = ("error", "tracking", "speed", "tilt")
+#: The gain presets a command line may name instead of a gains file (output.io.GAIN_PRESETS).
+GAIN_PRESET_NAMES = ("report", "tuned")
 #: s, the time constant of both estimates in `InnerLoopParams.default()`: long against a step's
 #: noise, short against a manoeuvre's 1-2 s.
 ESTIMATE_TAU = 0.5

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from p2a_jax.errors import InputError
+from p2a_jax.errors import InputError, missing_file
 from p2a_jax.flight.control import Gains, gains_from_dict
 from p2a_jax.flight.rollout import Reference, reference_from_course
 from p2a_jax.world import builtin
@@ -90,7 +90,7 @@ def read_json(path: str | Path):
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise InputError(f"{path}: no such file; check the path") from None
+        raise missing_file(path) from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read ({e})") from None
     except json.JSONDecodeError as e:
@@ -414,7 +414,7 @@ def read_course_csv(path: str | Path, dt: float = COURSE_CSV_DT) -> CourseRefere
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise InputError(f"{path}: no such file; check the path") from None
+        raise missing_file(path) from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read as text ({e})") from None
     rows, linenos = [], []
