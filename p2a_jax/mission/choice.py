@@ -18,12 +18,10 @@ import numpy as np
 from p2a_jax.errors import PlanningFailed
 from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
-from p2a_jax.mission.flights import first_twins
+from p2a_jax.mission.flights import first_twins, start_offset
 from p2a_jax.mission.stages import Choice, FlightSetup, Flown, WallTimes
 from p2a_jax.runtime import host, trace_cache
 from p2a_jax.runtime.walltime import compile_cached
-from p2a_jax.world import geometry
-from p2a_jax.world.model import inflate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,13 +93,8 @@ def robust_choice(
     )
     fly = robust.make_trials_evaluator(rollout_config)  # cached per configuration
     world = setup.flown_in
-    # A start offset never puts the robot into a block or through the boundary: near one, the
-    # offsets shrink to 90% of the start's clearance.
     start = host.device_array(setup.start)
-    room = 0.9 * float(
-        np.asarray(geometry.clearance(host.device_array([setup.start]), inflate(world)))[0]
-    )
-    offset = min(rc.disturbance.offset, max(room, 0.0))
+    offset = start_offset(setup, rc.disturbance.offset)
     rc = dataclasses.replace(rc, disturbance=dataclasses.replace(rc.disturbance, offset=offset))
     draws = robust.draw_trials(
         jax.random.fold_in(jax.random.key(setup.seed), 17), rc, flown.steps, config.dt

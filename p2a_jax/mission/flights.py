@@ -25,8 +25,8 @@ from p2a_jax.mission.stages import CandidatePool, FlightSetup, Flown, Planned, P
 from p2a_jax.runtime import host, resources, trace_cache
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.trajectory import spline
-from p2a_jax.world import broadphase
-from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, pad_blocks, pow2_bucket
+from p2a_jax.world import broadphase, geometry
+from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate, pad_blocks, pow2_bucket
 
 
 def flight_setup(problem: Problem, planned: Planned) -> FlightSetup:
@@ -158,6 +158,15 @@ def first_twins(order, trials, cands) -> dict[int, int]:
         )  # -0.0 as 0.0
         twin[i] = first.setdefault(key, i)
     return twin
+
+
+def start_offset(setup: FlightSetup, offset: float) -> float:
+    """m, a randomised flight's start offset of at most `offset` that never puts the robot into a
+    block or through the boundary: near one, it shrinks to 90% of the start's clearance (the
+    re-flights' and the per-flight tuning's offsets alike)."""
+    start = host.device_array([setup.start])
+    room = 0.9 * float(np.asarray(geometry.clearance(start, inflate(setup.flown_in)))[0])
+    return min(offset, max(room, 0.0))
 
 
 def flight_world(world: World) -> World:

@@ -26,13 +26,11 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from p2a_jax.mission.flights import flight_world, references
+from p2a_jax.mission.flights import flight_world, references, start_offset
 from p2a_jax.mission.improve import adopted, fly_and_accept
 from p2a_jax.mission.stages import Choice, FlightSetup
-from p2a_jax.runtime import host
 from p2a_jax.tuning.per_flight import tune_on_reference
-from p2a_jax.world import geometry
-from p2a_jax.world.model import inflate, near_blocks
+from p2a_jax.world.model import near_blocks
 
 
 def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
@@ -122,12 +120,10 @@ def _tuning_flight(setup: FlightSetup, lead: float):
     period and the candidate's lead, its start offsets shrunk near a block as the re-flights'
     are (to 90% of the start's room)."""
     config = setup.config
-    start = host.device_array([setup.start])
-    room = 0.9 * float(np.asarray(geometry.clearance(start, inflate(setup.flown_in)))[0])
     disturbance = config.robust.disturbance
     return dataclasses.replace(
         disturbance,
         dt=config.dt,
         feedforward_lead=lead,
-        offset=min(disturbance.offset, max(room, 0.0)),
+        offset=start_offset(setup, disturbance.offset),
     )
