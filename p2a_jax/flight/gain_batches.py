@@ -59,7 +59,7 @@ def _stacked(sets):
     (a gradient with respect to the gains)."""
     if host.is_traced(sets):
         return jax.tree.map(lambda *xs: jnp.stack(xs), *sets)
-    return jax.tree.map(lambda *xs: jax.device_put(np.stack([np.asarray(x) for x in xs])), *sets)
+    return host.to_device(jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *sets))
 
 
 def _check_batch(gains) -> None:

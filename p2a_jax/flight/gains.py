@@ -30,7 +30,7 @@ def _vec3(x) -> jax.Array:
     if host.is_traced(x):
         return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
     # On the host in numpy (runtime/host.py: eager jax.numpy compiles a program per call).
-    return jax.device_put(np.broadcast_to(np.asarray(x, np.float32), (3,)).copy())
+    return host.device_array(np.broadcast_to(np.asarray(x, np.float32), (3,)).copy())
 
 
 @jax.tree_util.register_dataclass
@@ -82,7 +82,7 @@ class Gains:
         rows = [getattr(self, n) for n in GAIN_NAMES]
         if host.is_traced(rows):
             return jnp.stack(rows, axis=-2)
-        return jax.device_put(np.stack([np.asarray(r) for r in rows], axis=-2))
+        return host.to_device(np.stack([np.asarray(r) for r in rows], axis=-2))
 
     @classmethod
     def unstack(cls, array) -> Gains:
@@ -93,7 +93,7 @@ class Gains:
         if array.shape[-2:] != (len(GAIN_NAMES), 3):
             raise ValueError(f"Gains.unstack: expected (..., 6, 3), got {array.shape}")
         rows = [array[..., i, :] for i in range(len(GAIN_NAMES))]
-        return cls(*(rows if traced else (jax.device_put(r.copy()) for r in rows)))
+        return cls(*(rows if traced else host.to_device([r.copy() for r in rows])))
 
     def to_dict(self) -> dict[str, list[float]]:
         """{name: [x, y, z]} of plain floats (host side; not under jit)."""
@@ -194,7 +194,7 @@ class GainSchedule:
         rows = jax.tree_util.tree_map(lambda g: np.asarray(g)[None], gains)
         return cls(
             rows=host.to_device(rows),
-            knots=jax.device_put(np.zeros(1, np.float32)),
+            knots=host.device_array(np.zeros(1)),
             variable=variable,
         )
 
@@ -220,7 +220,7 @@ class GainSchedule:
         if host.is_traced(gains_rows):
             rows = jax.tree_util.tree_map(lambda *g: jnp.stack(g), *gains_rows)
         else:
-            rows = jax.tree_util.tree_map(lambda *g: jax.device_put(np.stack(g)), *gains_rows)
+            rows = host.to_device(jax.tree_util.tree_map(lambda *g: np.stack(g), *gains_rows))
         return cls(rows=rows, knots=host.device_array(knots), variable=variable)
 
     def weights(self, value) -> jax.Array:

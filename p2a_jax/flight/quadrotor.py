@@ -121,7 +121,7 @@ class QuadParams:
             thrust_scale=f32(thrust_scale),
             motor_tau=f32(motor_tau),
         )
-        return params if traced else host.to_device(params)
+        return host.to_device(params)  # numpy leaves onto the device; traced ones as they are
 
     def hover_command(self) -> jax.Array:
         """() the motor command (same on all rotors) whose thrust balances gravity."""
@@ -161,7 +161,7 @@ def rest_state(pos, motor=0.5) -> QuadState:
         omega=xp.zeros_like(pos),
         motor=xp.broadcast_to(f32(motor), (4,)),
     )
-    return state if traced else host.to_device(state)
+    return host.to_device(state)
 
 
 # ----------------------------------------------------------------------------- quaternions

@@ -101,7 +101,9 @@ def without_offsets(trials: Trials) -> Trials:
     offset = trials.offset
     if host.is_traced(offset):
         return dataclasses.replace(trials, offset=jnp.zeros_like(offset))
-    return dataclasses.replace(trials, offset=jax.device_put(np.zeros(offset.shape, offset.dtype)))
+    return dataclasses.replace(
+        trials, offset=host.device_array(np.zeros(offset.shape), offset.dtype)
+    )
 
 
 def safe_fraction(metrics: ro.FlightMetrics, until=None, settled=None) -> np.ndarray:

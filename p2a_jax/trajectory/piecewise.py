@@ -129,10 +129,8 @@ def trim(traj: Trajectory, num_segments: int) -> Trajectory:
     """The first `num_segments` segments of `traj`: a padded trajectory back to its real
     segments, the inverse of pad_trajectory. On the host the leaves are sliced in numpy
     (runtime/host.py: no compiled program)."""
-    n = num_segments
-    if host.is_traced(traj):
-        return jax.tree.map(lambda x: x[:n], traj)
-    return jax.tree.map(lambda x: jax.device_put(np.asarray(x)[:n]), traj)
+    xp = host.xp(traj)
+    return host.to_device(jax.tree.map(lambda x: xp.asarray(x)[:num_segments], traj))
 
 
 def falling_factorial(j: int, k: int) -> float:

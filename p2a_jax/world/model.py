@@ -173,8 +173,7 @@ def pad_blocks(world: World, num: int) -> World:
     box = xp.broadcast_to(xp.concatenate([far, far + xp.float32(1.0)]), (extra, 6))
     blocks = xp.concatenate([xp.asarray(world.blocks), box.astype(world.blocks.dtype)])
     colors = xp.concatenate([xp.asarray(world.colors), xp.zeros((extra, 3), world.colors.dtype)])
-    if xp is np:
-        blocks, colors = jax.device_put(blocks), jax.device_put(colors)
+    blocks, colors = host.to_device((blocks, colors))  # numpy results onto the device
     return World(boundary=world.boundary, blocks=blocks, colors=colors, grid=world.grid)
 
 
