@@ -28,7 +28,7 @@ outside) so one compilation serves every problem; JAX therefore checks more bloc
 from __future__ import annotations
 
 from p2a_jax.cli import add_output_options, guarded, run_record
-from p2a_jax.cli.common import STEERING, add_steering_option
+from p2a_jax.cli.parser import STEERING, add_steering_option
 from p2a_jax.output import io
 from p2a_jax.runtime.devices import use_all_cores
 

@@ -21,9 +21,9 @@ from p2a_jax.runtime import lazy
 #: The command line's helpers -> the modules that define them (imported on first use).
 _EXPORTS = {
     "build_parser": "p2a_jax.cli.commands",
-    "add_output_options": "p2a_jax.cli.common",
+    "add_output_options": "p2a_jax.cli.parser",
     "enable_compilation_cache": "p2a_jax.cli.common",
-    "guarded": "p2a_jax.cli.common",
+    "guarded": "p2a_jax.cli.guard",
     "run_record": "p2a_jax.cli.common",
 }
 

@@ -9,7 +9,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only, never a window: before any command module imports pyplot
 
 from p2a_jax.cli import common
-from p2a_jax.cli.common import enable_compilation_cache, guarded, input_paths
+from p2a_jax.cli.common import enable_compilation_cache, input_paths
+from p2a_jax.cli.guard import guarded
 from p2a_jax.output.io import check_output_dir
 from p2a_jax.runtime import cache_size, executables
 from p2a_jax.runtime.devices import use_all_cores

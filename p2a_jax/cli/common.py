@@ -1,6 +1,7 @@
-"""What every command shares: the one-line usage errors, option types that refuse bad numbers
-before any work, the output options and their rules, the compilation cache, and `guarded`, which
-runs a command (or an experiment) under the rules for user errors and signals."""
+"""What every command's job shares once the numeric code is loaded: the compilation cache, the
+run record (settings and versions), the run folder and its inputs, the start and goal of a map's
+problem, progress lines and bars. The parsers' shared pieces are cli/parser.py's, the rules for
+user errors and signals cli/guard.py's."""
 
 from __future__ import annotations
 
@@ -16,31 +17,7 @@ import jaxlib
 import numpy as np
 
 import p2a_jax
-from p2a_jax.cli.guard import Terminated, guarded  # noqa: F401 (re-exported)
-from p2a_jax.cli.parser import (  # noqa: F401 (re-exported)
-    COURSE_HELIX,
-    EXIT_USAGE,
-    FIGURE_FORMATS,
-    MAX_DT,
-    MAX_SEED,
-    STEERING,
-    HelpFormatter,
-    Parser,
-    add_figure_options,
-    add_output_options,
-    add_problem_options,
-    add_quiet_option,
-    add_steering_option,
-    add_time_budget_option,
-    check_problem_options,
-    finite_float,
-    float_in,
-    int_at_least,
-    non_negative,
-    positive,
-    resolve_map,
-    seed_type,
-)
+from p2a_jax.cli.parser import COURSE_HELIX, check_problem_options
 from p2a_jax.errors import InputError
 from p2a_jax.output import io
 from p2a_jax.runtime import executables, trace_cache

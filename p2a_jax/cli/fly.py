@@ -12,12 +12,12 @@ from p2a_jax.cli.common import (
     StepProgress,
     figure,
     fmt_point,
-    resolve_map,
     run_folder,
     say,
     start_and_goal,
     versions,
 )
+from p2a_jax.cli.parser import resolve_map
 from p2a_jax.output import blender, io, plotting
 from p2a_jax.trajectory import spline
 from p2a_jax.world.mapfile import load_map

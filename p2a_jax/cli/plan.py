@@ -6,15 +6,14 @@ import jax
 import numpy as np
 
 from p2a_jax.cli.common import (
-    STEERING,
     StepProgress,
     figure,
-    resolve_map,
     run_folder,
     run_record,
     say,
     start_and_goal,
 )
+from p2a_jax.cli.parser import STEERING, resolve_map
 from p2a_jax.output import io, plotting
 from p2a_jax.planning.rrt_star import RRTStarConfig
 from p2a_jax.planning.solver import PlanBudget, solve

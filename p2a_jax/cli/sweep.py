@@ -24,15 +24,13 @@ import numpy as np
 
 from p2a_jax.cli.commands.sweep import PARSERS
 from p2a_jax.cli.common import (
-    MAX_SEED,
-    STEERING,
-    resolve_map,
     resolve_reference,
     run_folder,
     run_record,
     say,
     start_and_goal,
 )
+from p2a_jax.cli.parser import MAX_SEED, STEERING, resolve_map
 from p2a_jax.errors import InputError
 from p2a_jax.flight import rollout as ro
 from p2a_jax.output import io
