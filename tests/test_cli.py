@@ -14,14 +14,13 @@ import pytest
 
 from p2a_jax.cli import build_parser, common, light, main
 from p2a_jax.cli.parser import check_inputs
-from p2a_jax.errors import InputError
+from p2a_jax.errors import InputError, MapError
 from p2a_jax.flight.config import GAIN_PRESET_NAMES
 from p2a_jax.mission.pipeline import MissionConfig
 from p2a_jax.output import io
 from p2a_jax.world import builtin
 from p2a_jax.world.forest import make_forest
 from p2a_jax.world.mapfile import load_map
-from p2a_jax.world.maptext import MapError
 
 
 def run(capsys, *argv):
@@ -287,9 +286,9 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
 )
 def test_the_light_answers_import_no_numeric_code(argv):
     """--version, --help, every command's --help, `maps`, `check-map` (a map or an error), a
-    missing command, every usage error, a missing map and half a problem are answered before
-    JAX, numpy's heavy users or matplotlib load (a fresh interpreter; what it imported is the
-    check)."""
+    missing command, every usage error, a missing map, a missing gains or reference file and
+    half a problem are answered before JAX, numpy's heavy users or matplotlib load (a fresh
+    interpreter; what it imported is the check)."""
     code = (
         "import sys\n"
         "from p2a_jax.cli import main\n"
