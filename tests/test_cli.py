@@ -282,6 +282,10 @@ def test_step_progress_draws_a_bar_unless_quiet(monkeypatch, capsys):
         ["track", "no-such.csv"],
         ["fly", "--gains", "no-such.json"],
         ["tune", "--init", "no-such.json"],
+        ["tune", "--references", "no-such-family"],
+        ["tune", "--references", "helix", "--validation", "no-such.csv"],
+        ["tune", "--references", "envelope", "line"],
+        ["tune", "--schedule", "speed", "0", "x"],
     ],
 )
 def test_the_light_answers_import_no_numeric_code(argv):
@@ -330,6 +334,46 @@ def test_a_missing_input_file_is_refused_before_jax_as_its_reader_refuses_it(tmp
     assert set(io.GAIN_PRESETS) == set(GAIN_PRESET_NAMES)
     for argv in (["track", "course-helix", "--gains", "report"], ["fly", "--gains", "tuned"]):
         check_inputs(build_parser().parse_args(argv))  # raises nothing
+
+
+def test_tune_reference_and_schedule_mistakes_are_refused_before_jax_in_the_jobs_words(tmp_path):
+    """`p2a tune`'s --references, --validation and --schedule are checked before JAX with the
+    messages of the code that reads them (build_references, the CSV reader, ScheduleConfig);
+    what the job accepts passes."""
+    from p2a_jax import tuning
+    from p2a_jax.tuning.config import unknown_reference
+
+    def refused(*argv) -> str:
+        with pytest.raises(InputError) as caught:
+            check_inputs(build_parser().parse_args(["tune", *argv]))
+        return str(caught.value)
+
+    with pytest.raises(InputError) as family:
+        tuning.build_references(["no-such-family"])
+    assert refused("--references", "line", "no-such-family") == str(family.value)
+    assert refused("--references", "line", "--validation", "envelope") == str(
+        unknown_reference("envelope")
+    )
+    missing = str(tmp_path / "none.csv")
+    with pytest.raises(InputError) as reader:
+        io.read_course_csv(missing)
+    assert refused("--references", "helix", "--validation", missing) == str(reader.value)
+    assert "stands alone" in refused("--references", "envelope", "line")
+    assert "--validation goes with named --references" in refused("--validation", "line")
+    with pytest.raises(InputError) as order:
+        tuning.ScheduleConfig(variable="tilt", knots=(1.0, 0.0))
+    assert refused("--schedule", "tilt", "1", "0") == str(order.value)
+    assert refused("--schedule", "tilt", "0", "x") == "--schedule knots 0 x must be numbers"
+    assert "schedule variable 'wobble'" in refused("--schedule", "wobble", "0", "1")
+    course = tmp_path / "course.csv"
+    course.write_text("x\n")  # only its existence is checked before JAX
+    for argv in (
+        [],
+        ["--references", "helix", "line", "--validation", "spline", str(course)],
+        ["--schedule", "none"],
+        ["--schedule", "speed", "0", "2.5", "--no-soft-cap"],
+    ):
+        check_inputs(build_parser().parse_args(["tune", *argv]))  # raises nothing
 
 
 def test_every_parser_default_is_its_settings_default():

@@ -111,7 +111,9 @@ def versions() -> dict:
 
 
 #: Parsed options that do not change a result (where it goes, how much is printed, plumbing).
-_NOT_CONFIG = frozenset({"out", "overwrite", "quiet", "no_progress", "func", "writes", "inputs"})
+_NOT_CONFIG = frozenset(
+    {"out", "overwrite", "quiet", "no_progress", "func", "writes", "inputs", "checks"}
+)
 
 
 def run_record(args, **settings) -> dict:

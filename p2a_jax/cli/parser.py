@@ -263,7 +263,8 @@ def check_inputs(args) -> None:
     """What can be checked of a command's inputs without the numeric code, so that a mistake is
     answered before JAX loads: its map is read and parsed as every command reads it
     (world.maptext: MapError with the file and line), a gains or reference file named exists,
-    and --start and --goal come together.
+    --start and --goal come together, and the command's own `checks` (set_defaults: functions of
+    the parsed arguments that need no JAX) pass.
 
     Raises:
       MapError, InputError: the one-line error the command itself would give.
@@ -279,3 +280,5 @@ def check_inputs(args) -> None:
                 raise missing_file(value)
     if hasattr(args, "start") and hasattr(args, "goal"):
         check_problem_options(args)
+    for check in getattr(args, "checks", ()):
+        check(args)

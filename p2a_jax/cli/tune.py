@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 from p2a_jax import tuning
-from p2a_jax.cli.commands.tune import ENVELOPE
+from p2a_jax.cli.commands.tune import ENVELOPE, check_references, schedule_of
 from p2a_jax.cli.common import (
     figure,
     progress_bar,
@@ -18,7 +18,6 @@ from p2a_jax.cli.common import (
     say,
     versions,
 )
-from p2a_jax.errors import InputError
 from p2a_jax.flight import control
 from p2a_jax.flight import rollout as ro
 from p2a_jax.output import io, plotting
@@ -44,13 +43,6 @@ def course_helix():
     return ro.reference_from_course(course), course.duration
 
 
-def _knots(texts) -> list[float]:
-    try:
-        return [float(t) for t in texts]
-    except ValueError:
-        raise InputError(f"--schedule knots {' '.join(texts)} must be numbers") from None
-
-
 def gain_lines(gains) -> list[str]:
     """The gains as printable lines: one "name  x y z" line per gain, under a "row r at knot k"
     heading per row for a schedule."""
@@ -72,7 +64,6 @@ def gain_lines(gains) -> list[str]:
 
 def run(args) -> int:
     start = time.perf_counter()
-    variable, *knots = args.schedule
     config = tuning.TuneConfig(
         flight=tuning.FlightConfig(feedforward_lead=args.lead),
         objective=tuning.ObjectiveConfig(
@@ -88,19 +79,12 @@ def run(args) -> int:
             margin=args.refine_margin,
             recovery_radius=args.recovery_radius,
         ),
-        schedule=tuning.ScheduleConfig(
-            variable=None if variable == "none" else variable,
-            knots=tuple(_knots(knots)) if variable != "none" else (),
-            soft_cap=not args.no_soft_cap,
-        ),
+        schedule=schedule_of(args),
     )
     init = io.resolve_gains(args.init)
+    check_references(args)
     if args.references == [ENVELOPE]:
-        if args.validation is not None:
-            raise InputError("--validation goes with named --references, not the envelope")
         train, held = envelope.envelope_sets(args.seed, args.horizon, ("train", "validation"))
-    elif ENVELOPE in args.references:
-        raise InputError(f"--references {ENVELOPE} stands alone (it is a whole reference set)")
     else:
         validation = None if args.validation is None else reference_items(args.validation)
         train, held = tuning.reference_sets(

@@ -28,6 +28,13 @@ LADDER = ("hover", "line", "climb", "accel", "helix")
 FAMILIES = LADDER + ("spline", "map")
 
 
+def unknown_reference(name: str) -> InputError:
+    """The error for a reference name that is neither a family (FAMILIES) nor a course CSV file."""
+    return InputError(
+        f"tuning: unknown reference {name!r}; use {', '.join(FAMILIES)} or a course CSV file"
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class ObjectiveConfig:
     """How a batch of flights is scored (`flight.make_gains_loss`).

@@ -26,7 +26,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight.rollout import Reference, make_reference
 from p2a_jax.runtime import host
 from p2a_jax.trajectory import spline
-from p2a_jax.tuning.config import FAMILIES
+from p2a_jax.tuning.config import FAMILIES, unknown_reference
 from p2a_jax.world import builtin, geometry
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import World, inflate, make_world, pad_blocks
@@ -418,10 +418,7 @@ def build_references(
                 for n, (ref, dur) in _family(item, v, key, course_helix)
             ]
         else:
-            raise InputError(
-                f"tuning: unknown reference {item!r}; use {', '.join(FAMILIES)} or a course CSV "
-                "file"
-            )
+            raise unknown_reference(item)
     return out
 
 

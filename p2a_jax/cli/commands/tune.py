@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from p2a_jax.cli.parser import (
     COMMANDS,
     add_figure_options,
@@ -13,6 +15,7 @@ from p2a_jax.cli.parser import (
     positive,
     seed_type,
 )
+from p2a_jax.errors import InputError, missing_file
 from p2a_jax.flight.config import SCHEDULE_VARIABLES, FlightConfig
 from p2a_jax.tuning import config as tuning_config
 
@@ -36,8 +39,54 @@ def add(sub) -> None:
         help="no progress bar (the stage lines stay; --quiet drops both)",
     )
     p.set_defaults(
-        func=job("p2a_jax.cli.tune"), writes="folder", inputs=("init", "references", "validation")
+        func=job("p2a_jax.cli.tune"),
+        writes="folder",
+        inputs=("init", "references", "validation"),
+        checks=(check_references, schedule_of),
     )
+
+
+def schedule_of(args) -> tuning_config.ScheduleConfig:
+    """--schedule and --no-soft-cap as a ScheduleConfig (no JAX: the command line checks them
+    before the numeric code loads).
+
+    Raises:
+      InputError: knots that are not numbers, an unknown variable, knots out of order.
+    """
+    variable, *texts = args.schedule
+    if variable == "none":
+        return tuning_config.ScheduleConfig(variable=None, knots=(), soft_cap=not args.no_soft_cap)
+    try:
+        knots = tuple(float(t) for t in texts)
+    except ValueError:
+        raise InputError(f"--schedule knots {' '.join(texts)} must be numbers") from None
+    return tuning_config.ScheduleConfig(
+        variable=variable, knots=knots, soft_cap=not args.no_soft_cap
+    )
+
+
+def check_references(args) -> None:
+    """--references and --validation as the job reads them, checked without JAX (the command line
+    calls it before the numeric code loads, the job again): `envelope` stands alone and takes no
+    --validation; every other name is a built-in family (tuning_config.FAMILIES) or a course CSV
+    file that exists.
+
+    Raises:
+      InputError: the first name or combination the job would refuse, in its words.
+    """
+    if ENVELOPE in args.references:
+        if len(args.references) > 1:
+            raise InputError(f"--references {ENVELOPE} stands alone (it is a whole reference set)")
+        if args.validation is not None:
+            raise InputError("--validation goes with named --references, not the envelope")
+        return
+    for name in [*args.references, *(args.validation or [])]:
+        if name in tuning_config.FAMILIES:
+            continue
+        if Path(name).suffix.lower() != ".csv":
+            raise tuning_config.unknown_reference(name)
+        if not Path(name).exists():
+            raise missing_file(name)
 
 
 def _add_reference_options(p) -> None:
