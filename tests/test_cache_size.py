@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from p2a_jax.errors import InputError
 from p2a_jax.runtime import cache_size
 
 
@@ -55,6 +56,24 @@ def test_only_a_run_that_added_files_prunes(tmp_path, monkeypatch):
 
     jax.monitoring.record_event("/jax/compilation_cache/cache_misses")  # a compile wrote one
     assert cache_size.prune_if_grown(tmp_path) == 1
+
+
+def test_the_budget_variable_sets_the_budget_and_a_bad_one_is_refused(tmp_path, monkeypatch):
+    monkeypatch.delenv(cache_size.BUDGET_VARIABLE, raising=False)
+    assert cache_size.budget() == cache_size.BUDGET
+    monkeypatch.setenv(cache_size.BUDGET_VARIABLE, "0.5")
+    assert cache_size.budget() == 512 * 1024**2
+    for bad in ("lots", "0", "-1", "inf", "nan"):
+        monkeypatch.setenv(cache_size.BUDGET_VARIABLE, bad)
+        with pytest.raises(InputError, match=cache_size.BUDGET_VARIABLE):
+            cache_size.budget()
+    # A run that added files prunes to the variable's budget (1 KB here), a bad one to BUDGET.
+    _file(tmp_path, "big", 3000, age_s=1e6)
+    monkeypatch.setattr(cache_size, "_grown", True)
+    monkeypatch.setenv(cache_size.BUDGET_VARIABLE, "lots")
+    assert cache_size.prune_if_grown(tmp_path) == 0
+    monkeypatch.setenv(cache_size.BUDGET_VARIABLE, str(1000 / 1024**3))
+    assert cache_size.prune_if_grown(tmp_path) == 1 and not (tmp_path / "big").exists()
 
 
 def test_a_missing_folder_or_file_is_no_error(tmp_path):

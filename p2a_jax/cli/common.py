@@ -20,7 +20,7 @@ import p2a_jax
 from p2a_jax.cli.parser import COURSE_HELIX, check_problem_options
 from p2a_jax.errors import InputError
 from p2a_jax.output import io
-from p2a_jax.runtime import executables, trace_cache
+from p2a_jax.runtime import cache_size, executables, trace_cache
 from p2a_jax.world import builtin
 
 #: Column names of flight.csv (`p2a track`, `p2a fly`).
@@ -47,7 +47,8 @@ FLIGHT_CSV_HEADER = (
 
 def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
-    of the same command does not compile again. P2A_CACHE_DIR overrides the folder.
+    of the same command does not compile again. P2A_CACHE_DIR overrides the folder, and
+    P2A_CACHE_BUDGET_GB the size it is kept within (runtime/cache_size.py).
 
     prefetch: a command's name, to start loading the executables its last run used in the
     background (runtime/executables.py); only for a process that ends with os._exit or calls
@@ -72,6 +73,13 @@ def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
             file=sys.stderr,
         )
         return None
+    try:
+        cache_size.budget()
+    except InputError as e:  # the run goes on: the cache is pruned within the default budget
+        print(
+            f"p2a: warning: {e}; keeping the cache within {cache_size.BUDGET / 1024**3:g} GB",
+            file=sys.stderr,
+        )
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Every executable is kept, the small ones too: a run compiles a few hundred of them, and
     # compiling them again costs seconds in every fresh process.

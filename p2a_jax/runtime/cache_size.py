@@ -6,7 +6,8 @@ every new program shape and every new version of the package, and nothing else r
 the end of a run, `prune` deletes the least recently used files once the folder has outgrown
 its budget, until it is back under a fraction of it.
 
-Only a run that added files prunes (`prune_if_grown`): the folder grows in no other.
+Only a run that added files prunes (`prune_if_grown`): the folder grows in no other. The budget
+is BUDGET, or P2A_CACHE_BUDGET_GB gigabytes where that is set (`budget`).
 "Recently used" is a file's modification time: JAX's entries carry the time they were written,
 and the kept traces and executables are touched again whenever a run loads them
 (`touch`). A deleted file costs the next run that needs it a compile, nothing more.
@@ -19,9 +20,13 @@ from pathlib import Path
 
 import jax
 
+from p2a_jax.errors import InputError
+
 #: bytes: a folder above this is pruned (a warm forest run's cache of one version is about
 #: 0.3-0.5 GB).
 BUDGET = 2 * 1024**3
+#: The environment variable that sets the budget instead, in GB (2^30 bytes).
+BUDGET_VARIABLE = "P2A_CACHE_BUDGET_GB"
 #: Pruning stops once the folder is at most this fraction of the budget.
 KEEP = 0.5
 #: What is never deleted: the recent lists of executables.py, small and rewritten every run.
@@ -46,10 +51,35 @@ def _note_miss(event: str, **_) -> None:
 jax.monitoring.register_event_listener(_note_miss)
 
 
+def budget() -> int:
+    """bytes: P2A_CACHE_BUDGET_GB gigabytes where it is set (and not empty), else BUDGET.
+
+    Raises:
+      InputError: a value that is not a positive, finite number.
+    """
+    text = os.environ.get(BUDGET_VARIABLE, "").strip()
+    if not text:
+        return BUDGET
+    try:
+        gigabytes = float(text)
+    except ValueError:
+        gigabytes = float("nan")
+    if not 0 < gigabytes < float("inf"):
+        raise InputError(f"{BUDGET_VARIABLE}={text!r} must be a positive number of gigabytes")
+    return int(gigabytes * 1024**3)
+
+
 def prune_if_grown(folder: Path) -> int:
-    """`prune(folder)` when this process added files to the cache (a warm run adds none, and
-    walking a folder of some ten thousand files takes about 0.1 s); else 0."""
-    return prune(folder, BUDGET) if _grown else 0
+    """`prune(folder, budget())` when this process added files to the cache (a warm run adds
+    none, and walking a folder of some ten thousand files takes about 0.1 s); else 0. A budget
+    variable that cannot be read counts as unset (the CLI warned of it when it started)."""
+    if not _grown:
+        return 0
+    try:
+        limit = budget()
+    except InputError:
+        limit = BUDGET
+    return prune(folder, limit)
 
 
 def touch(path: Path) -> None:
