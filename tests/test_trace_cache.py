@@ -141,12 +141,3 @@ def test_fingerprint_sees_the_values_a_closure_holds():
     other = {"gains": jnp.asarray([1.0, 1.0, 1.5]), "name": "report"}
     assert trace_cache.fingerprint(a) != trace_cache.fingerprint(other)
     assert trace_cache.fingerprint(jax.random.key(0)) != trace_cache.fingerprint(jax.random.key(1))
-
-
-def test_split_is_jax_random_split_inside_and_outside_a_trace(folder):
-    key = jax.random.key(7)
-    for num in (2, 5):
-        want = jax.random.key_data(jax.random.split(key, num))
-        np.testing.assert_array_equal(jax.random.key_data(trace_cache.split(key, num)), want)
-        inside = jax.jit(lambda k, n=num: trace_cache.split(k, n))(key)
-        np.testing.assert_array_equal(jax.random.key_data(inside), want)

@@ -20,7 +20,7 @@ from p2a_jax.flight import robust
 from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import first_twins, start_offset
 from p2a_jax.mission.stages import Choice, FlightSetup, Flown, WallTimes
-from p2a_jax.runtime import host, trace_cache
+from p2a_jax.runtime import host, keys, trace_cache
 from p2a_jax.runtime.walltime import compile_cached
 
 
@@ -96,9 +96,7 @@ def robust_choice(
     start = host.device_array(setup.start)
     offset = start_offset(setup, rc.disturbance.offset)
     rc = dataclasses.replace(rc, disturbance=dataclasses.replace(rc.disturbance, offset=offset))
-    draws = robust.draw_trials(
-        jax.random.fold_in(jax.random.key(setup.seed), 17), rc, flown.steps, config.dt
-    )
+    draws = robust.draw_trials(keys.seeded(setup.seed, 17), rc, flown.steps, config.dt)
     n, chunk = len(flown.refs.pos), config.robust_candidates
     t0 = time.perf_counter()
 

@@ -325,7 +325,7 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     best, since, start_p = np.full(len(pairs), np.inf), 0, None
     history, gains, penalties = [], [], []
     for k in range(config.steps):
-        weight = jnp.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
+        weight = np.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
         params, state, d, g, p = step(
             params, state, weight, clearances, joint, gains_start, problem
         )
@@ -504,7 +504,7 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
                         joint=joint,
                     )
                 )
-    return sorted(kept, key=lambda r: float(np.sum(r.trajectory.durations)))
+    return sorted(kept, key=lambda r: float(r.trajectory.duration))
 
 
 def _iterate_gains(log_gains, start):

@@ -16,12 +16,11 @@ import dataclasses
 import time
 from collections.abc import Callable, Mapping
 
-import jax
-
 from p2a_jax.mission import closed_loop
 from p2a_jax.mission.choice import robust_choice
 from p2a_jax.mission.flights import fly_candidates
 from p2a_jax.mission.stages import CandidatePool, Choice, FlightSetup, quiet
+from p2a_jax.runtime import keys
 from p2a_jax.trajectory import spline
 
 
@@ -169,7 +168,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         start=setup.start,
         world=setup.world,
         margin=setup.margin,
-        key=jax.random.fold_in(jax.random.key(setup.seed), 23),
+        key=keys.seeded(setup.seed, 23),
         method=setup.kind,
         dt=config.dt,
         lead=base.lead,

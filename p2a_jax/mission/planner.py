@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from p2a_jax import planning
@@ -24,6 +23,7 @@ from p2a_jax.mission.stages import Planned, Problem
 from p2a_jax.planning import endpoints, rrt_star
 from p2a_jax.planning.enclosure import enclosure
 from p2a_jax.planning.shorten import ShortenConfig
+from p2a_jax.runtime import keys
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import World
 
@@ -130,7 +130,7 @@ def _solve(problem: Problem, ends, planner_margin: float, last: bool, progress):
     solution = planning.solve(
         problem.world,
         *((start, goal) if ends is None else ends),
-        jax.random.key(problem.seed),
+        keys.seeded(problem.seed),
         config.planners,
         rrt_star.RRTStarConfig(iterations=config.iterations),
         ShortenConfig(candidates=config.planners),

@@ -29,6 +29,7 @@ import numpy as np
 from p2a_jax.mission.flights import flight_world, references, start_offset
 from p2a_jax.mission.improve import adopted, fly_and_accept
 from p2a_jax.mission.stages import Choice, FlightSetup
+from p2a_jax.runtime import keys
 from p2a_jax.tuning.per_flight import tune_on_reference
 from p2a_jax.world.model import near_blocks
 
@@ -51,7 +52,7 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
     )
     result = tune_on_reference(
         reference,
-        jax.random.fold_in(jax.random.key(setup.seed), 29),
+        keys.seeded(setup.seed, 29),
         world=_near(setup.world, reference.pos, config.refine.reach),
         flight=_tuning_flight(setup, candidate.lead),
         config=config.tuning,

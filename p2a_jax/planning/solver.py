@@ -34,7 +34,7 @@ from p2a_jax.planning.endpoints import (
 from p2a_jax.planning.rrt_star import RRTStarConfig, make_planner, make_shortener
 from p2a_jax.planning.rrt_tree import Solved, Tree
 from p2a_jax.planning.shorten import ShortenConfig
-from p2a_jax.runtime import host, resources, trace_cache
+from p2a_jax.runtime import host, keys, resources
 from p2a_jax.runtime.devices import make_mesh
 from p2a_jax.runtime.walltime import compile_cached, run_timed
 from p2a_jax.world import broadphase, geometry
@@ -113,7 +113,7 @@ def scaled_iterations(
     map's real block count (cspace's may be padded), None: cspace's. Host side."""
     if not plan_budget.scale_to_map:
         return config.iterations
-    fraction = geometry.free_volume_fraction(cspace, jax.random.key(0), num_samples=_VOLUME_SAMPLES)
+    fraction = geometry.free_volume_fraction(cspace, keys.seeded(0), num_samples=_VOLUME_SAMPLES)
     free = float(fraction)
     bounds = np.asarray(cspace.boundary)  # one read, no slicing program
     size = np.maximum(bounds[3:] - bounds[:3], 0.0)
@@ -210,17 +210,17 @@ def _configuration_space(
 def _round_keys(key, round_: int, planners: int) -> jax.Array:
     """(planners,) keys of round `round_` (1-based): split(key) in the first round, split(fold_in(
     key, round_ - 1)) in later ones."""
-    round_key = key if round_ == 1 else jax.random.fold_in(key, round_ - 1)
-    return trace_cache.split(round_key, planners)
+    round_key = key if round_ == 1 else keys.fold_in(key, round_ - 1)
+    return keys.split(round_key, planners)
 
 
-def _run_planners(cspace: World, start, goal, keys, config: RRTStarConfig):
+def _run_planners(cspace: World, start, goal, planner_keys, config: RRTStarConfig):
     """One round's planners, compiled (or fetched from the cache) and run.
 
     Returns:
       (ManyResult, compile_s, run_s).
     """
-    mesh = _planner_mesh(keys.shape[0])
+    mesh = _planner_mesh(planner_keys.shape[0])
     planner = _shared_planner(config, mesh)
     # A program over several devices is not kept on disk (trace_cache keeps single-device
     # programs): the sharded planner is traced in each process.
@@ -229,11 +229,11 @@ def _run_planners(cspace: World, start, goal, keys, config: RRTStarConfig):
         cspace,
         start,
         goal,
-        keys,
+        planner_keys,
         label="planner",
         static=config if mesh is None else None,
     )
-    many, run_s = run_timed(compiled, cspace, start, goal, keys)
+    many, run_s = run_timed(compiled, cspace, start, goal, planner_keys)
     return many, compile_s, run_s
 
 
@@ -317,8 +317,8 @@ def _plan_rounds(
     compile_s = run_s = 0.0
     for round_ in range(1, 64):
         resources.check_planning(planners, config.num_slots - 1)
-        keys = _round_keys(key, round_, planners)
-        many, c, r = _run_planners(cspace, start, goal, keys, config)
+        planner_keys = _round_keys(key, round_, planners)
+        many, c, r = _run_planners(cspace, start, goal, planner_keys, config)
         compile_s, run_s = compile_s + c, run_s + r
         solved = np.asarray(many.results.solved)
         if solved.any():

@@ -254,12 +254,3 @@ def _load_or_export(fn, key, tree, leaves):
     executables.write_atomically(path, pickle.dumps((box["tree"], data, module)))
     cache_size.grew()
     return exported, box["tree"], module
-
-
-def _split(key, num: int = 2):
-    return jax.random.split(key, num)
-
-
-#: jax.random.split(key, num), one kept program per num: a split of a concrete key outside any
-#: trace would otherwise lower the threefry hash again in every process (tens of ms each).
-split = persistent_jit(_split, "split", static_argnames=("num",))

@@ -436,7 +436,7 @@ def _certified(
     return Timed(
         trajectory=trimmed,
         waypoints=np.asarray(refined.waypoints),
-        duration_s=float(np.sum(trimmed.durations)),
+        duration_s=float(trimmed.duration),
         report_duration_s=report_total,
         blend=lam,
     )

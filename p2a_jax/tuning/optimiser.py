@@ -27,7 +27,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import control, rollout
 from p2a_jax.flight.config import FlightConfig
 from p2a_jax.flight.disturbance import Conditions, draw_conditions
-from p2a_jax.runtime import resources, trace_cache
+from p2a_jax.runtime import keys, resources, trace_cache
 from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig
 from p2a_jax.tuning.flight import (
     evaluate_gains,
@@ -242,18 +242,30 @@ def _regressed(score: float, best: float, config: OptimiserConfig) -> bool:
     return score > config.rollback * best
 
 
+def _initial_state(method: Method, theta):
+    """method.init(theta); one kept program for a method that evaluates nothing to start (Adam's
+    zeroed moments: eagerly, a few programs compiled in every process)."""
+    if method.static is None or method.initial_evaluations:
+        return method.init(theta)
+    return trace_cache.jit(method.init, "optimiser_init", static=method.static)(theta)
+
+
+@trace_cache.kept
+def _row_means(x):
+    """(N, C) -> (N,): the mean of each row (the baseline's RMSE per validation reference)."""
+    return jnp.mean(jnp.asarray(x), 1)
+
+
 def validation_draws(key, flight: FlightConfig, config: OptimiserConfig, validation: ScenarioSet):
     """The (N, C) validation conditions `optimise(..., key, ...)` flies (OptimiseResult.val_draws),
     for scoring other gains on exactly those flights without optimising."""
-    return validation_conditions(
-        trace_cache.split(key)[0], flight, config.val_conditions, validation
-    )
+    return validation_conditions(keys.parts(key)[0], flight, config.val_conditions, validation)
 
 
 def training_key(key):
     """The key `optimise` draws its training flights from (Adam's per-step keys, L-BFGS's
     default conditions)."""
-    return trace_cache.split(key)[1]
+    return keys.parts(key)[1]
 
 
 def default_lbfgs_conditions(key, train: ScenarioSet, flight, objective, config):
@@ -312,14 +324,14 @@ def optimise(
         validation, val_conds, flight, objective, config, inner, init_gains, baseline
     )
     theta = project(params_from_gains(init_gains, config.zero_gain), upper)
-    state = method.init(theta)
-    keys = trace_cache.split(training_key(key), config.steps)
+    state = _initial_state(method, theta)
+    step_keys = keys.parts(training_key(key), config.steps)
     t0 = time.perf_counter()
-    step_c, score = _compile(method, val_score, theta, state, keys[0], validation, val_conds)
+    step_c, score = _compile(method, val_score, theta, state, step_keys[0], validation, val_conds)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     theta, best, trace = _search(
-        step_c, score, method, theta, state, keys, init_gains, config, on_step
+        step_c, score, method, theta, state, step_keys, init_gains, config, on_step
     )
     run_s = time.perf_counter() - t0
     per_validation = len(validation) * config.val_conditions
@@ -369,7 +381,7 @@ def _validation_score(
     base_rmse = None
     if config.select == "ratio":
         stats = evaluate_gains(baseline, validation, val_conds, flight, objective, inner)
-        base_rmse = jnp.mean(jnp.asarray(stats.pos_rmse), 1)
+        base_rmse = _row_means(stats.pos_rmse)
 
     def val_score_fn(theta, scenarios, conds):
         gains = gains_from_params(theta, init_gains)
@@ -459,7 +471,7 @@ class _Trace:
         self.val_gains.append(gains)
 
 
-def _search(step_c, score, method, theta, state, keys, init_gains, config, on_step):
+def _search(step_c, score, method, theta, state, step_keys, init_gains, config, on_step):
     """Run up to config.steps compiled steps from (theta, state), validating with `score`
     (theta -> float) before the first and every config.val_every steps (and after the last).
 
@@ -476,7 +488,7 @@ def _search(step_c, score, method, theta, state, keys, init_gains, config, on_st
     trace.record_validation(0, best.score, stack(theta))
     trace.flights = method.initial_evaluations * method.flights_per_evaluation
     for i in range(config.steps):
-        theta, state, info = step_c(theta, state, keys[i], method.data)
+        theta, state, info = step_c(theta, state, step_keys[i], method.data)
         trace.flights += int(info.evaluations) * method.flights_per_evaluation
         trace.losses.append(float(info.objective))
         trace.norms.append(float(info.grad_norm))

@@ -33,7 +33,7 @@ from p2a_jax.flight.config import FlightConfig
 from p2a_jax.flight.disturbance import draw_conditions
 from p2a_jax.flight.gains import GainSchedule
 from p2a_jax.flight.reference import Reference
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import keys
 from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig, PerFlightConfig
 from p2a_jax.tuning.flight import evaluate_gains
 from p2a_jax.tuning.optimiser import optimise
@@ -199,7 +199,7 @@ def tune_on_reference(
         val_conditions=config.val_conditions,
         rollback=2.0,
     )
-    search_key, held_key = trace_cache.split(key)
+    search_key, held_key = keys.parts(key)
     held_out = draw_conditions(held_key, flight, (1, config.held_out), steps)
     starts = default_starts() if starts is None else starts
     if not starts:
@@ -216,7 +216,7 @@ def tune_on_reference(
         result = optimise(
             scenarios,
             shaped_like(gains, like),
-            jax.random.fold_in(search_key, index),
+            keys.fold_in(search_key, index),
             flight,
             objective,
             optimiser,

@@ -17,10 +17,10 @@ import dataclasses
 import time
 from collections.abc import Callable
 
-import jax
 import numpy as np
 
 from p2a_jax.flight import control, recovery
+from p2a_jax.runtime import keys
 from p2a_jax.tuning.config import ScheduleConfig, TuneConfig
 from p2a_jax.tuning.flight import evaluate_gains, validation_conditions
 from p2a_jax.tuning.gain_refine import RefineResult, refine
@@ -117,7 +117,7 @@ def _compare(init, gradient, after, sets, key, config: TuneConfig) -> dict:
     report = {}
     for label, scen in sets:
         conds = validation_conditions(
-            jax.random.fold_in(key, 7), config.flight, config.optimiser.val_conditions, scen
+            keys.fold_in(key, 7), config.flight, config.optimiser.val_conditions, scen
         )
         args = (scen, conds, config.flight, config.objective)
         before = evaluate_gains(init, *args)
@@ -170,7 +170,7 @@ def tune(
       InputError: for settings or references that cannot be flown.
     """
     start, baseline = _start_and_baseline(init_gains, config)
-    key = jax.random.key(seed)
+    key = keys.seeded(seed)
     wall_times = {}
     grad = _gradient_stage(
         train, validation, start, baseline, key, seed, config, inner, progress, on_step

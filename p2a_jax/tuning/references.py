@@ -16,7 +16,6 @@ pytrees of arrays.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +23,7 @@ import numpy as np
 
 from p2a_jax.errors import InputError
 from p2a_jax.flight.rollout import Reference, make_reference
-from p2a_jax.runtime import host
+from p2a_jax.runtime import host, trace_cache
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.config import FAMILIES, unknown_reference
 from p2a_jax.world import builtin, geometry
@@ -151,7 +150,7 @@ def stack_scenarios(named: list[tuple[str, Scenario]], steps: int) -> ScenarioSe
     return ScenarioSet(stacked, tuple(name for name, _ in named))
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "num_blocks"))
+@trace_cache.kept(static_argnames=("steps", "num_blocks"))
 def _stacked(scenarios: list[Scenario], steps: int, num_blocks: int) -> Scenario:
     """stack_scenarios' arrays, in one compiled program."""
     out = [
