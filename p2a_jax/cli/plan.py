@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
 from p2a_jax.cli.common import (
@@ -17,6 +16,7 @@ from p2a_jax.cli.parser import STEERING, resolve_map
 from p2a_jax.output import io, plotting
 from p2a_jax.planning.rrt_star import RRTStarConfig
 from p2a_jax.planning.solver import PlanBudget, solve
+from p2a_jax.runtime import keys
 from p2a_jax.world.mapfile import load_map
 from p2a_jax.world.model import inflate
 
@@ -35,7 +35,7 @@ def run(args) -> int:
             world,
             start,
             goal,
-            jax.random.key(args.seed),
+            keys.seeded(args.seed),
             args.planners,
             config,
             margin=args.margin,

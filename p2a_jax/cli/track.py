@@ -22,7 +22,7 @@ from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
 from p2a_jax.flight.disturbance import FlightConfig
 from p2a_jax.output import io, plotting
-from p2a_jax.runtime import resources
+from p2a_jax.runtime import keys, resources
 from p2a_jax.runtime.walltime import compile_timed, run_timed
 from p2a_jax.tuning import per_flight
 
@@ -58,7 +58,7 @@ def choose_gains(args, course, sampled, inner) -> tuple[object, str, dict]:
     same = abs(args.dt - flight.dt) < 1e-12
     reference = sampled if same else ro.reference_from_course(course, dt=flight.dt)
     result = per_flight.tune_on_reference(
-        reference, jax.random.key(args.seed), flight=flight, inner=inner, progress=say
+        reference, keys.seeded(args.seed), flight=flight, inner=inner, progress=say
     )
     record = {
         "gain_tuning_s": result.tuning_s,
@@ -82,12 +82,12 @@ def run(args) -> int:
     reference = ro.lead_feedforward(sampled, args.lead, args.dt)
     config = ro.RolloutConfig(steps=reference.num_samples, dt=args.dt)
     offset = np.asarray(args.start_offset, np.float32)
-    init = quad.rest_state(np.asarray(reference.pos[0]) + offset)
+    init = quad.rest_state(np.asarray(reference.pos)[0] + offset)
     params = quad.QuadParams.tello(mass=args.mass_scale * quad.TELLO_MASS)
     world = ro.open_world(np.concatenate([np.asarray(reference.pos), np.asarray(init.pos)[None]]))
     gusts = FlightConfig()
     wind = disturbance.gust_wind(
-        jax.random.key(args.seed),
+        keys.seeded(args.seed),
         config.steps,
         args.dt,
         np.asarray(args.gust, np.float32),
@@ -105,7 +105,10 @@ def run(args) -> int:
         )
     flight_args = (gains, reference, init, params, world, wind, inner)
     compiled, compile_s = compile_timed(
-        ro.make_rollout(config), *flight_args, compiler_options=ro.compiler_options()
+        ro.make_rollout(config),
+        *flight_args,
+        compiler_options=ro.compiler_options(),
+        cache_as=("track_flight", config),
     )
     log, run_s = run_timed(compiled, *flight_args)
     m = jax.device_get(ro.metrics(log, reference, config))

@@ -15,13 +15,16 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight.config import ESTIMATE_TAU
+from p2a_jax.runtime import host
 
 
 def _vec3(x) -> jax.Array:
-    return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (3,))
+    # Constants: put on the device from numpy (no conversion program compiled on the host).
+    return host.device_array(np.broadcast_to(np.asarray(x, np.float32), (3,)))
 
 
 #: m/s^2, bound on each axis of the measured external force (a collision is not wind).
@@ -72,7 +75,7 @@ class InnerLoopParams:
     @classmethod
     def course(cls) -> InnerLoopParams:
         """The course's inner loop exactly (both estimates off)."""
-        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        f = host.device_array
         return cls(
             vel_limit=f(10.0),
             acc_limit=f(5.0),
@@ -98,7 +101,7 @@ class InnerLoopParams:
 
     def estimating(self, tau) -> InnerLoopParams:
         """These parameters with both estimates' time constants set to `tau` s (0: both off)."""
-        tau = jnp.float32(tau)
+        tau = jnp.float32(tau) if host.is_traced(tau) else host.device_array(tau)
         return dataclasses.replace(self, thrust_tau=tau, force_tau=tau)
 
 
