@@ -74,3 +74,33 @@ def test_stop_ends_the_helper_at_once_and_later_figures_are_drawn_here(tmp_path,
     fn, args, kwargs = _tracking(tmp_path / "after.png")
     drawing.draw(fn, *args, **kwargs)
     assert (tmp_path / "after.png").stat().st_size > 0
+
+
+def test_the_helper_draws_a_map_from_boxes_without_importing_jax(tmp_path):
+    """A map reaches the helper as plotting.Boxes: drawing it there imports no JAX, and it draws
+    the figure its World draws."""
+    import pickle
+    import subprocess
+    import sys
+
+    from p2a_jax.world import builtin
+    from p2a_jax.world.mapfile import load_map
+
+    world = load_map(builtin.map_path("map1"))
+    boxes = plotting.Boxes.of(world)
+    assert boxes.num_blocks == world.num_blocks
+    plotting.plot_map(world, tmp_path / "world.png", dpi=40)
+    data = tmp_path / "boxes.pkl"
+    data.write_bytes(pickle.dumps(boxes))
+    code = (
+        "import pickle, sys\n"
+        "from p2a_jax.cli import drawing\n"
+        "drawing._ready()\n"
+        "from p2a_jax.output import plotting\n"
+        f"boxes = pickle.loads(open({str(data)!r}, 'rb').read())\n"
+        f"plotting.plot_map(boxes, {str(tmp_path / 'boxes.png')!r}, dpi=40)\n"
+        "print('JAX', 'jax' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "JAX False" in done.stdout, done.stdout + done.stderr
+    np.testing.assert_array_equal(imread(tmp_path / "boxes.png"), imread(tmp_path / "world.png"))

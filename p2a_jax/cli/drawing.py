@@ -8,8 +8,9 @@ submits a figure, `finish` waits for every figure submitted (raising the first e
 the helper, `stop` ends it at once (a command that ended early). Where no process can be
 started, `draw` draws in this one: the figures are the same either way.
 
-The helper imports the plotting code only, ignores Ctrl-C (this process cleans up) and takes its
-arguments by pickle: numpy arrays and plain values (jax.device_get what is on a device).
+The helper imports the plotting code only (no JAX: a map reaches it as plotting.Boxes, not as a
+World), ignores Ctrl-C (this process cleans up) and takes its arguments by pickle: numpy arrays
+and plain values.
 """
 
 from __future__ import annotations

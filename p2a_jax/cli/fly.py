@@ -132,8 +132,8 @@ def _draw_tree(args, out, world, plan, margin: float, name: str) -> None:
     tree = plan.tree
     drawing.draw(
         plotting.plot_tree,
-        jax.device_get(world),
-        jax.device_get(inflate(world, margin=margin)),
+        plotting.Boxes.of(world),
+        plotting.Boxes.of(inflate(world, margin=margin)),
         np.asarray(tree.positions),
         np.asarray(tree.parent),
         np.asarray(tree.valid),
@@ -155,10 +155,10 @@ def _write_figures(args, out, result: mission.MissionResult, name: str) -> None:
         np.asarray(log.ref_pos),
         np.asarray(log.pos),
         figure(args, out, "flight_3d"),
-        world=jax.device_get(result.world),
+        world=plotting.Boxes.of(result.world),
         title=f"{name}: smoothed ({result.trajectory_kind}) vs flown",
         times=np.asarray(log.times),
-        inflated=jax.device_get(result.cspace),
+        inflated=plotting.Boxes.of(result.cspace),
         dpi=args.dpi,
     )
     plotting.plot_tracking(

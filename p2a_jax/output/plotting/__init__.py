@@ -18,7 +18,8 @@ No module here picks matplotlib's backend: the CLI selects Agg before it imports
 
     figure       saving (FORMATS, DPI, save), and the axes a figure draws into, made or given
     style        colours and line styles, the blocks' colours per style, the map's legend
-    boxes        box faces, edges and projections, inflated blocks cut at the boundary
+    boxes        Boxes (a World's boxes in numpy), box faces, edges and projections, inflated
+                 blocks cut at the boundary
     scene3d      the map in a 3D axes (draw_world) and the zoom that fills a 3D view's cell
     projections  the map on the xy / xz / yz planes in a 2D axes (draw_world_2d)
     views        the figure of a 3D view beside its two projections, lines drawn on all of them
@@ -30,6 +31,7 @@ No module here picks matplotlib's backend: the CLI selects Agg before it imports
     video        animate_flight
 """
 
+from p2a_jax.output.plotting.boxes import Boxes
 from p2a_jax.output.plotting.figure import DPI, FORMATS, save
 from p2a_jax.output.plotting.flight import ERROR_LABEL, plot_flight_3d, plot_tracking
 from p2a_jax.output.plotting.maps import plot_map, plot_tree
@@ -57,6 +59,7 @@ from p2a_jax.output.plotting.video import animate_flight
 
 __all__ = [
     "CRASHED_COLOR",
+    "Boxes",
     "DPI",
     "ERROR_COLOR",
     "ERROR_LABEL",

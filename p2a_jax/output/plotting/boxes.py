@@ -1,14 +1,41 @@
 """Box geometry for drawing the map: a box's faces and edges in 3D, its projection on two world
 axes, and the inflated blocks cut at the boundary. Plain numpy; draws nothing.
 
+`Boxes` is what a figure reads of a World (its boundary, blocks and colours) in numpy alone: a
+World pickles with JAX behind it, so the CLI's figure helper process (cli/drawing.py) is handed
+`Boxes.of(world)` and never imports JAX.
+
 A box is (6,) or (B, 6) [x0, y0, z0, x1, y1, z1] in m.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from p2a_jax.world.model import World
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
+
+
+@dataclasses.dataclass(frozen=True)
+class Boxes:
+    """A World's boundary (6,) m, blocks (B, 6) m and colours (B, 3) 0-255 as numpy arrays: every
+    plotting function that takes a World takes this too."""
+
+    boundary: np.ndarray
+    blocks: np.ndarray
+    colors: np.ndarray
+
+    @property
+    def num_blocks(self) -> int:
+        return self.blocks.shape[0]
+
+    @classmethod
+    def of(cls, world) -> Boxes:
+        """The boxes of `world` (a World, on the device or the host), read back to numpy."""
+        return cls(*(np.asarray(x) for x in (world.boundary, world.blocks, world.colors)))
 
 
 def _box_faces(box) -> list:

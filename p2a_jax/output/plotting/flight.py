@@ -10,6 +10,7 @@ plot_flight_3d takes `style="map"` or `style="neutral"` for the map drawn undern
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -26,7 +27,9 @@ from p2a_jax.output.plotting.style import (
     world_legend,
 )
 from p2a_jax.output.plotting.views import _curve, _endpoints, _legend, _views_figure
-from p2a_jax.world.model import World
+
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
 
 ERROR_LABEL = r"$\|\mathbf{p} - \mathbf{p}_\mathrm{ref}\|$"
 

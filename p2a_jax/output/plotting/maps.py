@@ -8,6 +8,7 @@ Both take `style="map"` (blocks in their colours from the map file, which the le
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib.collections import LineCollection
@@ -25,7 +26,9 @@ from p2a_jax.output.plotting.style import (
     world_legend,
 )
 from p2a_jax.output.plotting.views import _curve, _endpoints, _legend, _views_figure
-from p2a_jax.world.model import World
+
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
 
 
 def _polyline_length(points: np.ndarray) -> float:

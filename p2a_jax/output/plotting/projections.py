@@ -5,6 +5,8 @@ inflated blocks as dashed outlines and the boundary as a black rectangle, at equ
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from matplotlib.collections import PolyCollection
 from matplotlib.patches import Rectangle
@@ -12,7 +14,9 @@ from matplotlib.ticker import MaxNLocator
 
 from p2a_jax.output.plotting.boxes import _inside, _rectangles
 from p2a_jax.output.plotting.style import INFLATED_COLOR, block_colors
-from p2a_jax.world.model import World
+
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
 
 #: The world axes (horizontal, vertical) each 2D projection shows: "xy" the top view, "xz" and
 #: "yz" the side views (seen from -y and from +x).

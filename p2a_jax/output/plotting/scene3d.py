@@ -10,6 +10,7 @@ that layout kept (the layout engine is switched off: it would pull the view back
 from __future__ import annotations
 
 import itertools
+from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -23,7 +24,9 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 from p2a_jax.output.plotting.boxes import _box_edges, _box_faces, _inside
 from p2a_jax.output.plotting.figure import _root
 from p2a_jax.output.plotting.style import INFLATED_COLOR, block_colors
-from p2a_jax.world.model import World
+
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
 
 #: The 3D views' camera: elevation and azimuth in degrees (matplotlib's default view).
 VIEW_3D = (30.0, -60.0)

@@ -8,12 +8,16 @@ one grey, for print.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from p2a_jax.world.model import World
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
+
 
 #: The values of the 3D figures' `style` keyword.
 STYLES = ("map", "neutral")

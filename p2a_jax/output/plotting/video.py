@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -14,7 +15,9 @@ from matplotlib import animation
 from p2a_jax.output.plotting.projections import draw_world_2d
 from p2a_jax.output.plotting.scene3d import _fit_3d, _pad_for_3d_labels, draw_world
 from p2a_jax.output.plotting.style import FLOWN_STYLE, REF_STYLE, _check_style
-from p2a_jax.world.model import World
+
+if TYPE_CHECKING:  # annotations only: drawing needs numpy, not JAX
+    from p2a_jax.world.model import World
 
 
 def animate_flight(
