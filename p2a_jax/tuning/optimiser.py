@@ -242,12 +242,21 @@ def _regressed(score: float, best: float, config: OptimiserConfig) -> bool:
     return score > config.rollback * best
 
 
+#: method.static -> its kept `init` program, so a process that optimises several times (the
+#: per-flight tuning's starts) loads it once.
+_init_programs: dict[str, Callable] = {}
+
+
 def _initial_state(method: Method, theta):
     """method.init(theta); one kept program for a method that evaluates nothing to start (Adam's
     zeroed moments: eagerly, a few programs compiled in every process)."""
     if method.static is None or method.initial_evaluations:
         return method.init(theta)
-    return trace_cache.jit(method.init, "optimiser_init", static=method.static)(theta)
+    run = _init_programs.get(method.static)
+    if run is None:
+        run = trace_cache.jit(method.init, "optimiser_init", static=method.static)
+        _init_programs[method.static] = run
+    return run(theta)
 
 
 @trace_cache.kept
