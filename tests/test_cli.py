@@ -203,6 +203,16 @@ def test_every_option_has_help_and_its_default_is_shown():
                 assert f"default {shown}" in text, (name, action.dest)
 
 
+def test_a_flag_shows_no_default():
+    # `--no-tune` stores False into `tune`, whose default True is not the flag's: "(default
+    # True)" beside it reads as though the flag were on by default.
+    for name, parser in _subparsers().items():
+        text = " ".join(parser.format_help().split())
+        assert "(default True)" not in text and "(default False)" not in text, name
+    help_text = " ".join(_subparsers()["fly"].format_help().split())
+    assert "--no-tune fly the kept flight" in help_text
+
+
 def test_commands_share_the_default_gains_and_margin():
     commands = _subparsers()
     defaults = {

@@ -34,12 +34,15 @@ COMMANDS = {
 
 class HelpFormatter(argparse.HelpFormatter):
     """Help that shows every option's default (unless the text already says it, or there is
-    none: None, False, a suppressed one)."""
+    none: None, False, a suppressed one, or a flag: `--no-tune` has no value of its own to
+    show, its destination's True would read as the flag's default)."""
 
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
         if "(default" in text or any(default is v for v in (None, False, argparse.SUPPRESS)):
+            return text
+        if action.nargs == 0:  # store_true / store_false / store_const: a flag
             return text
         if isinstance(default, (list, tuple)):
             default = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
