@@ -70,6 +70,19 @@ def test_a_later_process_loads_the_executable_without_lowering_it(folder, loweri
     _check(got)
 
 
+def test_a_kept_executable_carries_no_source_locations(folder, _fn):
+    # XLA keeps every operation's location (its name stack, file and line) as metadata in the
+    # executable's HLO module; a kept one is compiled without them (trace_cache.
+    # compile_without_locations), the same program.
+    _check(trace_cache.jit(_fn, "demo")(*_args()))
+    (path,) = folder.glob("demo-*.xla")
+    key = path.name.removesuffix(f"-{executables.machine()}.xla")
+    text = executables._read(folder, key).as_text()
+    assert "fusion" in text or "add" in text
+    assert "op_name" not in text and "source_file" not in text
+    assert "metadata" in jax.jit(_fn).lower(*_args()).compile().as_text()  # what it leaves out
+
+
 def test_an_unreadable_executable_is_compiled_again(folder, lowerings, _fn):
     trace_cache.jit(_fn, "demo")(*_args())
     (path,) = folder.glob("*.xla")

@@ -5,8 +5,9 @@ lowering, a persistent-cache key computed over its whole module, and the load of
 This module keeps the executable itself, under a digest of the program's module (`key`), so a
 later process goes from the module straight to the load. The load is most of what is left: it
 rebuilds the program's HLO module and buffer assignment (0.1-0.2 s per MB of serialised
-executable, most of it the optimised HLO module; the tuning's and the refinement's steps are 6-9
-MB), and it releases the GIL for most of that. So the `p2a` program
+executable, most of it the optimised HLO module; the tuning's and the refinement's steps are 4-5
+MB, compiled without debug locations: trace_cache.compile_without_locations), and it releases
+the GIL for most of that. So the `p2a` program
 loads a command's executables on a background thread (`prefetch`), in the order the previous run
 of the same command first used them, while the command's first stages run, and a later stage
 finds its program ready.
@@ -50,6 +51,9 @@ from jax.experimental import serialize_executable
 
 from p2a_jax.runtime import cache_size
 
+#: What a kept executable holds, in its key: 2 since their modules carry no debug locations
+#: (trace_cache.compile_without_locations): no executable kept with them is loaded in their place.
+LAYOUT = 2
 #: Executables a command's prefetch loads at most (its recent list's length).
 RECENT = 128
 #: An ELF object's first bytes: a CPU executable serialised whole carries its kernels as ELF
@@ -100,6 +104,7 @@ def key(name: str, module: str, compiler_options: dict | None = None, placement:
     options = tuple(sorted((compiler_options or {}).items()))
     digest = hashlib.sha256(module.encode())
     versions = (options, jax.device_count(), jax.__version__, jaxlib.__version__, placement)
+    versions += (LAYOUT,)
     digest.update(repr(versions).encode())
     return f"{name}-{digest.hexdigest()[:20]}"
 

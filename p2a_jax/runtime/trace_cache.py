@@ -28,6 +28,7 @@ import jax
 import jaxlib
 import numpy as np
 from jax import export
+from jax._src.lib.mlir import passmanager
 
 from p2a_jax.runtime import cache_size, executables
 
@@ -205,9 +206,7 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
         run = executables.compile_and_keep(
             _folder,
             key,
-            lambda options: (
-                jax.jit(exported.call, compiler_options=options).lower(*leaves).compile()
-            ),
+            lambda options: compile_without_locations(exported.call, leaves, options),
             compiler_options,
         )
 
@@ -215,6 +214,20 @@ def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict 
         return jax.tree_util.tree_unflatten(out_tree, run(*jax.tree_util.tree_leaves(xs)))
 
     return call
+
+
+def compile_without_locations(fn, leaves, compiler_options: dict):
+    """jax.jit(fn, compiler_options=...).lower(*leaves).compile() with the lowered module's debug
+    locations (source files and lines, every operation's name stack) stripped first (MLIR's
+    strip-debuginfo pass): the same program. XLA carries each operation's location as metadata
+    into the executable, where it is most of the HLO module a kept executable stores (the
+    tuning's step: 8.0 MB of HLO text with them, 3.0 MB without), and rebuilding that module is
+    much of the executable's load (runtime/executables.py)."""
+    lowered = jax.jit(fn, compiler_options=compiler_options).lower(*leaves)
+    module = lowered.compiler_ir("stablehlo")  # the module `compile` compiles
+    with module.context:
+        passmanager.PassManager.parse("builtin.module(strip-debuginfo)").run(module.operation)
+    return lowered.compile()
 
 
 def _key(name, static, tree, leaves, compiler_options) -> str:
