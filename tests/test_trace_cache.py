@@ -4,12 +4,14 @@ jax.jit."""
 
 from __future__ import annotations
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p2a_jax.runtime import trace_cache
+from p2a_jax.runtime import trace_cache, walltime
 
 
 @pytest.fixture
@@ -141,3 +143,32 @@ def test_fingerprint_sees_the_values_a_closure_holds():
     other = {"gains": jnp.asarray([1.0, 1.0, 1.5]), "name": "report"}
     assert trace_cache.fingerprint(a) != trace_cache.fingerprint(other)
     assert trace_cache.fingerprint(jax.random.key(0)) != trace_cache.fingerprint(jax.random.key(1))
+
+
+def test_a_stopwatch_splits_off_the_seconds_spent_getting_programs_ready(folder):
+    fn, _ = _counted()
+    tree = {"a": jnp.float32(2.0), "b": jnp.float32(1.0)}
+    x = jnp.arange(7, dtype=jnp.float32)
+    watch = walltime.Stopwatch()
+    trace_cache.jit(fn, "stopwatch")(tree, x)  # traced, exported and compiled here
+    compiling = watch.compile_seconds
+    assert 0.0 < compiling <= watch.seconds
+    assert str(watch).endswith(" s") and (compiling < 0.05 or "+ compile" in str(watch))
+    # Once ready, running it adds nothing; another thread's compiles are not this thread's.
+    again = walltime.Stopwatch()
+    trace_cache.jit(fn, "stopwatch")(tree, x)
+    other = threading.Thread(target=lambda: trace_cache.jit(fn, "stopwatch")(tree, x + 1))
+    before = trace_cache.preparation_seconds()
+    other.start()
+    other.join()
+    assert trace_cache.preparation_seconds() == before
+    assert again.compile_seconds < compiling
+
+
+def test_with_the_cache_off_a_stopwatch_claims_no_compile_time(tmp_path):
+    trace_cache.enable(None)
+    watch = walltime.Stopwatch()
+    fn, _ = _counted()
+    trace_cache.jit(fn, "off")({"a": jnp.float32(1.0), "b": jnp.float32(0.0)}, jnp.ones(5))
+    assert trace_cache.preparation_seconds() is None and watch.compile_seconds is None
+    assert str(watch) == f"{float(str(watch).split()[0]):.1f} s"

@@ -22,6 +22,7 @@ from p2a_jax.mission.results import Candidate
 from p2a_jax.mission.stages import CandidatePool, Planned, Problem, Timed
 from p2a_jax.planning import corridor
 from p2a_jax.planning.endpoints import path_length
+from p2a_jax.runtime.walltime import Stopwatch
 from p2a_jax.trajectory import durations, spline
 from p2a_jax.world.model import inflate
 
@@ -75,6 +76,7 @@ def optimal_candidates(
     planned.planner_margin), widened towards `narrow` m when not None (a lowered margin), each
     timed for every envelope and certified at planned.margin."""
     config, world = problem.config, problem.world
+    watch = Stopwatch()
     paths = distinct_paths(planned.plan, config.candidate_paths)
     if narrow is not None:
         clearance = planned.planner_margin
@@ -124,7 +126,7 @@ def optimal_candidates(
     best = min(cands, key=lambda c: float(c.trajectory.duration))
     progress(
         f"           {len(cands)} candidates, the fastest {float(best.trajectory.duration):.2f} s "
-        f"(path {best.path}, {best.v_max:g} m/s, {best.a_max:g} m/s^2)"
+        f"(path {best.path}, {best.v_max:g} m/s, {best.a_max:g} m/s^2; {watch})"
     )
     return cands
 

@@ -9,7 +9,6 @@ under some of the conditions), each re-flight is judged until it settles there
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Mapping
 
 import jax
@@ -21,7 +20,7 @@ from p2a_jax.flight import rollout as ro
 from p2a_jax.mission.flights import first_twins, start_offset
 from p2a_jax.mission.stages import Choice, FlightSetup, Flown, WallTimes
 from p2a_jax.runtime import host, keys, trace_cache
-from p2a_jax.runtime.walltime import compile_cached
+from p2a_jax.runtime.walltime import Stopwatch, compile_cached
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +97,7 @@ def robust_choice(
     rc = dataclasses.replace(rc, disturbance=dataclasses.replace(rc.disturbance, offset=offset))
     draws = robust.draw_trials(keys.seeded(setup.seed, 17), rc, flown.steps, config.dt)
     n, chunk = len(flown.refs.pos), config.robust_candidates
-    t0 = time.perf_counter()
+    watch = Stopwatch()
 
     def flown_under(g, c, starts_at, conditions, reference=lambda r: r):
         gains, ref = _take((setup.stacked, flown.refs), (np.asarray(g), np.asarray(c)))
@@ -152,12 +151,13 @@ def robust_choice(
         fractions.update({i: float(f) for i, f in zip(batch, safe, strict=True)})
         if any(fractions[i] == 1.0 for i in batch):
             break
-    seconds = time.perf_counter() - t0
+    seconds = watch.seconds
     best = max(fractions, key=lambda i: (fractions[i], -trials[i].goal_time_s))
     progress(
         f"robust     {len(fractions)} candidate(s) re-flown x {rc.trials} randomised conditions; "
         f"kept {trials[best].goal_time_s:.2f} s, {fractions[best]:.0%} safe"
         + ("" if fractions[best] == 1.0 else " (NOT robust: no candidate passed every trial)")
+        + f" ({watch})"
     )
     return RobustPick(best, fractions, hold, {"robust": seconds})
 

@@ -21,6 +21,7 @@ from p2a_jax.mission.choice import robust_choice
 from p2a_jax.mission.flights import fly_candidates
 from p2a_jax.mission.stages import CandidatePool, Choice, FlightSetup, quiet
 from p2a_jax.runtime import keys
+from p2a_jax.runtime.walltime import Stopwatch
 from p2a_jax.trajectory import spline
 
 
@@ -92,7 +93,7 @@ def stretch(setup: FlightSetup, choice: Choice, progress: Callable[[str], None])
     )[: max(config.robust_candidates // m, 1)]
     if not failed:
         return dataclasses.replace(choice, wall_times={})
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     new, labels = [], []
     for i in failed:
         c, ratio = pool.candidates[trials[i].candidate], kept.goal_time_s / trials[i].goal_time_s
@@ -112,19 +113,19 @@ def stretch(setup: FlightSetup, choice: Choice, progress: Callable[[str], None])
         choice.hold,
         lambda k, t: t.gains == labels[k % n],  # each stretch with its source's gains
     )
-    seconds = time.perf_counter() - t0
+    seconds = watch.seconds
     best = accepted.best
     if best is None:
         progress(
             f"stretch    {len(failed)} faster candidate(s) failing a re-flight, each {m} times "
-            f"slower up to {kept.goal_time_s:.2f} s: none passing every trial ({seconds:.1f} s)"
+            f"slower up to {kept.goal_time_s:.2f} s: none passing every trial ({watch})"
         )
         return dataclasses.replace(choice, wall_times={"stretch": seconds})
     progress(
         f"stretch    kept {accepted.pool.trials[best].goal_time_s:.2f} s (from "
         f"{kept.goal_time_s:.2f} s): the {trials[failed[best % n // m]].goal_time_s:.2f} s "
         f"candidate's curve flown {new[best % n].stretch:.3f}x slower, "
-        f"{accepted.pool.fractions[best]:.0%} safe ({seconds:.1f} s)"
+        f"{accepted.pool.fractions[best]:.0%} safe ({watch})"
     )
     return adopted(choice, accepted, {"stretch": seconds})
 
@@ -152,7 +153,7 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
     config = setup.config
     if not (config.timing == "optimal" and config.refine.enabled and choice.robust):
         return dataclasses.replace(choice, wall_times={})
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     trial, rc, base = choice.trial, config.refine, choice.candidate
     gains = choice.gains(setup)
     ladder = ", ".join(f"{c:g}" for c in rc.clearances)
@@ -189,20 +190,20 @@ def refine(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) 
         faster += accepted.sooner
         if accepted.best is None:
             continue
-        seconds = {"refine_optimise": optimise_s, "refine": time.perf_counter() - t0}
+        seconds = {"refine_optimise": optimise_s, "refine": watch.seconds}
         progress(
             f"           kept {accepted.pool.trials[accepted.best].goal_time_s:.2f} s (from "
             f"{trial.goal_time_s:.2f} s), refined for {clearance:g} m clearance, "
-            f"{accepted.pool.fractions[accepted.best]:.0%} safe ({seconds['refine']:.1f} s)"
+            f"{accepted.pool.fractions[accepted.best]:.0%} safe ({watch})"
         )
         return adopted(choice, accepted, seconds)
-    seconds = {"refine_optimise": optimise_s, "refine": time.perf_counter() - t0}
+    seconds = {"refine_optimise": optimise_s, "refine": watch.seconds}
     if not offered:
-        progress("           no refined timing was faster and certified free")
+        progress(f"           no refined timing was faster and certified free ({watch})")
     else:
         progress(
             f"           {offered} refined timing(s), {faster} faster and safe, none passing "
-            f"every trial; kept {trial.goal_time_s:.2f} s"
+            f"every trial; kept {trial.goal_time_s:.2f} s ({watch})"
         )
     return dataclasses.replace(choice, wall_times=seconds)
 

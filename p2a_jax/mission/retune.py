@@ -20,7 +20,6 @@ seconds in wall_times ("tune", "tune_flights").
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable
 
 import jax
@@ -30,6 +29,7 @@ from p2a_jax.mission.flights import flight_world, references, start_offset
 from p2a_jax.mission.improve import adopted, fly_and_accept
 from p2a_jax.mission.stages import Choice, FlightSetup
 from p2a_jax.runtime import keys
+from p2a_jax.runtime.walltime import Stopwatch
 from p2a_jax.tuning.per_flight import tune_on_reference
 from p2a_jax.world.model import near_blocks
 
@@ -41,7 +41,7 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
     config = setup.config
     if not (config.tune_gains and choice.robust):
         return dataclasses.replace(choice, wall_times={})
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     trial, candidate = choice.trial, choice.candidate
     # The reference without the lead: the tuning's flights apply it (FlightConfig).
     refs, _ = references([dataclasses.replace(candidate, lead=0.0)], config.dt, config.settle_time)
@@ -58,13 +58,13 @@ def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) ->
         config=config.tuning,
         starts={trial.gains: choice.gains(setup)},
     )
-    seconds = time.perf_counter() - t0
+    seconds = watch.seconds
     rmse = ", ".join(f"{k} {v:.3f} m" for k, v in result.held_out_rmse().items() if v is not None)
     if result.source != "tuned":
-        progress(f"           none better on the held-out conditions ({rmse}; {seconds:.1f} s)")
+        progress(f"           none better on the held-out conditions ({rmse}; {watch})")
         return dataclasses.replace(choice, wall_times={"tune": seconds})
     label = f"{trial.gains}, tuned"
-    progress(f"           tuned gains kept, to fly after the refinement ({rmse}; {seconds:.1f} s)")
+    progress(f"           tuned gains kept, to fly after the refinement ({rmse}; {watch})")
     return dataclasses.replace(
         choice,
         gain_sets={**choice.gain_sets, label: result.gains},
@@ -88,21 +88,21 @@ def fly_tuned(setup: FlightSetup, choice: Choice, progress: Callable[[str], None
     stage made gains and the kept flight does not already fly gains refined from them."""
     if choice.tuned is None or choice.trial.gains.startswith(choice.tuned):
         return dataclasses.replace(choice, wall_times={})
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     trial, label = choice.trial, choice.tuned
     one = setup.with_gains([(label, choice.gain_sets[label])])
     accepted = fly_and_accept(one, [choice.candidate], trial.goal_time_s + 1e-6, choice.hold)
-    seconds = time.perf_counter() - t0
+    seconds = watch.seconds
     if accepted.best is None:
         progress(
             f"           the tuned gains on the kept {trial.goal_time_s:.2f} s flight: not sooner "
-            f"or not safe in every re-flight; kept the {trial.gains} gains ({seconds:.1f} s)"
+            f"or not safe in every re-flight; kept the {trial.gains} gains ({watch})"
         )
         return dataclasses.replace(choice, wall_times={"tune_flights": seconds})
     flown = accepted.pool.trials[accepted.best]
     progress(
         f"           kept the tuned gains: {flown.goal_time_s:.2f} s to the goal, RMSE "
-        f"{flown.tracking_rmse_m:.3f} m (was {trial.tracking_rmse_m:.3f} m; {seconds:.1f} s)"
+        f"{flown.tracking_rmse_m:.3f} m (was {trial.tracking_rmse_m:.3f} m; {watch})"
     )
     return adopted(choice, accepted, {"tune_flights": seconds})
 

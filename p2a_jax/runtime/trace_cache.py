@@ -22,6 +22,8 @@ import functools
 import hashlib
 import inspect
 import pickle
+import threading
+import time
 from pathlib import Path
 
 import jax
@@ -184,11 +186,31 @@ def kept(fn=None, *, static_argnames=(), compiler_options: dict | None = None):
     return wrap if fn is None else wrap(fn)
 
 
+#: Per thread: the seconds compile_for spent getting programs ready.
+_prepared = threading.local()
+
+
+def preparation_seconds() -> float | None:
+    """s this thread has spent in `compile_for` since it started: getting programs ready
+    (tracing, exporting, lowering and compiling them, or loading their executables); None while
+    the cache is off (programs then compile inside jax.jit, where this module does not see it)."""
+    return None if _folder is None else getattr(_prepared, "seconds", 0.0)
+
+
 def compile_for(fn, args: tuple, name: str, static=None, compiler_options: dict | None = None):
     """`jax.jit(fn, compiler_options=...).lower(*args).compile()`, its tracing kept as `jit`
     keeps it while `enable` has a folder (else exactly that), and its executable kept beside it
     (runtime/executables.py: loaded, or prefetched, without lowering or compiling it again).
-    Returns a callable taking the same pytrees as `args`."""
+    Returns a callable taking the same pytrees as `args`; its seconds count in
+    `preparation_seconds`."""
+    began = time.perf_counter()
+    try:
+        return _compile_for(fn, args, name, static, compiler_options)
+    finally:
+        _prepared.seconds = getattr(_prepared, "seconds", 0.0) + time.perf_counter() - began
+
+
+def _compile_for(fn, args: tuple, name: str, static, compiler_options: dict | None):
     leaves, tree = jax.tree_util.tree_flatten(args)
     # A process of a multi-process cluster compiles as jax.jit does: its devices are not the ones
     # a lone process keeps programs for.

@@ -88,6 +88,34 @@ def compile_count(label: str | None = None) -> int:
     return sum(_compiles.values()) if label is None else _compiles[label]
 
 
+class Stopwatch:
+    """A stage's wall time since the watch was made, and the part of it this thread spent getting
+    programs ready (trace_cache.preparation_seconds: tracing, lowering, compiling, loading),
+    which a later run with warm caches does not pay again. Printed as "2.0 s" or, when that part
+    is known and at least 0.05 s, "2.0 s + compile 10.0 s" (the rest first)."""
+
+    def __init__(self):
+        self._start = time.perf_counter()
+        self._prepared = trace_cache.preparation_seconds()
+
+    @property
+    def seconds(self) -> float:
+        """s since the watch was made."""
+        return time.perf_counter() - self._start
+
+    @property
+    def compile_seconds(self) -> float | None:
+        """s of `seconds` spent getting programs ready; None when trace_cache is off."""
+        now = trace_cache.preparation_seconds()
+        return None if now is None or self._prepared is None else now - self._prepared
+
+    def __str__(self) -> str:
+        total, compiling = self.seconds, self.compile_seconds
+        if compiling is None or compiling < 0.05:
+            return f"{total:.1f} s"
+        return f"{total - compiling:.1f} s + compile {compiling:.1f} s"
+
+
 def run_timed(compiled, *args, **kwargs):
     """Call `compiled` and wait for its result. Returns (result, seconds)."""
     start = time.perf_counter()
