@@ -52,13 +52,18 @@ def timed(argv: list[str], cwd: Path, env=None, status: int = 0) -> float:
 def measure(
     name: str, argv: list[str], repeats: int, cwd: Path, record=None, status: int = 0
 ) -> dict:
-    """{name, cold_s, warm_s (median), runs, and `record()`'s stages of the last run}; every run
-    must exit with `status`."""
+    """{name, cold_s, warm_s (median), runs, and `record()`'s stages of the median run (read
+    after each run: the time outside the stages is one run's, not two runs' difference)}; every
+    run must exit with `status`."""
     cold = timed(argv, cwd, status=status)
-    runs = [timed(argv, cwd, status=status) for _ in range(repeats)]
-    row = {"command": name, "cold_s": cold, "warm_s": statistics.median(runs), "runs": runs}
+    runs, records = [], []
+    for _ in range(repeats):
+        runs.append(timed(argv, cwd, status=status))
+        records.append(None if record is None else record())
+    median = sorted(range(repeats), key=runs.__getitem__)[(repeats - 1) // 2]
+    row = {"command": name, "cold_s": cold, "warm_s": runs[median], "runs": runs}
     if record is not None:
-        row["stages_s"] = record()
+        row["stages_s"] = records[median]
         # refine_optimise is a part of refine (the refinement's optimisation alone); tune and
         # refine run at the same time, tune_and_refine is the pair's wall time.
         stages = row["stages_s"]
