@@ -39,6 +39,14 @@ def test_the_least_recently_used_files_go_first_until_under_the_kept_fraction(tm
     assert recent.exists() and hidden.exists()  # never counted, never deleted
 
 
+def test_a_variants_recent_list_ages_out_and_the_commands_stays(tmp_path):
+    command = _file(tmp_path, "traced/recent-fly.txt", 100, age_s=1e8)
+    variant = _file(tmp_path, "traced/recent-fly@0123456789abcdef.txt", 100, age_s=1e8)
+    new = _file(tmp_path, "traced/f0", 100, age_s=0.0)
+    assert cache_size.prune(tmp_path, budget=150, keep=1.0) == 1
+    assert command.exists() and new.exists() and not variant.exists()
+
+
 def test_a_touched_file_counts_as_just_used(tmp_path):
     old = _file(tmp_path, "old", 100, age_s=1e7)
     newer = _file(tmp_path, "newer", 100, age_s=1e6)

@@ -213,6 +213,27 @@ def test_a_flag_shows_no_default():
     assert "--no-tune fly the kept flight" in help_text
 
 
+def test_a_runs_prefetch_variant_follows_what_it_computes_not_where_it_writes():
+    from p2a_jax.cli.app import _variant
+
+    def variant(*argv):
+        return _variant(build_parser().parse_args(["fly", "map1", *argv]))
+
+    plain = variant()
+    assert variant("--out", "elsewhere", "--overwrite", "-q", "--dpi", "90") == plain
+    assert (
+        len(
+            {
+                plain,
+                variant("--no-tune"),
+                variant("--seed", "3"),
+                variant("--goal", "1", "1", "1", "--start", "9", "9", "2"),
+            }
+        )
+        == 4
+    )
+
+
 def test_commands_share_the_default_gains_and_margin():
     commands = _subparsers()
     defaults = {
@@ -474,7 +495,7 @@ def test_the_program_settles_its_heap_once_the_command_module_is_imported(tmp_pa
         "    return 0\n"
         "args.func = func\n"
         "func.module = module\n"
-        "app.enable_compilation_cache = lambda command=None: None\n"
+        "app.enable_compilation_cache = lambda command=None, variant=None: None\n"
         "assert app.run(args) == 0\n"
         "assert app.run(args, prefetch=True) == 0\n"
         "print('SEEN', seen)\n"
@@ -488,7 +509,11 @@ def test_only_commands_that_never_join_a_cluster_prefetch(monkeypatch, tmp_path)
     from p2a_jax.cli import app
 
     asked = []
-    monkeypatch.setattr(app, "enable_compilation_cache", lambda command=None: asked.append(command))
+    monkeypatch.setattr(
+        app,
+        "enable_compilation_cache",
+        lambda command=None, variant=None: asked.append(command),
+    )
     for argv in (["fly", "no-such-map"], ["sweep", "seeds", "no-such-map"]):
         args = build_parser().parse_args([*argv, "--out", str(tmp_path / argv[0])])
         assert app.run(args, prefetch=True) == 2

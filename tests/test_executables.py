@@ -299,6 +299,30 @@ def test_a_command_prefetches_what_its_last_run_used_in_first_use_order(folder, 
     assert _recent(folder) == ["third", "first"]
 
 
+def test_a_variant_prefetches_its_own_last_run_else_the_commands(folder, _fn):
+    def run(variant, *names):  # one process of `demo` with these options, remembered
+        _new_process()
+        executables.prefetch(folder, "demo", variant)
+        for n, name in enumerate(names, start=3):
+            trace_cache.jit(_fn, name)(*_args(n))
+        executables.remember()
+
+    def queued(variant) -> list[str]:  # what a new process of it would load
+        _new_process()
+        executables.prefetch(folder, "demo", variant)
+        names = sorted(k.split("-")[0] for k in executables._pending)
+        executables.stop()
+        return names
+
+    run("plain", "shared", "plain_only")
+    run("other", "shared", "other_only")
+    # Each variant finds its own list; one never run finds the command's last (other's).
+    assert queued("plain") == ["plain_only", "shared"]
+    assert queued("other") == ["other_only", "shared"]
+    assert queued("new") == queued(None) == ["other_only", "shared"]
+    assert _recent(folder) == ["shared", "other_only"]
+
+
 def test_the_recent_list_is_bounded(folder, monkeypatch, _fn):
     monkeypatch.setattr(executables, "RECENT", 2)
     executables.prefetch(folder, "demo")

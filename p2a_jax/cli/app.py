@@ -5,6 +5,7 @@ check before any work, the rules for user errors, and the cache folder's pruning
 from __future__ import annotations
 
 import gc
+import hashlib
 import importlib
 
 import matplotlib
@@ -35,7 +36,7 @@ def run(args, prefetch: bool = False) -> int:
 
     def job():
         nonlocal folder
-        folder = enable_compilation_cache(args.command if prefetch else None)
+        folder = enable_compilation_cache(args.command if prefetch else None, _variant(args))
         if getattr(args, "writes", None) == "folder":
             # Refuse an output folder before any planning or flying, not after it.
             check_output_dir(args.out, args.overwrite, input_paths(args))
@@ -49,6 +50,20 @@ def run(args, prefetch: bool = False) -> int:
     if prefetch and folder is not None:
         cache_size.prune_if_grown(folder)  # the least recently used files, over the budget
     return code
+
+
+#: Options that change only where and how a command writes its results, not what it computes.
+_OUTPUT_ONLY = frozenset({"out", "overwrite", "quiet", "format", "dpi"})
+
+
+def _variant(args) -> str:
+    """A digest of the command's options that may shape its compiled programs (all but
+    _OUTPUT_ONLY): the variant whose recent list the prefetch loads (runtime/executables.py), so
+    `p2a fly` and `p2a fly --no-tune` each load what they used last."""
+    options = sorted(
+        (k, repr(v)) for k, v in vars(args).items() if k not in _OUTPUT_ONLY and not callable(v)
+    )
+    return hashlib.sha256(repr(options).encode()).hexdigest()[:16]
 
 
 def _settle_heap(args) -> None:

@@ -45,13 +45,16 @@ FLIGHT_CSV_HEADER = (
 )
 
 
-def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
+def enable_compilation_cache(
+    prefetch: str | None = None, variant: str | None = None
+) -> Path | None:
     """Turn on JAX's persistent compilation cache under the user's cache directory, so a second run
     of the same command does not compile again. P2A_CACHE_DIR overrides the folder, and
     P2A_CACHE_BUDGET_GB the size it is kept within (runtime/cache_size.py).
 
     prefetch: a command's name, to start loading the executables its last run used in the
-    background (runtime/executables.py); only for a process that ends with os._exit or calls
+    background (runtime/executables.py; the last run of `variant`, a digest of its options,
+    where there is one); only for a process that ends with os._exit or calls
     executables.stop() (the `p2a` program), and calls executables.remember() when done.
 
     A location that cannot be used (not a folder, read-only, no home) turns the cache off with a
@@ -88,7 +91,7 @@ def enable_compilation_cache(prefetch: str | None = None) -> Path | None:
     # and the traced programs whose tracing costs seconds (the refinement's differentiated step)
     traced = trace_cache.enable(folder / "traced")
     if prefetch and traced is not None:
-        executables.prefetch(traced, prefetch)
+        executables.prefetch(traced, prefetch, variant)
     return folder
 
 

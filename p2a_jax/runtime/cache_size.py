@@ -29,7 +29,8 @@ BUDGET = 2 * 1024**3
 BUDGET_VARIABLE = "P2A_CACHE_BUDGET_GB"
 #: Pruning stops once the folder is at most this fraction of the budget.
 KEEP = 0.5
-#: What is never deleted: the recent lists of executables.py, small and rewritten every run.
+#: What is never deleted: the commands' recent lists (executables.py), small and rewritten every
+#: run; a variant's list (an "@" in its name) is pruned as any other file.
 _KEPT_SUFFIXES = (".txt",)
 
 
@@ -93,9 +94,10 @@ def touch(path: Path) -> None:
 
 def prune(folder: Path, budget: int = BUDGET, keep: float = KEEP) -> int:
     """When the files in `folder` and its subfolders take more than `budget` bytes, delete the
-    least recently modified ones until they take at most `keep * budget`. The recent lists
-    (.txt) and hidden files (another process's files being written) are never deleted. Never
-    raises: a file that vanished or cannot be removed is skipped.
+    least recently modified ones until they take at most `keep * budget`. The commands' recent
+    lists (.txt; a variant's, `recent-COMMAND@VARIANT.txt`, may go) and hidden files (another
+    process's files being written) are never deleted. Never raises: a file that vanished or
+    cannot be removed is skipped.
 
     Returns:
       how many files were deleted.
@@ -103,7 +105,7 @@ def prune(folder: Path, budget: int = BUDGET, keep: float = KEEP) -> int:
     files = []
     for root, _, names in os.walk(folder):
         for name in names:
-            if name.startswith(".") or name.endswith(_KEPT_SUFFIXES):
+            if name.startswith(".") or (name.endswith(_KEPT_SUFFIXES) and "@" not in name):
                 continue
             path = os.path.join(root, name)
             try:

@@ -15,7 +15,10 @@ finds its program ready.
 What the last run of a command used is remembered, in first-use order, in a small text file
 beside the executables: a hint only. A listed program that this run never needs (the last run
 had other options) costs a load on the other core and nothing else; a program that is not
-listed, or not loaded yet, is loaded where it is first needed.
+listed, or not loaded yet, is loaded where it is first needed. A run also remembers its use
+under its variant (the command's options that shape its programs, e.g. `p2a fly --no-tune` on
+one map and problem), and a later run of the same variant loads that list instead of the
+command's last: alternating two variants loads what each needs.
 
 A kept executable is native code for this machine: its file name adds the CPU's features and
 XLA_FLAGS to the module's key (which covers the jax and jaxlib versions and the compiler options).
@@ -68,7 +71,7 @@ _lock = threading.Lock()
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 _pending: dict[str, concurrent.futures.Future] = {}
 _used: list[str] = []  # this process's keys, in first-use order
-_command: tuple[Path, str] | None = None  # (folder, command) whose use is remembered
+_command: tuple[Path, str, str | None] | None = None  # (folder, command, variant) remembered
 
 
 @functools.lru_cache(maxsize=1)
@@ -215,18 +218,29 @@ def _count_hits(event: str, **_) -> None:
 jax.monitoring.register_event_listener(_count_hits)
 
 
-def prefetch(folder: Path, command: str) -> int:
-    """Start loading, on one background thread, the executables `command`'s last run used (in
-    their first-use order); `remember` then writes this run's use under `command`. Returns how
-    many are queued."""
+def recent_lists(folder: Path, command: str, variant: str | None = None) -> list[Path]:
+    """The recent lists a run of `command` (and `variant`: a digest of the options that shape
+    its programs, or None) reads and writes, the variant's first: `recent-COMMAND@VARIANT.txt`
+    (deletable, as the folder's least recently used files are: cache_size.prune) and
+    `recent-COMMAND.txt` (kept)."""
+    lists = [folder / f"recent-{command}.txt"]
+    return lists if variant is None else [folder / f"recent-{command}@{variant}.txt", *lists]
+
+
+def prefetch(folder: Path, command: str, variant: str | None = None) -> int:
+    """Start loading, on one background thread, the executables the last run of `variant` used
+    (in their first-use order), or without a list of its own the last run of `command`'s;
+    `remember` then writes this run's use under both. Returns how many are queued."""
     global _pool, _command
-    recent = folder / f"recent-{command}.txt"
-    try:
-        keys = [k for k in recent.read_text().split() if _path(folder, k).is_file()]
-    except OSError:
-        keys = []
+    keys = []
+    for recent in recent_lists(folder, command, variant):
+        try:
+            keys = [k for k in recent.read_text().split() if _path(folder, k).is_file()]
+            break
+        except OSError:
+            continue
     with _lock:
-        _command = (folder, command)
+        _command = (folder, command, variant)
         if _pool is None:
             _pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="p2a-prefetch")
         for key in keys:
@@ -252,15 +266,16 @@ def stop() -> None:
 
 
 def remember() -> None:
-    """Write this run's use as the prefetching command's recent list: its keys in first-use
-    order, RECENT at most (nothing when `prefetch` was not called). The `p2a` program calls it
-    once, when the command is done."""
+    """Write this run's use as the prefetching command's recent lists (its variant's and its
+    own: `recent_lists`): its keys in first-use order, RECENT at most (nothing when `prefetch`
+    was not called). The `p2a` program calls it once, when the command is done."""
     with _lock:
         if _command is None:
             return
-        folder, command = _command
+        folder, command, variant = _command
         keys = list(_used[:RECENT])
-    write_atomically(folder / f"recent-{command}.txt", "\n".join(keys).encode())
+    for recent in recent_lists(folder, command, variant):
+        write_atomically(recent, "\n".join(keys).encode())
 
 
 def write_atomically(path: Path, data: bytes) -> None:
