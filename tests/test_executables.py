@@ -83,6 +83,14 @@ def test_a_kept_executable_carries_no_source_locations(folder, _fn):
     assert "metadata" in jax.jit(_fn).lower(*_args()).compile().as_text()  # what it leaves out
 
 
+def test_without_the_pass_a_kept_executable_keeps_its_locations_and_runs(folder, _fn, monkeypatch):
+    monkeypatch.setattr(trace_cache, "passmanager", None)  # a jax without jax.extend.mlir
+    _check(trace_cache.jit(_fn, "demo")(*_args()))
+    (path,) = folder.glob("demo-*.xla")
+    key = path.name.removesuffix(f"-{executables.machine()}.xla")
+    assert "op_name" in executables._read(folder, key).as_text()
+
+
 def test_an_unreadable_executable_is_compiled_again(folder, lowerings, _fn):
     trace_cache.jit(_fn, "demo")(*_args())
     (path,) = folder.glob("*.xla")

@@ -30,7 +30,11 @@ import jax
 import jaxlib
 import numpy as np
 from jax import export
-from jax._src.lib.mlir import passmanager
+
+try:
+    from jax.extend.mlir import passmanager
+except ImportError:  # a jax without it: executables keep their debug locations
+    passmanager = None
 
 from p2a_jax.runtime import cache_size, executables
 
@@ -244,11 +248,17 @@ def compile_without_locations(fn, leaves, compiler_options: dict):
     strip-debuginfo pass): the same program. XLA carries each operation's location as metadata
     into the executable, where it is most of the HLO module a kept executable stores (the
     tuning's step: 8.0 MB of HLO text with them, 3.0 MB without), and rebuilding that module is
-    much of the executable's load (runtime/executables.py)."""
+    much of the executable's load (runtime/executables.py). A jax or MLIR without the pass
+    compiles the module as it is."""
     lowered = jax.jit(fn, compiler_options=compiler_options).lower(*leaves)
-    module = lowered.compiler_ir("stablehlo")  # the module `compile` compiles
-    with module.context:
-        passmanager.PassManager.parse("builtin.module(strip-debuginfo)").run(module.operation)
+    if passmanager is not None:
+        module = lowered.compiler_ir("stablehlo")  # the module `compile` compiles
+        try:
+            with module.context:
+                strip = passmanager.PassManager.parse("builtin.module(strip-debuginfo)")
+                strip.run(module.operation)
+        except Exception:  # noqa: BLE001 - a pass this MLIR lacks: the program keeps them
+            pass
     return lowered.compile()
 
 
