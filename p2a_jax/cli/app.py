@@ -36,7 +36,10 @@ def run(args, prefetch: bool = False) -> int:
 
     def job():
         nonlocal folder
-        folder = enable_compilation_cache(args.command if prefetch else None, _variant(args))
+        if prefetch:
+            folder = enable_compilation_cache(args.command, _variant(args))
+        else:
+            folder = enable_compilation_cache()
         if getattr(args, "writes", None) == "folder":
             # Refuse an output folder before any planning or flying, not after it.
             check_output_dir(args.out, args.overwrite, input_paths(args))

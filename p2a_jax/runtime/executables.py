@@ -106,8 +106,7 @@ def key(name: str, module: str, compiler_options: dict | None = None, placement:
     one for arguments on the second device is another executable)."""
     options = tuple(sorted((compiler_options or {}).items()))
     digest = hashlib.sha256(module.encode())
-    versions = (options, jax.device_count(), jax.__version__, jaxlib.__version__, placement)
-    versions += (LAYOUT,)
+    versions = (options, jax.device_count(), jax.__version__, jaxlib.__version__, placement, LAYOUT)
     digest.update(repr(versions).encode())
     return f"{name}-{digest.hexdigest()[:20]}"
 
