@@ -328,6 +328,69 @@ def test_window_truncates_the_gradient_and_keeps_the_flight():
         ro.RolloutConfig(steps=steps, window=7)
 
 
+def test_a_flight_of_fewer_steps_flies_them_in_a_longer_program():
+    """`flown` steps (whole pieces) in a program of more: the final state, the stacked records
+    of the flown steps, an accumulated loss and its gradient are those of a program of exactly
+    that many steps; the later records are zeros. With a window the truncation stays, and with
+    `flown` batched the same answers come from flying every piece."""
+    short, capacity, piece = 60, 100, 20
+    ref = _line_reference(steps=capacity, length=0.3)
+    start = quad.rest_state(np.asarray(ref.pos[0]) + [0.04, -0.03, 0.02])
+    errors = ro.Accumulator(
+        init=lambda: jnp.zeros((), jnp.float32),
+        update=lambda acc, rec, w: acc + w * jnp.sum(jnp.square(rec.state.pos - rec.ref_pos)),
+    )
+    weights = jnp.asarray(np.linspace(0.5, 1.5, capacity), jnp.float32)
+    gains = _gains(pos_ki=[0.1, 0.2, 0.1])
+
+    def loss(config, flown=None):
+        def f(g):
+            args = (config, g, ref, start, PARAMS, BIG, NO_WIND, None, errors)
+            return ro.run(*args, weights[: config.steps], flown=flown)[1]
+
+        return jax.jit(jax.value_and_grad(f))(gains)
+
+    def records(config, flown=None):
+        f = lambda g: ro.run(config, g, ref, start, PARAMS, BIG, NO_WIND, flown=flown)  # noqa: E731
+        return jax.jit(f)(gains)
+
+    flat = lambda g: ravel_pytree(g)[0]  # noqa: E731
+    for window in (0, piece):
+        exact = ro.RolloutConfig(steps=short, window=window)
+        longer = ro.RolloutConfig(steps=capacity, window=window, piece=piece)
+        value, grad = loss(exact)
+        value_c, grad_c = loss(longer, jnp.int32(short))
+        np.testing.assert_allclose(value_c, value, rtol=1e-6)
+        np.testing.assert_allclose(flat(grad_c), flat(grad), rtol=1e-5, atol=1e-7)
+    final, recs = records(ro.RolloutConfig(steps=short))
+    final_c, recs_c = records(ro.RolloutConfig(steps=capacity, piece=piece), jnp.int32(short))
+    np.testing.assert_allclose(final_c.vehicle.pos, final.vehicle.pos, rtol=1e-6)
+    np.testing.assert_allclose(recs_c.state.pos[:short], recs.state.pos, rtol=1e-6)
+    assert not np.any(np.asarray(recs_c.state.pos[short:]))
+    # Batched, the skipping becomes a select: the same answers.
+    batched = jax.jit(
+        jax.vmap(
+            lambda n: (
+                ro.run(
+                    ro.RolloutConfig(steps=capacity, piece=piece),
+                    gains,
+                    ref,
+                    start,
+                    PARAMS,
+                    BIG,
+                    NO_WIND,
+                    flown=n,
+                )[1].state.pos
+            )
+        )
+    )(jnp.asarray([short, capacity], jnp.int32))
+    np.testing.assert_allclose(batched[0], recs_c.state.pos, rtol=1e-6)
+    np.testing.assert_allclose(batched[1, :short], recs.state.pos, rtol=1e-6)
+    assert np.all(np.any(np.asarray(batched[1, short:]) != 0, axis=-1))
+    with pytest.raises(ValueError, match="piece"):
+        ro.RolloutConfig(steps=capacity, piece=30)
+
+
 def test_compiler_options_change_speed_not_results():
     """rollout.compiler_options() (what the project compiles flights with) against XLA's
     defaults: the same flight metrics and forward-mode gradient to float32 rounding, with a wall

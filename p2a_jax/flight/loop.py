@@ -212,6 +212,7 @@ def run(
     inner=None,
     accumulator: Accumulator | None = None,
     extras=None,
+    flown=None,
 ):
     """Fly one vehicle: the only loop over the flight step.
 
@@ -228,6 +229,12 @@ def run(
       accumulator: the reduction to apply inside the scan; None stacks every StepRecord.
       extras: pytree of (steps, ...) arrays handed to the accumulator step by step (e.g. times,
         sample weights), or None.
+      flown: () int array or None: fly only the pieces (config.window, else config.piece
+        steps each) that start before step `flown`; the later ones leave the carry as it is
+        (no accumulator update) and record zeros. A multiple of the piece flies exactly that
+        many steps; with neither a window nor a piece the whole flight is one piece. Unbatched
+        (the same for every flight of a vmap), it skips the pieces' work; batched, every piece
+        is flown and the skipped ones' results dropped.
 
     Returns:
       (final FlightState, the accumulator's value) or, without an accumulator, (final
@@ -271,26 +278,39 @@ def run(
     if config.remat:
         body = jax.checkpoint(body)
     inputs = (xs, extras)
-    window = config.window or n
-    if window == n:
+    size = config.window or (config.piece if flown is not None else 0) or n
+    if size == n:
         out, ys = jax.lax.scan(body, c0, inputs)
     else:
         shaped = jax.tree_util.tree_map(
-            lambda a: a.reshape((n // window, window) + a.shape[1:]), inputs
+            lambda a: a.reshape((n // size, size) + a.shape[1:]), inputs
         )
 
-        def run_window(c, x):
-            # Truncation: no gradient flows into an earlier window through the closed loop.
-            flight = c if accumulator is None else c[0]
-            flight = dataclasses.replace(
-                flight,
-                vehicle=jax.lax.stop_gradient(flight.vehicle),
-                controller=jax.lax.stop_gradient(flight.controller),
-            )
-            c = flight if accumulator is None else (flight, c[1])
+        def run_piece(c, x):
+            if config.window:
+                # Truncation: no gradient flows into an earlier window through the closed loop.
+                flight = c if accumulator is None else c[0]
+                flight = dataclasses.replace(
+                    flight,
+                    vehicle=jax.lax.stop_gradient(flight.vehicle),
+                    controller=jax.lax.stop_gradient(flight.controller),
+                )
+                c = flight if accumulator is None else (flight, c[1])
             return jax.lax.scan(body, c, x)
 
-        out, ys = jax.lax.scan(run_window, c0, shaped)
+        if flown is None:
+            out, ys = jax.lax.scan(run_piece, c0, shaped)
+        else:
+
+            def hold(c, x):
+                records = jax.eval_shape(run_piece, c, x)[1]
+                return c, jax.tree_util.tree_map(lambda r: jnp.zeros(r.shape, r.dtype), records)
+
+            def maybe_piece(c, x):
+                index, x = x
+                return jax.lax.cond(index * size < flown, run_piece, hold, c, x)
+
+            out, ys = jax.lax.scan(maybe_piece, c0, (jnp.arange(n // size), shaped))
         if ys is not None:
             ys = jax.tree_util.tree_map(lambda a: a.reshape((n,) + a.shape[2:]), ys)
     return out if accumulator is not None else (out, ys)

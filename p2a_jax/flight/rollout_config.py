@@ -44,6 +44,10 @@ class RolloutConfig:
         exact below that, one grid row read per step instead of a search for the nearest block
         when it is far (on a large open map most of a flight's cost). For flights judged by a
         clearance threshold below the cap; None: the exact clearance.
+      piece: steps per piece of a flight flown for fewer steps than `steps` (loop.run's
+        `flown`: whole pieces, the later ones not flown), where there is no `window` (a window
+        is the piece otherwise); must divide `steps`. One compiled flight of `steps` steps then
+        serves every shorter one.
     """
 
     steps: int
@@ -57,6 +61,7 @@ class RolloutConfig:
     remat: bool = False
     window: int = 0
     clearance_cap: float | None = None
+    piece: int = 0
 
     def __post_init__(self):
         if self.clearance_cap is not None and not self.clearance_cap > 0:
@@ -65,6 +70,10 @@ class RolloutConfig:
             raise ValueError(
                 f"RolloutConfig: steps {self.steps} must be >= 1 and window {self.window} 0 or a "
                 "divisor of steps"
+            )
+        if self.piece < 0 or (self.piece and self.steps % self.piece):
+            raise ValueError(
+                f"RolloutConfig: piece {self.piece} must be 0 or a divisor of steps {self.steps}"
             )
 
 
