@@ -67,6 +67,10 @@ class ObjectiveConfig:
       baseline_margin: how much better than the baseline each flight is asked to be.
       constraint: "max" (the constraint prices the batch's worst flight) or "mean" (its mean
         excess over the batch).
+      skip_padding: fly a batch only through the last window holding a weighted sample of any
+        of its flights (flight.flown_steps); the later windows, padding of weight 0, are not
+        flown, and the saturation terms are per flown step. One compiled program then serves
+        references of any length up to `horizon`. Needs a window.
     """
 
     horizon: int = 900
@@ -80,6 +84,7 @@ class ObjectiveConfig:
     baseline_weight: float = 0.3
     baseline_margin: float = 0.25
     constraint: str = "max"
+    skip_padding: bool = False
 
     def __post_init__(self):
         if not (self.baseline_weight >= 0 and self.baseline_margin >= 0):
@@ -92,6 +97,8 @@ class ObjectiveConfig:
             raise InputError(
                 f"tuning: window {self.window} must be 0 or divide horizon {self.horizon}"
             )
+        if self.skip_padding and not self.window:
+            raise InputError("tuning: skip_padding needs a window (the pieces it skips)")
         if self.loss not in ("log", "mean"):
             raise InputError(f"tuning: loss {self.loss!r}; use 'log' or 'mean'")
         if not 0.0 <= self.gain_margin <= 10.0:

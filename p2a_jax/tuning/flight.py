@@ -140,13 +140,19 @@ CLEARANCE_CAP = 1.0
 
 
 def flight_rollout_config(
-    config: FlightConfig, steps: int, window: int = 0, clearance_cap: float | None = CLEARANCE_CAP
+    config: FlightConfig,
+    steps: int,
+    window: int = 0,
+    clearance_cap: float | None = CLEARANCE_CAP,
+    piece: int = 0,
 ):
     """The RolloutConfig of a tuning flight of `steps` steps (window: truncated-backpropagation
-    window, 0 for none; clearance_cap: RolloutConfig's, None for the exact clearance)."""
+    window, 0 for none; clearance_cap: RolloutConfig's, None for the exact clearance; piece:
+    RolloutConfig's, the steps a flight of fewer steps is flown in where there is no window)."""
     window = 0 if window >= steps else window
     if window and steps % window:
         raise InputError(f"tuning: window {window} must divide the flight's {steps} steps")
+    piece = 0 if window or piece >= steps or steps % max(piece, 1) else piece
     return rollout.RolloutConfig(
         steps=steps,
         dt=config.dt,
@@ -154,7 +160,23 @@ def flight_rollout_config(
         remat=True,
         window=window,
         clearance_cap=clearance_cap,
+        piece=piece,
     )
+
+
+def flown_steps(mask: jax.Array, window: int) -> jax.Array:
+    """() int32: the steps a batch is flown with ObjectiveConfig.skip_padding, through the last
+    `window`-step window holding a weighted sample of any flight (at least one window).
+
+    mask: (..., H) sample weights, any leading axes (the batch's flights)."""
+    live = jnp.any(mask.reshape((-1, mask.shape[-1])) > 0, axis=0)
+    last = jnp.max(jnp.where(live, jnp.arange(1, live.shape[0] + 1), 0))
+    return jnp.maximum(window * ((last + window - 1) // window), window).astype(jnp.int32)
+
+
+def _flown(scenarios: Scenario, objective: ObjectiveConfig):
+    """flown_steps of a batch of scenarios (leading axes), or None without skip_padding."""
+    return flown_steps(scenarios.mask, objective.window) if objective.skip_padding else None
 
 
 def make_flight(
@@ -164,15 +186,18 @@ def make_flight(
     `steps` control steps (the scenario needs >= steps samples, the conditions' wind >= steps rows).
 
     window: truncated-backpropagation window (None: objective.window; 0: none); must divide steps.
+    `flown` (the flight's last argument, () int32 or None): fly only the first `flown` steps
+    (a multiple of objective.window; rollout.run's `flown`), with the saturation per flown step.
     Pure, for one flight: vmap over gains, scenarios and conditions outside.
     """
     window = objective.window if window is None else window
+    piece = objective.window if objective.skip_padding else 0
     rconfig = flight_rollout_config(
-        config, steps, window, max(CLEARANCE_CAP, 2.0 * objective.clear_margin)
+        config, steps, window, max(CLEARANCE_CAP, 2.0 * objective.clear_margin), piece
     )
     accumulator = _loss_accumulator(objective)
 
-    def flight(gains, scenario: Scenario, cond: Conditions, inner=None) -> FlightStats:
+    def flight(gains, scenario: Scenario, cond: Conditions, inner=None, flown=None) -> FlightStats:
         ref = rollout.lead_feedforward(scenario.reference, config.feedforward_lead, config.dt)
         params = quad.QuadParams.tello(mass=cond.mass, thrust_scale=cond.thrust_scale)
         start = quad.rest_state(ref.pos[0] + scenario.start_offset + cond.offset)
@@ -187,9 +212,11 @@ def make_flight(
             inner,
             accumulator,
             scenario.mask[:steps],
+            flown=flown,
         )
         w = jnp.maximum(acc.weight, 1e-9)
-        sat = acc.sat / steps
+        count = steps if flown is None else flown.astype(jnp.float32)
+        sat = acc.sat / count
         loss = (
             (acc.pos + objective.vel_weight * acc.vel) / w
             + objective.sat_weight * sat
@@ -202,7 +229,7 @@ def make_flight(
             max_pos_error=safe_sqrt(acc.max_sq),
             min_clearance=acc.clear,
             saturation=sat,
-            saturated_fraction=acc.clipped / steps,
+            saturated_fraction=acc.clipped / count,
             diverged=final.diverged,
             collided=acc.collided,
             crashed=final.diverged | acc.collided,
@@ -258,18 +285,20 @@ def make_gains_loss(
     use_baseline = baseline is not None and objective.baseline_weight > 0
 
     def loss(gains, scenarios, conditions, inner=None):
+        flown = _flown(scenarios, objective)
         reference = None
         if use_baseline:
-            fly_b = jax.vmap(flight, in_axes=(None, 0, 0, None))
-            reference = jax.lax.stop_gradient(fly_b(baseline, scenarios, conditions, inner).loss)
+            fly_b = jax.vmap(flight, in_axes=(None, 0, 0, None, None))
+            flights = fly_b(baseline, scenarios, conditions, inner, flown)
+            reference = jax.lax.stop_gradient(flights.loss)
         if objective.gain_margin:
             batch = jax.tree_util.tree_leaves(conditions)[0].shape[0]
             scale = jnp.where(jnp.arange(batch) % 2 == 1, 1.0 + objective.gain_margin, 1.0)
             gains = jax.vmap(lambda s: control.scale_gains(gains, s))(scale)
-            fly = jax.vmap(flight, in_axes=(0, 0, 0, None))
+            fly = jax.vmap(flight, in_axes=(0, 0, 0, None, None))
         else:
-            fly = jax.vmap(flight, in_axes=(None, 0, 0, None))
-        stats = fly(gains, scenarios, conditions, inner)
+            fly = jax.vmap(flight, in_axes=(None, 0, 0, None, None))
+        stats = fly(gains, scenarios, conditions, inner, flown)
         return objective_value(stats.loss, objective, reference), stats
 
     return loss
@@ -305,13 +334,14 @@ def flat_flights(scenarios: Scenario, conditions: Conditions) -> tuple[Scenario,
 
 def make_evaluator(config: FlightConfig, objective: ObjectiveConfig, steps: int):
     """Build `evaluate(gains, scenarios, conditions, inner=None) -> FlightStats (N, C)`: every
-    scenario (N,) under each of its conditions (N, C), forward only (no truncation). Pure."""
+    scenario (N,) under each of its conditions (N, C), forward only (no truncation; with
+    objective.skip_padding through the last window holding a weighted sample). Pure."""
     flight = make_flight(config, objective, steps, 0)
-    per_cond = jax.vmap(flight, in_axes=(None, None, 0, None))
-    batched = jax.vmap(per_cond, in_axes=(None, 0, 0, None))
+    per_cond = jax.vmap(flight, in_axes=(None, None, 0, None, None))
+    batched = jax.vmap(per_cond, in_axes=(None, 0, 0, None, None))
 
     def evaluate(gains, scenarios, conditions, inner=None) -> FlightStats:
-        return batched(gains, scenarios, conditions, inner)
+        return batched(gains, scenarios, conditions, inner, _flown(scenarios, objective))
 
     return evaluate
 

@@ -380,47 +380,49 @@ def _make_method(
 
 def _validation_score(
     validation, val_conds, flight, objective, config, inner, init_gains, baseline
-) -> tuple[Callable[[jax.Array, Any, Conditions], jax.Array], str]:
-    """(score, static): the pure validation score (theta (6, 3), scenarios (N, ...), conditions
-    (N, C)) -> (), the mean position RMSE (m) of the gains theta parametrises (like
-    `init_gains`), or for config.select "ratio" the `selection_score` against `baseline`'s RMSE
-    on `validation` under `val_conds` (flown here, once); and the trace_cache.fingerprint of what
-    the score is built from (its settings, `init_gains`, that baseline RMSE)."""
+) -> tuple[Callable[..., jax.Array], str, Any]:
+    """(score, static, base_rmse): the pure validation score (theta (6, 3), scenarios (N, ...),
+    conditions (N, C), base_rmse) -> (), the mean position RMSE (m) of the gains theta
+    parametrises (like `init_gains`), or for config.select "ratio" the `selection_score` against
+    base_rmse (N,), `baseline`'s RMSE on `validation` under `val_conds` (flown here, once; None
+    for "rmse"); and the trace_cache.fingerprint of what the score is built from (its settings
+    and `init_gains`: the baseline's RMSE is an argument, so a new problem's validation runs the
+    program kept for another's)."""
     evaluate = make_evaluator(flight, objective, validation.num_samples)
     base_rmse = None
     if config.select == "ratio":
         stats = evaluate_gains(baseline, validation, val_conds, flight, objective, inner)
         base_rmse = _row_means(stats.pos_rmse)
 
-    def val_score_fn(theta, scenarios, conds):
+    def val_score_fn(theta, scenarios, conds, base):
         gains = gains_from_params(theta, init_gains)
         stats = evaluate(gains, scenarios, conds, inner)
-        if base_rmse is None:
+        if base is None:
             return jnp.mean(stats.pos_rmse)
-        return selection_score(stats, base_rmse)
+        return selection_score(stats, base)
 
     static = trace_cache.fingerprint(
-        "validation", flight, objective, validation.num_samples, init_gains, base_rmse, inner
+        "validation", flight, objective, validation.num_samples, init_gains, config.select, inner
     )
-    return val_score_fn, static
+    return val_score_fn, static, base_rmse
 
 
 def _compile(method: Method, val_score, theta, state, key, validation, val_conds):
     """(step, score): `method.step` compiled ahead of time for the shapes of theta (6, 3),
     `state`, one step's `key` and `method.data`, and the validation score of theta (-> float) on
     the validation flights (`validation` under `val_conds`; `val_score`: `_validation_score`'s
-    pair), compiled the same way."""
+    triple), compiled the same way."""
     # Kept on disk by trace_cache (when enabled) under what each is built from, so a new process
     # runs them without tracing them again.
     step_c = _compiled(
         method.step, (theta, state, key, method.data), "optimise_step", method.static
     )
-    val_args = (theta, validation.scenarios, val_conds)
-    val_fn, val_static = val_score
+    val_fn, val_static, base_rmse = val_score
+    val_args = (theta, validation.scenarios, val_conds, base_rmse)
     val_c = _compiled(val_fn, val_args, "validation", val_static)
 
     def score(th) -> float:
-        return float(val_c(th, validation.scenarios, val_conds))
+        return float(val_c(th, validation.scenarios, val_conds, base_rmse))
 
     return step_c, score
 

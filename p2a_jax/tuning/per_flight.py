@@ -38,7 +38,7 @@ from p2a_jax.tuning.config import ObjectiveConfig, OptimiserConfig, PerFlightCon
 from p2a_jax.tuning.flight import evaluate_gains
 from p2a_jax.tuning.optimiser import optimise
 from p2a_jax.tuning.references import ScenarioSet, make_scenario, stack_scenarios
-from p2a_jax.world.model import World
+from p2a_jax.world.model import World, pow2_bucket
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,10 +121,11 @@ def shaped_like(gains, like):
 
 
 def _scenario_set(reference: Reference, world: World | None, window: int) -> ScenarioSet:
-    """The reference as a one-scenario set, padded (holding its end, weight 0) to a multiple of
-    the window."""
-    steps = window * math.ceil(reference.num_samples / window)
-    return stack_scenarios([("reference", make_scenario(reference, world))], steps)
+    """The reference as a one-scenario set, padded (holding its end, weight 0) to a power of two
+    windows: flown through the window holding its last sample (ObjectiveConfig.skip_padding),
+    so references of 5 to 8 windows, say, share one compiled search."""
+    windows = pow2_bucket(math.ceil(reference.num_samples / window))
+    return stack_scenarios([("reference", make_scenario(reference, world))], window * windows)
 
 
 def _judge(name, gains, scenarios, conditions, flight, objective, inner, steps_run=0):
@@ -189,7 +190,7 @@ def tune_on_reference(
     t0 = time.perf_counter()
     scenarios = _scenario_set(reference, world, config.window)
     steps = scenarios.num_samples
-    objective = ObjectiveConfig(horizon=steps, window=min(config.window, steps))
+    objective = ObjectiveConfig(horizon=steps, window=min(config.window, steps), skip_padding=True)
     optimiser = OptimiserConfig(
         steps=config.steps,
         learning_rate=config.learning_rate,

@@ -16,7 +16,7 @@ from p2a_jax.errors import InputError
 from p2a_jax.flight import control
 from p2a_jax.flight import quadrotor as quad
 from p2a_jax.flight import rollout as ro
-from p2a_jax.tuning.flight import CLEARANCE_CAP
+from p2a_jax.tuning.flight import CLEARANCE_CAP, flown_steps
 
 
 @pytest.mark.parametrize("lead", [0.0, 0.2])
@@ -95,6 +95,60 @@ def test_gain_margin_flies_every_other_flight_with_higher_gains(scenarios):
     assert abs(float(j1) - float(j1_plain)) > 1e-6 * abs(float(j1_plain))
     with pytest.raises(InputError, match="gain_margin"):
         tuning.ObjectiveConfig(gain_margin=-0.1)
+
+
+def test_flown_steps_end_with_the_window_of_the_last_weighted_sample():
+    """flight.flown_steps: hand-worked masks, the batch's latest weighted sample counting."""
+    mask = np.zeros((2, 200), np.float32)
+    mask[0, :35] = 1.0
+    mask[1, 10:41] = 0.5  # its last weighted sample is step 40, the first of window 2
+    assert int(flown_steps(jnp.asarray(mask[:1]), 40)) == 40
+    assert int(flown_steps(jnp.asarray(mask), 40)) == 80
+    assert int(flown_steps(jnp.zeros((3, 200)), 40)) == 40  # at least one window
+    assert int(flown_steps(jnp.ones(200), 40)) == 200
+
+
+def test_skip_padding_scores_a_padded_batch_as_at_its_own_length(scenarios):
+    """ObjectiveConfig.skip_padding: the batch padded with weightless samples to twice its
+    windows flies only through its last weighted window, so the objective, each flight's stats
+    (the saturation per flown step) and the gradient are those at its own length; the evaluator
+    too. Without it the padding is flown and counted."""
+    padded = tuning.cut_to(scenarios, 2 * STEPS)
+    wide = dataclasses.replace(OBJECTIVE, horizon=2 * STEPS)
+    skip = dataclasses.replace(wide, skip_padding=True)
+    cond = offset_conditions(2 * STEPS, (0.3, -0.2, 0.1))  # large: the motors clip at first
+    long_conds = jax.tree.map(lambda x: jnp.stack([x, x]), cond)
+    short_conds = dataclasses.replace(long_conds, wind=long_conds.wind[:, :STEPS])
+    theta = tuning.params_from_gains(control.Gains.report(), 0.1)
+
+    def score(objective, scen, conds):
+        loss = tuning.make_batch_loss(FLIGHT, objective)
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(theta, scen.scenarios, conds)
+
+    (value, stats), grad = score(OBJECTIVE, scenarios, short_conds)
+    (value_s, stats_s), grad_s = score(skip, padded, long_conds)
+    (_, stats_w), _ = score(wide, padded, long_conds)
+    assert float(np.max(stats.saturated_fraction)) > 0.0
+    np.testing.assert_allclose(value_s, value, rtol=1e-6)
+    np.testing.assert_allclose(grad_s, grad, rtol=1e-4, atol=1e-6 * float(jnp.abs(grad).max()))
+    for field in ("loss", "pos_rmse", "saturation", "saturated_fraction", "min_clearance"):
+        np.testing.assert_allclose(getattr(stats_s, field), getattr(stats, field), rtol=1e-5)
+    # Flown, the padding counts: a per-padded-step fraction with the padding's own clipping.
+    assert not np.allclose(stats_w.saturated_fraction, stats.saturated_fraction, rtol=1e-3)
+    evaluated = tuning.evaluate_gains(
+        control.Gains.report(), padded, jax.tree.map(lambda x: x[:, None], long_conds), FLIGHT, skip
+    )
+    alone = tuning.evaluate_gains(
+        control.Gains.report(),
+        scenarios,
+        jax.tree.map(lambda x: x[:, None], short_conds),
+        FLIGHT,
+        dataclasses.replace(OBJECTIVE, window=40),
+    )
+    np.testing.assert_allclose(evaluated.pos_rmse, alone.pos_rmse, rtol=1e-5)
+    np.testing.assert_allclose(evaluated.saturated_fraction, alone.saturated_fraction, rtol=1e-5)
+    with pytest.raises(InputError, match="skip_padding"):
+        tuning.ObjectiveConfig(horizon=80, window=0, skip_padding=True)
 
 
 def test_gains_stay_positive_and_round_trip():
