@@ -24,7 +24,7 @@ from p2a_jax.tuning import FlightConfig
 from p2a_jax.tuning.flight import params_from_gains
 from p2a_jax.tuning.per_flight import shaped_like
 from p2a_jax.world.mapfile import parse_map
-from p2a_jax.world.model import World
+from p2a_jax.world.model import NEAR_LEAST, World
 
 DT = 0.01
 WAYPOINTS = np.array([[1.0, 1.0, 1.0], [2.0, 1.5, 1.2], [3.0, 1.0, 1.4], [4.0, 1.5, 1.2]],
@@ -76,6 +76,7 @@ def _flights(steps, world: World, margin=0.1):
         robot_space=ft.configuration_space(world, 0.0),
         cspace=ft.configuration_space(world, margin),
         margin=jnp.float32(margin),
+        steps=jnp.int32(steps),
     )
 
 
@@ -121,6 +122,55 @@ def test_penalty_is_zero_exactly_when_every_flight_keeps_within_the_thresholds()
     wall = parse_map("boundary 0 0 0 5 3 3\nblock 1.9 0 0 2.1 3 3 0 0 0\n")
     loose = ft.RefineConfig(tracking_tolerance=10.0)
     assert float(ft.penalty(traj, _flights(steps, wall), -10.0, _settings(steps, loose))) > 0.0
+
+
+def test_a_step_of_larger_capacity_flies_the_same_penalty_and_gradient():
+    """Flights of H steps in a compiled step of twice the capacity (capacity(H)): the trials
+    drawn for the capacity begin with those drawn for H, and P and its gradient in the
+    durations are those of a step of exactly H."""
+    wp, mask, d = _padded([1.7, 1.6, 1.7])
+    steps = ft.step_count(5.0, DT, 1.0)
+    room = ft.capacity(steps)
+    assert (steps, room) == (640, 1024)
+    short, long = _trials(steps), _trials(room)
+    np.testing.assert_array_equal(long.wind[:, :steps], short.wind)
+    exact = _flights(steps, PILLARS)
+    wide = dataclasses.replace(exact, trials=long)
+    config = ft.RefineConfig(tracking_tolerance=0.0)
+
+    def value_and_grad(flights, settings):
+        def p(durations):
+            return ft.penalty(spline.cubic(wp, durations, mask), flights, 0.1, settings)
+
+        return jax.jit(jax.value_and_grad(p))(d)
+
+    p_exact, g_exact = value_and_grad(exact, _settings(steps, config))
+    p_wide, g_wide = value_and_grad(wide, _settings(room, config))
+    assert float(p_exact) > 0.0
+    np.testing.assert_allclose(p_wide, p_exact, rtol=1e-5)
+    np.testing.assert_allclose(
+        g_wide, g_exact, rtol=1e-4, atol=1e-6 * float(jnp.abs(g_exact).max())
+    )
+
+
+def test_a_neighbourhood_padded_to_the_shared_size_changes_no_penalty():
+    """configuration_space(..., least=model.NEAR_LEAST): the two pillars padded to 32 blocks
+    (the size the refinement's neighbourhoods share) give the penalty of their own 8."""
+    wp, mask, d = _padded([1.7, 1.6, 1.7])
+    steps = ft.step_count(5.0, DT, 1.0)
+    traj = spline.cubic(wp, d, mask)
+    settings = _settings(steps, ft.RefineConfig(tracking_tolerance=0.0))
+    own = _flights(steps, PILLARS)
+    shared = dataclasses.replace(
+        own,
+        robot_space=ft.configuration_space(PILLARS, 0.0, least=NEAR_LEAST),
+        cspace=ft.configuration_space(PILLARS, 0.1, least=NEAR_LEAST),
+    )
+    assert own.cspace.num_blocks == 8 and shared.cspace.num_blocks == NEAR_LEAST == 32
+    value = jax.jit(ft.penalty, static_argnums=3)
+    np.testing.assert_allclose(
+        value(traj, shared, 0.1, settings), value(traj, own, 0.1, settings), rtol=1e-6
+    )
 
 
 def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
@@ -331,7 +381,8 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
     assert float(p_kept) > 0.0  # the tracking term binds: the gradient has work to do
     for name in ("durations", "gains"):
         np.testing.assert_allclose(kept[name], recomputed[name], rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(p_kept, p_recomputed, rtol=1e-6)
+    # float32 rounding: the two programs' flights round alike to a few units in the last place.
+    np.testing.assert_allclose(p_kept, p_recomputed, rtol=1e-5)
 
 
 def test_the_joint_search_moves_the_gains_within_their_range_beside_a_durations_only_one():

@@ -63,7 +63,14 @@ from p2a_jax.runtime import host, trace_cache
 from p2a_jax.trajectory import spline
 from p2a_jax.tuning.flight import gains_from_params, params_from_gains
 from p2a_jax.world import broadphase, geometry
-from p2a_jax.world.model import World, inflate, near_blocks, pad_blocks, pow2_bucket
+from p2a_jax.world.model import (
+    NEAR_LEAST,
+    World,
+    inflate,
+    near_blocks,
+    pad_blocks,
+    pow2_bucket,
+)
 
 
 @jax.tree_util.register_dataclass
@@ -74,12 +81,14 @@ class Flights:
     Attributes:
       gains: control.Gains or GainSchedule flown.
       start: (3,) m, where every flight starts (plus its trial's offset).
-      trials: robust.Trials, C conditions of >= `steps` steps (RefineSettings.steps).
+      trials: robust.Trials, C conditions of >= RefineSettings.steps steps.
       robot_space: the robot's configuration space (configuration_space(world, 0, room) with
         room the largest clearance threshold), where the flights' clearance is measured.
       cspace: the configuration space the reference must stay in (configuration_space(world,
         margin)).
       margin: () m, cspace's margin.
+      steps: () int32, H: the control steps each flight is flown (the start's duration and the
+        hold, a multiple of PIECE, at most RefineSettings.steps).
     """
 
     gains: Any
@@ -88,6 +97,7 @@ class Flights:
     robot_space: World
     cspace: World
     margin: jax.Array
+    steps: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -118,7 +128,8 @@ class RefineSettings:
 
     Attributes:
       method: the spline fitter, "cubic" or "min_snap" (spline.FITTERS).
-      steps: H, control steps each flight is flown (the start's duration and the hold).
+      steps: the flights' capacity, control steps the compiled step can fly (Flights.steps of
+        them are flown, so one compiled step serves every H up to it: `capacity`).
       dt: s, control period.
       lead: s, the acceleration feed-forward's lead the flights are flown with.
       config: RefineConfig.
@@ -146,24 +157,29 @@ _reference_jit = trace_cache.persistent_jit(
 
 
 def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.Array:
-    """() P of the module docstring: `traj` flown settings.steps steps by flights.gains from
+    """() P of the module docstring: `traj` flown flights.steps steps by flights.gains from
     flights.start + each trial's offset under its vehicle and wind, the robot's clearance
     measured in flights.robot_space, the reference's samples kept free in flights.cspace;
     clearance: () m, c_min.
 
     The flights carry no collision test: their positions are stacked and measured after the
     loop, in one batched call, so no step of the long serial chain pays for it (and no broad
-    phase is differentiated)."""
+    phase is differentiated). The steps past flights.steps, up to the capacity
+    settings.steps, are not flown (rollout.run's `flown`) and count for nothing."""
     steps, config = settings.steps, settings.config
     robot_space, trials = flights.robot_space, flights.trials
     ref = reference_of(traj, steps, settings.dt, settings.lead)
-    own = geometry.clearance(ref.pos, flights.cspace)  # (H,) m beyond the margin
-    inside = jax.nn.relu(-own)
+    live = jnp.arange(steps) < flights.steps  # (H,) the steps flown
+    own = _flown_pieces(geometry.clearance, ref.pos, flights.cspace, flights.steps)
+    # own: (H,) m beyond the margin
+    inside = jnp.where(live, jax.nn.relu(-own), 0.0)
     # Where the reference itself has less room (near a start or goal), the flight is asked for
     # no more than the reference keeps.
     threshold = jnp.minimum(clearance, jax.lax.stop_gradient(own) + flights.margin)
     remat = config.mode == "reverse" and steps > config.remat_steps
-    rc = ro.RolloutConfig(steps=steps, dt=settings.dt, check_collisions=False, remat=remat)
+    rc = ro.RolloutConfig(
+        steps=steps, dt=settings.dt, check_collisions=False, remat=remat, piece=PIECE
+    )
 
     def one(offset, params, wind):
         _, records = ro.run(
@@ -174,17 +190,43 @@ def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.
             params,
             robot_space,
             wind[:steps],
+            flown=flights.steps,
         )
         return records.state.pos  # (H, 3) m, x_k
 
     pos = jax.vmap(one)(trials.offset, trials.params, trials.wind)  # (C, H, 3)
+    # The steps not flown hold zeros: finite terms, masked below.
     error = jnp.sqrt(jnp.sum(jnp.square(pos - ref.pos[None]), axis=-1) + 1e-12)
     # Only clearance below the threshold counts, and that is what a one-row pass measures.
-    robot = geometry.capped_clearance(pos.reshape(-1, 3), robot_space).reshape(pos.shape[:2])
+    robot = _flown_pieces(geometry.capped_clearance, pos, robot_space, flights.steps)
     lost = jax.nn.relu(threshold[None] - robot)
     flown = jnp.square(jax.nn.relu(error - config.tracking_tolerance))
-    flown = jnp.mean(jnp.sum(flown + config.clearance_weight * lost * lost, axis=1))
-    return 100.0 * (flown + config.clearance_weight * jnp.sum(inside * inside)) / steps
+    flown = jnp.where(live[None], flown + config.clearance_weight * lost * lost, 0.0)
+    flown = jnp.mean(jnp.sum(flown, axis=1))
+    total = flown + config.clearance_weight * jnp.sum(inside * inside)
+    return 100.0 * total / flights.steps.astype(jnp.float32)
+
+
+def _flown_pieces(measure, points, world: World, flown) -> jax.Array:
+    """measure(points (N, 3), world) -> (N,) over `points` (..., H, 3) piece by piece (PIECE
+    steps each along H), the pieces from step `flown` on not measured (zeros): (..., H)."""
+    lead, steps = points.shape[:-2], points.shape[-2]
+    count = steps // PIECE
+    pieces = jnp.moveaxis(points.reshape(lead + (count, PIECE, 3)), -3, 0)
+
+    def one(args):
+        index, piece = args
+
+        def measured(x):
+            return measure(x.reshape(-1, 3), world).reshape(x.shape[:-1])
+
+        def skipped(x):
+            return jnp.zeros(x.shape[:-1], x.dtype)
+
+        return jax.lax.cond(index * PIECE < flown, measured, skipped, piece)
+
+    out = jax.lax.map(one, (jnp.arange(count), pieces))  # (count, ..., PIECE)
+    return jnp.moveaxis(out, 0, -2).reshape(lead + (steps,))
 
 
 def _bounds(durations, mask, config: RefineConfig):
@@ -346,13 +388,14 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     return stack(history), stack(gains), stack(penalties)
 
 
-def configuration_space(world: World, margin: float, room: float = 0.0) -> World:
-    """The robot's configuration space at `margin` (its blocks padded to a power of two): at
+def configuration_space(world: World, margin: float, room: float = 0.0, least: int = 8) -> World:
+    """The robot's configuration space at `margin` (its blocks padded to a power of two, at
+    least `least`): at
     margin 0 where the flights' clearance is measured, at the mission's margin where the
     reference's samples must stay. With `room` > 0 (m), a broad phase whose one-row pass covers
     at least that much (geometry.capped_clearance; cells of room / broadphase.LEAST_ROOM or more)
     where one pays, else none."""
-    padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
+    padded = pad_blocks(world, pow2_bucket(world.num_blocks, least))
     space = inflate(broadphase.attach(padded, None), margin=margin)
     if room <= 0.0:
         return space
@@ -378,10 +421,20 @@ def training_trials(key, count: int, disturbance, steps: int, dt: float) -> robu
     )
 
 
+#: Control steps per piece of the refinement's flights: H is a multiple of it, and a compiled
+#: step flies any number of pieces up to its capacity.
+PIECE = 128
+
+
 def step_count(duration: float, dt: float, hold_s: float) -> int:
-    """H: the start's duration and the hold, rounded up to a multiple of 128 steps (few shapes
-    compile)."""
-    return 128 * math.ceil((duration + hold_s) / dt / 128)
+    """H: the start's duration and the hold, rounded up to a multiple of PIECE steps."""
+    return PIECE * math.ceil((duration + hold_s) / dt / PIECE)
+
+
+def capacity(steps: int) -> int:
+    """The compiled step's capacity for flights of `steps` (a multiple of PIECE): a power of two
+    pieces, so flights of 9 to 16 pieces (11.5 to 20.5 s at 0.01 s), say, share one program."""
+    return PIECE * pow2_bucket(math.ceil(steps / PIECE))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -458,16 +511,20 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
     durations[:n] = np.asarray(traj.durations)[:n]
     total0 = float(durations.sum())
     steps = step_count(total0, dt, config.hold_s)
-    trials = training_trials(problem.key, config.conditions, problem.disturbance, steps, dt)
+    steps_cap = capacity(steps)
+    # Drawn for the capacity: a longer draw begins with the same conditions (the gusts' noise
+    # and their recursion run step by step).
+    trials = training_trials(problem.key, config.conditions, problem.disturbance, steps_cap, dt)
     start_ref = _reference_jit(traj, steps, float(dt), float(problem.lead))
     near = near_blocks(world, start_ref.pos, config.reach)
     flights = Flights(
         gains=problem.gains,
         start=host.device_array(problem.start),
         trials=trials,
-        robot_space=configuration_space(near, 0.0, room=max(config.clearances)),
-        cspace=configuration_space(near, problem.margin),
+        robot_space=configuration_space(near, 0.0, room=max(config.clearances), least=NEAR_LEAST),
+        cspace=configuration_space(near, problem.margin, least=NEAR_LEAST),
         margin=host.device_array(problem.margin),
+        steps=host.device_array(steps, np.int32),
     )
     history, log_gains, pen = refine_durations(
         Retiming(
@@ -478,7 +535,7 @@ def refine(problem: RefineProblem, config: RefineConfig = RefineConfig()) -> lis
             params_from_gains(problem.gains),
         ),
         RefineSettings(
-            method=method, steps=steps, dt=float(dt), lead=float(problem.lead), config=config
+            method=method, steps=steps_cap, dt=float(dt), lead=float(problem.lead), config=config
         ),
     )
     kept, seen = [], set()

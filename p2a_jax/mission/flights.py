@@ -169,12 +169,13 @@ def start_offset(setup: FlightSetup, offset: float) -> float:
     return min(offset, max(room, 0.0))
 
 
-def flight_world(world: World) -> World:
-    """The world the flights are checked in (host side): its blocks padded to a power of two, so
-    maps of similar size share compiled flights (their steps are rounded up too: `step_bucket`),
-    and, from broadphase.MIN_BLOCKS real blocks, a broad phase reaching the robot cuboid, so each
-    step tests a few blocks instead of every one (rollout.run; the same answers)."""
-    padded = pad_blocks(world, pow2_bucket(world.num_blocks, 8))
+def flight_world(world: World, least: int = 8) -> World:
+    """The world the flights are checked in (host side): its blocks padded to a power of two (at
+    least `least`), so maps of similar size share compiled flights (their steps are rounded up
+    too: `step_bucket`), and, from broadphase.MIN_BLOCKS real blocks, a broad phase reaching the
+    robot cuboid, so each step tests a few blocks instead of every one (rollout.run; the same
+    answers)."""
+    padded = pad_blocks(world, pow2_bucket(world.num_blocks, least))
     if world.num_blocks < broadphase.MIN_BLOCKS:
         return broadphase.attach(padded, None)
     return broadphase.with_grid(padded, reach=ROBOT_HALF_EXTENTS)

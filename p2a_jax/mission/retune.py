@@ -31,7 +31,7 @@ from p2a_jax.mission.stages import Choice, FlightSetup
 from p2a_jax.runtime import keys
 from p2a_jax.runtime.walltime import Stopwatch
 from p2a_jax.tuning.per_flight import tune_on_reference
-from p2a_jax.world.model import near_blocks
+from p2a_jax.world.model import NEAR_LEAST, near_blocks
 
 
 def tune(setup: FlightSetup, choice: Choice, progress: Callable[[str], None]) -> Choice:
@@ -109,11 +109,12 @@ def fly_tuned(setup: FlightSetup, choice: Choice, progress: Callable[[str], None
 
 def _near(world, points, reach: float):
     """The blocks within `reach` m of the reference's `points` (model.near_blocks; the
-    refinement's reach), padded to a power of two (few shapes compile), with a broad phase from
+    refinement's reach), padded to a power of two of at least model.NEAR_LEAST (few shapes
+    compile: small maps share the forest's programs), with a broad phase from
     broadphase.MIN_BLOCKS of them (as flights.flight_world): the tuning's flights meet only
     those, so a map of thousands of blocks tunes at the cost of its neighbourhood. The tuned
     gains are then re-flown in the whole map (`fly_tuned`)."""
-    return flight_world(near_blocks(world, points, reach))
+    return flight_world(near_blocks(world, points, reach), NEAR_LEAST)
 
 
 def _tuning_flight(setup: FlightSetup, lead: float):

@@ -177,6 +177,12 @@ def pad_blocks(world: World, num: int) -> World:
     return World(boundary=world.boundary, blocks=blocks, colors=colors, grid=world.grid)
 
 
+#: The least block count a neighbourhood (`near_blocks`) is padded to before it is flown: the
+#: neighbourhoods of the course's maps and of a forest (up to 32 blocks) then share compiled
+#: programs, and the far padding boxes change no clearance, test or gradient.
+NEAR_LEAST = 32
+
+
 def near_blocks(world: World, points, reach: float) -> World:
     """`world` with only the blocks within `reach` m of some point of `points` ((N, 3) m; host
     side, no broad phase, the blocks in their order): what a flight that keeps within `reach` of
