@@ -232,7 +232,8 @@ def run(
       flown: () int array or None: fly only the pieces (config.window, else config.piece
         steps each) that start before step `flown`; the later ones leave the carry as it is
         (no accumulator update) and record zeros. A multiple of the piece flies exactly that
-        many steps; with neither a window nor a piece the whole flight is one piece. Unbatched
+        many steps (any other value: up to the next multiple); with neither a window nor a
+        piece the whole flight is one piece. Unbatched
         (the same for every flight of a vmap), it skips the pieces' work; batched, every piece
         is flown and the skipped ones' results dropped.
 
