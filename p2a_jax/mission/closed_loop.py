@@ -170,8 +170,8 @@ def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.
     robot_space, trials = flights.robot_space, flights.trials
     ref = reference_of(traj, steps, settings.dt, settings.lead)
     live = jnp.arange(steps) < flights.steps  # (H,) the steps flown
+    # (H,) m beyond the margin
     own = _flown_pieces(geometry.clearance, ref.pos, flights.cspace, flights.steps)
-    # own: (H,) m beyond the margin
     inside = jnp.where(live, jax.nn.relu(-own), 0.0)
     # Where the reference itself has less room (near a start or goal), the flight is asked for
     # no more than the reference keeps.
@@ -390,11 +390,10 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
 
 def configuration_space(world: World, margin: float, room: float = 0.0, least: int = 8) -> World:
     """The robot's configuration space at `margin` (its blocks padded to a power of two, at
-    least `least`): at
-    margin 0 where the flights' clearance is measured, at the mission's margin where the
-    reference's samples must stay. With `room` > 0 (m), a broad phase whose one-row pass covers
-    at least that much (geometry.capped_clearance; cells of room / broadphase.LEAST_ROOM or more)
-    where one pays, else none."""
+    least `least`): at margin 0 where the flights' clearance is measured, at the mission's
+    margin where the reference's samples must stay. With `room` > 0 (m), a broad phase whose
+    one-row pass covers at least that much (geometry.capped_clearance; cells of room /
+    broadphase.LEAST_ROOM or more) where one pays, else none."""
     padded = pad_blocks(world, pow2_bucket(world.num_blocks, least))
     space = inflate(broadphase.attach(padded, None), margin=margin)
     if room <= 0.0:
