@@ -152,7 +152,9 @@ def flight_rollout_config(
     window = 0 if window >= steps else window
     if window and steps % window:
         raise InputError(f"tuning: window {window} must divide the flight's {steps} steps")
-    piece = 0 if window or piece >= steps or steps % max(piece, 1) else piece
+    # A window is the piece; without one, a piece that divides the flight, else none.
+    if window or not 0 < piece < steps or steps % piece:
+        piece = 0
     return rollout.RolloutConfig(
         steps=steps,
         dt=config.dt,
