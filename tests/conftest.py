@@ -35,6 +35,7 @@ SLOW = (
     "test_closed_loop.py::test_keeping_or_recomputing_the_flights_intermediates_gives_the_same",
     "test_closed_loop.py::test_refine_returns_only_faster_certified_timings",
     "test_closed_loop.py::test_with_nothing_binding_every_segment_reaches_the_speed_up_bound",
+    "test_closed_loop.py::test_the_compiled_step_reads_none_of_the_host_fields",
     "test_closed_loop.py::test_penalty_is_zero_exactly_when_every_flight_keeps_within",
     "test_endpoints.py::test_plan_fly_and_sweep_accept_the_start_and_start_there",
     "test_cli.py::test_track_disturbance_options_change_the_flight_as_stated",

@@ -173,23 +173,22 @@ def test_a_neighbourhood_padded_to_the_shared_size_changes_no_penalty():
     )
 
 
+def _open_crawl(**settings):
+    """Three 2 s segments in open space, where nothing binds: the Retiming, the RefineSettings
+    of a durations-only RefineConfig(**settings) and that config."""
+    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
+    steps = ft.step_count(6.0, DT, 1.0)
+    config = ft.RefineConfig(tracking_tolerance=10.0, clearances=(0.0,), gains=False, **settings)
+    return _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config), config
+
+
 def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     """Zero penalty everywhere: only sum d is minimised, so each real segment ends on its bound
     d0 / max_speedup (the closed form), padded segments stay 0."""
     d0 = np.array([2.0, 2.0, 2.0], np.float32)
-    wp, mask, d = _padded(d0)
-    steps = ft.step_count(6.0, DT, 1.0)
-    config = ft.RefineConfig(
-        steps=12,
-        learning_rate=0.05,
-        tracking_tolerance=10.0,
-        max_speedup=1.25,
-        clearances=(0.0,),
-        gains=False,
-    )
-    history, gains, pen = ft.refine_durations(
-        _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config)
-    )
+    problem, settings, config = _open_crawl(steps=12, learning_rate=0.3, patience=0)
+    assert config.max_speedup == 1.25
+    history, gains, pen = ft.refine_durations(problem, settings)
     assert history.shape == (1, 12, 8) and pen.shape == (1, 12)
     # Nothing binds: the gains have no gradient and stay where they started.
     assert gains.shape == (1, 12) + np.shape(Gains.tuned().stack())
@@ -202,13 +201,39 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
     assert np.all(np.diff(history[:, :3].sum(axis=1)) <= 1e-6)  # never slower on the way
 
 
-def _open_crawl(**settings):
-    """Three 2 s segments in open space, where nothing binds: the Retiming, the RefineSettings
-    of a durations-only RefineConfig(**settings) and that config."""
-    wp, mask, d = _padded(np.array([2.0, 2.0, 2.0], np.float32))
-    steps = ft.step_count(6.0, DT, 1.0)
-    config = ft.RefineConfig(tracking_tolerance=10.0, clearances=(0.0,), gains=False, **settings)
-    return _retiming(wp, mask, d, _flights(steps, OPEN)), _settings(steps, config), config
+def test_the_compiled_step_reads_none_of_the_host_fields():
+    """RefineSettings.compiled() resets closed_loop.HOST_FIELDS: settings that differ only in
+    those share one compiled step, a field the step reads is kept, and the step traced with the
+    original settings is the step traced with the compiled ones (it reads none of them)."""
+    problem, settings, config = _open_crawl(steps=12, learning_rate=0.3, patience=0)
+    host = dataclasses.replace(
+        config,
+        steps=3,
+        conditions=4,
+        clearances=(0.1, 0.2),
+        weight_start=1.0,
+        weight_end=2.0,
+        hold_s=0.5,
+        backoffs=(0.5,),
+        reach=3.0,
+        feasible_penalty=0.1,
+        patience=5,
+        gains=True,
+    )
+    assert {f.name for f in dataclasses.fields(config)} >= set(ft.HOST_FIELDS)
+    other = dataclasses.replace(settings, config=host)
+    assert other.compiled() == settings.compiled()
+    assert ft._step_batch(other.compiled()) is ft._step_batch(settings.compiled())
+    faster = dataclasses.replace(config, learning_rate=0.1)
+    assert dataclasses.replace(settings, config=faster).compiled() != settings.compiled()
+    params, state = ft._starts(problem, config)
+    args = (params, state, jnp.float32(3.0), jnp.zeros(1), jnp.zeros(1, bool), params["gains"])
+
+    def traced(s):
+        step = functools.partial(ft.refine_step, problem=problem, settings=s)
+        return str(jax.make_jaxpr(step)(*args))
+
+    assert traced(other) == traced(other.compiled())
 
 
 def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_steps():
@@ -362,23 +387,29 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
     problem = _retiming(wp, mask, d, _flights(steps, PILLARS))
     outs = []
     for remat_steps in (8192, 0):
-        config = ft.RefineConfig(steps=2, tracking_tolerance=0.0, remat_steps=remat_steps)
-        params = ft.start_params(problem, config, joint=True)
-        state = ft._adam(config).init(params)
-        step = jax.jit(functools.partial(ft.refine_step, settings=_settings(steps, config)))
+        # The joint search test's settings (one program for both at 8192).
+        config = ft.RefineConfig(
+            steps=2, tracking_tolerance=0.0, remat_steps=remat_steps, gain_learning_rate=0.2
+        )
+        # One joint search: refine_step's leading axis of searches holds one.
+        params = jax.tree_util.tree_map(
+            lambda x: x[None], ft.start_params(problem, config, joint=True)
+        )
+        state = jax.vmap(ft._adam(config).init)(params)
+        step = ft._step_batch(_settings(steps, config).compiled())
         outs.append(
             step(
                 params,
                 state,
                 jnp.float32(30.0),
-                jnp.float32(0.05),
-                jnp.bool_(True),
+                jnp.full(1, 0.05, jnp.float32),
+                jnp.ones(1, bool),
                 params["gains"],
                 problem,
             )
         )
     (kept, _, _, _, p_kept), (recomputed, _, _, _, p_recomputed) = outs
-    assert float(p_kept) > 0.0  # the tracking term binds: the gradient has work to do
+    assert float(p_kept[0]) > 0.0  # the tracking term binds: the gradient has work to do
     for name in ("durations", "gains"):
         np.testing.assert_allclose(kept[name], recomputed[name], rtol=1e-6, atol=1e-7)
     # float32 rounding: the two programs' flights round alike to a few units in the last place.
