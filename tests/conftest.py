@@ -11,6 +11,7 @@ import jax
 import pytest
 
 from p2a_jax.output import io
+from p2a_jax.runtime import trace_cache
 from p2a_jax.world import builtin
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -92,6 +93,29 @@ REPO = Path(__file__).resolve().parent.parent
 PROJECT_MAPS = REPO / "maps"
 #: The course's sample problems (facts of the course), as the package ships them.
 COURSE_PROBLEMS = ("map1", "map2", "map3", "map4")
+
+
+#: The session's compilation cache settings (above), which a command run in this process changes.
+_CACHE_SETTINGS = {
+    name: getattr(jax.config, name)
+    for name in (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+}
+
+
+@pytest.fixture(autouse=True)
+def _session_caches():
+    """Every test starts with the session's caches: a command run in this process (cli.main)
+    turns on the trace cache and points JAX at the command's own compilation cache, for the
+    rest of the process, and later tests would then compile through kept executables."""
+    yield
+    trace_cache.enable(None)
+    for name, value in _CACHE_SETTINGS.items():
+        if getattr(jax.config, name) != value:
+            jax.config.update(name, value)
 
 
 @pytest.fixture(scope="session")

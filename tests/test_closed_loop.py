@@ -231,7 +231,7 @@ def test_the_compiled_step_reads_none_of_the_host_fields():
 
     def traced(s):
         step = functools.partial(ft.refine_step, problem=problem, settings=s)
-        return str(jax.make_jaxpr(step)(*args))
+        return str(jax.make_jaxpr(jax.vmap(step, in_axes=(0, 0, None, 0, 0, 0)))(*args))
 
     assert traced(other) == traced(other.compiled())
 

@@ -299,63 +299,49 @@ def refine_step(
     problem: Retiming,
     settings: RefineSettings,
 ):
-    """One Adam step on L of the module docstring for each of K searches (one clearance
-    threshold each, with or without the gains).
+    """One Adam step on L of the module docstring, for one clearance threshold.
 
-    Pure and jit-able (settings static); refine_durations calls it settings.config.steps times.
-    The searches are independent: the gradient is that of the sum of their objectives (each
-    search's own), taken once over the vmapped objective, which JAX traces in about half the
-    time of a vmap over per-search gradients (the same program, bit for bit).
+    Pure and jit-able (settings static); refine_durations vmaps it over thresholds and calls it
+    settings.config.steps times.
 
     Args:
-      params: {"durations": (K, M) log s, "gains": (K, ...) log-gains}, the current iterates
-        (start_params, stacked); opt_state: their Adam states (stacked).
+      params: {"durations": (M,) log s, "gains": log-gains}, the current iterate (start_params);
+        opt_state: its Adam state.
       weight: () the penalty weight w_k of this step.
-      clearance: (K,) m, each search's c_min.
-      joint: (K,) bool, whether a search's gains move too (else they stay `gains_start`).
-      gains_start: (K, ...) each search's starting log-gains (start_params), the centre of
-        its box.
+      clearance: () m, c_min.
+      joint: () bool, whether the gains move too (else they stay `gains_start`).
+      gains_start: the search's starting log-gains (start_params), the centre of their box.
       problem: Retiming, the spline and the flights that judge it (their gains the start's).
       settings: RefineSettings.
 
     Returns:
-      (params, opt_state) after the step, and per search the durations (K, M) s (zero on padded
-      segments), the log-gains (K, ...) and P (K,) at the iterate before it.
+      (params, opt_state) after the step, and the durations (M,) s (zero on padded segments),
+      the log-gains and P () at the iterate before it.
     """
     fit, config = spline.FITTERS[settings.method], settings.config
     mask, durations, flights = problem.mask, problem.durations, problem.flights
     _, lo, hi = _bounds(durations, mask, config)
+    g0 = gains_start
     span = math.log(config.gain_range)
     total0 = jnp.sum(jnp.where(mask, durations, 0.0))
 
-    def objective(params, clearance):
+    def objective(params):
         d = jnp.where(mask, jnp.exp(params["durations"]), 0.0)
         gains = gains_from_params(params["gains"], flights.gains)
         flown = dataclasses.replace(flights, gains=gains)
         p = penalty(fit(problem.waypoints, d, mask), flown, clearance, settings)
         return jnp.sum(d) / total0 + weight * p, (d, p)
 
-    def total(params):
-        values, aux = jax.vmap(objective)(params, clearance)
-        return jnp.sum(values), aux
-
-    if config.mode == "forward":
-        grad, (d, p) = jax.vmap(jax.jacfwd(objective, has_aux=True))(params, clearance)
-    else:
-        grad, (d, p) = jax.grad(total, has_aux=True)(params)
-
-    def update(grad, opt_state, params, joint, g0):
-        grad = jax.tree_util.tree_map(jnp.nan_to_num, grad)
-        grad["durations"] = jnp.where(mask, grad["durations"], 0.0)
-        updates, opt_state = _adam(config).update(grad, opt_state, params)
-        stepped = optax.apply_updates(params, updates)
-        new = {
-            "durations": jnp.clip(stepped["durations"], lo, hi),
-            "gains": jnp.where(joint, jnp.clip(stepped["gains"], g0 - span, g0 + span), g0),
-        }
-        return new, opt_state
-
-    new, opt_state = jax.vmap(update)(grad, opt_state, params, joint, gains_start)
+    differentiate = jax.jacfwd if config.mode == "forward" else jax.grad
+    grad, (d, p) = differentiate(objective, has_aux=True)(params)
+    grad = jax.tree_util.tree_map(jnp.nan_to_num, grad)
+    grad["durations"] = jnp.where(mask, grad["durations"], 0.0)
+    updates, opt_state = _adam(config).update(grad, opt_state, params)
+    stepped = optax.apply_updates(params, updates)
+    new = {
+        "durations": jnp.clip(stepped["durations"], lo, hi),
+        "gains": jnp.where(joint, jnp.clip(stepped["gains"], g0 - span, g0 + span), g0),
+    }
     return new, opt_state, d, params["gains"], p
 
 
@@ -370,9 +356,17 @@ def _starts(problem: Retiming, config: RefineConfig):
 
 @functools.lru_cache(maxsize=8)
 def _step_batch(settings: RefineSettings):
-    """refine_step jitted for `settings` (kept by trace_cache)."""
+    """refine_step jitted and vmapped over searches (params, their state, c_min, joint and the
+    starting gains), for `settings` (kept by trace_cache).
+
+    A vmap of per-search gradients, not the gradient of the searches' summed objectives over a
+    vmapped one: JAX traces that in about half the time, to the same results, but with the
+    flights' compiler options its exported program crashed XLA's CPU runtime for a single
+    search (a segmentation fault; the classic fusion emitter and region-analysis copy insertion
+    together, jax 0.10.2)."""
+    run = functools.partial(refine_step, settings=settings)
     return trace_cache.jit(
-        functools.partial(refine_step, settings=settings),
+        jax.vmap(run, in_axes=(0, 0, None, 0, 0, 0, None)),
         "refine_step",
         static=settings,
         compiler_options=ro.compiler_options(),
@@ -384,8 +378,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     minimising L of the module docstring: one optimisation per search of `searches(config)` (K of
     them; each threshold at most the reference's own robot clearance at each step).
 
-    Host side: up to config.steps calls of one compiled step (refine_step over every
-    search), so one Adam step is what compiles (and what a new process traces); the calls end
+    Host side: up to config.steps calls of one compiled step (refine_step vmapped over the
+    thresholds), so one Adam step is what compiles (and what a new process traces); the calls end
     early once, after a first faster feasible iterate, config.patience steps in a row gave no
     search a faster one.
 
