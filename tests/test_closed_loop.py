@@ -391,7 +391,7 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
         config = ft.RefineConfig(
             steps=2, tracking_tolerance=0.0, remat_steps=remat_steps, gain_learning_rate=0.2
         )
-        # One joint search: refine_step's leading axis of searches holds one.
+        # One joint search: _step_batch's leading axis of searches holds one.
         params = jax.tree_util.tree_map(
             lambda x: x[None], ft.start_params(problem, config, joint=True)
         )
