@@ -18,7 +18,9 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 _cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "p2a_jax" / "jax-tests"
 _cache.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_cache))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# Every executable is kept, the small ones too (as the commands keep theirs): a re-run would
+# otherwise compile again the two thousand programs of under 0.5 s that the suite uses.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 #: The end-to-end runs (missions, commands that fly, notebooks, processes) and the tests that
 #: compile for longest (about 2 s or more each on the 2-core CPU), by file or by test: `make test`
@@ -77,6 +79,11 @@ SLOW = (
     "test_rrt_star.py::test_plan_many_equals_per_key_plan",
     "tuning/test_tuning_flight.py::test_the_loss_flies_the_baseline_on_the_same_flights",
     "test_broadphase.py::test_hundred_thousand_blocks",
+    "test_rollout.py::test_a_flight_of_fewer_steps_flies_them_in_a_longer_program",
+    "tuning/test_tuning_flight.py::test_skip_padding_scores_a_padded_batch_as_at_its_own_length",
+    "test_closed_loop.py::test_a_step_of_larger_capacity_flies_the_same_penalty_and_gradient",
+    "test_closed_loop.py::test_the_search_stops_once_no_faster_feasible_iterate_came_for",
+    "test_closed_loop.py::test_before_anything_faster_is_on_offer_every_step_runs",
 )
 
 

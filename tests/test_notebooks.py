@@ -34,7 +34,10 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     # The kernel is a process of its own: hand it the session's persistent compilation cache, so
     # a re-run compiles nothing it compiled before.
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(jax.config.jax_compilation_cache_dir))
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    monkeypatch.setenv(
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+        str(jax.config.jax_persistent_cache_min_compile_time_secs),
+    )
     stored = hashlib.sha256(path.read_bytes()).hexdigest()
     nb = nbformat.read(path, as_version=4)
     NotebookClient(

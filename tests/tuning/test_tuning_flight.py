@@ -127,7 +127,8 @@ def test_skip_padding_scores_a_padded_batch_as_at_its_own_length(scenarios):
 
     (value, stats), grad = score(OBJECTIVE, scenarios, short_conds)
     (value_s, stats_s), grad_s = score(skip, padded, long_conds)
-    (_, stats_w), _ = score(wide, padded, long_conds)
+    # Only the flown padding's statistics: no gradient needed (a program a quarter the size).
+    _, stats_w = jax.jit(tuning.make_batch_loss(FLIGHT, wide))(theta, padded.scenarios, long_conds)
     assert float(np.max(stats.saturated_fraction)) > 0.0
     np.testing.assert_allclose(value_s, value, rtol=1e-6)
     np.testing.assert_allclose(grad_s, grad, rtol=1e-4, atol=1e-6 * float(jnp.abs(grad).max()))
