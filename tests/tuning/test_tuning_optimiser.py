@@ -148,7 +148,7 @@ def test_on_step_reports_every_step(tuned, steps_seen):
 def test_ratio_selection_scores_log_ratios_plus_violations(scenarios):
     """select="ratio": the kept score is the mean over references of log(RMSE / the baseline's)
     plus one per reference worse than the baseline's, recomputed here from independent flights."""
-    cfg = dataclasses.replace(OPTIMISER, select="ratio", steps=2)
+    cfg = dataclasses.replace(OPTIMISER, select="ratio")  # the rmse runs' step program
     res = _optimise(scenarios, cfg)
     k_val, _ = jax.random.split(jax.random.key(0))
     conds = tuning.validation_conditions(k_val, FLIGHT, cfg.val_conditions, scenarios)
