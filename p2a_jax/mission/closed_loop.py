@@ -299,10 +299,11 @@ def refine_step(
     problem: Retiming,
     settings: RefineSettings,
 ):
-    """One Adam step on L of the module docstring, for one clearance threshold.
+    """One Adam step on L of the module docstring, for one search (a clearance threshold, with
+    or without the gains).
 
-    Pure and jit-able (settings static); refine_durations vmaps it over thresholds and calls it
-    settings.config.steps times.
+    Pure and jit-able (settings static); `_step_batch` vmaps it over the searches, and
+    refine_durations calls that up to settings.config.steps times.
 
     Args:
       params: {"durations": (M,) log s, "gains": log-gains}, the current iterate (start_params);
@@ -379,7 +380,7 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     them; each threshold at most the reference's own robot clearance at each step).
 
     Host side: up to config.steps calls of one compiled step (refine_step vmapped over the
-    thresholds), so one Adam step is what compiles (and what a new process traces); the calls end
+    searches), so one Adam step is what compiles (and what a new process traces); the calls end
     early once, after a first faster feasible iterate, config.patience steps in a row gave no
     search a faster one.
 

@@ -127,7 +127,7 @@ def test_skip_padding_scores_a_padded_batch_as_at_its_own_length(scenarios):
 
     (value, stats), grad = score(OBJECTIVE, scenarios, short_conds)
     (value_s, stats_s), grad_s = score(skip, padded, long_conds)
-    # Only the flown padding's statistics: no gradient needed (a program a quarter the size).
+    # Only the flown padding's statistics are read: no gradient needed.
     _, stats_w = jax.jit(tuning.make_batch_loss(FLIGHT, wide))(theta, padded.scenarios, long_conds)
     assert float(np.max(stats.saturated_fraction)) > 0.0
     np.testing.assert_allclose(value_s, value, rtol=1e-6)
