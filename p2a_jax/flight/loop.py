@@ -42,6 +42,7 @@ from p2a_jax.flight.inner_loop import ControllerState, InnerLoopParams, StepInfo
 from p2a_jax.flight.reference import Reference
 from p2a_jax.flight.rollout_config import RolloutConfig
 from p2a_jax.numerics import sum_sq3
+from p2a_jax.runtime import host
 from p2a_jax.world import broadphase
 from p2a_jax.world.geometry import capped_clearance, clearance, segments_free
 from p2a_jax.world.model import ROBOT_HALF_EXTENTS, World, inflate
@@ -201,6 +202,38 @@ def _make_step(config: RolloutConfig, gains, params, inner, world: World):
 # ----------------------------------------------------------------------------- the loop
 
 
+def _tied(carry, inputs):
+    """`carry` with a zero that depends on every floating leaf of `inputs` added to each of its
+    floating leaves: the same values, but every leaf now carries whatever tangent and batch axis
+    the inputs do.
+
+    Under grad and vmap, scan finds by a fixpoint which leaves of its carry have a tangent (and
+    which a batch axis): it traces the step again whenever a leaf that started without one (the
+    PIDs' zero memory, a rest state, an accumulator's zero) gains one after a step, which in a
+    closed loop every leaf does. Each pass retraces the whole flight step, and a piece loop
+    (`flown`) nests one fixpoint inside another. Starting every leaf at the fixpoint's answer
+    traces the step once per transformation: the refinement's step traces in about a quarter
+    less time. Outside a trace nothing is done (no transformation to serve)."""
+    if not host.is_traced(inputs):
+        return carry
+    sources = [
+        jnp.ravel(x)[0]
+        for x in jax.tree_util.tree_leaves(inputs)
+        if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) and x.size
+    ]
+    if not sources:
+        return carry
+    total = sum(sources[1:], sources[0])
+    zero = jnp.where(jnp.isfinite(total), total * 0.0, 0.0)  # exactly 0 even for a nan or inf
+
+    def tie(leaf):
+        if not jnp.issubdtype(leaf.dtype, jnp.floating):
+            return leaf
+        return leaf + zero.astype(leaf.dtype)
+
+    return jax.tree_util.tree_map(tie, carry)
+
+
 def run(
     config: RolloutConfig,
     gains,
@@ -278,6 +311,7 @@ def run(
         c0 = (carry, accumulator.init())
     if config.remat:
         body = jax.checkpoint(body)
+    c0 = _tied(c0, (gains, init_state, params, inner, xs, extras))
     inputs = (xs, extras)
     size = config.window or (config.piece if flown is not None else 0) or n
     if size == n:
