@@ -127,7 +127,9 @@ def test_penalty_is_zero_exactly_when_every_flight_keeps_within_the_thresholds()
 def test_a_step_of_larger_capacity_flies_the_same_penalty_and_gradient():
     """Flights of H steps in a compiled step of twice the capacity (capacity(H)): the trials
     drawn for the capacity begin with those drawn for H, and P and its gradient in the
-    durations are those of a step of exactly H."""
+    durations are those of a step of exactly H (to float32 rounding: two programs, whose
+    rounding may move a step across one of the penalty's kinks, a relu, and a gradient entry by
+    a few parts in 1e4)."""
     wp, mask, d = _padded([1.7, 1.6, 1.7])
     steps = ft.step_count(5.0, DT, 1.0)
     room = ft.capacity(steps)
@@ -149,7 +151,7 @@ def test_a_step_of_larger_capacity_flies_the_same_penalty_and_gradient():
     assert float(p_exact) > 0.0
     np.testing.assert_allclose(p_wide, p_exact, rtol=1e-5)
     np.testing.assert_allclose(
-        g_wide, g_exact, rtol=1e-4, atol=1e-6 * float(jnp.abs(g_exact).max())
+        g_wide, g_exact, rtol=1e-3, atol=1e-6 * float(jnp.abs(g_exact).max())
     )
 
 
@@ -202,9 +204,10 @@ def test_with_nothing_binding_every_segment_reaches_the_speed_up_bound():
 
 
 def test_the_compiled_step_reads_none_of_the_host_fields():
-    """RefineSettings.compiled() resets closed_loop.HOST_FIELDS: settings that differ only in
-    those share one compiled step, a field the step reads is kept, and the step traced with the
-    original settings is the step traced with the compiled ones (it reads none of them)."""
+    """RefineSettings.compiled() resets closed_loop.HOST_FIELDS and NUMERIC_FIELDS: settings
+    that differ only in those share one compiled step, a field the step's program is built from
+    is kept, the step traced with the original settings is the step traced with the compiled
+    ones (it reads none of them), and the numbers it takes as arguments change its step."""
     problem, settings, config = _open_crawl(steps=12, learning_rate=0.3, patience=0)
     host = dataclasses.replace(
         config,
@@ -219,21 +222,39 @@ def test_the_compiled_step_reads_none_of_the_host_fields():
         feasible_penalty=0.1,
         patience=5,
         gains=True,
+        learning_rate=0.1,
+        gain_learning_rate=0.5,
+        tracking_tolerance=0.2,
+        clearance_weight=3.0,
+        max_speedup=1.1,
+        max_slowdown=2.0,
+        gain_range=1.2,
     )
-    assert {f.name for f in dataclasses.fields(config)} >= set(ft.HOST_FIELDS)
+    names = {f.name for f in dataclasses.fields(config)}
+    assert names >= set(ft.HOST_FIELDS) | set(ft.NUMERIC_FIELDS)
+    assert {name for name in names if getattr(host, name) != getattr(config, name)} == set(
+        ft.HOST_FIELDS + ft.NUMERIC_FIELDS
+    ) - {"enabled"}
     other = dataclasses.replace(settings, config=host)
     assert other.compiled() == settings.compiled()
     assert ft._step_batch(other.compiled()) is ft._step_batch(settings.compiled())
-    faster = dataclasses.replace(config, learning_rate=0.1)
-    assert dataclasses.replace(settings, config=faster).compiled() != settings.compiled()
+    recomputing = dataclasses.replace(config, remat_steps=0)
+    assert dataclasses.replace(settings, config=recomputing).compiled() != settings.compiled()
     params, state = ft._starts(problem, config)
-    args = (params, state, jnp.float32(3.0), jnp.zeros(1), jnp.zeros(1, bool), params["gains"])
+
+    def args(c):
+        z = jnp.zeros(1)
+        return (params, state, jnp.float32(3.0), z, z.astype(bool), params["gains"], ft.numbers(c))
 
     def traced(s):
         step = functools.partial(ft.refine_step, problem=problem, settings=s)
-        return str(jax.make_jaxpr(jax.vmap(step, in_axes=(0, 0, None, 0, 0, 0)))(*args))
+        axes = (0, 0, None, 0, 0, 0, None)
+        return str(jax.make_jaxpr(jax.vmap(step, in_axes=axes))(*args(config)))
 
     assert traced(other) == traced(other.compiled())
+    step = ft._step_batch(settings.compiled())
+    ours, theirs = (step(*args(c), problem)[0]["durations"] for c in (config, host))
+    assert not np.allclose(ours, theirs)  # another learning rate and box: another step
 
 
 def test_the_search_stops_once_no_faster_feasible_iterate_came_for_patience_steps():
@@ -395,7 +416,7 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
         params = jax.tree_util.tree_map(
             lambda x: x[None], ft.start_params(problem, config, joint=True)
         )
-        state = jax.vmap(ft._adam(config).init)(params)
+        state = jax.vmap(ft._ADAM.init)(params)
         step = ft._step_batch(_settings(steps, config).compiled())
         outs.append(
             step(
@@ -405,6 +426,7 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
                 jnp.full(1, 0.05, jnp.float32),
                 jnp.ones(1, bool),
                 params["gains"],
+                ft.numbers(config),
                 problem,
             )
         )

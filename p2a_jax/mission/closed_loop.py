@@ -142,11 +142,13 @@ class RefineSettings:
     config: RefineConfig
 
     def compiled(self) -> RefineSettings:
-        """These settings with the config's host-side fields (HOST_FIELDS) at their defaults:
-        what the compiled step depends on, so that refinements differing only in those (more
-        Adam steps, another patience or penalty schedule) share one program."""
-        defaults = {name: getattr(RefineConfig, name) for name in HOST_FIELDS}
-        return dataclasses.replace(self, config=dataclasses.replace(self.config, **defaults))
+        """These settings with the config's host-side fields (HOST_FIELDS) and its numbers
+        (NUMERIC_FIELDS, the step's arguments) at their defaults: what the compiled step depends
+        on, so that refinements differing only in those (more Adam steps, another patience,
+        penalty schedule, learning rate, bound or tolerance) share one program."""
+        return dataclasses.replace(
+            self, config=_defaults(self.config, HOST_FIELDS + NUMERIC_FIELDS)
+        )
 
 
 #: RefineConfig fields the compiled step never reads: refine_durations' loop (steps, patience,
@@ -168,6 +170,28 @@ HOST_FIELDS = (
     "gains",
 )
 
+#: RefineConfig fields the compiled step reads as numbers: `numbers(config)` hands them to it as
+#: arguments, so they are not constants of its program.
+NUMERIC_FIELDS = (
+    "learning_rate",
+    "gain_learning_rate",
+    "tracking_tolerance",
+    "clearance_weight",
+    "max_speedup",
+    "max_slowdown",
+    "gain_range",
+)
+
+
+def _defaults(config: RefineConfig, names) -> RefineConfig:
+    """`config` with the fields `names` at RefineConfig's defaults."""
+    return dataclasses.replace(config, **{name: getattr(RefineConfig, name) for name in names})
+
+
+def numbers(config: RefineConfig) -> dict[str, jax.Array]:
+    """{field: () float32} for each of NUMERIC_FIELDS: the values refine_step and penalty read."""
+    return {name: host.device_array(np.float32(getattr(config, name))) for name in NUMERIC_FIELDS}
+
 
 def reference_of(traj: spline.Trajectory, steps: int, dt: float, lead: float) -> ro.Reference:
     """(steps,) samples of `traj` at t_k = k dt as the mission flies it: its end held at rest,
@@ -183,17 +207,21 @@ _reference_jit = trace_cache.persistent_jit(
 )
 
 
-def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.Array:
+def penalty(
+    traj, flights: Flights, clearance, settings: RefineSettings, values: dict | None = None
+) -> jax.Array:
     """() P of the module docstring: `traj` flown flights.steps steps by flights.gains from
     flights.start + each trial's offset under its vehicle and wind, the robot's clearance
     measured in flights.robot_space, the reference's samples kept free in flights.cspace;
-    clearance: () m, c_min.
+    clearance: () m, c_min; values: `numbers` (default: those of settings.config), whose
+    tracking tolerance and clearance weight it reads.
 
     The flights carry no collision test: their positions are stacked and measured after the
     loop, in one batched call, so no step of the long serial chain pays for it (and no broad
     phase is differentiated). The steps past flights.steps, up to the capacity
     settings.steps, are not flown (rollout.run's `flown`) and count for nothing."""
     steps, config = settings.steps, settings.config
+    values = numbers(config) if values is None else values
     robot_space, trials = flights.robot_space, flights.trials
     ref = reference_of(traj, steps, settings.dt, settings.lead)
     live = jnp.arange(steps) < flights.steps  # (H,) the steps flown
@@ -227,10 +255,11 @@ def penalty(traj, flights: Flights, clearance, settings: RefineSettings) -> jax.
     # Only clearance below the threshold counts, and that is what a one-row pass measures.
     robot = _flown_pieces(geometry.capped_clearance, pos, robot_space, flights.steps)
     lost = jax.nn.relu(threshold[None] - robot)
-    flown = jnp.square(jax.nn.relu(error - config.tracking_tolerance))
-    flown = jnp.where(live[None], flown + config.clearance_weight * lost * lost, 0.0)
+    weight = values["clearance_weight"]
+    flown = jnp.square(jax.nn.relu(error - values["tracking_tolerance"]))
+    flown = jnp.where(live[None], flown + weight * lost * lost, 0.0)
     flown = jnp.mean(jnp.sum(flown, axis=1))
-    total = flown + config.clearance_weight * jnp.sum(inside * inside)
+    total = flown + weight * jnp.sum(inside * inside)
     return 100.0 * total / flights.steps.astype(jnp.float32)
 
 
@@ -256,21 +285,14 @@ def _flown_pieces(measure, points, world: World, flown) -> jax.Array:
     return jnp.moveaxis(out, 0, -2).reshape(lead + (steps,))
 
 
-def _bounds(durations, mask, config: RefineConfig):
-    """theta0 (M,), the start's log durations (0 on padded segments), and its box [lo, hi]."""
-    theta0 = jnp.where(mask, jnp.log(jnp.where(mask, durations, 1.0)), 0.0)
-    return theta0, theta0 - math.log(config.max_speedup), theta0 + math.log(config.max_slowdown)
+def _log_durations(durations, mask):
+    """theta0 (M,): the start's log durations (0 on padded segments)."""
+    return jnp.where(mask, jnp.log(jnp.where(mask, durations, 1.0)), 0.0)
 
 
-def _adam(config: RefineConfig) -> optax.GradientTransformation:
-    """Adam on {"durations": theta, "gains": g}, each with its own step."""
-    return optax.multi_transform(
-        {
-            "durations": optax.adam(config.learning_rate, b1=0.7, b2=0.9),
-            "gains": optax.adam(config.gain_learning_rate, b1=0.7, b2=0.9),
-        },
-        {"durations": "durations", "gains": "gains"},
-    )
+#: Adam's direction on {"durations": theta, "gains": g}; refine_step scales each by its own
+#: learning rate (an argument, `numbers`), which is optax.adam(rate, b1=0.7, b2=0.9) per group.
+_ADAM = optax.scale_by_adam(b1=0.7, b2=0.9)
 
 
 def searches(config: RefineConfig) -> tuple[tuple[float, bool], ...]:
@@ -284,7 +306,7 @@ def searches(config: RefineConfig) -> tuple[tuple[float, bool], ...]:
 def start_params(problem: Retiming, config: RefineConfig, joint: bool) -> dict:
     """A search's start: {"durations": theta0 (M,) log s, "gains": the flights' log-gains, or
     for a joint search problem.joint_start}."""
-    theta0, _, _ = _bounds(problem.durations, problem.mask, config)
+    theta0 = _log_durations(problem.durations, problem.mask)
     gains = problem.joint_start if joint else params_from_gains(problem.flights.gains)
     return {"durations": theta0, "gains": jnp.asarray(gains, jnp.float32)}
 
@@ -296,6 +318,7 @@ def refine_step(
     clearance,
     joint,
     gains_start,
+    values,
     problem: Retiming,
     settings: RefineSettings,
 ):
@@ -312,6 +335,8 @@ def refine_step(
       clearance: () m, c_min.
       joint: () bool, whether the gains move too (else they stay `gains_start`).
       gains_start: the search's starting log-gains (start_params), the centre of their box.
+      values: `numbers(config)`: the learning rates, the box's bounds, the tolerance and the
+        clearance weight (arguments, so one program serves any of them).
       problem: Retiming, the spline and the flights that judge it (their gains the start's).
       settings: RefineSettings.
 
@@ -321,23 +346,27 @@ def refine_step(
     """
     fit, config = spline.FITTERS[settings.method], settings.config
     mask, durations, flights = problem.mask, problem.durations, problem.flights
-    _, lo, hi = _bounds(durations, mask, config)
+    theta0 = _log_durations(durations, mask)
+    lo = theta0 - jnp.log(values["max_speedup"])
+    hi = theta0 + jnp.log(values["max_slowdown"])
     g0 = gains_start
-    span = math.log(config.gain_range)
+    span = jnp.log(values["gain_range"])
     total0 = jnp.sum(jnp.where(mask, durations, 0.0))
 
     def objective(params):
         d = jnp.where(mask, jnp.exp(params["durations"]), 0.0)
         gains = gains_from_params(params["gains"], flights.gains)
         flown = dataclasses.replace(flights, gains=gains)
-        p = penalty(fit(problem.waypoints, d, mask), flown, clearance, settings)
+        p = penalty(fit(problem.waypoints, d, mask), flown, clearance, settings, values)
         return jnp.sum(d) / total0 + weight * p, (d, p)
 
     differentiate = jax.jacfwd if config.mode == "forward" else jax.grad
     grad, (d, p) = differentiate(objective, has_aux=True)(params)
     grad = jax.tree_util.tree_map(jnp.nan_to_num, grad)
     grad["durations"] = jnp.where(mask, grad["durations"], 0.0)
-    updates, opt_state = _adam(config).update(grad, opt_state, params)
+    direction, opt_state = _ADAM.update(grad, opt_state, params)
+    rates = {"durations": values["learning_rate"], "gains": values["gain_learning_rate"]}
+    updates = {name: -rates[name] * direction[name] for name in direction}
     stepped = optax.apply_updates(params, updates)
     new = {
         "durations": jnp.clip(stepped["durations"], lo, hi),
@@ -352,7 +381,7 @@ def _starts(problem: Retiming, config: RefineConfig):
     one compiled program."""
     starts = [start_params(problem, config, j) for _, j in searches(config)]
     params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
-    return params, jax.vmap(_adam(config).init)(params)
+    return params, jax.vmap(_ADAM.init)(params)
 
 
 @functools.lru_cache(maxsize=8)
@@ -367,7 +396,7 @@ def _step_batch(settings: RefineSettings):
     together, jax 0.10.2)."""
     run = functools.partial(refine_step, settings=settings)
     return trace_cache.jit(
-        jax.vmap(run, in_axes=(0, 0, None, 0, 0, 0, None)),
+        jax.vmap(run, in_axes=(0, 0, None, 0, 0, 0, None, None)),
         "refine_step",
         static=settings,
         compiler_options=ro.compiler_options(),
@@ -394,7 +423,8 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     clearances = host.device_array([c for c, _ in pairs])
     joint = host.device_array([j for _, j in pairs], bool)
     step = _step_batch(settings.compiled())
-    params, state = _starts(problem, config)
+    values = numbers(config)
+    params, state = _starts(problem, _defaults(config, NUMERIC_FIELDS))
     gains_start = params["gains"]
     ratio = config.weight_end / config.weight_start
     total0 = float(np.sum(np.where(np.asarray(problem.mask), np.asarray(problem.durations), 0)))
@@ -403,7 +433,7 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     for k in range(config.steps):
         weight = np.float32(config.weight_start * ratio ** (k / max(config.steps - 1, 1)))
         params, state, d, g, p = step(
-            params, state, weight, clearances, joint, gains_start, problem
+            params, state, weight, clearances, joint, gains_start, values, problem
         )
         history.append(d)
         gains.append(g)
