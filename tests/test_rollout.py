@@ -444,7 +444,8 @@ def test_robot_cuboid_collision_and_clearance_against_blocks(evaluate):
 def test_a_broad_phase_that_reaches_the_cuboid_gives_the_brute_force_flight(simulate):
     """A forest of 150 poles: the same flights checked through a grid that reaches the robot
     cuboid, through one that does not (reach 0: every block is scanned instead), and against
-    every block record the same collisions and clearances, bit for bit."""
+    every block record the same collisions and the same clearances (to float32 rounding: three
+    programs, which XLA may round a unit in the last place apart)."""
     rng = np.random.default_rng(3)
     xy = rng.uniform(0.5, 11.5, (150, 2))
     poles = np.column_stack([xy, np.zeros(150), xy + 0.2, np.full(150, 4.0)])
@@ -462,7 +463,7 @@ def test_a_broad_phase_that_reaches_the_cuboid_gives_the_brute_force_flight(simu
         ]
         for log in logs[1:]:
             np.testing.assert_array_equal(log.collided, logs[0].collided)
-            np.testing.assert_array_equal(log.clearance, logs[0].clearance)
+            np.testing.assert_allclose(log.clearance, logs[0].clearance, rtol=1e-6, atol=1e-7)
         collided.append(bool(np.any(logs[0].collided)))
     assert any(collided) and not all(collided)
 
@@ -470,7 +471,8 @@ def test_a_broad_phase_that_reaches_the_cuboid_gives_the_brute_force_flight(simu
 def test_a_clearance_cap_records_min_clearance_and_cap_and_changes_nothing_else(simulate):
     """The 150 poles again, each flight flown exactly and with RolloutConfig.clearance_cap,
     against every block and through a grid: every step's clearance is min(exact, cap) (through
-    the grid the cap is at most 0.45 cells), collisions and the flight itself are the same."""
+    the grid the cap is at most 0.45 cells), collisions and the flight itself are the same (the
+    flight to float32 rounding: another program)."""
     rng = np.random.default_rng(3)
     xy = rng.uniform(0.5, 11.5, (150, 2))
     poles = np.column_stack([xy, np.zeros(150), xy + 0.2, np.full(150, 4.0)])
@@ -486,7 +488,7 @@ def test_a_clearance_cap_records_min_clearance_and_cap_and_changes_nothing_else(
         for world, limit in ((brute, cap), (gridded, min(cap, broadphase.LEAST_ROOM * 0.5))):
             log = capped(_gains(), ref, start, PARAMS, world, NO_WIND)
             np.testing.assert_array_equal(log.collided, exact.collided)
-            np.testing.assert_array_equal(log.pos, exact.pos)
+            np.testing.assert_allclose(log.pos, exact.pos, rtol=1e-6, atol=1e-7)
             np.testing.assert_allclose(
                 log.clearance, np.minimum(exact.clearance, np.float32(limit)), atol=1e-6
             )

@@ -302,14 +302,18 @@ def test_cost_propagation_matches_walk_after_rewiring():
 
 def test_growth_stages_do_not_change_the_result(many):
     # The default config grows the tree in stages (201 then 401 slots); one full-size stage must
-    # build exactly the same trees.
+    # build the same trees: the same nodes, edges and solutions, the same positions and costs to
+    # float32 rounding (two programs, which XLA may round a unit in the last place apart).
     flat = R.make_planner(dataclasses.replace(CONFIG, growth_stages=1))
     keys = jax.random.split(jax.random.key(7), K)
     ref = jax.device_get(jax.jit(flat)(CSPACE, START, GOAL, keys))
     assert stage_capacities(CONFIG.num_slots, CONFIG.growth_stages) == (201, 401)
-    for name in ("positions", "parent", "cost", "valid", "goal_edge"):
-        np.testing.assert_array_equal(
-            getattr(many.results.tree, name), getattr(ref.results.tree, name), err_msg=name
+    got, want = many.results.tree, ref.results.tree
+    for name in ("parent", "valid", "goal_edge"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    for name in ("positions", "cost"):
+        np.testing.assert_allclose(
+            getattr(got, name), getattr(want, name), rtol=1e-6, atol=1e-6, err_msg=name
         )
     np.testing.assert_array_equal(
         many.results.first_solution_iteration, ref.results.first_solution_iteration
