@@ -213,10 +213,17 @@ class Timed:
     blend: float
 
 
+#: The optimiser is hundreds of Adam steps in one program, so its running, not its compiling, is
+#: its cost: it is compiled at XLA's full optimisation whatever XLA_FLAGS make the process's
+#: default (the test suite lowers it; a min-snap mission's optimisation ran 27 s at level 0
+#: against 4.4 s at level 3, for 6.5 s against 2.4 s of compiling).
+OPTIMISER_COMPILER_OPTIONS = {"xla_backend_optimization_level": 3}
+
 _optimise_batch = trace_cache.persistent_jit(
     jax.vmap(optimise_durations, in_axes=(0, 0, 0, None, 0, None)),
     "optimise_durations",
     static_argnums=(3, 5),
+    compiler_options=OPTIMISER_COMPILER_OPTIONS,
 )
 
 
