@@ -147,12 +147,15 @@ def accept(
 ) -> GainCandidate:
     """The kept candidate: the best tuned one (fewest crashes, then the lowest mean RMSE) if it
     is no worse than every start on every count (crashes, mean and tail RMSE; its mean lower by
-    the share `improvement`); otherwise the best start by the same order."""
+    the share `improvement`) and its mean strictly lower than the best start's; otherwise the
+    best start by the same order. A tie keeps the start: a search that found nothing better
+    returns its start, and those gains are not new ones."""
     order = lambda c: (c.crashes, c.held_out_rmse)  # noqa: E731
     best_start = min(starts, key=order)
     if tuned:
         best = min(tuned, key=order)
-        if all(best.no_worse_than(c, improvement) for c in starts):
+        better = best.held_out_rmse < best_start.held_out_rmse
+        if better and all(best.no_worse_than(c, improvement) for c in starts):
             return best
     return best_start
 

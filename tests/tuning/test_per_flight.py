@@ -61,6 +61,7 @@ def _candidate(name, mean, tail, crashes=0):
         ([("tuned from preset", 0.045, 0.055)], "tuned from preset"),  # better on both counts
         ([("tuned from preset", 0.040, 0.090)], "preset"),  # better mean, a worse tail
         ([("tuned from preset", 0.060, 0.060)], "preset"),  # worse on average than the preset
+        ([("tuned from preset", 0.050, 0.060)], "preset"),  # a tie: the search's own start
         ([("tuned from report", 0.010, 0.010, 1)], "preset"),  # crashed once
         (
             [("tuned from preset", 0.049, 0.059), ("tuned from report", 0.046, 0.058)],
