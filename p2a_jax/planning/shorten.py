@@ -46,10 +46,7 @@ class ShortenConfig:
       rounds: subdivide -> relax -> shortcut rounds.
       sweeps: most relaxation sweeps per round (each moves the odd, then the even vertices).
       steps: step lengths tried per direction, 2^0 ... 2^-(steps-1) of the shorter neighbour edge.
-      tol: m, a sweep that shortens the path by less than this ends the round. The sweeps'
-        gains shrink slowly near the optimum: over 8 seeds of map1, map3 and slalom, 1e-4 m
-        planned 12-20% sooner than 1e-5 m, the paths 0.04% longer or shorter on average
-        (at most 0.18% longer); 3e-4 m ends rounds early enough to cost 1% on some paths.
+      tol: m, a sweep that shortens the path by less than this ends the round.
       candidates: in `shorten_many`, how many of the K paths (the shortest after the greedy
         shortcut) are tightened.
     """
@@ -59,7 +56,7 @@ class ShortenConfig:
     rounds: int = 4
     sweeps: int = 48
     steps: int = 8
-    tol: float = 1e-4
+    tol: float = 1e-5
     candidates: int = 2
 
 
