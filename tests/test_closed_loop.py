@@ -413,9 +413,7 @@ def test_keeping_or_recomputing_the_flights_intermediates_gives_the_same_step():
             steps=2, tracking_tolerance=0.0, remat_steps=remat_steps, gain_learning_rate=0.2
         )
         # One joint search: _step_batch's leading axis of searches holds one.
-        params = jax.tree_util.tree_map(
-            lambda x: x[None], ft.start_params(problem, config, joint=True)
-        )
+        params = jax.tree_util.tree_map(lambda x: x[None], ft.start_params(problem, joint=True))
         state = jax.vmap(ft._ADAM.init)(params)
         step = ft._step_batch(_settings(steps, config).compiled())
         outs.append(

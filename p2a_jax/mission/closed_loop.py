@@ -303,7 +303,7 @@ def searches(config: RefineConfig) -> tuple[tuple[float, bool], ...]:
     return tuple((c, joint) for joint in modes for c in config.clearances)
 
 
-def start_params(problem: Retiming, config: RefineConfig, joint: bool) -> dict:
+def start_params(problem: Retiming, joint: bool) -> dict:
     """A search's start: {"durations": theta0 (M,) log s, "gains": the flights' log-gains, or
     for a joint search problem.joint_start}."""
     theta0 = _log_durations(problem.durations, problem.mask)
@@ -379,7 +379,7 @@ def refine_step(
 def _starts(problem: Retiming, config: RefineConfig):
     """Every search's start (start_params, stacked in `searches` order) and its Adam state, in
     one compiled program."""
-    starts = [start_params(problem, config, j) for _, j in searches(config)]
+    starts = [start_params(problem, j) for _, j in searches(config)]
     params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
     return params, jax.vmap(_ADAM.init)(params)
 

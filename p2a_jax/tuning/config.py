@@ -241,7 +241,7 @@ class PerFlightConfig:
       val_every, patience, val_conditions: the search's validation (OptimiserConfig).
       held_out: conditions of the acceptance test, drawn from a key the search never sees.
       min_improvement: the share by which the tuned gains' mean held-out RMSE must be lower than
-        every start's to be accepted (0: no higher; a caller for whom a change of gains has a
+        every start's to be accepted (0: any lower; a caller for whom a change of gains has a
         cost, the mission, asks for more).
     """
 

@@ -62,12 +62,12 @@ class GainCandidate:
     crashes: int
     steps_run: int = 0
 
-    def no_worse_than(self, other: GainCandidate, improvement: float = 0.0) -> bool:
-        """As few crashes, a tail RMSE as low, and a mean RMSE at most (1 - improvement) times
-        `other`'s."""
+    def beats(self, other: GainCandidate, improvement: float = 0.0) -> bool:
+        """As few crashes, a tail RMSE as low, and a mean RMSE below (1 - improvement) times
+        `other`'s (strictly: a search that found nothing better returns its start, which ties)."""
         return (
             self.crashes <= other.crashes
-            and self.held_out_rmse <= (1.0 - improvement) * other.held_out_rmse
+            and self.held_out_rmse < (1.0 - improvement) * other.held_out_rmse
             and self.tail_rmse <= other.tail_rmse
         )
 
@@ -146,16 +146,14 @@ def accept(
     starts: list[GainCandidate], tuned: list[GainCandidate], improvement: float = 0.0
 ) -> GainCandidate:
     """The kept candidate: the best tuned one (fewest crashes, then the lowest mean RMSE) if it
-    is no worse than every start on every count (crashes, mean and tail RMSE; its mean lower by
-    the share `improvement`) and its mean strictly lower than the best start's; otherwise the
-    best start by the same order. A tie keeps the start: a search that found nothing better
-    returns its start, and those gains are not new ones."""
+    beats every start (`GainCandidate.beats`: no more crashes, no worse a tail, a mean lower by
+    more than the share `improvement`); otherwise the best start by the same order. A tie keeps
+    the start: those gains are not new ones."""
     order = lambda c: (c.crashes, c.held_out_rmse)  # noqa: E731
     best_start = min(starts, key=order)
     if tuned:
         best = min(tuned, key=order)
-        better = best.held_out_rmse < best_start.held_out_rmse
-        if better and all(best.no_worse_than(c, improvement) for c in starts):
+        if all(best.beats(c, improvement) for c in starts):
             return best
     return best_start
 
