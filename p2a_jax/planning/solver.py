@@ -64,12 +64,6 @@ def _planner_mesh(planners: int):
     return make_mesh() if planners >= SHARD_PLANNERS and len(jax.devices()) > 1 else None
 
 
-#: The planners and the shortening compile at LLVM -O1 whatever XLA_FLAGS make the process's
-#: default: on the course maps and the forest they plan as fast as at XLA's default (-O3) and
-#: compile 10-20% sooner, while at -O0 (the test suite's default) they plan ten times slower
-#: (the forest's 4 x 800 iterations: 2.3-2.7 s against 0.17-0.25 s).
-PLANNER_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
-
 #: One planner and one shortener function per configuration, so repeated `solve` calls (several
 #: problems, margin retries) reuse their compiled executables instead of tracing fresh closures.
 _shared_planner = functools.lru_cache(maxsize=16)(make_planner)
@@ -236,7 +230,6 @@ def _run_planners(cspace: World, start, goal, planner_keys, config: RRTStarConfi
         start,
         goal,
         planner_keys,
-        compiler_options=PLANNER_COMPILER_OPTIONS,
         label="planner",
         static=config if mesh is None else None,
     )
@@ -252,12 +245,7 @@ def _run_shortener(cspace: World, many, shorten_config: ShortenConfig):
     """
     shortener = _shared_shortener(shorten_config)
     compiled, compile_s = compile_cached(
-        shortener,
-        cspace,
-        many,
-        compiler_options=PLANNER_COMPILER_OPTIONS,
-        label="shortener",
-        static=shorten_config,
+        shortener, cspace, many, label="shortener", static=shorten_config
     )
     out, run_s = run_timed(compiled, cspace, many)
     return out, compile_s, run_s
