@@ -18,12 +18,6 @@ differentiates):
 from __future__ import annotations
 
 import importlib
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("p2a-jax")
-except PackageNotFoundError:  # imported from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
 
 #: The public API: name -> (module, attribute). Loaded on first use (PEP 562), so that
 #: `import p2a_jax` (and the command line's --help, --version and `maps`) does not import JAX.
@@ -68,8 +62,23 @@ _API = {
 __all__ = sorted([*_API, "__version__"])
 
 
+def _version() -> str:
+    """The installed distribution's version (package metadata: read on first use, since that
+    takes longer than starting the command line)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("p2a-jax")
+    except PackageNotFoundError:  # imported from a source tree that was never installed
+        return "0.0.0+unknown"
+
+
 def __getattr__(name: str):
-    """The public API's names, imported when first asked for (then kept in the module)."""
+    """The public API's names and __version__, looked up when first asked for (then kept in the
+    module)."""
+    if name == "__version__":
+        globals()[name] = value = _version()
+        return value
     if name not in _API:
         raise AttributeError(f"module 'p2a_jax' has no attribute {name!r}")
     module, attribute = _API[name]
@@ -79,4 +88,4 @@ def __getattr__(name: str):
 
 
 def __dir__() -> list[str]:
-    return sorted([*globals(), *_API])
+    return sorted({*globals(), *_API, "__version__"})

@@ -80,8 +80,12 @@ FILE_ALLOWED = {
     "runtime.cache_size": {"touch", "prune"},
     "runtime.resources": {"available_bytes"},
 }
-#: Functions that import inside: the device set-up imports JAX only once XLA's flags are set.
-LAZY_IMPORT_ALLOWED = {"runtime.devices": {"use_all_cores", "make_mesh"}}
+#: Functions that import inside: the device set-up imports JAX only once XLA's flags are set, and
+#: the map reader numpy only where it builds arrays (`p2a maps` lists maps without numpy).
+LAZY_IMPORT_ALLOWED = {
+    "runtime.devices": {"use_all_cores", "make_mesh"},
+    "world.maptext": {"_parse_clean", "_parse_checked"},
+}
 
 
 def module_name(path: Path) -> str:

@@ -354,11 +354,20 @@ def test_the_light_answers_import_no_numeric_code(argv):
 
 
 @pytest.mark.parametrize(
-    "argv", [["--version"], ["--help"], ["fly", "--help"], ["sweep", "gains", "--help"], ["plan"]]
+    "argv",
+    [
+        ["--version"],
+        ["--help"],
+        ["fly", "--help"],
+        ["sweep", "gains", "--help"],
+        ["plan"],
+        ["maps"],
+    ],
 )
 def test_help_version_and_usage_errors_import_not_even_numpy(argv):
-    """The answers that read no file (--version, --help, a usage error) import no numpy either:
-    the map reader and the sweep's grid parser bring it only where they run."""
+    """The answers that read no file (--version, --help, a usage error) and `p2a maps` import no
+    numpy either: the map reader's arrays and the sweep's grid parser bring it only where they
+    run."""
     assert _imported_by(argv, ("numpy",)) == []
 
 

@@ -10,7 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from p2a_jax.errors import MapError
+from p2a_jax.world import builtin
 from p2a_jax.world.mapfile import dump_map, load_map, parse_map
+from p2a_jax.world.maptext import map_extent, parse_map_data
 from p2a_jax.world.model import DEFAULT_COLOR, inflate, inflate_fraction, make_world, near_blocks
 
 GOOD = """# a comment
@@ -61,6 +63,20 @@ def test_refusals_name_the_line_and_the_fix(text, line, words):
     assert err.line == line
     assert words in str(err)
     assert str(err).startswith("m.txt:" if line is None else f"m.txt:{line}:")
+    # The numpy-free listing refuses the same text with the same message.
+    with pytest.raises(MapError) as listed:
+        map_extent(text, "m.txt")
+    assert str(listed.value) == str(err)
+
+
+def test_the_extent_is_the_parsed_maps_boundary_and_block_count():
+    for text in [GOOD, "\ufeffboundary 0 0 0 1 1 1\n"] + [
+        builtin.map_path(name).read_text() for name in builtin.map_names()
+    ]:
+        data = parse_map_data(text)
+        extent = map_extent(text)
+        assert extent.boundary == tuple(data.boundary.tolist())
+        assert extent.blocks == len(data.blocks)
 
 
 def test_load_map_refuses_missing_files_directories_and_binary(tmp_path):

@@ -1,22 +1,23 @@
 """The commands `p2a` runs without any numeric code (cli/start.py): `p2a maps` and `p2a check-map`,
 importing neither JAX nor the package's numeric core (maps parse with world.maptext, free volumes
-come from world.volume)."""
+come from world.volume); `p2a maps` imports no numpy either."""
 
 from __future__ import annotations
-
-import numpy as np
 
 from p2a_jax.cli.parser import resolve_map
 from p2a_jax.world import builtin
 from p2a_jax.world.constants import ROBOT_HALF_EXTENTS
-from p2a_jax.world.maptext import parse_map_data, read_map_text
+from p2a_jax.world.maptext import map_extent, parse_map_data, read_map_text
 from p2a_jax.world.problems import parse_problems
-from p2a_jax.world.volume import free_fraction
 
 
 def check_map(args) -> int:
     """`p2a check-map`: the map's boundary, size, block count and free volume (point robot and
     the robot cuboid's configuration space at --margin), or its first error (MapError)."""
+    import numpy as np
+
+    from p2a_jax.world.volume import free_fraction
+
     path = resolve_map(args.map)
     data = parse_map_data(read_map_text(path), str(path))
     lo, hi = data.boundary[:3], data.boundary[3:]
@@ -58,12 +59,12 @@ def list_maps(args=None) -> int:
     }
     for name in builtin.map_names():
         path = builtin.map_path(name)
-        data = parse_map_data(path.read_text(), str(path))
-        size = data.boundary[3:] - data.boundary[:3]
+        extent = map_extent(path.read_text(), str(path))
+        size = [hi - lo for lo, hi in zip(extent.boundary[:3], extent.boundary[3:], strict=True)]
         p = problems.get(name)
         problem = "" if p is None else f"  problem {tuple(p.start)} -> {tuple(p.goal)}"
         print(
-            f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, {len(data.blocks):3d} "
+            f"{name:8s} {size[0]:g} x {size[1]:g} x {size[2]:g} m, {extent.blocks:3d} "
             f"blocks{problem}"
         )
     print(f"(files in {builtin.maps_folder()}; use a name wherever a map file is asked for)")

@@ -1,6 +1,7 @@
 """The course's map text format, parsed into numpy arrays (MapError naming file:line and what to
-change): pure, no files and no JAX, so the command line can list maps before the numeric code
-loads. `mapfile` reads map files and makes Worlds of the arrays.
+change): pure, no files and no JAX, so the command line can check maps before the numeric code
+loads (and list them, `map_extent`, before numpy loads). `mapfile` reads map files and makes
+Worlds of the arrays.
 
     # comment lines and blank lines are ignored; numbers are whitespace separated, metres, z up
     boundary xmin ymin zmin xmax ymax zmax            (exactly one, anywhere in the file)
@@ -11,12 +12,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import NamedTuple
-
-import numpy as np
+from typing import TYPE_CHECKING, NamedTuple
 
 from p2a_jax.errors import MapError
 from p2a_jax.world.constants import DEFAULT_COLOR, MAX_COORDINATE
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 class MapData(NamedTuple):
@@ -96,6 +98,8 @@ def _parse_clean(text: str) -> MapData | None:
     anything `_parse_checked` might refuse (it then finds the first error and its line). Floats
     are read by Python's float (as there) in one pass and checked with numpy: a 100 000-block
     map parses in well under a second instead of seconds."""
+    import numpy as np  # here, not at the top: `map_extent` lists maps without it
+
     if "\x00" in text:
         return None
     boundary, tokens, rows = None, [], 0
@@ -135,6 +139,34 @@ def _parse_clean(text: str) -> MapData | None:
 
 def _parse_checked(text: str, name: str) -> MapData:
     """`parse_map_data` line by line, raising the first error (see there)."""
+    import numpy as np
+
+    boundary, blocks, colors = _parse_lines(text, name)
+    return MapData(
+        np.asarray(boundary, np.float64),
+        np.asarray(blocks, np.float64).reshape(-1, 6),
+        np.asarray(colors, np.float64).reshape(-1, 3),
+    )
+
+
+class MapExtent(NamedTuple):
+    """A map's boundary ([xmin, ymin, zmin, xmax, ymax, zmax], m) and its number of blocks."""
+
+    boundary: tuple[float, ...]
+    blocks: int
+
+
+def map_extent(text: str, name: str = "<string>") -> MapExtent:
+    """The boundary and block count of the course's map text, every line checked as
+    `parse_map_data` checks it (the same MapError), in plain Python: `p2a maps` lists the
+    built-in maps without importing numpy."""
+    boundary, blocks, _ = _parse_lines(text.removeprefix("\ufeff"), name)
+    return MapExtent(tuple(boundary), len(blocks))
+
+
+def _parse_lines(text: str, name: str) -> tuple[list[float], list[list[float]], list[list[float]]]:
+    """The boundary (6 floats), blocks (6 each) and colours (3 each) of the map text, line by
+    line, raising the first error (see `parse_map_data`)."""
     boundary: list[float] | None = None
     boundary_line = 0
     blocks: list[list[float]] = []
@@ -192,11 +224,7 @@ def _parse_checked(text: str, name: str) -> MapData:
         raise MapError(
             name, None, "no 'boundary' line; add 'boundary xmin ymin zmin xmax ymax zmax'"
         )
-    return MapData(
-        np.asarray(boundary, np.float64),
-        np.asarray(blocks, np.float64).reshape(-1, 6),
-        np.asarray(colors, np.float64).reshape(-1, 3),
-    )
+    return boundary, blocks, colors
 
 
 def read_map_text(path) -> str:

@@ -8,7 +8,9 @@ so --help, --version, each command's --help and every usage error are answered b
 
 from __future__ import annotations
 
-from p2a_jax import __version__
+import argparse
+import sys
+
 from p2a_jax.cli.commands import fly, maps, plan, sweep, track, tune
 from p2a_jax.cli.parser import Parser, add_quiet_option
 
@@ -18,10 +20,26 @@ DESCRIPTION = (
 )
 
 
+class _Version(argparse.Action):
+    """--version: prints `p2a <version>` and exits, looking the version up (package metadata,
+    about 50 ms) only when asked for, not for every command's parser."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS):
+        super().__init__(
+            option_strings, dest, nargs=0, default=default, help="show the version and exit"
+        )
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import p2a_jax
+
+        print(f"p2a {p2a_jax.__version__}", file=sys.stdout, flush=True)
+        parser.exit()
+
+
 def build_parser() -> Parser:
     """Every command's parser under one `p2a` parser (the help of each: parser.COMMANDS)."""
     parser = Parser(prog="p2a", description=DESCRIPTION)
-    parser.add_argument("--version", action="version", version=f"p2a {__version__}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for command in (fly, plan, track, tune, sweep, maps):
         command.add(sub)
