@@ -240,7 +240,7 @@ def test_the_compiled_step_reads_none_of_the_host_fields():
     assert ft._step_batch(other.compiled()) is ft._step_batch(settings.compiled())
     recomputing = dataclasses.replace(config, remat_steps=0)
     assert dataclasses.replace(settings, config=recomputing).compiled() != settings.compiled()
-    params, state = ft._starts(problem, config)
+    params, state = ft._starts(problem, tuple(j for _, j in ft.searches(config)))
 
     def args(c):
         z = jnp.zeros(1)

@@ -375,11 +375,11 @@ def refine_step(
     return new, opt_state, d, params["gains"], p
 
 
-@trace_cache.kept(static_argnames="config")
-def _starts(problem: Retiming, config: RefineConfig):
-    """Every search's start (start_params, stacked in `searches` order) and its Adam state, in
-    one compiled program."""
-    starts = [start_params(problem, j) for _, j in searches(config)]
+@trace_cache.kept(static_argnames="joints")
+def _starts(problem: Retiming, joints: tuple[bool, ...]):
+    """Every search's start (start_params, one per `joints` flag: `searches` order) and its Adam
+    state, in one compiled program."""
+    starts = [start_params(problem, j) for j in joints]
     params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *starts)
     return params, jax.vmap(_ADAM.init)(params)
 
@@ -424,7 +424,7 @@ def refine_durations(problem: Retiming, settings: RefineSettings):
     joint = host.device_array([j for _, j in pairs], bool)
     step = _step_batch(settings.compiled())
     values = numbers(config)
-    params, state = _starts(problem, _defaults(config, NUMERIC_FIELDS))
+    params, state = _starts(problem, tuple(j for _, j in pairs))
     gains_start = params["gains"]
     ratio = config.weight_end / config.weight_start
     total0 = float(np.sum(np.where(np.asarray(problem.mask), np.asarray(problem.durations), 0)))

@@ -9,7 +9,6 @@ so --help, --version, each command's --help and every usage error are answered b
 from __future__ import annotations
 
 import argparse
-import sys
 
 from p2a_jax.cli.commands import fly, maps, plan, sweep, track, tune
 from p2a_jax.cli.parser import Parser, add_quiet_option
@@ -32,7 +31,7 @@ class _Version(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
         import p2a_jax
 
-        print(f"p2a {p2a_jax.__version__}", file=sys.stdout, flush=True)
+        print(f"p2a {p2a_jax.__version__}")
         parser.exit()
 
 
